@@ -1,0 +1,1 @@
+"""Synthetic subjects and multi-person scene composition with ground truth."""
