@@ -1,0 +1,1 @@
+"""Benchmarks of mocaplabel: run them all with ``python -m bench`` (``make bench``)."""

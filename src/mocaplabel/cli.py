@@ -1,0 +1,374 @@
+"""The ``mocaplabel`` command.
+
+Each subcommand is a :class:`Command` in :data:`COMMANDS`: a help line, a function adding its
+options to its parser, and a function running it (``Namespace -> exit status``). Adding one is
+one entry in that table. Heavy modules (``sim``, ``eval``, matplotlib) are imported inside the
+commands, so ``mocaplabel --help`` stays fast and works while parts are still being written.
+
+Errors from mocaplabel's exception tree and bad option values print ``mocaplabel: error: ...`` to
+stderr and exit with status 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import os
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, NoReturn
+
+from mocaplabel import __version__
+from mocaplabel.errors import ConfigError, MocapLabelError
+
+if TYPE_CHECKING:
+    from mocaplabel.eval.run import EvalReport
+    from mocaplabel.sim.scene import Scene
+
+PROG = "mocaplabel"
+#: Environment variable naming the folder of real recordings.
+DATA_ENV = "MOCAPLABEL_DATA"
+#: Default folder of real recordings, relative to the current directory.
+DEFAULT_DATA = Path("..") / "shared" / "data" / "mocap"
+#: Scenes known when this was written (the authority is ``mocaplabel.sim.presets.scene_names``).
+KNOWN_SCENES = ("synthetic", "cmu-hdm05", "vicon53", "clouthier62")
+FIG6 = "fig6-accuracy-vs-rate.png"
+FIG8 = "fig8-recovery-vs-gap.png"
+#: Default length of the demo scene (frames at 120 Hz): a few seconds, well under a minute.
+DEMO_FRAMES = 600
+
+logger = logging.getLogger("mocaplabel.cli")
+
+
+# --- argument parsing that reports instead of exiting --------------------------------------
+class _UsageError(Exception):
+    def __init__(self, usage: str, message: str) -> None:
+        super().__init__(message)
+        self.usage = usage
+
+
+class _Exit(Exception):
+    def __init__(self, status: int) -> None:
+        super().__init__(status)
+        self.status = status
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser that raises instead of calling ``sys.exit`` (so ``main`` returns)."""
+
+    def error(self, message: str) -> NoReturn:
+        raise _UsageError(self.format_usage(), message)
+
+    def exit(self, status: int = 0, message: str | None = None) -> NoReturn:
+        if message:
+            sys.stderr.write(message)
+        raise _Exit(status)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    value = _nonneg_float(text)
+    if value >= 1:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1), got {text!r}")
+    return value
+
+
+def _rates(text: str) -> list[float]:
+    out = []
+    for part in text.split(","):
+        try:
+            value = float(part)
+        except ValueError:
+            value = float("nan")
+        if not value > 0 or value == float("inf"):
+            raise argparse.ArgumentTypeError(
+                f"expected comma-separated positive frame rates such as 120,60,30, got {text!r}"
+            )
+        out.append(value)
+    return out
+
+
+def _names(text: str) -> list[str]:
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("expected comma-separated names")
+    return names
+
+
+# --- shared pieces -------------------------------------------------------------------------
+def _data_dir(flag: str | None) -> Path:
+    """The recordings folder: --data over $MOCAPLABEL_DATA over ../shared/data/mocap."""
+    if flag:
+        return Path(flag)
+    env = os.environ.get(DATA_ENV)
+    return Path(env) if env else Path.cwd() / DEFAULT_DATA
+
+
+def _presets() -> Any:
+    try:
+        presets = importlib.import_module("mocaplabel.sim.presets")
+    except ImportError as exc:
+        raise ConfigError(
+            f"scene presets are not available (mocaplabel.sim.presets cannot be imported: {exc})"
+        ) from exc
+    return presets
+
+
+def _labelers(names: Sequence[str] | None) -> dict[str, Callable[[], Any]]:
+    from mocaplabel.core.registry import LABELERS
+
+    if names is None:
+        return dict(LABELERS)
+    unknown = [n for n in names if n not in LABELERS]
+    if unknown:
+        raise ConfigError(f"unknown labeler {unknown[0]!r}; choose from: {', '.join(LABELERS)}")
+    return {n: LABELERS[n] for n in dict.fromkeys(names)}
+
+
+def _downsample_factors(source_rate: float, rates: Sequence[float]) -> list[int]:
+    factors = []
+    for rate in rates:
+        k = source_rate / rate
+        if rate > source_rate or abs(k - round(k)) > 1e-6:
+            raise ConfigError(
+                f"cannot make {rate:g} Hz from a {source_rate:g} Hz scene: the rate must divide "
+                f"the source rate (e.g. {source_rate:g}, {source_rate / 2:g}, {source_rate / 4:g})"
+            )
+        factors.append(round(k))
+    return factors
+
+
+def _emit(text: str, *, to_stderr: bool = False) -> None:
+    print(text, file=sys.stderr if to_stderr else sys.stdout, flush=True)
+
+
+def _write_outputs(report: EvalReport, args: argparse.Namespace) -> None:
+    from mocaplabel.eval.plots import plot_accuracy_vs_rate, plot_recovery_vs_gap
+    from mocaplabel.eval.report import to_json
+
+    json_to_stdout = args.json == "-"
+    plots = Path(args.plots)
+    fig6 = plot_accuracy_vs_rate(report, plots / FIG6)
+    fig8 = plot_recovery_vs_gap(report, plots / FIG8)
+    _emit(f"plots: {fig6}, {fig8}", to_stderr=json_to_stdout)
+    if args.json:
+        text = json.dumps(to_json(report), indent=2)
+        if json_to_stdout:
+            _emit(text)
+        else:
+            try:
+                Path(args.json).write_text(text + "\n")
+            except OSError as exc:
+                raise ConfigError(f"cannot write {args.json}: {exc.strerror or exc}") from exc
+            _emit(f"json: {args.json}")
+
+
+# --- eval ----------------------------------------------------------------------------------
+def _configure_eval(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--scene",
+        default="synthetic",
+        metavar="NAME",
+        help=f"scene preset: {', '.join(KNOWN_SCENES)} (default: synthetic)",
+    )
+    p.add_argument(
+        "--data",
+        metavar="DIR",
+        help=f"folder of real recordings (default: ${DATA_ENV}, else {DEFAULT_DATA} from the "
+        "current directory)",
+    )
+    p.add_argument("--subjects", type=_positive_int, default=5, help="people (default: 5)")
+    p.add_argument(
+        "--frames", type=_positive_int, metavar="N", help="scene length (default: the preset's)"
+    )
+    p.add_argument(
+        "--rates",
+        type=_rates,
+        default=[120.0, 60.0, 30.0],
+        metavar="HZ,...",
+        help="frame rates to evaluate, each dividing the source rate (default: 120,60,30)",
+    )
+    p.add_argument(
+        "--labelers",
+        type=_names,
+        metavar="NAME,...",
+        help="labelers to run (default: all registered); the closest-point baseline always runs",
+    )
+    p.add_argument("--noise", type=_nonneg_float, default=0.5, metavar="MM",
+                   help="point jitter, mm (default: 0.5)")  # fmt: skip
+    p.add_argument("--occlusion", type=_fraction, default=0.03, metavar="FRACTION",
+                   help="fraction of marker samples hidden in bursts (default: 0.03)")  # fmt: skip
+    p.add_argument("--ghosts", type=_nonneg_float, default=1.0, metavar="RATE",
+                   help="mean ghost points per frame (default: 1.0)")  # fmt: skip
+    p.add_argument("--approach", type=_nonneg_float, metavar="MM",
+                   help="closest approach between people, mm (default: the preset's)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("--json", metavar="FILE", help="write the report as JSON to FILE ('-': stdout)")
+    p.add_argument("--plots", default="eval-out", metavar="DIR",
+                   help="folder for the Fig. 6 and Fig. 8 PNGs (default: ./eval-out)")  # fmt: skip
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """Evaluate labelers on a scene at several frame rates; table, plots and JSON."""
+    from mocaplabel.eval.report import format_table
+    from mocaplabel.eval.run import evaluate_rates
+
+    presets = _presets()
+    names = tuple(presets.scene_names())
+    if args.scene not in names:
+        raise ConfigError(f"unknown scene {args.scene!r}; choose from: {', '.join(names)}")
+    labelers = _labelers(args.labelers)
+    kwargs: dict[str, Any] = {
+        "n_subjects": args.subjects,
+        "noise_mm": args.noise,
+        "occlusion_fraction": args.occlusion,
+        "ghost_rate": args.ghosts,
+        "seed": args.seed,
+    }
+    if args.frames is not None:
+        kwargs["n_frames"] = args.frames
+    if args.approach is not None:
+        kwargs["closest_approach_mm"] = args.approach
+    data = _data_dir(args.data)
+    cache: dict[int, Scene] = {}
+
+    def make_scene(k: int) -> Scene:
+        if k not in cache:
+            logger.info("building scene %s (down-sampled by %d)", args.scene, k)
+            cache[k] = presets.named_scene(args.scene, data, downsample=k, **kwargs)
+        return cache[k]
+
+    factors = _downsample_factors(make_scene(1).rate, args.rates)
+    report = evaluate_rates(make_scene, factors, labelers, progress=not args.no_progress)
+    _emit(format_table(report), to_stderr=args.json == "-")
+    _write_outputs(report, args)
+    return 0
+
+
+# --- demo ----------------------------------------------------------------------------------
+def _configure_demo(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--subjects", type=_positive_int, default=5, help="people (default: 5)")
+    p.add_argument("--frames", type=_positive_int, default=DEMO_FRAMES, metavar="N",
+                   help=f"scene length at 120 Hz (default: {DEMO_FRAMES})")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Label a synthetic multi-person scene with the best labeler beside the baseline."""
+    from mocaplabel.core.registry import BASELINE, best_labeler_name
+    from mocaplabel.eval.report import format_table
+    from mocaplabel.eval.run import evaluate
+
+    presets = _presets()
+    best = best_labeler_name()
+    _emit(
+        f"mocaplabel demo: {args.subjects} people, {args.frames} frames at 120 Hz; "
+        f"labeling with {best!r}" + (f" beside {BASELINE!r}" if best != BASELINE else "")
+    )
+    scene = presets.synthetic_scene(args.subjects, n_frames=args.frames, seed=args.seed)
+    report = evaluate(scene, _labelers([BASELINE, best]), progress=not args.no_progress)
+    _emit(format_table(report))
+    return 0
+
+
+# --- the command table ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class Command:
+    """A subcommand: one help line, its options, and what it runs (returns the exit status)."""
+
+    help: str
+    configure: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+COMMANDS: dict[str, Command] = {
+    "eval": Command(
+        "evaluate labelers against ground truth (accuracy vs frame rate, recovery error)",
+        _configure_eval,
+        cmd_eval,
+    ),
+    "demo": Command(
+        "label a 5-person synthetic scene with the best labeler beside the baseline",
+        _configure_demo,
+        cmd_demo,
+    ),
+    # "label": Command("label a recording ...", _configure_label, cmd_label),
+    # "train": Command("train subject models from labeled recordings", _configure_train, ...),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog=PROG,
+        description="Real-time labeling of optical motion-capture markers of interacting people.",
+    )
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    parser.add_argument(
+        "-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)"
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
+    for name, command in COMMANDS.items():
+        p = sub.add_parser(name, help=command.help, description=command.help)
+        command.configure(p)
+        p.set_defaults(run=command.run)
+    return parser
+
+
+def _setup_logging(verbose: int) -> None:
+    level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))
+    root = logging.getLogger("mocaplabel")
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``mocaplabel`` command; returns the exit status."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.error(f"choose a command: {', '.join(COMMANDS)}")
+        _setup_logging(args.verbose)
+        status: int = args.run(args)
+        return status
+    except _Exit as exc:
+        return exc.status
+    except _UsageError as exc:
+        sys.stderr.write(exc.usage)
+        sys.stderr.write(f"{PROG}: error: {exc}\n")
+        return 2
+    except MocapLabelError as exc:
+        sys.stderr.write(f"{PROG}: error: {exc}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write(f"{PROG}: interrupted\n")
+        return 130
+    except BrokenPipeError:  # e.g. `mocaplabel eval --json - | head`
+        return 0

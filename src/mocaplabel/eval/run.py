@@ -1,0 +1,208 @@
+"""Evaluation runs: every labeler on the same scene, timed and scored, beside the baseline.
+
+Each labeler is started from the scene's labeled first frame (``scene.first_frame()`` with
+``scene.labels`` and ``scene.rate``) and then labels frames ``1 .. T-1``; every ``label()`` call is
+timed with :func:`time.perf_counter`. The closest-point baseline always runs in the same
+evaluation, so each labeler's cost can be given as a ratio to it (design §5).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from mocaplabel.core.registry import BASELINE, LABELERS
+from mocaplabel.core.types import FloatArray, FrameResult, Labeler
+from mocaplabel.errors import InputError
+from mocaplabel.eval.metrics import Metrics, labeler_body_scale, score
+from mocaplabel.sim.scene import Scene
+
+logger = logging.getLogger("mocaplabel.eval")
+
+#: Runs shorter than this many frames get no progress bar.
+PROGRESS_MIN_FRAMES = 300
+
+
+@dataclass(frozen=True, eq=False)
+class LabelerRun:
+    """One labeler on one scene at one frame rate: its scores and per-frame times."""
+
+    labeler: str
+    rate: float
+    downsample: int
+    metrics: Metrics
+    times_ms: FloatArray
+    cost_ratio: float | None = None  #: median time / baseline median time in the same run
+
+    @property
+    def time_median_ms(self) -> float:
+        return float(np.median(self.times_ms)) if self.times_ms.size else float("nan")
+
+    @property
+    def time_p99_ms(self) -> float:
+        return float(np.quantile(self.times_ms, 0.99)) if self.times_ms.size else float("nan")
+
+    @property
+    def time_mean_ms(self) -> float:
+        return float(self.times_ms.mean()) if self.times_ms.size else float("nan")
+
+
+@dataclass(frozen=True, eq=False)
+class EvalReport:
+    """The runs of one evaluation, in order (labelers within each rate), and the scene used."""
+
+    runs: tuple[LabelerRun, ...]
+    scene: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def labelers(self) -> tuple[str, ...]:
+        return tuple(dict.fromkeys(r.labeler for r in self.runs))
+
+    @property
+    def rates(self) -> tuple[float, ...]:
+        return tuple(dict.fromkeys(r.rate for r in self.runs))
+
+    def run(self, labeler: str, rate: float | None = None) -> LabelerRun:
+        """The run of ``labeler`` (at ``rate``, or the first one found)."""
+        for r in self.runs:
+            if r.labeler == labeler and (rate is None or r.rate == rate):
+                return r
+        raise KeyError(f"no run of {labeler!r} at {rate} Hz")
+
+    @staticmethod
+    def merge(reports: Iterable[EvalReport]) -> EvalReport:
+        reports = list(reports)
+        runs = tuple(r for rep in reports for r in rep.runs)
+        return EvalReport(runs=runs, scene=dict(reports[0].scene) if reports else {})
+
+
+def scene_info(scene: Scene) -> dict[str, Any]:
+    """What a report says about its scene (its ``params`` plus sizes)."""
+    info: dict[str, Any] = dict(scene.params)
+    info.update(
+        frames=scene.n_frames,
+        rate=scene.rate,
+        markers=scene.n_markers,
+        subjects=list(scene.subjects),
+        ghosts=int((scene.point_marker == -1).sum()),
+    )
+    return info
+
+
+def _show_progress(progress: bool, n_frames: int) -> bool:
+    return progress and n_frames >= PROGRESS_MIN_FRAMES and sys.stderr.isatty()
+
+
+def run_labeler(
+    scene: Scene, labeler: Labeler, *, progress: bool = True, desc: str = ""
+) -> tuple[list[FrameResult], FloatArray]:
+    """Start ``labeler`` on the scene's first frame, label the rest; results and times (ms)."""
+    labeler.start(scene.labels, scene.first_frame(), scene.rate)
+    n = scene.n_frames - 1
+    results: list[FrameResult] = []
+    times = np.empty(max(n, 0))
+    clock = time.perf_counter
+    with tqdm(
+        total=n,
+        desc=desc or labeler.name,
+        unit="fr",
+        file=sys.stderr,
+        disable=not _show_progress(progress, n),
+        leave=False,
+    ) as bar:
+        for t in range(1, scene.n_frames):
+            points = scene.frame(t).copy()
+            t0 = clock()
+            result = labeler.label(points)
+            times[t - 1] = clock() - t0
+            results.append(result)
+            bar.update(1)
+    return results, times * 1e3
+
+
+def evaluate(
+    scene: Scene,
+    labelers: Mapping[str, Callable[[], Labeler]],
+    *,
+    progress: bool = True,
+    downsample: int = 1,
+) -> EvalReport:
+    """Run and score every labeler on ``scene``; the baseline is added if it is not among them.
+
+    ``downsample`` only records how the scene was made (its frame rate is ``scene.rate``).
+    """
+    if scene.n_frames < 2:
+        raise InputError("a scene needs at least two frames to evaluate (one to start from)")
+    factories = dict(labelers)
+    if BASELINE not in factories:
+        factories = {BASELINE: LABELERS[BASELINE], **factories}
+    runs: list[LabelerRun] = []
+    for name, factory in factories.items():
+        labeler = factory()
+        desc = f"{name} @ {scene.rate:g} Hz"
+        results, times = run_labeler(scene, labeler, progress=progress, desc=desc)
+        metrics = score(
+            scene,
+            results,
+            start=1,
+            body_scale=labeler_body_scale(labeler, scene.n_markers),
+            labels=labeler.labels,
+        )
+        runs.append(LabelerRun(name, scene.rate, downsample, metrics, times))
+        logger.info(
+            "%s: accuracy %.2f%%, %.3f ms/frame (median) over %d frames",
+            desc,
+            100 * metrics.accuracy,
+            runs[-1].time_median_ms,
+            metrics.n_frames,
+        )
+    base = next(r for r in runs if r.labeler == BASELINE).time_median_ms
+    runs = [
+        LabelerRun(
+            r.labeler,
+            r.rate,
+            r.downsample,
+            r.metrics,
+            r.times_ms,
+            cost_ratio=r.time_median_ms / base if base > 0 else None,
+        )
+        for r in runs
+    ]
+    return EvalReport(runs=tuple(runs), scene=scene_info(scene))
+
+
+def evaluate_rates(
+    make_scene: Callable[[int], Scene],
+    downsample_factors: Sequence[int] = (1, 2, 4),
+    labelers: Mapping[str, Callable[[], Labeler]] | None = None,
+    *,
+    progress: bool = True,
+) -> EvalReport:
+    """Accuracy against frame rate (the paper's Fig. 6): :func:`evaluate` at each down-sampling.
+
+    ``make_scene(k)`` builds the scene down-sampled by ``k`` (``k = 1``: the source rate).
+    ``labelers`` defaults to every registered labeler.
+    """
+    if not downsample_factors:
+        raise InputError("give at least one down-sampling factor")
+    chosen = dict(LABELERS) if labelers is None else labelers
+    reports = []
+    first_info: dict[str, Any] = {}
+    for k in downsample_factors:
+        if int(k) != k or k < 1:
+            raise InputError(f"down-sampling factors must be positive integers, got {k!r}")
+        scene = make_scene(int(k))
+        rep = evaluate(scene, chosen, progress=progress, downsample=int(k))
+        first_info = first_info or rep.scene
+        reports.append(rep)
+    merged = EvalReport.merge(reports)
+    info = dict(first_info)
+    info["rates"] = list(merged.rates)
+    return EvalReport(runs=merged.runs, scene=info)

@@ -1,0 +1,148 @@
+"""The ``mocaplabel`` command: help, errors, and the eval/demo subcommands end to end."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import subprocess
+import sys
+import types
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from mocaplabel.cli import COMMANDS, FIG6, FIG8, main
+from mocaplabel.eval.toy import random_walk_scene
+from mocaplabel.sim.scene import Scene
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _fake_scene(n_subjects: int = 5, *, n_frames: int = 1200, downsample: int = 1,
+                seed: int = 0, **_: Any) -> Scene:  # fmt: skip
+    scene = random_walk_scene(n_subjects, 4, n_frames=n_frames, seed=seed, ghost_rate=0.5)
+    if downsample == 1:
+        return scene
+    from mocaplabel.eval.toy import scene_from_truth
+
+    return scene_from_truth(scene.labels, scene.truth[::downsample], rate=120.0 / downsample)
+
+
+@pytest.fixture
+def fake_presets(monkeypatch: pytest.MonkeyPatch) -> types.ModuleType:
+    """A stand-in for mocaplabel.sim.presets that builds small random-walk scenes."""
+    mod = types.ModuleType("mocaplabel.sim.presets")
+    mod.scene_names = lambda: ("synthetic",)  # type: ignore[attr-defined]
+    mod.synthetic_scene = _fake_scene  # type: ignore[attr-defined]
+    mod.named_scene = lambda name, data_dir=None, **kw: _fake_scene(**kw)  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "mocaplabel.sim.presets", mod)
+    return mod
+
+
+def _real_presets() -> types.ModuleType:
+    try:
+        return importlib.import_module("mocaplabel.sim.presets")
+    except ImportError as exc:
+        pytest.skip(f"mocaplabel.sim.presets not available yet: {exc}")
+
+
+@pytest.mark.parametrize("argv", [["--help"], *[[name, "--help"] for name in COMMANDS]])
+def test_help_of_every_command_exits_0(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    """--help works on the command and every subcommand, in-process."""
+    assert main(argv) == 0
+    assert "usage: mocaplabel" in capsys.readouterr().out
+
+
+def test_help_and_version_via_python_m() -> None:
+    """`python -m mocaplabel --help` runs as a program; --version prints the version."""
+    out = subprocess.run(
+        [sys.executable, "-m", "mocaplabel", "--help"], capture_output=True, text=True, cwd=REPO
+    )
+    assert out.returncode == 0 and "eval" in out.stdout and "demo" in out.stdout
+    ver = subprocess.run(
+        [sys.executable, "-m", "mocaplabel", "--version"], capture_output=True, text=True
+    )
+    assert ver.returncode == 0 and ver.stdout.startswith("mocaplabel 0.")
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["eval", "--rates", "120,abc"], "argument --rates"),
+        (["eval", "--subjects", "0"], "argument --subjects: expected a positive integer"),
+        (["eval", "--occlusion", "1.5"], "argument --occlusion"),
+        (["eval", "--no-such-option"], "unrecognized arguments"),
+        (["no-such-command"], "invalid choice"),
+        ([], "choose a command"),
+    ],
+)
+def test_bad_option_value_exits_2_with_message(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Bad options: exit status 2, 'mocaplabel: error: ...' on stderr, no traceback."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"mocaplabel: error: {message}" in err or (message in err and "error:" in err)
+    assert "Traceback" not in err
+
+
+@pytest.mark.usefixtures("fake_presets")
+def test_our_errors_exit_2_without_traceback(capsys: pytest.CaptureFixture[str]) -> None:
+    """Errors raised by mocaplabel (unknown labeler/scene, rate not dividing) exit 2 cleanly."""
+    assert main(["eval", "--labelers", "nope", "--no-progress"]) == 2
+    assert "mocaplabel: error: unknown labeler 'nope'; choose from: closest-point" in (
+        capsys.readouterr().err
+    )
+    assert main(["eval", "--scene", "moon"]) == 2
+    assert "unknown scene 'moon'" in capsys.readouterr().err
+    assert main(["eval", "--rates", "50", "--frames", "20"]) == 2
+    assert "cannot make 50 Hz from a 120 Hz scene" in capsys.readouterr().err
+
+
+def test_eval_json_and_plots(
+    fake_presets: types.ModuleType, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """eval --json - prints only JSON on stdout (table on stderr) and writes both plots."""
+    plots = tmp_path / "plots"
+    argv = ["eval", "--frames", "120", "--subjects", "2", "--json", "-", "--plots", str(plots)]
+    assert main([*argv, "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    doc = json.loads(captured.out)
+    assert [r["rate_hz"] for r in doc["runs"]] == [120.0, 60.0, 30.0]
+    assert "closest-point" in captured.err
+    assert (plots / FIG6).stat().st_size > 0 and (plots / FIG8).stat().st_size > 0
+
+
+def test_eval_json_file(
+    fake_presets: types.ModuleType, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """eval --json FILE writes the report there and prints the table on stdout."""
+    out = tmp_path / "report.json"
+    argv = ["eval", "--frames", "80", "--rates", "120,60", "--json", str(out)]
+    assert main([*argv, "--plots", str(tmp_path), "--no-progress"]) == 0
+    assert "acc %" in capsys.readouterr().out
+    assert len(json.loads(out.read_text())["runs"]) == 2
+
+
+def test_demo_prints_accuracy_table(
+    fake_presets: types.ModuleType, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """demo labels a synthetic scene and prints the accuracy table."""
+    assert main(["demo", "--frames", "60", "--subjects", "2", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "closest-point" in out and "acc %" in out
+
+
+def test_eval_on_real_synthetic_scene(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """With sim's presets: eval --scene synthetic --subjects 2 --json - gives JSON and plots.
+
+    400 frames: sim keeps subjects apart for a clean start of 50 output frames plus a margin,
+    which at 30 Hz (down-sampling 4) needs 3 s of 120 Hz capture.
+    """
+    _real_presets()
+    argv = ["eval", "--scene", "synthetic", "--frames", "400", "--subjects", "2", "--json", "-"]
+    assert main([*argv, "--plots", str(tmp_path), "--no-progress"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert {r["rate_hz"] for r in doc["runs"]} == {120.0, 60.0, 30.0}
+    assert (tmp_path / FIG6).stat().st_size > 0 and (tmp_path / FIG8).stat().st_size > 0
