@@ -1,0 +1,258 @@
+"""Fitting rigid bodies: the paper's Algorithm 1, with Eq. 5 scoring, vectorised.
+
+Every body's exhaustive search is done at once: all candidate assignments of all bodies are
+enumerated as rows of one array, and each row's Eq. 5 score is a sum of per-link values gathered
+from small per-body link tables. Algorithm 1's loop then never re-scores anything: removing a
+fixed body's points from another body's candidate sets only *invalidates* rows, so "search the
+changed bodies again" is a masked segment maximum. Bodies whose best row is untouched by the
+bodies fixed before them are fixed in the same pass, in order of score — the result is exactly
+that of fixing them one per iteration, since scores only fall as candidates are removed.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from mocaplabel.errors import InputError
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.intp]
+BoolArray = npt.NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class FitParams:
+    """Parameters of the search.
+
+    ``unassigned_z``: a link with an unassigned end scores as a link whose distance is off by this
+    many deviations (the paper's "large constant" ``D'`` is ``unassigned_z = ∞``, i.e. 0). A finite
+    value makes leaving a marker unassigned better than taking a point that fits worse than that,
+    so ghosts and very noisy points stay unlabeled. ``motion_weight`` adds the motion cue as a
+    tie-breaker: each assigned marker adds ``motion_weight · exp(-m²/2)`` (``m`` its Mahalanobis
+    distance) before the division by ``N``. ``max_combinations`` bounds one body's search: beyond
+    it the worst candidates of its markers are dropped (the paper's "best K").
+    """
+
+    unassigned_z: float = 3.0
+    motion_weight: float = 0.02
+    max_combinations: int = 4096
+
+    @property
+    def unassigned_value(self) -> float:
+        return float(np.exp(-0.5 * self.unassigned_z**2)) if np.isfinite(self.unassigned_z) else 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class BodySet:
+    """Rigid bodies as a padded table: ``markers[b, s]`` is the marker in slot ``s`` (-1 = none)."""
+
+    markers: IntArray
+    pair_i: IntArray
+    pair_j: IntArray
+
+    @classmethod
+    def from_lists(cls, bodies: list[IntArray]) -> BodySet:
+        if not bodies:
+            raise InputError("at least one rigid body is needed")
+        n_max = max(len(b) for b in bodies)
+        if n_max > 8:
+            raise InputError(f"rigid bodies have at most 8 markers, got {n_max}")
+        table = np.full((len(bodies), n_max), -1, dtype=np.intp)
+        for k, b in enumerate(bodies):
+            table[k, : len(b)] = b
+        pi, pj = np.triu_indices(n_max, 1)
+        return cls(table, pi.astype(np.intp), pj.astype(np.intp))
+
+    @property
+    def n_bodies(self) -> int:
+        return int(self.markers.shape[0])
+
+    @property
+    def sizes(self) -> IntArray:
+        return (self.markers >= 0).sum(axis=1)
+
+    @property
+    def pair_valid(self) -> BoolArray:
+        """``(B, pairs)``: both slots of the pair hold a marker."""
+        return (self.markers[:, self.pair_i] >= 0) & (self.markers[:, self.pair_j] >= 0)
+
+    @property
+    def n_links(self) -> FloatArray:
+        """``N`` of Eq. 5: the number of links of each body."""
+        s = self.sizes
+        return np.maximum(s * (s - 1) / 2.0, 1.0)
+
+    def lists(self) -> list[IntArray]:
+        return [row[row >= 0] for row in self.markers]
+
+
+@dataclass(frozen=True, eq=False)
+class FitResult:
+    """Outcome of Algorithm 1 for one frame."""
+
+    assign: IntArray  #: ``(M,)`` point taken by each marker, -1 none
+    marker_score: FloatArray  #: ``(M,)`` score of the body that assigned the marker (0 if none)
+    body_score: FloatArray  #: ``(B,)`` score of each body's fixed assignment (Eq. 5)
+    body_points: IntArray  #: ``(B, n_max)`` point of each slot in the fixed assignment
+    n_combinations: int  #: rows enumerated over all bodies
+    n_passes: int  #: passes of the fixing loop
+
+
+@functools.lru_cache(maxsize=4096)
+def _combo_table(options: tuple[int, ...]) -> IntArray:
+    """All choices for slots with ``options[s]`` choices each (0 = unassigned), product order."""
+    grid = np.indices(options, dtype=np.intp).reshape(len(options), -1).T
+    grid.setflags(write=False)
+    return grid
+
+
+def cap_candidates(bodies: BodySet, cand: IntArray, max_combinations: int) -> IntArray:
+    """Drop the worst candidates of markers in bodies whose search would exceed the cap.
+
+    ``cand`` is ``(M, K)`` with candidates in order of preference and -1 for none. The same
+    capped sets feed every body (candidates are per marker).
+    """
+    cand = cand.copy()
+    counts = (cand >= 0).sum(axis=1)
+    table = bodies.markers
+    opts = np.where(table >= 0, counts[np.maximum(table, 0)] + 1, 1)
+    over = np.flatnonzero(np.prod(opts.astype(np.float64), axis=1) > max_combinations)
+    for b in over:  # rare: only bodies in a crowd
+        row = table[b][table[b] >= 0]
+        while np.prod((counts[row] + 1).astype(np.float64)) > max_combinations:
+            worst = row[np.argmax(counts[row])]
+            counts[worst] -= 1
+            cand[worst, counts[worst]] = -1
+    return cand
+
+
+def fit_rigid_bodies(
+    bodies: BodySet,
+    mean: FloatArray,
+    sd: FloatArray,
+    points: FloatArray,
+    cand: IntArray,
+    cand_m2: FloatArray,
+    params: FitParams = FitParams(),
+) -> FitResult:
+    """Algorithm 1: label the frame's ``points`` by fitting all rigid bodies.
+
+    ``mean``/``sd`` are ``(B, pairs)`` link distances ``D`` and deviations ``A`` (Eq. 1-2) in the
+    order of ``bodies.pair_i/pair_j``; ``cand`` ``(M, K)`` each marker's candidate points (best
+    first, -1 = none) and ``cand_m2`` their squared Mahalanobis distances.
+    """
+    n_markers, k = cand.shape
+    b_count, n_max = bodies.markers.shape
+    table = bodies.markers
+    slot_marker = np.maximum(table, 0)
+    real = table >= 0
+
+    # --- per-marker candidate positions, slot 0 = unassigned --------------------------------
+    cidx = np.concatenate([np.full((n_markers, 1), -1, dtype=np.intp), cand], axis=1)
+    cpos = np.full((n_markers, k + 1, 3), np.nan)
+    has = cidx >= 0
+    cpos[has] = points[cidx[has]]
+    unary = np.zeros((n_markers, k + 1))
+    unary[:, 1:] = np.where(cand >= 0, params.motion_weight * np.exp(-0.5 * cand_m2), 0.0)
+
+    # --- link tables: value of each link for each pair of candidate choices (Eq. 5 terms) ----
+    mi = slot_marker[:, bodies.pair_i]  # (B, pairs)
+    mj = slot_marker[:, bodies.pair_j]
+    diff = cpos[mi][:, :, :, None, :] - cpos[mj][:, :, None, :, :]  # (B, pairs, K+1, K+1, 3)
+    dprime = np.sqrt((diff**2).sum(axis=4))  # D'_r(i, j)
+    a = sd[:, :, None, None]
+    link = np.exp(-((mean[:, :, None, None] - dprime) ** 2) / (2.0 * a * a))  # Eq. 5 term
+    link = np.where(np.isnan(dprime), params.unassigned_value, link)
+    pv = bodies.pair_valid
+    link = np.where(pv[:, :, None, None], link, 0.0)
+    same = (cidx[mi][:, :, :, None] == cidx[mj][:, :, None, :]) & (cidx[mi][:, :, :, None] >= 0)
+    clash = same & pv[:, :, None, None]  # one point for two markers of a body: not allowed
+
+    # --- enumerate every body's assignments (the exhaustive search, all bodies at once) ------
+    counts = (cand >= 0).sum(axis=1)
+    opts = np.where(real, counts[slot_marker] + 1, 1)
+    tables = [_combo_table(tuple(int(x) for x in row)) for row in opts]
+    sizes = np.array([t.shape[0] for t in tables], dtype=np.intp)
+    choice = np.concatenate(tables, axis=0)  # (C, n_max)
+    body_of = np.repeat(np.arange(b_count, dtype=np.intp), sizes)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.intp)
+
+    pairs = np.arange(bodies.pair_i.shape[0])
+    ci = choice[:, bodies.pair_i]
+    cj = choice[:, bodies.pair_j]
+    bo = body_of[:, None]
+    score = link[bo, pairs[None, :], ci, cj].sum(axis=1)
+    score += np.where(real[body_of], unary[slot_marker[body_of], choice], 0.0).sum(axis=1)
+    score /= bodies.n_links[body_of]  # Eq. 5: divide by N
+    valid = ~clash[bo, pairs[None, :], ci, cj].any(axis=1)
+
+    combo_m = np.where(real[body_of], table[body_of], -1)
+    combo_p = np.where(real[body_of], cidx[slot_marker[body_of], choice], -1)
+
+    # --- Algorithm 1 loop ----------------------------------------------------------------------
+    assign = np.full(n_markers, -1, dtype=np.intp)
+    marker_score = np.zeros(n_markers)
+    owner = np.full(points.shape[0] + 1, -1, dtype=np.intp)  # last entry absorbs index -1
+    satisfied = np.zeros(b_count, dtype=bool)
+    body_score = np.zeros(b_count)
+    body_points = np.full((b_count, n_max), -1, dtype=np.intp)
+    passes = 0
+    neg = -np.inf
+    while not satisfied.all():
+        passes += 1
+        masked = np.where(valid & ~satisfied[body_of], score, neg)
+        segmax = np.maximum.reduceat(masked, starts)
+        hit = np.flatnonzero((masked == segmax[body_of]) & np.isfinite(masked))
+        best = np.full(b_count, -1, dtype=np.intp)
+        best[body_of[hit[::-1]]] = hit[::-1]  # first (lowest) row of each body's maximum
+        todo = np.flatnonzero(~satisfied)
+        todo = todo[np.lexsort((todo, -segmax[todo]))]  # argmax order, ties to the lower body
+        first = True
+        for b in todo.tolist():
+            row = int(best[b])
+            if row < 0:  # no valid assignment left (cannot happen with an all-unassigned row)
+                satisfied[b] = True
+                continue
+            ms = combo_m[row].tolist()
+            ps = combo_p[row].tolist()
+            if not first:
+                conflict = False
+                for m, p in zip(ms, ps, strict=True):
+                    if m < 0:
+                        continue
+                    if (p >= 0 and owner[p] >= 0 and owner[p] != m) or (
+                        assign[m] >= 0 and p != assign[m]
+                    ):
+                        conflict = True
+                        break
+                if conflict:
+                    break
+            first = False
+            satisfied[b] = True
+            body_score[b] = score[row]
+            body_points[b] = combo_p[row]
+            for m, p in zip(ms, ps, strict=True):
+                if m >= 0 and p >= 0:
+                    assign[m] = p
+                    owner[p] = m
+                    marker_score[m] = max(marker_score[m], score[row])
+        if satisfied.all():
+            break
+        # Lines 14-17: remove the fixed points from the other bodies' candidate sets, and tie
+        # markers shared with a fixed body to the point that body gave them.
+        taken = (combo_p >= 0) & (owner[combo_p] >= 0) & (owner[combo_p] != combo_m)
+        am = np.where(combo_m >= 0, assign[np.maximum(combo_m, 0)], -1)
+        forced = (combo_m >= 0) & (am >= 0) & (combo_p != am)
+        valid &= ~(taken | forced).any(axis=1)
+    return FitResult(
+        assign=assign,
+        marker_score=marker_score,
+        body_score=body_score,
+        body_points=body_points,
+        n_combinations=int(choice.shape[0]),
+        n_passes=passes,
+    )

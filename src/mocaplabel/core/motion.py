@@ -1,0 +1,148 @@
+"""Motion model: one constant-velocity Kalman filter per marker, vectorised over all markers.
+
+The paper's Eq. 3 ``x^{t+1} = A x^t + w``, ``w ~ N(0, Q)`` and Eq. 4 ``y^t = H x^t + v``,
+``v ~ N(0, R)``, with state ``[x, y, z, vx, vy, vz]``. We take ``Q`` as the white-noise
+acceleration model with a per-marker acceleration variance ``q_k`` (learned in training: a foot
+moves unlike a chest) and an isotropic ``R = r I``. Because ``Q``, ``R`` and ``H`` treat the three
+axes alike, the 6×6 covariance is three identical 2×2 (position, velocity) blocks, so each
+marker's covariance is stored as three numbers ``p00, p01, p11`` and every step is a handful of
+array operations over all markers at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from mocaplabel.errors import InputError
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+
+def learn_process_noise(
+    positions: FloatArray, dt: float, *, floor: float, inflation: float = 4.0
+) -> FloatArray:
+    """Per-marker acceleration variance ``q_k`` (mm²/s⁴ per axis) from tracked trajectories.
+
+    ``positions`` is ``(T, M, 3)`` with NaN gaps. The second difference
+    ``a_t = (x_{t+1} - 2 x_t + x_{t-1}) / dt²`` samples the acceleration that ``w`` in Eq. 3 models;
+    ``q_k = inflation · mean(a²)`` (the training window is calm; live motion is not), at least
+    ``floor``. Markers with fewer than one acceleration sample get the median of the others.
+    """
+    if positions.ndim != 3 or positions.shape[2] != 3:
+        raise InputError(f"positions must be (T, M, 3), got {positions.shape}")
+    m = positions.shape[1]
+    if positions.shape[0] < 3:
+        return np.full(m, floor)
+    acc = (positions[2:] - 2.0 * positions[1:-1] + positions[:-2]) / dt**2
+    sq = np.nanmean(acc**2, axis=(0, 2)) if np.isfinite(acc).any() else np.full(m, np.nan)
+    q = inflation * sq
+    known = np.isfinite(q)
+    fill = float(np.median(q[known])) if known.any() else floor
+    q = np.where(known, q, fill)
+    return np.maximum(q, floor)
+
+
+@dataclass
+class KalmanBank:
+    """Constant-velocity Kalman filters for ``M`` markers (Eq. 3-4), all updated together.
+
+    ``pos`` and ``vel`` are ``(M, 3)``; ``p00, p01, p11`` the per-axis covariance blocks;
+    ``q`` the per-marker acceleration variance; ``r`` the measurement variance (mm²).
+    ``alive`` marks filters that have been initialised from a measurement.
+    """
+
+    pos: FloatArray
+    vel: FloatArray
+    p00: FloatArray
+    p01: FloatArray
+    p11: FloatArray
+    q: FloatArray
+    r: float
+    alive: BoolArray
+
+    @classmethod
+    def create(
+        cls,
+        pos: FloatArray,
+        vel: FloatArray,
+        q: FloatArray,
+        r: float,
+        *,
+        vel_var: float = 1.0e6,
+    ) -> KalmanBank:
+        """Filters started at ``pos``/``vel`` (NaN rows = not yet alive)."""
+        m = pos.shape[0]
+        alive = np.all(np.isfinite(pos), axis=1)
+        vel = np.where(np.isfinite(vel), vel, 0.0)
+        return cls(
+            pos=np.where(alive[:, None], pos, 0.0),
+            vel=np.where(alive[:, None], vel, 0.0),
+            p00=np.full(m, r),
+            p01=np.zeros(m),
+            p11=np.full(m, vel_var),
+            q=np.asarray(q, dtype=np.float64).copy(),
+            r=float(r),
+            alive=alive,
+        )
+
+    @property
+    def n(self) -> int:
+        return int(self.pos.shape[0])
+
+    def predict(self, dt: float) -> None:
+        """Time update ``x⁻ = A x``, ``P⁻ = A P Aᵀ + Q`` (Eq. 3) for every marker."""
+        q = self.q
+        self.pos = self.pos + self.vel * dt
+        # P⁻ = F P Fᵀ + Q with F = [[1, dt], [0, 1]], Q = q [[dt⁴/4, dt³/2], [dt³/2, dt²]]
+        p00 = self.p00 + 2.0 * dt * self.p01 + dt * dt * self.p11 + q * dt**4 / 4.0
+        p01 = self.p01 + dt * self.p11 + q * dt**3 / 2.0
+        p11 = self.p11 + q * dt * dt
+        self.p00, self.p01, self.p11 = p00, p01, p11
+
+    def innovation_var(self) -> FloatArray:
+        """Per-axis innovation variance ``S = H P⁻ Hᵀ + R`` (Eq. 4)."""
+        return self.p00 + self.r
+
+    def mahalanobis_sq(self, points: FloatArray) -> FloatArray:
+        """``(M, P)`` squared Mahalanobis distance of every point to every marker's prediction."""
+        d2 = ((self.pos[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)
+        return d2 / self.innovation_var()[:, None]
+
+    def update(self, which: BoolArray, y: FloatArray, r: FloatArray | float | None = None) -> None:
+        """Measurement update for markers ``which`` with observations ``y`` (rows of ``(M, 3)``).
+
+        ``r`` overrides the measurement variance (per marker), e.g. for model-recovered positions.
+        Markers not yet alive are (re)started at their observation.
+        """
+        if not which.any():
+            return
+        rv = np.broadcast_to(np.asarray(self.r if r is None else r, dtype=np.float64), (self.n,))
+        idx = np.flatnonzero(which)
+        fresh = idx[~self.alive[idx]]
+        run = idx[self.alive[idx]]
+        if run.size:
+            s = self.p00[run] + rv[run]  # S = H P⁻ Hᵀ + R
+            k0 = self.p00[run] / s  # K = P⁻ Hᵀ S⁻¹ (position and velocity gains)
+            k1 = self.p01[run] / s
+            innov = y[run] - self.pos[run]
+            self.pos[run] += k0[:, None] * innov  # x = x⁻ + K (y - H x⁻)
+            self.vel[run] += k1[:, None] * innov
+            p00, p01, p11 = self.p00[run], self.p01[run], self.p11[run]
+            self.p00[run] = (1.0 - k0) * p00  # P = (I - K H) P⁻
+            self.p01[run] = (1.0 - k0) * p01
+            self.p11[run] = p11 - k1 * p01
+        if fresh.size:
+            self.pos[fresh] = y[fresh]
+            self.vel[fresh] = 0.0
+            self.p00[fresh] = rv[fresh]
+            self.p01[fresh] = 0.0
+            self.p11[fresh] = 1.0e6
+            self.alive[fresh] = True
+
+    def damp_velocity(self, which: BoolArray, factor: float) -> None:
+        """Shrink the velocity of markers unseen this frame so a lost marker does not fly away."""
+        self.vel[which] *= factor

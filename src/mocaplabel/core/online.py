@@ -1,0 +1,466 @@
+"""The online labeler: Yu, Li & Deng (2007) Section III, complete, with our improvements.
+
+Per frame (after the bootstrap):
+
+1. Motion model (Eq. 3-4): every marker's Kalman filter predicts; the frame's points within the
+   Mahalanobis gate are its candidates, best ``K`` kept.
+2. Algorithm 1 (:mod:`mocaplabel.core.fitting`): all rigid bodies are fitted by exhaustive
+   search scored with Eq. 5, the best body fixed first, its points removed from the others.
+3. Recovery (Section III-C, :mod:`mocaplabel.core.recovery`): a marker left without a point is
+   estimated from its body's visible markers — by a rigid (Kabsch) fit of the body's recent shape
+   where three or more are visible (default), else the paper's displacement vectors.
+4. Update: ``D`` and ``A`` over a sliding window (Eq. 1-2); Kalman filters with the measured
+   markers (recovered ones as weaker pseudo-measurements, so the gate stays on the body).
+
+Bootstrap as in the paper: start from a labeled first frame, track the first ``train_frames``
+frames by closest point, then train the structure and motion models from them. The clustering is
+validated against the labeled frame; a window that fails is reported (logged and kept in
+:attr:`OnlineLabeler.training_report_`) and training waits for the next window.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import linear_sum_assignment
+
+from mocaplabel.core.baseline import ClosestPointLabeler
+from mocaplabel.core.fitting import BodySet, FitParams, cap_candidates, fit_rigid_bodies
+from mocaplabel.core.motion import KalmanBank, learn_process_noise
+from mocaplabel.core.recovery import recover_displacement, recover_rigid
+from mocaplabel.core.structure import (
+    ClusterParams,
+    SlidingPairStats,
+    TrainingReport,
+    cluster_rigid_bodies,
+    pair_distance_stats,
+    validate_bodies,
+)
+from mocaplabel.core.types import (
+    FLAG_HAS_MODEL,
+    FLAG_MEASURED,
+    FLAG_OCCLUDED,
+    FLAG_RECOVERED,
+    FloatArray,
+    FrameResult,
+    IntArray,
+    check_points,
+)
+from mocaplabel.errors import InputError, LabelingError
+
+log = logging.getLogger("mocaplabel.core.online")
+
+RECOVERY_METHODS = ("rigid", "displacement")
+
+
+@dataclass(frozen=True)
+class OnlineParams:
+    """Hyperparameters of the online labeler (defaults are what `mocaplabel label` uses).
+
+    ``train_frames``: closest-point frames the models are trained on (the paper's 50).
+    ``window``: frames of the sliding window of Eq. 1-2 (default: ``train_frames``).
+    ``candidates``: ``K``, the best candidates kept per marker. ``gate_chi2``: squared
+    Mahalanobis gate (3 degrees of freedom). ``measurement_sd_mm``: ``R`` of Eq. 4.
+    ``recovered_sd_mm``: ``R`` for recovered positions fed back to the filters.
+    ``sd_floor_mm``: smallest ``A`` used in Eq. 5 (a perfectly rigid pair still has noise).
+    ``accel_floor``: smallest learned acceleration deviation (mm/s²); ``accel_inflation``:
+    factor on the learned acceleration variance. ``recovery``: ``"rigid"`` or
+    ``"displacement"``. ``predict_frames``: frames a marker with no visible body-mate is
+    still reported from its Kalman prediction. ``velocity_decay``: per-frame velocity factor of
+    unseen markers. ``validate_z``: first-frame validation threshold (deviations).
+    ``max_training_windows``: windows tried before training accepts a flagged one.
+    """
+
+    train_frames: int = 50
+    window: int | None = None
+    candidates: int = 4
+    gate_chi2: float = 30.0
+    measurement_sd_mm: float = 1.0
+    recovered_sd_mm: float = 3.0
+    sd_floor_mm: float = 1.0
+    accel_floor: float = 2000.0
+    accel_inflation: float = 4.0
+    recovery: str = "rigid"
+    predict_frames: int = 5
+    velocity_decay: float = 0.8
+    validate_z: float = 8.0
+    max_training_windows: int = 3
+    bootstrap_gate_mm: float = 100.0
+    rescue_chi2: float = 9.0
+    cluster: ClusterParams = field(default_factory=ClusterParams)
+    fit: FitParams = field(default_factory=FitParams)
+
+    def __post_init__(self) -> None:
+        if self.train_frames < 3:
+            raise InputError(f"train_frames must be at least 3, got {self.train_frames}")
+        if self.candidates < 1:
+            raise InputError(f"candidates must be at least 1, got {self.candidates}")
+        if self.recovery not in RECOVERY_METHODS:
+            raise InputError(f"recovery must be one of {RECOVERY_METHODS}, got {self.recovery!r}")
+        if self.window is not None and self.window < 2:
+            raise InputError(f"window must be at least 2 frames, got {self.window}")
+
+
+class OnlineLabeler:
+    """Online labeling of several interacting subjects from a labeled first frame.
+
+    Implements the :class:`~mocaplabel.core.types.Labeler` interface. Learned state carries a
+    trailing underscore: ``bodies_`` (marker-index arrays), ``training_report_``, ``kalman_``.
+    """
+
+    def __init__(self, params: OnlineParams | None = None, *, name: str | None = None) -> None:
+        self.params = params or OnlineParams()
+        self.name = name or ("online" if self.params.recovery == "rigid" else "online-displacement")
+        self._labels: tuple[str, ...] = ()
+        self._started = False
+        self._reset_state()
+
+    # ------------------------------------------------------------------ interface -------------
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return self._labels
+
+    def start(self, labels: Sequence[str], first_frame: FloatArray, rate: float) -> None:
+        first = np.asarray(first_frame, dtype=np.float64)
+        if first.shape != (len(labels), 3):
+            raise InputError(
+                f"first_frame must have shape ({len(labels)}, 3) for {len(labels)} labels, "
+                f"got {first.shape}"
+            )
+        if not np.isfinite(rate) or rate <= 0:
+            raise InputError(f"frame rate must be a positive number, got {rate!r}")
+        if len(labels) == 0:
+            raise InputError("at least one labeled marker is needed")
+        self._reset_state()
+        self._labels = tuple(str(x) for x in labels)
+        self._subject_of = np.array(
+            [_subject_index(lab, self._labels) for lab in self._labels], dtype=np.intp
+        )
+        self._rate = float(rate)
+        self._first = first.copy()
+        self._first[~np.all(np.isfinite(first), axis=1)] = np.nan
+        self._boot = ClosestPointLabeler(self.params.bootstrap_gate_mm)
+        self._boot.start(self._labels, self._first, rate)
+        self._train_buf.append(self._first.copy())
+        self._started = True
+
+    def label(self, points: FloatArray) -> FrameResult:
+        if not self._started:
+            raise LabelingError("label() called before start(): start from a labeled frame first")
+        try:
+            pts = check_points(points)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"a frame's points must be a (P, 3) float array: {exc}") from exc
+        self._frame += 1
+        if self.bodies_ is None:
+            return self._bootstrap(pts)
+        return self._track(pts)
+
+    # ------------------------------------------------------------------ extras ----------------
+    @property
+    def trained(self) -> bool:
+        return self.bodies_ is not None
+
+    def body_scale(self) -> FloatArray:
+        """Per marker, the largest marker-pair distance of its rigid body (Fig. 8's scale)."""
+        if self.bodies_ is None or self._body_mean is None:
+            return np.full(len(self._labels), np.nan)
+        scale = np.zeros(len(self._labels))
+        big = np.nanmax(np.where(self._pair_valid, self._train_mean, np.nan), axis=1)
+        table = self._bodyset.markers
+        for b in range(table.shape[0]):
+            row = table[b][table[b] >= 0]
+            scale[row] = np.maximum(scale[row], big[b])
+        return scale
+
+    def body_labels(self) -> list[list[str]]:
+        """Each rigid body's marker labels."""
+        return [[self._labels[i] for i in b] for b in (self.bodies_ or [])]
+
+    # ------------------------------------------------------------------ internals -------------
+    def _reset_state(self) -> None:
+        self.bodies_: list[IntArray] | None = None
+        self.training_report_: TrainingReport | None = None
+        self.training_reports_: list[TrainingReport] = []
+        self.kalman_: KalmanBank | None = None
+        self._frame = 0
+        self._body_mean: FloatArray | None = None
+        self._train_buf: list[FloatArray] = []
+        self._windows_tried = 0
+
+    def _bootstrap(self, pts: FloatArray) -> FrameResult:
+        result = self._boot.label(pts)
+        measured = np.where(result.measured[:, None], result.positions, np.nan)
+        self._train_buf.append(measured)
+        if len(self._train_buf) >= self.params.train_frames:
+            self._train(np.stack(self._train_buf))
+        return result
+
+    def _train(self, window: FloatArray) -> None:
+        p = self.params
+        bodies: list[IntArray] = []
+        untracked: list[str] = []
+        seen = np.all(np.isfinite(window), axis=2)
+        for s in np.unique(self._subject_of):
+            idx = np.flatnonzero(self._subject_of == s)
+            known = idx[seen[:, idx].sum(axis=0) >= max(3, p.train_frames // 5)]
+            untracked += [self._labels[i] for i in np.setdiff1d(idx, known)]
+            if known.size == 0:
+                continue
+            _mean, sd, count = pair_distance_stats(window[:, known])
+            for body in cluster_rigid_bodies(sd, count, p.cluster):
+                bodies.append(known[body])
+        if not bodies:
+            self._reject(TrainingReport(len(window), problems=["no marker was tracked"]), window)
+            return
+        mean_all, sd_all, _ = pair_distance_stats(window)
+        vals = validate_bodies(
+            bodies,
+            mean_all,
+            sd_all,
+            self._first,
+            sd_floor=p.sd_floor_mm,
+            max_z=p.validate_z,
+            rigid_sd_mm=p.cluster.rigid_sd_mm,
+        )
+        report = TrainingReport(
+            frames=len(window),
+            bodies=[[self._labels[i] for i in b] for b in bodies],
+            validations=vals,
+            untracked=untracked,
+            problems=[
+                f"body {v.body} ({', '.join(self._labels[i] for i in bodies[v.body])}): {v.problem}"
+                for v in vals
+                if not v.ok
+            ],
+        )
+        self.training_reports_.append(report)
+        self._windows_tried += 1
+        if not report.ok and self._windows_tried < p.max_training_windows:
+            for msg in report.problems:
+                log.warning("training window %d rejected: %s", self._windows_tried, msg)
+            self._train_buf = [self._train_buf[-1]]
+            return
+        if not report.ok:
+            for msg in report.problems:
+                log.error(
+                    "training accepted after %d windows despite: %s", self._windows_tried, msg
+                )
+        if untracked:
+            log.warning("markers not tracked in training (acquired later if seen): %s", untracked)
+        self.training_report_ = report
+        self._fit_models(window, bodies)
+
+    def _reject(self, report: TrainingReport, window: FloatArray) -> None:
+        self.training_reports_.append(report)
+        self._windows_tried += 1
+        log.warning("training window rejected: %s", "; ".join(report.problems))
+        self._train_buf = [window[-1]]
+
+    def _fit_models(self, window: FloatArray, bodies: list[IntArray]) -> None:
+        p = self.params
+        self.bodies_ = bodies
+        bs = BodySet.from_lists(bodies)
+        self._bodyset = bs
+        self._pair_valid = bs.pair_valid
+        mi = np.maximum(bs.markers[:, bs.pair_i], 0)
+        mj = np.maximum(bs.markers[:, bs.pair_j], 0)
+        self._mi, self._mj = mi, mj
+        flat = np.flatnonzero(self._pair_valid.ravel())
+        self._flat_pairs = flat
+        self._stats = SlidingPairStats(
+            mi.ravel()[flat], mj.ravel()[flat], p.window or p.train_frames
+        )
+        seen = np.all(np.isfinite(window), axis=2)
+        for t in range(window.shape[0]):
+            self._stats.push(np.nan_to_num(window[t]), seen[t])
+        mean, sd, _ = self._stats.stats()
+        self._train_mean = self._unflatten(mean)
+        self._train_sd = self._unflatten(sd)
+        self._body_mean = self._train_mean.copy()
+        self._body_sd = self._train_sd.copy()
+
+        # Motion model: per-marker process noise from the tracked trajectories (Eq. 3).
+        dt = 1.0 / self._rate
+        q = learn_process_noise(window, dt, floor=p.accel_floor**2, inflation=p.accel_inflation)
+        last = _last_known(window)
+        prev = _last_known(window[:-1]) if window.shape[0] > 1 else last
+        vel = np.where(seen[-1][:, None] & seen[-2][:, None], (last - prev) / dt, 0.0)
+        self.kalman_ = KalmanBank.create(last, vel, q, p.measurement_sd_mm**2, vel_var=1.0e4)
+        self._unseen = np.where(seen[-1], 0, 1).astype(np.intp)
+
+        # Recent shape of every body, for recovery (displacement vectors / Kabsch template).
+        table = bs.markers
+        self._template = np.full((*table.shape, 3), np.nan)
+        for t in range(window.shape[0]):
+            self._update_template(window[t], seen[t])
+        log.info(
+            "trained on %d frames: %d rigid bodies for %d markers",
+            window.shape[0],
+            len(bodies),
+            len(self._labels),
+        )
+
+    def _unflatten(self, values: FloatArray) -> FloatArray:
+        out = np.full(self._pair_valid.shape, np.nan)
+        out.ravel()[self._flat_pairs] = values
+        return out
+
+    def _update_template(self, positions: FloatArray, known: npt.NDArray[np.bool_]) -> None:
+        """Bodies whose every marker has a position this frame take it as their recent shape."""
+        table = self._bodyset.markers
+        slot = np.maximum(table, 0)
+        full = np.where(table >= 0, known[slot], True).all(axis=1)
+        if full.any():
+            self._template[full] = np.where(
+                (table[full] >= 0)[:, :, None], positions[slot[full]], np.nan
+            )
+
+    def _track(self, pts: FloatArray) -> FrameResult:
+        p = self.params
+        kal = self.kalman_
+        assert kal is not None
+        n_markers = len(self._labels)
+        dt = 1.0 / self._rate
+        kal.predict(dt)
+
+        # 1. candidates from the motion model: Mahalanobis gate, best K (Eq. 3-4)
+        k = min(p.candidates, pts.shape[0])
+        if k > 0:
+            m2 = kal.mahalanobis_sq(pts)
+            m2[~kal.alive] = np.inf
+            part = np.argpartition(m2, k - 1, axis=1)[:, :k] if k < pts.shape[0] else None
+            if part is None:
+                part = np.broadcast_to(np.arange(pts.shape[0]), (n_markers, k)).copy()
+            pm2 = np.take_along_axis(m2, part, axis=1)
+            order = np.argsort(pm2, axis=1, kind="stable")
+            cand = np.take_along_axis(part, order, axis=1).astype(np.intp)
+            cm2 = np.take_along_axis(pm2, order, axis=1)
+            cand[cm2 > p.gate_chi2] = -1
+            cm2[cand < 0] = np.inf
+            cand = cap_candidates(self._bodyset, cand, p.fit.max_combinations)
+        else:
+            cand = np.full((n_markers, 1), -1, dtype=np.intp)
+            cm2 = np.full((n_markers, 1), np.inf)
+
+        # 2. Algorithm 1 with the current structure model (Eq. 5)
+        sd = np.maximum(np.nan_to_num(self._body_sd, nan=p.sd_floor_mm), p.sd_floor_mm)
+        assert self._body_mean is not None
+        mean = np.nan_to_num(self._body_mean, nan=0.0)
+        fit = fit_rigid_bodies(self._bodyset, mean, sd, pts, cand, cm2, p.fit)
+        assign = fit.assign.copy()
+        if p.rescue_chi2 > 0 and k > 0:
+            _rescue(assign, cand, cm2, p.rescue_chi2)
+        measured = assign >= 0
+
+        # 3. recovery of markers left without a point
+        positions = np.full((n_markers, 3), np.nan)
+        positions[measured] = pts[assign[measured]]
+        table = self._bodyset.markers
+        slot = np.maximum(table, 0)
+        current = np.where((table >= 0)[:, :, None], positions[slot], np.nan)
+        seen_slots = (table >= 0) & measured[slot]
+        disp = recover_displacement(self._template, current, seen_slots)
+        if p.recovery == "rigid":
+            est = recover_rigid(self._template, current, seen_slots)
+            est = np.where(np.isnan(est), disp, est)
+        else:
+            est = disp
+        n_seen = seen_slots.sum(axis=1)
+        want = (table >= 0) & ~seen_slots & np.all(np.isfinite(est), axis=2)
+        b_idx, s_idx = np.nonzero(want)
+        rec = np.full((n_markers, 3), np.nan)
+        rec_conf = np.zeros(n_markers)
+        if b_idx.size:
+            mk = table[b_idx, s_idx]
+            order = np.lexsort((-n_seen[b_idx], mk))  # per marker, the body seeing most first
+            mk, bsel, ssel = mk[order], b_idx[order], s_idx[order]
+            first = np.concatenate([[True], mk[1:] != mk[:-1]])
+            mk, bsel, ssel = mk[first], bsel[first], ssel[first]
+            rec[mk] = est[bsel, ssel]
+            rec_conf[mk] = 0.5 * n_seen[bsel] / np.maximum(self._bodyset.sizes[bsel], 1)
+        unseen = self._unseen + 1
+        unseen[measured] = 0
+        by_model = np.all(np.isfinite(rec), axis=1)
+        predict = ~measured & ~by_model & kal.alive & (unseen <= p.predict_frames)
+        rec[predict] = kal.pos[predict]
+        rec_conf[predict] = 0.1
+        recovered = ~measured & np.all(np.isfinite(rec), axis=1)
+        positions[recovered] = rec[recovered]
+
+        # 4. updates: motion model (Eq. 3-4), structure model (Eq. 1-2), recent shapes
+        kal.update(measured, np.where(measured[:, None], positions, 0.0))
+        if by_model.any() and p.recovered_sd_mm > 0:
+            # the longer a marker is unseen, the less its model estimate is trusted
+            r_rec = p.recovered_sd_mm**2 * (1.0 + unseen.astype(np.float64)) ** 2
+            kal.update(~measured & by_model, np.where(by_model[:, None], rec, 0.0), r_rec)
+        kal.damp_velocity(~measured, p.velocity_decay)
+        self._unseen = unseen
+        self._stats.push(np.nan_to_num(positions), measured)
+        mean_w, sd_w, cnt = self._stats.stats()
+        mean_w = self._unflatten(mean_w)
+        sd_w = self._unflatten(sd_w)
+        cnt_w = self._unflatten(cnt)
+        enough = cnt_w >= 3
+        self._body_mean = np.where(enough, mean_w, self._train_mean)
+        self._body_sd = np.where(enough, sd_w, self._train_sd)
+        self._update_template(positions, measured | recovered)
+
+        flags = np.full(n_markers, FLAG_HAS_MODEL | FLAG_OCCLUDED, dtype=np.uint8)
+        flags[measured] = FLAG_HAS_MODEL | FLAG_MEASURED
+        flags[recovered] = FLAG_HAS_MODEL | FLAG_RECOVERED
+        confidence = np.where(measured, np.clip(fit.marker_score, 0.0, 1.0), rec_conf)
+        taken = np.zeros(pts.shape[0], dtype=bool)
+        taken[assign[measured]] = True
+        return FrameResult(
+            positions=positions,
+            flags=flags,
+            point_index=assign.astype(np.intp),
+            confidence=confidence,
+            unlabeled=np.flatnonzero(~taken).astype(np.intp),
+        )
+
+
+def _rescue(assign: IntArray, cand: IntArray, cm2: FloatArray, chi2: float) -> None:
+    """Give markers Algorithm 1 left unassigned the unclaimed point their motion model is sure of.
+
+    Only points no marker took, within the tight Mahalanobis gate ``chi2``, matched one-to-one
+    (Hungarian on squared Mahalanobis distance). This keeps a marker whose body was trained stiffer
+    than it moves from being dropped for good: once measured again its links re-learn.
+    """
+    free = assign < 0
+    if not free.any():
+        return
+    taken = np.zeros(int(max(cand.max(), assign.max())) + 2, dtype=bool)
+    taken[assign[assign >= 0]] = True
+    ok = free[:, None] & (cand >= 0) & (cm2 <= chi2)
+    ok &= ~taken[np.maximum(cand, 0)]
+    rows = np.flatnonzero(ok.any(axis=1))
+    if rows.size == 0:
+        return
+    cols = np.unique(cand[rows][ok[rows]])
+    cost = np.full((rows.size, cols.size), 1.0e9)
+    rr, kk = np.nonzero(ok[rows])
+    cc = np.searchsorted(cols, cand[rows[rr], kk])
+    cost[rr, cc] = np.minimum(cost[rr, cc], cm2[rows[rr], kk])
+    r, c = linear_sum_assignment(cost)
+    good = cost[r, c] < 1.0e9
+    assign[rows[r[good]]] = cols[c[good]]
+
+
+def _subject_index(label: str, labels: tuple[str, ...]) -> int:
+    subjects = list(dict.fromkeys(x.partition(":")[0] if ":" in x else "" for x in labels))
+    return subjects.index(label.partition(":")[0] if ":" in label else "")
+
+
+def _last_known(window: FloatArray) -> FloatArray:
+    """Each marker's last finite position in ``(T, M, 3)`` (NaN if never seen)."""
+    seen = np.all(np.isfinite(window), axis=2)
+    t = window.shape[0] - 1 - np.argmax(seen[::-1], axis=0)
+    out = window[t, np.arange(window.shape[1])]
+    out[~seen.any(axis=0)] = np.nan
+    return out

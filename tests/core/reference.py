@@ -1,0 +1,106 @@
+"""A plain, loop-by-loop transcription of Algorithm 1 used to check the vectorised search.
+
+It follows the paper's pseudocode literally: per body an exhaustive ``itertools.product`` over its
+markers' current candidate sets (each may stay unassigned), scored by Eq. 5 with the same
+unassigned value and motion tie-breaker as :class:`mocaplabel.core.fitting.FitParams`; the best
+body is fixed; its points leave the other bodies' candidate sets (markers shared with it are tied
+to the point it gave them); only the bodies whose sets changed are searched again.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+
+from mocaplabel.core.fitting import BodySet, FitParams
+
+
+def reference_fit(
+    bodies: BodySet,
+    mean: np.ndarray,
+    sd: np.ndarray,
+    points: np.ndarray,
+    cand: np.ndarray,
+    cand_m2: np.ndarray,
+    params: FitParams,
+) -> np.ndarray:
+    lists = bodies.lists()
+    n_markers = cand.shape[0]
+    g0 = params.unassigned_value
+    # candidate sets per (body, marker): lists of (candidate slot k, point)
+    sets = [
+        {int(m): [(k, int(cand[m, k])) for k in range(cand.shape[1]) if cand[m, k] >= 0] for m in b}
+        for b in lists
+    ]
+    allow_none = [dict.fromkeys((int(m) for m in b), True) for b in lists]
+    status = ["unsatisfied"] * len(lists)
+    need = [True] * len(lists)
+    best: list[tuple[float, dict[int, int]]] = [(-math.inf, {})] * len(lists)
+    assign = np.full(n_markers, -1, dtype=np.intp)
+    pi, pj = bodies.pair_i, bodies.pair_j
+
+    def score(b: int, choice: dict[int, tuple[int, int] | None]) -> float:
+        row = bodies.markers[b]
+        total = 0.0
+        for p, (si, sj) in enumerate(zip(pi, pj, strict=True)):
+            mi, mj = int(row[si]), int(row[sj])
+            if mi < 0 or mj < 0:
+                continue
+            ci, cj = choice[mi], choice[mj]
+            if ci is None or cj is None:
+                total += g0
+                continue
+            d = float(np.linalg.norm(points[ci[1]] - points[cj[1]]))
+            total += math.exp(-((mean[b, p] - d) ** 2) / (2 * sd[b, p] ** 2))
+        for m, c in choice.items():
+            if c is not None:
+                total += params.motion_weight * math.exp(-0.5 * cand_m2[m, c[0]])
+        n = len(lists[b])
+        return total / max(n * (n - 1) / 2, 1.0)
+
+    while "unsatisfied" in status:
+        for b, body in enumerate(lists):
+            if status[b] != "unsatisfied" or not need[b]:
+                continue
+            options = [([None] if allow_none[b][int(m)] else []) + sets[b][int(m)] for m in body]
+            top: tuple[float, dict[int, int]] = (-math.inf, {})
+            for combo in itertools.product(*options):
+                used = [c[1] for c in combo if c is not None]
+                if len(used) != len(set(used)):
+                    continue
+                choice = {int(m): c for m, c in zip(body, combo, strict=True)}
+                s = score(b, choice)
+                if s > top[0]:
+                    top = (s, {m: (c[1] if c else -1) for m, c in choice.items()})
+            best[b] = top
+            need[b] = False
+        r = max(
+            (b for b in range(len(lists)) if status[b] == "unsatisfied"),
+            key=lambda b: (best[b][0], -b),
+        )
+        status[r] = "satisfied"
+        fixed = {m: p for m, p in best[r][1].items() if p >= 0}
+        for m, p in fixed.items():
+            assign[m] = p
+        taken = set(fixed.values())
+        for b in range(len(lists)):
+            if status[b] != "unsatisfied":
+                continue
+            changed = False
+            for m in sets[b]:
+                if m in fixed:
+                    new = [c for c in sets[b][m] if c[1] == fixed[m]]
+                    if new != sets[b][m] or allow_none[b][m]:
+                        changed = True
+                    sets[b][m] = new
+                    allow_none[b][m] = False
+                else:
+                    new = [c for c in sets[b][m] if c[1] not in taken]
+                    if new != sets[b][m]:
+                        changed = True
+                    sets[b][m] = new
+            if changed:
+                need[b] = True
+    return assign
