@@ -89,7 +89,7 @@ class Scene:
 
     def first_frame(self) -> FloatArray:
         """The labeled first frame a labeler starts from: true positions of visible markers."""
-        first = self.truth[0].copy()
+        first: FloatArray = self.truth[0].copy()
         first[~self.visible[0]] = np.nan
         idx = self.point_marker[0, : self.n_points[0]]
         real = idx >= 0
