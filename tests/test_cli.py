@@ -31,7 +31,11 @@ def _fake_scene(n_subjects: int = 5, *, n_frames: int = 1200, downsample: int = 
 
 @pytest.fixture
 def fake_presets(monkeypatch: pytest.MonkeyPatch) -> types.ModuleType:
-    """A stand-in for mocaplabel.sim.presets that builds small random-walk scenes."""
+    """A stand-in for mocaplabel.sim.presets that builds small random-walk scenes, with only
+    the baseline registered (so these tests check the command's wiring, whatever else is)."""
+    from mocaplabel.core import registry
+
+    monkeypatch.setattr(registry, "LABELERS", {"closest-point": registry.LABELERS["closest-point"]})
     mod = types.ModuleType("mocaplabel.sim.presets")
     mod.scene_names = lambda: ("synthetic",)  # type: ignore[attr-defined]
     mod.synthetic_scene = _fake_scene  # type: ignore[attr-defined]
@@ -132,6 +136,16 @@ def test_demo_prints_accuracy_table(
     assert main(["demo", "--frames", "60", "--subjects", "2", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "closest-point" in out and "acc %" in out
+
+
+def test_demo_on_real_synthetic_scene(capsys: pytest.CaptureFixture[str]) -> None:
+    """With sim's presets: demo runs the best registered labeler beside the baseline."""
+    _real_presets()
+    from mocaplabel.core.registry import best_labeler_name
+
+    assert main(["demo", "--frames", "300", "--subjects", "2", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "closest-point" in out and best_labeler_name() in out
 
 
 def test_eval_on_real_synthetic_scene(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -38,8 +38,8 @@ DEFAULT_DATA = Path("..") / "shared" / "data" / "mocap"
 KNOWN_SCENES = ("synthetic", "cmu-hdm05", "vicon53", "clouthier62")
 FIG6 = "fig6-accuracy-vs-rate.png"
 FIG8 = "fig8-recovery-vs-gap.png"
-#: Default length of the demo scene (frames at 120 Hz): a few seconds, well under a minute.
-DEMO_FRAMES = 600
+#: Default length of the demo scene (frames at 120 Hz): 10 s of capture, labeled in seconds.
+DEMO_FRAMES = 1200
 
 logger = logging.getLogger("mocaplabel.cli")
 
@@ -263,7 +263,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         return cache[k]
 
     factors = _downsample_factors(make_scene(1).rate, args.rates)
-    report = evaluate_rates(make_scene, factors, labelers, progress=not args.no_progress)
+    report = evaluate_rates(
+        make_scene, factors, labelers, progress=not args.no_progress, scene_name=args.scene
+    )
     _emit(format_table(report), to_stderr=args.json == "-")
     _write_outputs(report, args)
     return 0
@@ -291,7 +293,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         f"labeling with {best!r}" + (f" beside {BASELINE!r}" if best != BASELINE else "")
     )
     scene = presets.synthetic_scene(args.subjects, n_frames=args.frames, seed=args.seed)
-    report = evaluate(scene, _labelers([BASELINE, best]), progress=not args.no_progress)
+    report = evaluate(
+        scene, _labelers([BASELINE, best]), progress=not args.no_progress, scene_name="synthetic"
+    )
     _emit(format_table(report))
     return 0
 

@@ -183,3 +183,17 @@ def test_implements_labeler_protocol_and_registry() -> None:
     assert best_labeler_name() in LABELERS
     with pytest.raises(ConfigError, match="closest-point"):
         make_labeler("no-such-labeler")
+
+
+def test_best_labeler_is_online_once_registered(monkeypatch: pytest.MonkeyPatch) -> None:
+    """best_labeler_name prefers 'online' when registered; lazy factories import on call."""
+    from mocaplabel.core import registry
+
+    factory = registry.lazy("mocaplabel.core.baseline", "ClosestPointLabeler")
+    assert isinstance(factory(), ClosestPointLabeler)
+    assert registry.best_labeler_name() == (
+        "online" if "online" in registry.LABELERS else "closest-point"
+    )
+    monkeypatch.setitem(registry.LABELERS, "online", factory)
+    assert registry.best_labeler_name() == "online"
+    assert isinstance(make_labeler("online"), ClosestPointLabeler)

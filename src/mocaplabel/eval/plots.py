@@ -25,9 +25,16 @@ _MARKERS = ("o", "s", "^", "D", "v", "P", "X")
 
 def _figure() -> tuple[Figure, Axes]:
     # A bare Figure on an Agg canvas: no pyplot state, no global backend switch, thread-safe.
-    fig = Figure(figsize=(6.4, 4.2))
+    fig = Figure(figsize=(6.4, 4.4), layout="constrained")
     FigureCanvasAgg(fig)
     return fig, fig.add_subplot()
+
+
+def _legend_below(fig: Figure, ax: Axes) -> None:
+    handles, labels = ax.get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="outside lower center", ncols=min(3, len(handles)),
+                   fontsize=8, frameon=False)  # fmt: skip
 
 
 def _save(fig: Figure, path: str | Path) -> Path:
@@ -41,6 +48,11 @@ def _save(fig: Figure, path: str | Path) -> Path:
     return out
 
 
+def _subjects(report: EvalReport) -> str:
+    n = len(report.scene.get("subjects", []))
+    return f" ({n} subjects)" if n else ""
+
+
 def plot_accuracy_vs_rate(report: EvalReport, path: str | Path) -> Path:
     """Fig. 6: labeling accuracy (%) against frame rate (Hz), one line per labeler."""
     fig, ax = _figure()
@@ -51,14 +63,8 @@ def plot_accuracy_vs_rate(report: EvalReport, path: str | Path) -> Path:
         y = [100 * r.metrics.accuracy for r in runs]
         ax.plot(x, y, marker=_MARKERS[i % len(_MARKERS)], linewidth=1.8, label=name)
         for xi, yi in zip(x, y, strict=True):
-            ax.annotate(
-                f"{yi:.1f}",
-                (xi, yi),
-                textcoords="offset points",
-                xytext=(0, 6),
-                ha="center",
-                fontsize=8,
-            )
+            ax.annotate(f"{yi:.1f}", (xi, yi), textcoords="offset points", xytext=(0, 6),
+                        ha="center", fontsize=8)  # fmt: skip
     if rates:
         ax.set_xticks(rates)
         ax.set_xticklabels([f"{r:g}" for r in rates])
@@ -70,62 +76,53 @@ def plot_accuracy_vs_rate(report: EvalReport, path: str | Path) -> Path:
         (100 * r.metrics.accuracy for r in report.runs if np.isfinite(r.metrics.accuracy)),
         default=0.0,
     )
-    ax.set_ylim(max(0.0, min(lo - 5.0, 90.0)), 101.5)
+    ax.set_ylim(max(0.0, min(lo - 5.0, 90.0)), 104.0)
     ax.grid(True, alpha=0.3)
-    if report.labelers:
-        ax.legend(loc="lower right")
-    scene = report.scene
-    ax.set_title(
-        f"Labeling accuracy vs frame rate ({len(scene.get('subjects', []))} subjects)"
-        if scene
-        else "Labeling accuracy vs frame rate"
-    )
-    fig.tight_layout()
+    ax.set_title("Labeling accuracy vs frame rate" + _subjects(report))
+    _legend_below(fig, ax)
     return _save(fig, path)
 
 
-def plot_recovery_vs_gap(report: EvalReport, path: str | Path) -> Path:
+#: Bins of gap length with fewer recovered samples than this are not drawn (too noisy).
+MIN_BIN_SAMPLES = 5
+
+
+def plot_recovery_vs_gap(
+    report: EvalReport, path: str | Path, *, rate: float | None = None
+) -> Path:
     """Fig. 8: relative recovery error against gap length (frames), median and IQR band.
 
-    One curve per labeler and frame rate that recovered hidden markers; labelers that recover
-    nothing (the closest-point baseline) are listed in a note instead.
+    One curve per labeler, from its run at ``rate`` (default: the report's highest rate, as the
+    paper measured recovery at the capture rate); gap lengths are binned (at most 12 bins) and
+    bins with fewer than :data:`MIN_BIN_SAMPLES` samples are left out. Labelers that recover
+    nothing (the closest-point baseline) are named in the legend.
     """
     fig, ax = _figure()
-    without = []
+    chosen = max(report.rates, default=0.0) if rate is None else rate
     drawn = 0
-    for run in report.runs:
-        table = run.metrics.recovery_vs_gap()
-        label = f"{run.labeler} @ {run.rate:g} Hz" if len(report.rates) > 1 else run.labeler
-        if table["n"].size == 0:
-            without.append(run.labeler)
+    for run in (r for r in report.runs if r.rate == chosen):
+        table = run.metrics.recovery_vs_gap(max_bins=12)
+        keep = table["n"] >= MIN_BIN_SAMPLES
+        if not keep.any():
+            ax.plot([], [], " ", label=f"{run.labeler}: no recovered markers")
             continue
-        x = (table["gap_lo"] + table["gap_hi"]) / 2
-        (line,) = ax.plot(
-            x, table["median"], marker=_MARKERS[drawn % len(_MARKERS)], markersize=4, label=label
-        )
-        ax.fill_between(x, table["q25"], table["q75"], color=line.get_color(), alpha=0.2)
+        x = ((table["gap_lo"] + table["gap_hi"]) / 2)[keep]
+        (line,) = ax.plot(x, table["median"][keep], marker=_MARKERS[drawn % len(_MARKERS)],
+                          markersize=4, label=f"{run.labeler} (median, IQR)")  # fmt: skip
+        ax.fill_between(x, table["q25"][keep], table["q75"][keep], color=line.get_color(),
+                        alpha=0.2, linewidth=0)  # fmt: skip
         drawn += 1
-    ax.set_xlabel("occlusion gap length (frames)")
-    ax.set_ylabel("recovery error / largest pair distance in rigid body")
-    ax.set_title("Missing-marker recovery error vs gap length (median, IQR)")
+    ax.set_xlabel(f"occlusion gap length (frames at {chosen:g} Hz)")
+    ax.set_ylabel("recovery error / largest pair distance in body")
+    ax.set_title("Missing-marker recovery error vs gap length" + _subjects(report))
     ax.grid(True, alpha=0.3)
     if drawn:
         ax.set_ylim(bottom=0)
-        ax.legend(loc="upper left", fontsize=8)
+        ax.set_xlim(left=0)
     else:
         ax.set_xlim(0, 1)
         ax.set_ylim(0, 1)
-    if without:
-        ax.text(
-            0.98,
-            0.02 if drawn else 0.5,
-            "no recovered markers: " + ", ".join(dict.fromkeys(without)),
-            transform=ax.transAxes,
-            ha="right",
-            va="bottom" if drawn else "center",
-            fontsize=8,
-            color="0.35",
-            wrap=True,
-        )
-    fig.tight_layout()
+        ax.text(0.5, 0.5, "no labeler recovered hidden markers", transform=ax.transAxes,
+                ha="center", va="center", fontsize=10, color="0.35")  # fmt: skip
+    _legend_below(fig, ax)
     return _save(fig, path)

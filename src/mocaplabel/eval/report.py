@@ -128,10 +128,11 @@ def format_table(report: EvalReport) -> str:
             "recovery rel = error / largest marker-pair distance of: " + "; ".join(sources)
         )
     if any(r.metrics.n_recovered == 0 for r in report.runs):
-        notes.append("'-' in recovery columns: the labeler recovered no hidden marker")
+        notes.append("'-' in recovery columns: no hidden marker was recovered")
     scene = report.scene
     if scene:
-        desc = f"scene: {scene.get('name', scene.get('kind', '?'))}, "
+        name = scene.get("name") or scene.get("kind") or scene.get("source") or "?"
+        desc = f"scene: {name}, "
         desc += f"{len(scene.get('subjects', []))} subjects, {scene.get('markers', '?')} markers"
         notes.insert(0, desc)
     return "\n".join([*out, "", *notes]) if notes else "\n".join(out)

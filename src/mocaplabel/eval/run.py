@@ -133,10 +133,12 @@ def evaluate(
     *,
     progress: bool = True,
     downsample: int = 1,
+    scene_name: str | None = None,
 ) -> EvalReport:
     """Run and score every labeler on ``scene``; the baseline is added if it is not among them.
 
-    ``downsample`` only records how the scene was made (its frame rate is ``scene.rate``).
+    ``downsample`` only records how the scene was made (its frame rate is ``scene.rate``);
+    ``scene_name`` is recorded in the report's scene description.
     """
     if scene.n_frames < 2:
         raise InputError("a scene needs at least two frames to evaluate (one to start from)")
@@ -175,7 +177,10 @@ def evaluate(
         )
         for r in runs
     ]
-    return EvalReport(runs=tuple(runs), scene=scene_info(scene))
+    info = scene_info(scene)
+    if scene_name is not None:
+        info["name"] = scene_name
+    return EvalReport(runs=tuple(runs), scene=info)
 
 
 def evaluate_rates(
@@ -184,11 +189,13 @@ def evaluate_rates(
     labelers: Mapping[str, Callable[[], Labeler]] | None = None,
     *,
     progress: bool = True,
+    scene_name: str | None = None,
 ) -> EvalReport:
     """Accuracy against frame rate (the paper's Fig. 6): :func:`evaluate` at each down-sampling.
 
     ``make_scene(k)`` builds the scene down-sampled by ``k`` (``k = 1``: the source rate).
-    ``labelers`` defaults to every registered labeler.
+    ``labelers`` defaults to every registered labeler; ``scene_name`` is recorded in the
+    report's scene description.
     """
     if not downsample_factors:
         raise InputError("give at least one down-sampling factor")
@@ -205,4 +212,6 @@ def evaluate_rates(
     merged = EvalReport.merge(reports)
     info = dict(first_info)
     info["rates"] = list(merged.rates)
+    if scene_name is not None:
+        info["name"] = scene_name
     return EvalReport(runs=merged.runs, scene=info)
