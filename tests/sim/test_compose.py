@@ -192,7 +192,9 @@ def test_mirror_left_right_swaps_sides() -> None:
     lk, rk = a.labels.index("A:LKNE"), a.labels.index("A:RKNE")
     assert m.labels[lk] == "A:RKNE" and m.labels[rk] == "A:LKNE"
     assert np.allclose(m.positions[:, lk, 1], -a.positions[:, lk, 1])
-    assert "A:C7" in m.labels
+    assert "A:C7" in m.labels and sorted(m.labels) == sorted(a.labels)
+    cluster = Recording(("LBUL", "LBUR", "PVUL", "PVUR", "RBAC", "FHD"), np.zeros((1, 6, 3)), 1.0)
+    assert mirror_left_right(cluster).labels == ("LBUR", "LBUL", "PVUR", "PVUL", "RBAC", "FHD")
 
 
 def test_compose_rejects_bad_input() -> None:

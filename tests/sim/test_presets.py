@@ -73,6 +73,13 @@ def test_synthetic_scene_downsampled_keeps_a_long_clean_start() -> None:
     assert s.visible[:50].all()
 
 
+def test_rates_share_one_motion() -> None:
+    """With one seed, the 120 and 30 Hz scenes show the same motion (truth down-sampled)."""
+    full = synthetic_scene(3, n_frames=720, seed=4)
+    quarter = synthetic_scene(3, n_frames=720, downsample=4, seed=4)
+    assert np.array_equal(quarter.truth, full.truth[::4])
+
+
 def test_named_scene_synthetic_and_errors(tmp_path: Path) -> None:
     """named_scene builds the synthetic scene without data and reports unknown or missing sets."""
     s = named_scene("synthetic", None, n_subjects=2, n_frames=300)

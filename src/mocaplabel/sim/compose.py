@@ -186,20 +186,28 @@ def extend(
     )
 
 
-def _swap_side(name: str) -> str:
-    """``LKNE`` <-> ``RKNE``, ``L_IAS`` <-> ``R_IAS``; names without a side stay."""
-    if len(name) > 1 and name[0] in "LR" and (name[1].isupper() or name[1] in "_0123456789"):
-        return ("R" if name[0] == "L" else "L") + name[1:]
-    return name
+def _side_swaps(name: str) -> list[str]:
+    """Candidate left/right counterparts: ``LKNE``/``RKNE``, ``L_IAS``/``R_IAS`` (prefix),
+    ``PVUL``/``PVUR`` (suffix)."""
+    flip = {"L": "R", "R": "L"}
+    out = []
+    if len(name) > 1 and name[0] in flip and (name[1].isupper() or name[1] in "_0123456789"):
+        out.append(flip[name[0]] + name[1:])
+    if len(name) > 1 and name[-1] in flip and name[-2].isupper():
+        out.append(name[:-1] + flip[name[-1]])
+    return out
 
 
 def mirror_left_right(recording: Recording) -> Recording:
-    """A mirror-image performer: reflected through a vertical plane (``y -> -y``) with left
-    and right marker names swapped, so the marker layout stays anatomically valid."""
+    """A mirror-image performer: reflected through a vertical plane (``y -> -y``) with left and
+    right marker names swapped (where the counterpart exists in the set), so the marker layout
+    stays anatomically valid. Markers without a counterpart (e.g. ``RBAK``) keep their name."""
+    markers = recording.marker_names
+    present = set(markers)
     labels = []
-    for label in recording.labels:
-        subject, marker = split_label(label)
-        swapped = _swap_side(marker)
+    for label, marker in zip(recording.labels, markers, strict=True):
+        subject, _ = split_label(label)
+        swapped = next((c for c in _side_swaps(marker) if c in present), marker)
         labels.append(f"{subject}:{swapped}" if subject else swapped)
     pos = recording.positions.copy()
     pos[..., 1] *= -1.0

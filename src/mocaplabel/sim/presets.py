@@ -6,7 +6,8 @@ and degrades the result (:func:`~.degrade.degrade`) with the same keyword parame
 k-th frame, ``occlusion_fraction`` is the share of marker samples hidden in bursts of 1-20
 output frames, ``ghost_rate`` the mean number of ghost points per output frame. The first 50
 output frames are clean and the subjects stay apart for at least that long (the labeler
-trains there).
+trains there); for scenes of 5 s or more that span is the one 4x down-sampling needs, so
+the same seed gives the same motion at 120, 60 and 30 Hz.
 """
 
 from __future__ import annotations
@@ -50,6 +51,8 @@ _SYNTH_HEIGHTS = (1750.0, 1600.0, 1880.0, 1680.0, 1810.0, 1550.0, 1950.0, 1720.0
 _SYNTH_MOTIONS = ("walk", "wave", "reach", "crouch", "turn", "mix")
 #: Clean output frames at the start of every preset scene (the labeler trains on 50).
 CLEAN_START_FRAMES = 50
+#: Down-sampling factor up to which preset scenes share their motion (120 -> 30 Hz).
+COMMON_DOWNSAMPLE = 4
 #: Burst lengths (output frames) used by the presets.
 OCCLUSION_LENGTH = (1, 20)
 
@@ -76,9 +79,14 @@ def _finish(
     if int(downsample) != downsample or downsample < 1:
         raise InputError(f"downsample must be a positive integer, got {downsample!r}")
     step = int(downsample)
-    # Apart for the clean start plus a margin (10 output frames), and never less than 1 s.
-    hold = max(1.0, (CLEAN_START_FRAMES + 10) * step / rate)
-    if n_frames / rate < hold + 1.0:
+    duration = n_frames / rate
+    # Apart for the clean start plus a margin (10 output frames), never less than 1 s. Scenes
+    # long enough use the span needed at 4x down-sampling whatever `downsample` is, so that
+    # one seed gives the same motion at 120, 60 and 30 Hz (only the degradation differs).
+    needed = max(1.0, (CLEAN_START_FRAMES + 10) * step / rate)
+    common = max(1.0, (CLEAN_START_FRAMES + 10) * max(step, COMMON_DOWNSAMPLE) / rate)
+    hold = common if duration >= common + 3.0 else needed
+    if duration < hold + 0.5:
         raise InputError(
             f"{n_frames} frames at {rate:g} Hz is too short: subjects stay apart for {hold:.2f} s"
         )

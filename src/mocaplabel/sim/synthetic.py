@@ -120,20 +120,30 @@ def _turn(t: FloatArray, rng: np.random.Generator, scale: float) -> MotionTrack:
 
 
 def _stand(t: FloatArray, rng: np.random.Generator) -> MotionTrack:
-    """Quiet standing: slight knee flexion, breathing sway, arms relaxed."""
+    """Standing but never still: weight shifts between the legs (knees and hips working),
+    trunk sway and loosely swinging arms, so every joint moves even in a short window."""
     n = t.shape[0]
     track = _blank(n)
     a = track.angles
     sway = rng.uniform(2.0, 4.0) * _DEG * np.sin(2.0 * np.pi * t / rng.uniform(3.0, 5.0))
+    shift_f = rng.uniform(0.6, 0.9)  # weight shifts per second
+    shift = np.sin(2.0 * np.pi * shift_f * t + rng.uniform(0.0, 2.0 * np.pi))
+    arm_f = rng.uniform(0.5, 0.8)
+    arm = np.sin(2.0 * np.pi * arm_f * t + rng.uniform(0.0, 2.0 * np.pi))
     for side, sgn in (("l", 1.0), ("r", -1.0)):
-        _set(a, f"{side}_thigh", 1, -5.0 * _DEG)
-        _set(a, f"{side}_thigh", 0, sgn * 4.0 * _DEG)
-        _set(a, f"{side}_shank", 1, 8.0 * _DEG)
-        _set(a, f"{side}_foot", 1, -3.0 * _DEG)
-        _set(a, f"{side}_upperarm", 0, sgn * 7.0 * _DEG)
-        _set(a, f"{side}_forearm", 1, -15.0 * _DEG)
+        bend = 10.0 * _DEG + 7.0 * _DEG * sgn * shift  # the unloaded leg bends
+        _set(a, f"{side}_thigh", 1, -(5.0 * _DEG + 0.6 * bend))
+        _set(a, f"{side}_thigh", 0, sgn * (4.0 * _DEG + 2.0 * _DEG * shift))
+        _set(a, f"{side}_shank", 1, bend)
+        _set(a, f"{side}_foot", 1, -0.4 * bend)
+        _set(a, f"{side}_upperarm", 0, sgn * (7.0 * _DEG + 3.0 * _DEG * arm))
+        _set(a, f"{side}_upperarm", 1, sgn * 8.0 * _DEG * arm)
+        _set(a, f"{side}_forearm", 1, -(18.0 * _DEG + 10.0 * _DEG * sgn * arm))
+        _set(a, f"{side}_hand", 1, 8.0 * _DEG * arm)
+    _set(a, "pelvis", 0, 2.0 * _DEG * shift)
+    _set(a, "thorax", 0, -2.0 * _DEG * shift)
     _set(a, "thorax", 1, sway)
-    _set(a, "head", 2, 0.5 * sway)
+    _set(a, "head", 2, 0.5 * sway + 8.0 * _DEG * arm)
     return track
 
 
