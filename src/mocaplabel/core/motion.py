@@ -38,7 +38,11 @@ def learn_process_noise(
     if positions.shape[0] < 3:
         return np.full(m, floor)
     acc = (positions[2:] - 2.0 * positions[1:-1] + positions[:-2]) / dt**2
-    sq = np.nanmean(acc**2, axis=(0, 2)) if np.isfinite(acc).any() else np.full(m, np.nan)
+    ok = np.isfinite(acc)
+    n = ok.sum(axis=(0, 2))
+    total = np.where(ok, acc**2, 0.0).sum(axis=(0, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sq = np.where(n > 0, total / np.maximum(n, 1), np.nan)
     q = inflation * sq
     known = np.isfinite(q)
     fill = float(np.median(q[known])) if known.any() else floor

@@ -202,18 +202,10 @@ class OnlineLabeler:
 
     def _train(self, window: FloatArray) -> None:
         p = self.params
-        bodies: list[IntArray] = []
-        untracked: list[str] = []
-        seen = np.all(np.isfinite(window), axis=2)
-        for s in np.unique(self._subject_of):
-            idx = np.flatnonzero(self._subject_of == s)
-            known = idx[seen[:, idx].sum(axis=0) >= max(3, p.train_frames // 5)]
-            untracked += [self._labels[i] for i in np.setdiff1d(idx, known)]
-            if known.size == 0:
-                continue
-            _mean, sd, count = pair_distance_stats(window[:, known])
-            for body in cluster_rigid_bodies(sd, count, p.cluster):
-                bodies.append(known[body])
+        bodies, untracked_idx = train_bodies(
+            window, self._subject_of, p.cluster, min_frames=max(3, p.train_frames // 5)
+        )
+        untracked = [self._labels[i] for i in untracked_idx]
         if not bodies:
             self._reject(TrainingReport(len(window), problems=["no marker was tracked"]), window)
             return
@@ -423,6 +415,41 @@ class OnlineLabeler:
             confidence=confidence,
             unlabeled=np.flatnonzero(~taken).astype(np.intp),
         )
+
+
+def train_bodies(
+    window: FloatArray,
+    subject_of: IntArray,
+    params: ClusterParams | None = None,
+    *,
+    min_frames: int = 3,
+) -> tuple[list[IntArray], IntArray]:
+    """Rigid bodies of every subject from labeled frames that may have gaps (Eq. 1-2, clustering).
+
+    ``window`` is ``(T, M, 3)``, ``subject_of`` ``(M,)`` the subject index of each marker.
+    Markers seen in fewer than ``min_frames`` frames are left out and returned as untracked.
+    Returns the bodies (global marker indices) and the untracked marker indices.
+    """
+    params = params or ClusterParams()
+    bodies: list[IntArray] = []
+    untracked: list[IntArray] = []
+    seen = np.all(np.isfinite(window), axis=2)
+    for s in np.unique(subject_of):
+        idx = np.flatnonzero(subject_of == s)
+        known = idx[seen[:, idx].sum(axis=0) >= min_frames]
+        untracked.append(np.setdiff1d(idx, known))
+        if known.size == 0:
+            continue
+        mean, sd, count = pair_distance_stats(window[:, known])
+        for body in cluster_rigid_bodies(sd, count, params, mean):
+            bodies.append(known[body])
+    missing = np.concatenate(untracked) if untracked else np.zeros(0, dtype=np.intp)
+    return bodies, missing.astype(np.intp)
+
+
+def displacement_labeler() -> OnlineLabeler:
+    """The online labeler with the paper's displacement-vector recovery (for side-by-side runs)."""
+    return OnlineLabeler(OnlineParams(recovery="displacement"))
 
 
 def _rescue(assign: IntArray, cand: IntArray, cm2: FloatArray, chi2: float) -> None:

@@ -35,7 +35,8 @@ def lazy(module: str, attr: str) -> Callable[[], Labeler]:
 #: Every registered labeler: name → zero-argument factory.
 LABELERS: dict[str, Callable[[], Labeler]] = {
     BASELINE: ClosestPointLabeler,
-    # ONLINE: lazy("mocaplabel.core.online", "OnlineLabeler"),
+    ONLINE: lazy("mocaplabel.core.online", "OnlineLabeler"),
+    "online-displacement": lazy("mocaplabel.core.online", "displacement_labeler"),
 }
 
 

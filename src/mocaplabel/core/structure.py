@@ -52,9 +52,13 @@ class ClusterParams:
     reports 3-8); a body smaller than ``min_size`` borrows the most rigidly attached markers of
     its neighbours (bodies then share markers, which ties the skeleton together).
     ``min_pair_frames``: a pair seen together in fewer training frames counts as non-rigid.
+    ``distance_weight``: markers are clustered on ``sqrt(A² + (w·D)²)``, so two far-apart markers
+    that merely stood still together in a calm training window (both feet, a hand resting on a
+    thigh) are not taken for one rigid body; 0 clusters on ``A`` alone, as the paper does.
     """
 
     rigid_sd_mm: float = 6.0
+    distance_weight: float = 0.02
     min_size: int = 3
     max_size: int = 6
     min_pair_frames: int = 5
@@ -74,10 +78,14 @@ def _leaves(node: ClusterNode) -> list[int]:
 
 
 def cluster_rigid_bodies(
-    sd: FloatArray, count: IntArray, params: ClusterParams = ClusterParams()
+    sd: FloatArray,
+    count: IntArray,
+    params: ClusterParams = ClusterParams(),
+    mean: FloatArray | None = None,
 ) -> list[IntArray]:
     """Cluster one subject's markers into rigid bodies from their pair deviations ``A``.
 
+    With ``mean`` (``D``) given, the dissimilarity also grows with distance (``distance_weight``).
     Complete-linkage clustering of ``A`` (pairs with too few samples are treated as non-rigid),
     cut at ``rigid_sd_mm``; clusters larger than ``max_size`` are split along the tree; clusters
     smaller than ``min_size`` are extended by the markers most rigidly attached to all of their
@@ -89,6 +97,8 @@ def cluster_rigid_bodies(
     if m <= params.min_size:
         return [np.arange(m, dtype=np.intp)]
     big = 1.0e6
+    if mean is not None and params.distance_weight > 0:
+        sd = np.sqrt(sd**2 + (params.distance_weight * mean) ** 2)
     a = np.where((count >= params.min_pair_frames) & np.isfinite(sd), sd, big)
     a = np.minimum(a, a.T)
     np.fill_diagonal(a, 0.0)
