@@ -160,3 +160,78 @@ def test_eval_on_real_synthetic_scene(tmp_path: Path, capsys: pytest.CaptureFixt
     doc = json.loads(capsys.readouterr().out)
     assert {r["rate_hz"] for r in doc["runs"]} == {120.0, 60.0, 30.0}
     assert (tmp_path / FIG6).stat().st_size > 0 and (tmp_path / FIG8).stat().st_size > 0
+
+
+# --- label and train -----------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("command", "words"),
+    [
+        ("label", ["--first-frame", "--baseline", "--labeler", "--train-frames", "--no-progress"]),
+        ("train", ["--subject", "--frames", "first 50 frames", "--plot", "--rigid-sd"]),
+    ],
+)
+def test_label_and_train_help(
+    command: str, words: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """label --help and train --help exit 0 and describe their options (train's default
+    window is the first 50 frames)."""
+    assert main([command, "--help"]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    for word in words:
+        assert word in out
+
+
+@pytest.fixture
+def exported_scene(tmp_path: Path) -> tuple[Path, Path]:
+    from mocaplabel.sim.export import export_scene
+    from mocaplabel.sim.presets import synthetic_scene
+
+    scene = synthetic_scene(2, n_frames=200, seed=1)
+    export_scene(scene, tmp_path / "take.c3d", tmp_path / "first.c3d")
+    return tmp_path / "take.c3d", tmp_path / "first.c3d"
+
+
+def test_label_then_train_end_to_end(
+    exported_scene: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """label writes a labeled C3D and prints the summary; train --show on that output prints
+    each subject's rigid bodies; train --plot writes the Fig. 3 PNG."""
+    from mocaplabel.io import read
+
+    take, first = exported_scene
+    out = tmp_path / "labeled.c3d"
+    argv = ["label", str(take), "--first-frame", str(first), "-o", str(out), "--no-progress"]
+    assert main([*argv, "--train-frames", "40"]) == 0
+    text = capsys.readouterr().out
+    for word in ("frames:", "markers:", "measured:", "recovered:", "unlabeled:", "frames/s"):
+        assert word in text
+    rec = read(out)
+    assert "Ada:LFHD" in rec.labels and rec.n_frames == 200
+
+    assert main(["train", str(out), "--show", "--frames", "0:60"]) == 0
+    shown = capsys.readouterr().out
+    assert "subject Ada" in shown and "subject Ben" in shown and "body  0" in shown
+    png = tmp_path / "fig3.png"
+    assert main(["train", str(out), "--subject", "Ben", "--plot", str(png)]) == 0
+    assert png.stat().st_size > 0
+    assert "subject Ben" not in capsys.readouterr().out  # --plot alone does not --show
+
+
+def test_label_and_train_errors_exit_2(
+    exported_scene: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Missing files, mismatched option combinations and bad ranges exit 2 with a message."""
+    take, first = exported_scene
+    out = str(tmp_path / "o.c3d")
+    assert main(["label", str(tmp_path / "nope.c3d"), "--first-frame", str(first), "-o", out]) == 2
+    err = capsys.readouterr().err
+    assert "mocaplabel: error:" in err and "nope.c3d" in err and "Traceback" not in err
+    argv = ["label", str(take), "--first-frame", str(first), "-o", out, "--no-progress"]
+    assert main([*argv, "--baseline", "--train-frames", "20"]) == 2
+    assert "--train-frames applies only" in capsys.readouterr().err
+    assert main([*argv, "--baseline", "--labeler", "online"]) == 2
+    assert "not allowed with" in capsys.readouterr().err
+    assert main(["train", str(first), "--frames", "9:3"]) == 2
+    assert "frame range" in capsys.readouterr().err
+    assert main(["train", str(first), "--subject", "Zed"]) == 2
+    assert "no subject 'Zed'" in capsys.readouterr().err

@@ -300,6 +300,162 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- label ---------------------------------------------------------------------------------
+def _configure_label(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "input",
+        metavar="INPUT.c3d",
+        help="unlabeled recording: each frame's points are its channels with data "
+        "(channel names are ignored)",
+    )
+    p.add_argument(
+        "--first-frame",
+        required=True,
+        metavar="LABELED.c3d",
+        help="labeled recording whose first frame names INPUT's first-frame points "
+        "(Subject:Marker channels, matched by position)",
+    )
+    p.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        metavar="OUT.c3d",
+        help="labeled output: one channel per Subject:Marker, then *0.. for unlabeled points",
+    )
+    which = p.add_mutually_exclusive_group()
+    which.add_argument(
+        "--baseline",
+        action="store_true",
+        help="use the closest-point baseline instead of the online labeler",
+    )
+    which.add_argument("--labeler", metavar="NAME", help="any registered labeler (default: online)")
+    p.add_argument(
+        "--train-frames",
+        type=_positive_int,
+        metavar="N",
+        help="frames the online labeler trains on (default: 50)",
+    )
+    p.add_argument(
+        "--match-tol",
+        type=_nonneg_float,
+        default=5.0,
+        metavar="MM",
+        help="first-frame matching tolerance, mm (default: 5)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def cmd_label(args: argparse.Namespace) -> int:
+    """Label an unlabeled recording from a labeled first frame; write a labeled C3D."""
+    from mocaplabel.core.registry import BASELINE
+    from mocaplabel.jobs import format_label_summary, label_file, make_job_labeler
+
+    name = BASELINE if args.baseline else args.labeler
+    labeler = make_job_labeler(name, train_frames=args.train_frames)
+    if not args.match_tol > 0:
+        raise ConfigError("--match-tol must be greater than 0")
+    summary = label_file(
+        args.input,
+        args.first_frame,
+        args.output,
+        labeler=labeler,
+        match_tol_mm=args.match_tol,
+        progress=not args.no_progress,
+    )
+    _emit(format_label_summary(summary))
+    return 0
+
+
+# --- train ---------------------------------------------------------------------------------
+def _frame_range(text: str) -> tuple[int | None, int | None]:
+    start, sep, stop = text.partition(":")
+    try:
+        a = int(start) if start.strip() else None
+        b = int(stop) if stop.strip() else None
+    except ValueError:
+        a = b = -1
+    if not sep or (a is not None and a < 0) or (b is not None and b < 1):
+        raise argparse.ArgumentTypeError(f"expected a frame range A:B such as 0:50, got {text!r}")
+    if a is not None and b is not None and b <= a:
+        raise argparse.ArgumentTypeError(f"the frame range {text!r} is empty (B must exceed A)")
+    return a, b
+
+
+def _size(text: str) -> int:
+    value = _positive_int(text)
+    if not 2 <= value <= 8:
+        raise argparse.ArgumentTypeError(f"expected a body size from 2 to 8, got {text!r}")
+    return value
+
+
+def _configure_train(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "recording",
+        metavar="LABELED.c3d|.trc",
+        help="labeled recording (only Subject:Marker channels are used)",
+    )
+    p.add_argument("--subject", metavar="PREFIX", help="only this subject (default: every one)")
+    p.add_argument(
+        "--frames",
+        type=_frame_range,
+        metavar="A:B",
+        help="training frames, a range like a Python slice (default: 0:50, the "
+        "first 50 frames, the paper's training window)",
+    )
+    p.add_argument(
+        "--show",
+        action="store_true",
+        help="print each subject's rigid bodies (default when --plot is not given)",
+    )
+    p.add_argument(
+        "--plot",
+        metavar="FILE.png",
+        help="write the deviation matrix with the bodies outlined (the paper's "
+        "Fig. 3); needs --subject when the recording has several subjects",
+    )
+    p.add_argument(
+        "--rigid-sd",
+        type=_nonneg_float,
+        metavar="MM",
+        help="markers form one body while their pair-distance deviation stays "
+        "below this, mm (default: 6)",
+    )
+    p.add_argument(
+        "--max-size",
+        type=_size,
+        metavar="N",
+        help="most markers in one rigid body, 3 to 8 (default: 6)",
+    )
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train and show each subject's structure model (rigid bodies) from a labeled recording."""
+    from mocaplabel.core.structure import ClusterParams
+    from mocaplabel.jobs import format_train_summary, plot_deviation_matrix, train_structure
+
+    overrides: dict[str, Any] = {}
+    if args.rigid_sd is not None:
+        if not args.rigid_sd > 0:
+            raise ConfigError("--rigid-sd must be greater than 0")
+        overrides["rigid_sd_mm"] = args.rigid_sd
+    if args.max_size is not None:
+        overrides["max_size"] = args.max_size
+        overrides["min_size"] = min(ClusterParams().min_size, args.max_size)
+    try:
+        params = ClusterParams(**overrides)
+    except MocapLabelError as exc:
+        raise ConfigError(str(exc)) from exc
+    summary = train_structure(
+        args.recording, subject=args.subject, frames=args.frames, params=params
+    )
+    if args.show or not args.plot:
+        _emit(format_train_summary(summary))
+    if args.plot:
+        out = plot_deviation_matrix(summary, args.subject, args.plot)
+        _emit(f"plot: {out}")
+    return 0
+
+
 # --- the command table ---------------------------------------------------------------------
 @dataclass(frozen=True)
 class Command:
@@ -321,8 +477,16 @@ COMMANDS: dict[str, Command] = {
         _configure_demo,
         cmd_demo,
     ),
-    # "label": Command("label a recording ...", _configure_label, cmd_label),
-    # "train": Command("train subject models from labeled recordings", _configure_train, ...),
+    "label": Command(
+        "label an unlabeled recording from a labeled first frame (writes a labeled C3D)",
+        _configure_label,
+        cmd_label,
+    ),
+    "train": Command(
+        "train and show subjects' structure models (rigid bodies) from a labeled recording",
+        _configure_train,
+        cmd_train,
+    ),
 }
 
 
