@@ -111,10 +111,14 @@ class KalmanBank:
         """Per-axis innovation variance ``S = H P⁻ Hᵀ + R`` (Eq. 4)."""
         return self.p00 + self.r
 
-    def mahalanobis_sq(self, points: FloatArray) -> FloatArray:
-        """``(M, P)`` squared Mahalanobis distance of every point to every marker's prediction."""
+    def mahalanobis_sq(self, points: FloatArray, *, min_var: float = 0.0) -> FloatArray:
+        """``(M, P)`` squared Mahalanobis distance of every point to every marker's prediction.
+
+        ``min_var`` floors the innovation variance: a filter that has converged on a calm
+        stretch must still admit the jolt of a heel strike.
+        """
         d2 = ((self.pos[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)
-        return d2 / self.innovation_var()[:, None]
+        return d2 / np.maximum(self.innovation_var(), min_var)[:, None]
 
     def update(self, which: BoolArray, y: FloatArray, r: FloatArray | float | None = None) -> None:
         """Measurement update for markers ``which`` with observations ``y`` (rows of ``(M, 3)``).

@@ -73,12 +73,17 @@ class OnlineParams:
     still reported from its Kalman prediction. ``velocity_decay``: per-frame velocity factor of
     unseen markers. ``validate_z``: first-frame validation threshold (deviations).
     ``max_training_windows``: windows tried before training accepts a flagged one.
+    ``bootstrap_gate_mm``: gate of the closest-point bootstrap; ``bootstrap_predict``: match
+    to each marker's constant-velocity prediction instead of its last position.
+    ``rescue_chi2``: markers Algorithm 1 leaves unassigned take an unclaimed point within this
+    squared Mahalanobis distance (0 disables). ``min_innovation_sd_mm``: floor of the gate's
+    innovation deviation, so a filter that converged on a calm stretch still admits a jolt.
     """
 
     train_frames: int = 50
     window: int | None = None
     candidates: int = 4
-    gate_chi2: float = 30.0
+    gate_chi2: float = 25.0
     measurement_sd_mm: float = 1.0
     recovered_sd_mm: float = 3.0
     sd_floor_mm: float = 1.0
@@ -88,9 +93,11 @@ class OnlineParams:
     predict_frames: int = 5
     velocity_decay: float = 0.8
     validate_z: float = 8.0
-    max_training_windows: int = 3
+    max_training_windows: int = 2
     bootstrap_gate_mm: float = 100.0
+    bootstrap_predict: bool = True
     rescue_chi2: float = 9.0
+    min_innovation_sd_mm: float = 3.0
     cluster: ClusterParams = field(default_factory=ClusterParams)
     fit: FitParams = field(default_factory=FitParams)
 
@@ -193,7 +200,17 @@ class OnlineLabeler:
         self._windows_tried = 0
 
     def _bootstrap(self, pts: FloatArray) -> FrameResult:
-        result = self._boot.label(pts)
+        # Closest point to a constant-velocity prediction rather than to the last position: the
+        # paper's rule, made usable at 30-60 Hz where a hand moves 50-100 mm between frames.
+        boot = self._boot
+        last = boot.last_
+        assert last is not None
+        if self.params.bootstrap_predict and len(self._train_buf) >= 2:
+            prev = self._train_buf[-2]
+            cur = self._train_buf[-1]
+            step = np.where(np.isfinite(prev) & np.isfinite(cur), cur - prev, 0.0)
+            boot.last_ = last + step
+        result = boot.label(pts)
         measured = np.where(result.measured[:, None], result.positions, np.nan)
         self._train_buf.append(measured)
         if len(self._train_buf) >= self.params.train_frames:
@@ -323,7 +340,7 @@ class OnlineLabeler:
         # 1. candidates from the motion model: Mahalanobis gate, best K (Eq. 3-4)
         k = min(p.candidates, pts.shape[0])
         if k > 0:
-            m2 = kal.mahalanobis_sq(pts)
+            m2 = kal.mahalanobis_sq(pts, min_var=p.min_innovation_sd_mm**2)
             m2[~kal.alive] = np.inf
             part = np.argpartition(m2, k - 1, axis=1)[:, :k] if k < pts.shape[0] else None
             if part is None:
@@ -346,7 +363,9 @@ class OnlineLabeler:
         fit = fit_rigid_bodies(self._bodyset, mean, sd, pts, cand, cm2, p.fit)
         assign = fit.assign.copy()
         if p.rescue_chi2 > 0 and k > 0:
-            _rescue(assign, cand, cm2, p.rescue_chi2)
+            s_raw = kal.innovation_var()
+            ratio = np.maximum(s_raw, p.min_innovation_sd_mm**2) / s_raw
+            _rescue(assign, cand, cm2 * ratio[:, None], p.rescue_chi2)  # the filter's own gate
         measured = assign >= 0
 
         # 3. recovery of markers left without a point

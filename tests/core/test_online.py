@@ -1,0 +1,123 @@
+"""The online labeler end to end: bootstrap, training, tracking, recovery, and its interface."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocaplabel.core.baseline import ClosestPointLabeler
+from mocaplabel.core.online import OnlineLabeler, OnlineParams
+from mocaplabel.core.types import FLAG_MEASURED, FLAG_RECOVERED, Labeler
+from mocaplabel.errors import InputError, LabelingError
+from mocaplabel.eval.metrics import score
+from mocaplabel.eval.run import evaluate
+from mocaplabel.sim.presets import named_scene, synthetic_scene
+from mocaplabel.sim.scene import Scene
+from tests.conftest import require_shared
+
+
+def run_labeler(scene: Scene, labeler: Labeler) -> float:
+    labeler.start(scene.labels, scene.first_frame(), scene.rate)
+    results = [labeler.label(scene.frame(t)) for t in range(1, scene.n_frames)]
+    return float(score(scene, results).accuracy)
+
+
+@pytest.fixture(scope="module")
+def interacting_scene() -> Scene:
+    return synthetic_scene(3, n_frames=600, seed=3)
+
+
+def test_labels_interacting_people_far_better_than_closest_point(interacting_scene: Scene) -> None:
+    """Three synthetic people who meet (noise, 3 % occlusion, ghosts): the online labeler stays
+    above 99 % while closest point falls well below."""
+    online = run_labeler(interacting_scene, OnlineLabeler())
+    baseline = run_labeler(interacting_scene, ClosestPointLabeler())
+    assert online >= 0.99
+    assert online - baseline >= 0.08
+
+
+def test_recovers_hidden_markers_close_to_truth(interacting_scene: Scene) -> None:
+    """Occluded markers are reported as recovered, and the median error is a few millimetres."""
+    lab = OnlineLabeler()
+    lab.start(interacting_scene.labels, interacting_scene.first_frame(), interacting_scene.rate)
+    results = [lab.label(interacting_scene.frame(t)) for t in range(1, interacting_scene.n_frames)]
+    metrics = score(interacting_scene, results, body_scale=lab.body_scale())
+    assert metrics.n_recovered > 100
+    assert metrics.recovery_median_mm < 5.0
+    assert metrics.recovery_median_rel < 0.05
+
+
+def test_result_flags_and_indices_are_consistent(interacting_scene: Scene) -> None:
+    """Every marker is measured, recovered or occluded; measured ones sit on their input point;
+    no input point is given to two markers; unlabeled lists exactly the points not taken."""
+    lab = OnlineLabeler()
+    lab.start(interacting_scene.labels, interacting_scene.first_frame(), interacting_scene.rate)
+    for t in range(1, 200):
+        pts = interacting_scene.frame(t)
+        r = lab.label(pts)
+        taken = r.point_index[r.point_index >= 0]
+        assert np.unique(taken).size == taken.size
+        meas = (r.flags & FLAG_MEASURED) != 0
+        assert np.array_equal(meas, r.point_index >= 0)
+        assert np.array_equal(r.positions[meas], pts[r.point_index[meas]])
+        rec = (r.flags & FLAG_RECOVERED) != 0
+        assert not (rec & meas).any()
+        assert np.isfinite(r.positions[rec]).all()
+        assert sorted(np.concatenate([taken, r.unlabeled]).tolist()) == list(range(len(pts)))
+        assert ((r.confidence >= 0) & (r.confidence <= 1)).all()
+
+
+def test_trains_after_the_bootstrap_window() -> None:
+    """The models are fitted after train_frames frames; every marker is in a body of 3+."""
+    scene = synthetic_scene(1, n_frames=400, seed=1)
+    lab = OnlineLabeler(OnlineParams(train_frames=30))
+    lab.start(scene.labels, scene.first_frame(), scene.rate)
+    for t in range(1, 29):
+        lab.label(scene.frame(t))
+    assert not lab.trained
+    lab.label(scene.frame(29))
+    assert lab.trained
+    assert lab.training_report_ is not None
+    covered = np.unique(np.concatenate(lab.bodies_ or []))
+    assert covered.size == scene.n_markers
+    assert min(len(b) for b in lab.bodies_ or []) >= 3
+
+
+def test_interface_errors() -> None:
+    """label() before start() and malformed frames raise our errors."""
+    lab = OnlineLabeler()
+    with pytest.raises(LabelingError):
+        lab.label(np.zeros((3, 3)))
+    with pytest.raises(InputError):
+        lab.start(["A:x", "A:y"], np.zeros((3, 3)), 120.0)
+    lab.start(["A:x", "A:y", "A:z"], np.eye(3) * 100, 120.0)
+    with pytest.raises(InputError):
+        lab.label(np.zeros((4, 2)))
+    with pytest.raises(InputError):
+        lab.label(np.array([[np.nan, 0, 0]]))
+    with pytest.raises(InputError, match="recovery"):
+        OnlineParams(recovery="magic")
+
+
+def test_empty_frames_do_not_break_tracking() -> None:
+    """A frame with no points leaves every marker unmeasured, and tracking continues after it."""
+    scene = synthetic_scene(1, n_frames=400, seed=2)
+    lab = OnlineLabeler()
+    lab.start(scene.labels, scene.first_frame(), scene.rate)
+    for t in range(1, 80):
+        lab.label(scene.frame(t))
+    empty = lab.label(np.zeros((0, 3)))
+    assert (empty.point_index < 0).all()
+    results = [lab.label(scene.frame(t)) for t in range(81, 200)]
+    later = results[-1]
+    assert (later.point_index >= 0).mean() > 0.9
+
+
+def test_real_recordings_scene() -> None:
+    """Five CMU/HDM05 performers interacting: the online labeler beats closest point clearly."""
+    data = require_shared()
+    scene = named_scene("cmu-hdm05", data, n_frames=600)
+    report = evaluate(scene, {"online": OnlineLabeler}, progress=False)
+    acc = {run.labeler: run.metrics.accuracy for run in report.runs}
+    assert acc["online"] >= 0.93
+    assert acc["online"] - acc["closest-point"] >= 0.1
