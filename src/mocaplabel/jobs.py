@@ -570,7 +570,12 @@ def plot_deviation_matrix(
 
 
 def _body_colours(n: int) -> list[tuple[float, float, float, float]]:
+    """``n`` distinct body colours: tab10's strong hues then tab20's light ones, without grey
+    (invisible on the matrix), cycling when there are more bodies than colours."""
     from matplotlib import colormaps
 
-    cmap = colormaps["tab20" if n > 10 else "tab10"]
-    return [tuple(float(c) for c in cmap(i % cmap.N)) for i in range(n)]  # type: ignore[misc]
+    strong, light = colormaps["tab10"], colormaps["tab20"]
+    palette = [strong(i) for i in range(10) if i != 7] + [
+        light(2 * i + 1) for i in range(10) if i != 7
+    ]
+    return [tuple(float(c) for c in palette[i % len(palette)]) for i in range(n)]  # type: ignore[misc]
