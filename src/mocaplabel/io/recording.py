@@ -41,7 +41,7 @@ class Recording:
     labels: tuple[str, ...]
     positions: FloatArray
     rate: float
-    residuals: FloatArray = field(default=None)  # type: ignore[assignment]
+    residuals: FloatArray = field(default=None)  # type: ignore[arg-type]
     source: str = ""
 
     def __post_init__(self) -> None:
@@ -136,7 +136,5 @@ class Recording:
 
     def with_subject(self, name: str) -> Recording:
         """The same channels renamed ``name:Marker`` (unlabeled channels are kept as they are)."""
-        labels = tuple(
-            x if is_unlabeled(x) else f"{name}:{split_label(x)[1]}" for x in self.labels
-        )
+        labels = tuple(x if is_unlabeled(x) else f"{name}:{split_label(x)[1]}" for x in self.labels)
         return Recording(labels, self.positions, self.rate, self.residuals, self.source)
