@@ -226,7 +226,15 @@ class OnlineLabeler:
         if not bodies:
             self._reject(TrainingReport(len(window), problems=["no marker was tracked"]), window)
             return
-        mean_all, sd_all, _ = pair_distance_stats(window)
+        # D and A of pairs within each subject (Eq. 1-2); cross-subject pairs are never needed
+        n = len(self._labels)
+        mean_all = np.full((n, n), np.nan)
+        sd_all = np.full((n, n), np.nan)
+        for s in np.unique(self._subject_of):
+            idx = np.flatnonzero(self._subject_of == s)
+            m_s, sd_s, _ = pair_distance_stats(window[:, idx])
+            mean_all[np.ix_(idx, idx)] = m_s
+            sd_all[np.ix_(idx, idx)] = sd_s
         vals = validate_bodies(
             bodies,
             mean_all,
