@@ -41,10 +41,6 @@ from mocaplabel.core.structure import (
     validate_bodies,
 )
 from mocaplabel.core.types import (
-    FLAG_HAS_MODEL,
-    FLAG_MEASURED,
-    FLAG_OCCLUDED,
-    FLAG_RECOVERED,
     FloatArray,
     FrameResult,
     IntArray,
@@ -429,19 +425,9 @@ class OnlineLabeler:
         self._body_sd = np.where(enough, sd_w, self._train_sd)
         self._update_template(positions, measured | recovered)
 
-        flags = np.full(n_markers, FLAG_HAS_MODEL | FLAG_OCCLUDED, dtype=np.uint8)
-        flags[measured] = FLAG_HAS_MODEL | FLAG_MEASURED
-        flags[recovered] = FLAG_HAS_MODEL | FLAG_RECOVERED
         confidence = np.where(measured, np.clip(fit.marker_score, 0.0, 1.0), rec_conf)
-        taken = np.zeros(pts.shape[0], dtype=bool)
-        taken[assign[measured]] = True
-        return FrameResult(
-            positions=positions,
-            flags=flags,
-            point_index=assign.astype(np.intp),
-            confidence=confidence,
-            unlabeled=np.flatnonzero(~taken).astype(np.intp),
-        )
+        estimates = np.where(recovered[:, None], positions, np.nan)
+        return FrameResult.from_assignment(pts, assign, estimates, confidence)
 
 
 def train_bodies(

@@ -118,7 +118,10 @@ class Labeler(Protocol):
 
 def check_points(points: object) -> FloatArray:
     """Validate one frame's point cloud: a finite ``(P, 3)`` float array."""
-    arr = np.asarray(points, dtype=np.float64)
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:  # strings, ragged rows
+        raise InputError(f"a frame's points must be a (P, 3) float array: {exc}") from exc
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise InputError(f"a frame's points must have shape (P, 3), got {arr.shape}")
     if not np.isfinite(arr).all():
