@@ -140,9 +140,9 @@ class OnlineLabeler:
             raise InputError("at least one labeled marker is needed")
         self._reset_state()
         self._labels = tuple(str(x) for x in labels)
-        self._subject_of = np.array(
-            [_subject_index(lab, self._labels) for lab in self._labels], dtype=np.intp
-        )
+        subject_names = [x.partition(":")[0] if ":" in x else "" for x in self._labels]
+        index = {name: i for i, name in enumerate(dict.fromkeys(subject_names))}
+        self._subject_of = np.array([index[n] for n in subject_names], dtype=np.intp)
         self._rate = float(rate)
         self._first = first.copy()
         self._first[~np.all(np.isfinite(first), axis=1)] = np.nan
@@ -490,11 +490,6 @@ def _rescue(assign: IntArray, cand: IntArray, cm2: FloatArray, chi2: float) -> N
     r, c = linear_sum_assignment(cost)
     good = cost[r, c] < 1.0e9
     assign[rows[r[good]]] = cols[c[good]]
-
-
-def _subject_index(label: str, labels: tuple[str, ...]) -> int:
-    subjects = list(dict.fromkeys(x.partition(":")[0] if ":" in x else "" for x in labels))
-    return subjects.index(label.partition(":")[0] if ":" in label else "")
 
 
 def _last_known(window: FloatArray) -> FloatArray:

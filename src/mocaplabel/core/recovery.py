@@ -70,7 +70,6 @@ def recover_rigid(
     or whose visible markers are nearly collinear (second principal spread < ``min_spread_mm``).
     """
     ok = seen & np.all(np.isfinite(template), axis=2) & np.all(np.isfinite(current), axis=2)
-    b = template.shape[0]
     out = np.full(template.shape, np.nan)
     usable = ok.sum(axis=1) >= 3
     if not usable.any():
@@ -90,5 +89,4 @@ def recover_rigid(
     est = np.einsum("bij,bnj->bni", r, tmpl) + t[:, None, :]
     est[spread < min_spread_mm] = np.nan
     out[idx] = est
-    del b
     return out
