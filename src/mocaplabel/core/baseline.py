@@ -78,10 +78,7 @@ class ClosestPointLabeler:
         """Assign this frame's points to markers by optimal gated closest point."""
         if self.last_ is None:
             raise LabelingError("label() called before start(): start from a labeled frame first")
-        try:
-            pts = check_points(points)
-        except (TypeError, ValueError) as exc:  # e.g. strings or ragged rows
-            raise InputError(f"a frame's points must be a (P, 3) float array: {exc}") from exc
+        pts = check_points(points)  # raises InputError on bad shape, type or values
         last = self.last_
         n_markers = last.shape[0]
         point_index = np.full(n_markers, -1, dtype=np.intp)

@@ -154,10 +154,7 @@ class OnlineLabeler:
     def label(self, points: FloatArray) -> FrameResult:
         if not self._started:
             raise LabelingError("label() called before start(): start from a labeled frame first")
-        try:
-            pts = check_points(points)
-        except (TypeError, ValueError) as exc:
-            raise InputError(f"a frame's points must be a (P, 3) float array: {exc}") from exc
+        pts = check_points(points)  # raises InputError on bad shape, type or values
         self._frame += 1
         if self.bodies_ is None:
             return self._bootstrap(pts)
