@@ -6,6 +6,11 @@ can catch :class:`MocapLabelError` and know the error came from us with a readab
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from mocaplabel.protocol.limits import ErrorCode
+
 
 class MocapLabelError(Exception):
     """Base class of every error mocaplabel raises on purpose."""
@@ -37,3 +42,18 @@ class TrainingError(MocapLabelError):
 
 class LabelingError(MocapLabelError):
     """The labeler was used out of order (e.g. labeling before it was started)."""
+
+
+class ProtocolError(MocapLabelError):
+    """A protocol message could not be decoded, validated or encoded.
+
+    ``code`` is the :class:`mocaplabel.protocol.limits.ErrorCode` sent back to the client,
+    ``message`` says what was wrong, ``seq`` is the offending frame's sequence number if known.
+    """
+
+    def __init__(self, code: ErrorCode, message: str, seq: int | None = None) -> None:
+        self.code = code
+        self.message = message
+        self.seq = seq
+        where = "" if seq is None else f" (seq {seq})"
+        super().__init__(f"{code.name}: {message}{where}")
