@@ -36,6 +36,10 @@ class ConfigError(MocapLabelError):
     """A configuration value or command-line option is invalid."""
 
 
+class ModelError(MocapLabelError):
+    """A subject model (or its dictionary form) is inconsistent; the message names the field."""
+
+
 class TrainingError(MocapLabelError):
     """The training window cannot produce usable subject models (e.g. a bad clustering)."""
 
