@@ -1,0 +1,773 @@
+"""The messages of the mocaplabel wire protocol, as frozen dataclasses validated on construction.
+
+Only :mod:`mocaplabel.protocol.codec` knows the wire format; these classes know what a valid
+message is. Every constructor raises :class:`mocaplabel.errors.ProtocolError` (``BAD_FIELD``,
+``TOO_LARGE`` or ``BAD_POINTS``) for invalid values and converts arrays to read-only C-contiguous
+numpy arrays of exactly the documented dtype. Positions are in the session's units (millimetres
+unless the session was opened with other ``units``); times are integer microseconds.
+
+Classes that hold arrays compare by identity (``eq=False``); use :func:`messages_equal` to compare
+two messages by value (NaN equal to NaN).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, fields
+from types import MappingProxyType
+from typing import Any, Literal, TypeAlias, Union
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mocaplabel.errors import ProtocolError
+from mocaplabel.protocol.limits import (
+    FORBIDDEN_NAME_CHARACTERS,
+    MAX_MARKERS,
+    MAX_MODEL_BYTES,
+    MAX_NAME_LENGTH,
+    MAX_POINTS_PER_FRAME,
+    MAX_STATS_VALUES,
+    MAX_SUBJECTS,
+    MAX_TEXT_BYTES,
+    ErrorCode,
+)
+
+Mode: TypeAlias = Literal["realtime", "lossless"]
+Units: TypeAlias = Literal["mm", "cm", "m"]
+SubscribeFormat: TypeAlias = Literal["msgpack", "json"]
+
+MODES: tuple[str, ...] = ("realtime", "lossless")
+UNITS: tuple[str, ...] = ("mm", "cm", "m")
+FORMATS: tuple[str, ...] = ("msgpack", "json")
+
+UINT32_MAX = 2**32 - 1
+INT64_MIN = -(2**63)
+INT64_MAX = 2**63 - 1
+MAX_RATE_HZ = 100_000.0
+MAX_TRAIN_FRAMES = 1_000_000
+
+FLAG_OCCLUDED = 0x01
+FLAG_MEASURED = 0x02
+FLAG_RECOVERED = 0x04
+FLAG_HAS_MODEL = 0x08
+FLAG_UNLABELED = 0x10
+
+_STAT_KEY = re.compile(r"[a-z][^\s/#*,?\[\]{}]*\Z")
+
+
+def _bad(message: str, code: ErrorCode = ErrorCode.BAD_FIELD) -> ProtocolError:
+    return ProtocolError(code, message)
+
+
+def _set(obj: object, name: str, value: object) -> None:
+    object.__setattr__(obj, name, value)
+
+
+# ---------------------------------------------------------------------------------- scalars
+
+
+def check_name(value: object, what: str, *, allow_colon: bool = True) -> str:
+    """Return ``value`` if it is a valid session, subject or marker name, else raise BAD_FIELD.
+
+    Valid names are 1..MAX_NAME_LENGTH UTF-8 bytes of printable characters, with no whitespace and
+    none of ``/ # * , ? [ ] { }`` (names become OSC address parts). Subject and marker names also
+    may not contain ``:`` (the label separator), which ``allow_colon=False`` enforces.
+    """
+    if not isinstance(value, str):
+        raise _bad(f"{what} must be a string, got {type(value).__name__}")
+    if not value:
+        raise _bad(f"{what} must not be empty")
+    if len(value.encode("utf-8", "surrogatepass")) > MAX_NAME_LENGTH:
+        raise _bad(f"{what} {value[:80]!r} is longer than {MAX_NAME_LENGTH} UTF-8 bytes")
+    for ch in value:
+        if ch in FORBIDDEN_NAME_CHARACTERS or ch.isspace() or not ch.isprintable():
+            raise _bad(f"{what} {value!r} contains the forbidden character {ch!r}")
+        if ch == ":" and not allow_colon:
+            raise _bad(f"{what} {value!r} contains ':' (the Subject:Marker separator)")
+        if 0xD800 <= ord(ch) <= 0xDFFF:
+            raise _bad(f"{what} {value!r} is not valid Unicode")
+    return value
+
+
+def _text(value: object, what: str, *, limit: int = MAX_TEXT_BYTES, truncate: bool = False) -> str:
+    if not isinstance(value, str):
+        raise _bad(f"{what} must be a string, got {type(value).__name__}")
+    try:
+        encoded = value.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise _bad(f"{what} is not valid Unicode") from exc
+    if len(encoded) > limit:
+        if truncate:
+            return encoded[:limit].decode("utf-8", "ignore")
+        raise _bad(
+            f"{what} is {len(encoded)} UTF-8 bytes, over the limit of {limit}", ErrorCode.TOO_LARGE
+        )
+    return value
+
+
+def _int(value: object, what: str, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise _bad(f"{what} must be an integer, got {type(value).__name__}")
+    result = int(value)
+    if not low <= result <= high:
+        raise _bad(f"{what} = {result} is outside [{low}, {high}]")
+    return result
+
+
+def _float(value: object, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise _bad(f"{what} must be a number, got {type(value).__name__}")
+    return float(value)
+
+
+def _choice(value: object, what: str, choices: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in choices:
+        raise _bad(f"{what} must be one of {', '.join(map(repr, choices))}, got {value!r}")
+    return value
+
+
+def _tuple(value: object, what: str, limit: int) -> tuple[Any, ...]:
+    if isinstance(value, str | bytes | Mapping) or not isinstance(value, Iterable):
+        raise _bad(f"{what} must be a sequence, got {type(value).__name__}")
+    if isinstance(value, tuple | list) and len(value) > limit:
+        raise _bad(f"{what} has {len(value)} items, over the limit of {limit}", ErrorCode.TOO_LARGE)
+    result = tuple(value)
+    if len(result) > limit:
+        raise _bad(
+            f"{what} has {len(result)} items, over the limit of {limit}", ErrorCode.TOO_LARGE
+        )
+    return result
+
+
+# ---------------------------------------------------------------------------------- arrays
+
+
+def _array(
+    value: object,
+    what: str,
+    dtype: type[np.generic],
+    columns: int | None,
+    *,
+    rows: int | None = None,
+    max_rows: int,
+    finite: bool = False,
+    low: float | None = None,
+    high: float | None = None,
+) -> NDArray[Any]:
+    """Convert ``value`` to a read-only C-contiguous array of ``dtype`` and shape (N,) / (N, c)."""
+    try:
+        arr = np.asarray(value)
+    except Exception as exc:  # numpy raises many kinds for ragged or odd input
+        raise _bad(f"{what} cannot be converted to an array: {exc}") from exc
+    kinds = "fiu" if np.dtype(dtype).kind == "f" else "iu"
+    if arr.size == 0 and arr.ndim >= 1:
+        arr = arr.reshape((0,) if columns is None else (0, columns)).astype(dtype)
+    if arr.dtype.kind not in kinds:
+        raise _bad(f"{what} must hold numbers of kind {dtype.__name__}, got dtype {arr.dtype}")
+    expected_ndim = 1 if columns is None else 2
+    if arr.ndim != expected_ndim or (columns is not None and arr.shape[1] != columns):
+        shape = "(N,)" if columns is None else f"(N, {columns})"
+        raise _bad(f"{what} must have shape {shape}, got {arr.shape}")
+    n = arr.shape[0]
+    if n > max_rows:
+        raise _bad(f"{what} has {n} rows, over the limit of {max_rows}", ErrorCode.TOO_LARGE)
+    if rows is not None and n != rows:
+        raise _bad(f"{what} has {n} rows, expected {rows}")
+    if arr.dtype.kind in "iu" and np.dtype(dtype).kind in "iu" and arr.size:
+        info = np.iinfo(np.dtype(dtype))
+        lo = info.min if low is None else max(info.min, int(low))
+        hi = info.max if high is None else min(info.max, int(high))
+        if int(arr.min()) < lo or int(arr.max()) > hi:
+            raise _bad(f"{what} has values outside [{lo}, {hi}]")
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = arr.astype(dtype, order="C", copy=arr.flags.writeable or arr.dtype != dtype)
+    if not out.flags.c_contiguous:
+        out = np.ascontiguousarray(out)
+    if out.dtype.kind == "f" and out.size:
+        if finite:
+            if not bool(np.all(np.isfinite(out))):
+                raise _bad(f"{what} contains NaN or infinite values", ErrorCode.BAD_POINTS)
+        elif bool(np.any(np.isinf(out))):
+            raise _bad(f"{what} contains infinite values", ErrorCode.BAD_POINTS)
+        if low is not None or high is not None:
+            valid = out[~np.isnan(out)]
+            lo_f = -math.inf if low is None else low
+            hi_f = math.inf if high is None else high
+            if valid.size and (float(valid.min()) < lo_f or float(valid.max()) > hi_f):
+                raise _bad(f"{what} has values outside [{lo_f}, {hi_f}]")
+    if out.flags.writeable:
+        out.setflags(write=False)
+    return out
+
+
+def _points(
+    value: object, what: str, *, max_rows: int, finite: bool, rows: int | None = None
+) -> NDArray[np.float32]:
+    return _array(value, what, np.float32, 3, rows=rows, max_rows=max_rows, finite=finite)
+
+
+# ---------------------------------------------------------------------------------- labels
+
+
+def split_label(label: str) -> tuple[str, str]:
+    """Split a ``Subject:Marker`` label into its two names (raise BAD_FIELD if malformed)."""
+    if not isinstance(label, str) or label.count(":") != 1:
+        raise _bad(f"label {label!r} must be 'Subject:Marker' with exactly one ':'")
+    subject, marker = label.split(":")
+    check_name(subject, f"subject of label {label!r}", allow_colon=False)
+    check_name(marker, f"marker of label {label!r}", allow_colon=False)
+    return subject, marker
+
+
+# ---------------------------------------------------------------------------------- client → server
+
+
+@dataclass(frozen=True, eq=False)
+class Open:
+    """Open a labeling session (client → server).
+
+    Give either ``labels`` with ``first_points`` (a labeled first frame: ``first_points[i]`` is the
+    position of ``labels[i]``, shape (len(labels), 3), float32, session units, NaN = marker absent)
+    or ``models`` (model-file JSON texts, each at most MAX_MODEL_BYTES), never both.
+    ``rate`` is the capture rate in Hz; ``count`` how many copies of each model to look for;
+    ``labeler`` the labeling algorithm's name; ``train_frames`` the training-window length.
+    """
+
+    session: str
+    rate: float
+    mode: Mode = "realtime"
+    units: Units = "mm"
+    labels: tuple[str, ...] = ()
+    first_points: NDArray[np.float32] | None = None
+    models: tuple[str, ...] = ()
+    count: int = 1
+    labeler: str = "online"
+    train_frames: int = 50
+
+    def __post_init__(self) -> None:
+        check_name(self.session, "session")
+        rate = _float(self.rate, "rate")
+        if not (math.isfinite(rate) and 0.0 < rate <= MAX_RATE_HZ):
+            raise _bad(f"rate = {rate} Hz must be in (0, {MAX_RATE_HZ:g}]")
+        _set(self, "rate", rate)
+        _choice(self.mode, "mode", MODES)
+        _choice(self.units, "units", UNITS)
+        labels = _tuple(self.labels, "labels", MAX_MARKERS)
+        subjects: set[str] = set()
+        for label in labels:
+            subjects.add(split_label(label)[0])
+        if len(set(labels)) != len(labels):
+            raise _bad("labels contain duplicates")
+        if len(subjects) > MAX_SUBJECTS:
+            raise _bad(
+                f"labels name {len(subjects)} subjects, over the limit of {MAX_SUBJECTS}",
+                ErrorCode.TOO_LARGE,
+            )
+        _set(self, "labels", labels)
+        models = _tuple(self.models, "models", MAX_SUBJECTS)
+        for i, model in enumerate(models):
+            _text(model, f"models[{i}]", limit=MAX_MODEL_BYTES)
+        _set(self, "models", models)
+        if self.first_points is not None:
+            _set(
+                self,
+                "first_points",
+                _points(
+                    self.first_points,
+                    "first_points",
+                    max_rows=MAX_MARKERS,
+                    finite=False,
+                    rows=len(labels),
+                ),
+            )
+        has_first = bool(labels) or self.first_points is not None
+        if has_first and models:
+            raise _bad("give either labels with first_points or models, not both")
+        if not has_first and not models:
+            raise _bad("give either labels with first_points or models")
+        if has_first and (not labels or self.first_points is None):
+            raise _bad("labels and first_points must be given together")
+        _set(self, "count", _int(self.count, "count", 1, MAX_SUBJECTS))
+        check_name(self.labeler, "labeler")
+        _set(self, "train_frames", _int(self.train_frames, "train_frames", 1, MAX_TRAIN_FRAMES))
+
+    def subject_names(self) -> tuple[str, ...]:
+        """Subject names of ``labels`` in first-appearance order (empty when opened from models)."""
+        return tuple(dict.fromkeys(split_label(label)[0] for label in self.labels))
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One frame of unlabeled points (client → server, UDP or WebSocket).
+
+    ``points``: (N, 3) float32, finite, session units, N <= MAX_POINTS_PER_FRAME.
+    ``seq``: uint32 the sender increments per frame (wraps at 2**32).
+    ``source_frame`` / ``source_time_us``: the capture system's frame number and time in
+    microseconds, -1 = unknown. ``track_ids``: optional (N,) int32 ids from the source tracker.
+    """
+
+    session: str
+    seq: int
+    points: NDArray[np.float32]
+    source_frame: int = -1
+    source_time_us: int = -1
+    track_ids: NDArray[np.int32] | None = None
+
+    def __post_init__(self) -> None:
+        check_name(self.session, "session")
+        seq = _int(self.seq, "seq", 0, UINT32_MAX)
+        _set(self, "seq", seq)
+        try:
+            points = _points(self.points, "points", max_rows=MAX_POINTS_PER_FRAME, finite=True)
+            _set(self, "points", points)
+            _set(self, "source_frame", _int(self.source_frame, "source_frame", -1, INT64_MAX))
+            _set(self, "source_time_us", _int(self.source_time_us, "source_time_us", -1, INT64_MAX))
+            if self.track_ids is not None:
+                ids = _array(
+                    self.track_ids,
+                    "track_ids",
+                    np.int32,
+                    None,
+                    rows=points.shape[0],
+                    max_rows=MAX_POINTS_PER_FRAME,
+                )
+                _set(self, "track_ids", ids)
+        except ProtocolError as exc:
+            raise ProtocolError(exc.code, exc.message, seq) from None
+
+
+@dataclass(frozen=True)
+class Subscribe:
+    """Subscribe this connection to a session's labeled frames, as msgpack or JSON messages."""
+
+    session: str
+    format: SubscribeFormat = "msgpack"
+
+    def __post_init__(self) -> None:
+        check_name(self.session, "session")
+        _choice(self.format, "format", FORMATS)
+
+
+@dataclass(frozen=True)
+class Unsubscribe:
+    """Stop receiving a session's labeled frames on this connection."""
+
+    session: str
+
+    def __post_init__(self) -> None:
+        check_name(self.session, "session")
+
+
+@dataclass(frozen=True)
+class Describe:
+    """Ask for a session's rate, mode, subjects and marker names (answered by ``Description``)."""
+
+    session: str
+
+    def __post_init__(self) -> None:
+        check_name(self.session, "session")
+
+
+@dataclass(frozen=True)
+class Reset:
+    """Forget a session's tracking state (re-identify subjects from the next frame)."""
+
+    session: str
+
+    def __post_init__(self) -> None:
+        check_name(self.session, "session")
+
+
+@dataclass(frozen=True)
+class Close:
+    """Close a session (answered by ``Closed``, also sent to its subscribers)."""
+
+    session: str
+
+    def __post_init__(self) -> None:
+        check_name(self.session, "session")
+
+
+@dataclass(frozen=True)
+class GetStats:
+    """Ask for counters of one session, or of the whole server when ``session`` is None."""
+
+    session: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.session is not None:
+            check_name(self.session, "session")
+
+
+# ---------------------------------------------------------------------------------- server → client
+
+
+@dataclass(frozen=True)
+class SubjectInfo:
+    """A subject's name and its marker names, in the order of its ``SubjectFrame`` arrays."""
+
+    name: str
+    markers: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        check_name(self.name, "subject name", allow_colon=False)
+        markers = _tuple(self.markers, f"markers of subject {self.name!r}", MAX_MARKERS)
+        for marker in markers:
+            check_name(marker, f"marker of subject {self.name!r}", allow_colon=False)
+        if len(set(markers)) != len(markers):
+            raise _bad(f"markers of subject {self.name!r} contain duplicates")
+        _set(self, "markers", markers)
+
+
+def _subject_infos(value: object, what: str) -> tuple[SubjectInfo, ...]:
+    subjects = _tuple(value, what, MAX_SUBJECTS)
+    for s in subjects:
+        if not isinstance(s, SubjectInfo):
+            raise _bad(f"{what} must hold SubjectInfo, got {type(s).__name__}")
+    if len({s.name for s in subjects}) != len(subjects):
+        raise _bad(f"{what} contain duplicate subject names")
+    total = sum(len(s.markers) for s in subjects)
+    if total > MAX_MARKERS:
+        raise _bad(
+            f"{what} have {total} markers, over the limit of {MAX_MARKERS}", ErrorCode.TOO_LARGE
+        )
+    return subjects
+
+
+@dataclass(frozen=True)
+class Opened:
+    """Reply to ``Open``: the session's subjects and their markers."""
+
+    session: str
+    subjects: tuple[SubjectInfo, ...]
+
+    def __post_init__(self) -> None:
+        check_name(self.session, "session")
+        _set(self, "subjects", _subject_infos(self.subjects, "subjects"))
+
+
+@dataclass(frozen=True)
+class Subscribed:
+    """Reply to ``Subscribe``: labeled frames of ``session`` follow on this connection."""
+
+    session: str
+
+    def __post_init__(self) -> None:
+        check_name(self.session, "session")
+
+
+@dataclass(frozen=True)
+class Description:
+    """Reply to ``Describe``: rate in Hz, mode and subjects of a session."""
+
+    session: str
+    rate: float
+    mode: str
+    subjects: tuple[SubjectInfo, ...]
+
+    def __post_init__(self) -> None:
+        check_name(self.session, "session")
+        rate = _float(self.rate, "rate")
+        if not (math.isfinite(rate) and 0.0 < rate <= MAX_RATE_HZ):
+            raise _bad(f"rate = {rate} Hz must be in (0, {MAX_RATE_HZ:g}]")
+        _set(self, "rate", rate)
+        _choice(self.mode, "mode", MODES)
+        _set(self, "subjects", _subject_infos(self.subjects, "subjects"))
+
+
+@dataclass(frozen=True)
+class Closed:
+    """A session was closed; ``reason`` is free text (truncated to MAX_TEXT_BYTES)."""
+
+    session: str
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        check_name(self.session, "session")
+        _set(self, "reason", _text(self.reason, "reason", truncate=True))
+
+
+@dataclass(frozen=True, eq=False)
+class SubjectFrame:
+    """One subject's markers in a labeled frame; M = number of the subject's markers.
+
+    ``positions``: (M, 3) float32, session units, NaN where the marker is occluded.
+    ``flags``: (M,) uint8 NatNet bits (0x01 occluded, 0x02 measured, 0x04 recovered,
+    0x08 has model, 0x10 unlabeled). ``point_index``: (M,) int32 index of the input point that
+    was labeled with this marker, -1 if none. ``confidence``: (M,) float32 in [0, 1].
+    """
+
+    name: str
+    positions: NDArray[np.float32]
+    flags: NDArray[np.uint8]
+    point_index: NDArray[np.int32]
+    confidence: NDArray[np.float32]
+
+    def __post_init__(self) -> None:
+        check_name(self.name, "subject name", allow_colon=False)
+        what = f"subject {self.name!r}"
+        positions = _points(self.positions, f"{what} positions", max_rows=MAX_MARKERS, finite=False)
+        m = positions.shape[0]
+        _set(self, "positions", positions)
+        _set(
+            self,
+            "flags",
+            _array(self.flags, f"{what} flags", np.uint8, None, rows=m, max_rows=MAX_MARKERS),
+        )
+        _set(
+            self,
+            "point_index",
+            _array(
+                self.point_index,
+                f"{what} point_index",
+                np.int32,
+                None,
+                rows=m,
+                max_rows=MAX_MARKERS,
+                low=-1,
+            ),
+        )
+        conf = _array(
+            self.confidence,
+            f"{what} confidence",
+            np.float32,
+            None,
+            rows=m,
+            max_rows=MAX_MARKERS,
+            low=0.0,
+            high=1.0,
+        )
+        if conf.size and bool(np.any(np.isnan(conf))):
+            raise _bad(f"{what} confidence contains NaN", ErrorCode.BAD_POINTS)
+        _set(self, "confidence", conf)
+
+
+@dataclass(frozen=True, eq=False)
+class LabeledFrame:
+    """A labeled frame (server → subscribers).
+
+    ``seq``, ``source_frame`` and ``source_time_us`` echo the input ``Frame``;
+    ``receive_time_us`` / ``publish_time_us`` are the server's wall clock in microseconds since
+    the Unix epoch (-1 = unknown). ``unlabeled``: (U, 3) float32 finite points no marker took,
+    ``unlabeled_ids``: (U,) int32 stable track ids, ``unlabeled_index``: (U,) int32 input indices.
+    ``skipped``: frames dropped (realtime mode) since the previous published frame.
+    """
+
+    session: str
+    seq: int
+    source_frame: int
+    source_time_us: int
+    receive_time_us: int
+    publish_time_us: int
+    subjects: tuple[SubjectFrame, ...]
+    unlabeled: NDArray[np.float32]
+    unlabeled_ids: NDArray[np.int32]
+    unlabeled_index: NDArray[np.int32]
+    skipped: int = 0
+
+    def __post_init__(self) -> None:
+        check_name(self.session, "session")
+        seq = _int(self.seq, "seq", 0, UINT32_MAX)
+        _set(self, "seq", seq)
+        try:
+            for name in ("source_frame", "source_time_us", "receive_time_us", "publish_time_us"):
+                _set(self, name, _int(getattr(self, name), name, -1, INT64_MAX))
+            subjects = _tuple(self.subjects, "subjects", MAX_SUBJECTS)
+            for s in subjects:
+                if not isinstance(s, SubjectFrame):
+                    raise _bad(f"subjects must hold SubjectFrame, got {type(s).__name__}")
+            if len({s.name for s in subjects}) != len(subjects):
+                raise _bad("subjects contain duplicate names")
+            if sum(s.positions.shape[0] for s in subjects) > MAX_MARKERS:
+                raise _bad(f"subjects have more than {MAX_MARKERS} markers", ErrorCode.TOO_LARGE)
+            _set(self, "subjects", subjects)
+            unlabeled = _points(
+                self.unlabeled, "unlabeled", max_rows=MAX_POINTS_PER_FRAME, finite=True
+            )
+            u = unlabeled.shape[0]
+            _set(self, "unlabeled", unlabeled)
+            _set(
+                self,
+                "unlabeled_ids",
+                _array(
+                    self.unlabeled_ids,
+                    "unlabeled_ids",
+                    np.int32,
+                    None,
+                    rows=u,
+                    max_rows=MAX_POINTS_PER_FRAME,
+                ),
+            )
+            _set(
+                self,
+                "unlabeled_index",
+                _array(
+                    self.unlabeled_index,
+                    "unlabeled_index",
+                    np.int32,
+                    None,
+                    rows=u,
+                    max_rows=MAX_POINTS_PER_FRAME,
+                    low=0,
+                ),
+            )
+            _set(self, "skipped", _int(self.skipped, "skipped", 0, INT64_MAX))
+        except ProtocolError as exc:
+            raise ProtocolError(exc.code, exc.message, seq) from None
+
+
+def _stats_values(value: object) -> Mapping[str, int | float]:
+    if not isinstance(value, Mapping):
+        raise _bad(f"stats values must be a mapping, got {type(value).__name__}")
+    if len(value) > MAX_STATS_VALUES:
+        raise _bad(
+            f"stats has {len(value)} values, over the limit of {MAX_STATS_VALUES}",
+            ErrorCode.TOO_LARGE,
+        )
+    out: dict[str, int | float] = {}
+    for key, v in value.items():
+        if (
+            not isinstance(key, str)
+            or not key
+            or len(key.encode("utf-8", "surrogatepass")) > 2 * MAX_NAME_LENGTH
+        ):
+            raise _bad(
+                f"stats key {key!r} must be a non-empty string of at most "
+                f"{2 * MAX_NAME_LENGTH} bytes"
+            )
+        if _STAT_KEY.match(key) is None:
+            raise _bad(
+                f"stats key {key!r} must start with a-z and hold no whitespace or OSC syntax"
+            )
+        if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
+            raise _bad(f"stats value {key!r} must be a number, got {type(v).__name__}")
+        if isinstance(v, int | np.integer):
+            out[key] = _int(v, f"stats value {key!r}", INT64_MIN, INT64_MAX)
+        else:
+            f = float(v)
+            if math.isinf(f):
+                raise _bad(f"stats value {key!r} is infinite")
+            out[key] = f
+    return MappingProxyType(out)
+
+
+@dataclass(frozen=True, eq=False)
+class Stats:
+    """Counters of one session (or the whole server when ``session`` is None).
+
+    ``values`` maps snake_case names (documented in docs/protocol.md) to ints or floats; it is
+    copied on construction into a read-only mapping. Floats may be NaN (no data yet).
+    """
+
+    session: str | None
+    values: Mapping[str, int | float]
+
+    def __post_init__(self) -> None:
+        if self.session is not None:
+            check_name(self.session, "session")
+        _set(self, "values", _stats_values(self.values))
+
+
+@dataclass(frozen=True)
+class Error:
+    """An error reply: ``code``, a readable ``message`` (truncated to MAX_TEXT_BYTES), the
+    offending frame's ``seq`` when known and the ``session`` it concerns when known (free text,
+    not validated as a name, so it can quote an invalid one; truncated to MAX_TEXT_BYTES)."""
+
+    code: ErrorCode
+    message: str
+    seq: int | None = None
+    session: str | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.code, bool) or not isinstance(self.code, int):
+            raise _bad(f"error code must be an integer, got {type(self.code).__name__}")
+        try:
+            _set(self, "code", ErrorCode(self.code))
+        except ValueError as exc:
+            raise _bad(f"unknown error code {self.code}") from exc
+        _set(self, "message", _text(self.message, "message", truncate=True))
+        if self.seq is not None:
+            _set(self, "seq", _int(self.seq, "seq", 0, UINT32_MAX))
+        if self.session is not None:
+            _set(self, "session", _text(self.session, "session", truncate=True))
+
+    @classmethod
+    def from_exception(cls, exc: ProtocolError, session: str | None = None) -> Error:
+        """The error reply for a :class:`ProtocolError` raised while decoding or validating."""
+        seq = exc.seq if exc.seq is not None and 0 <= exc.seq <= UINT32_MAX else None
+        return cls(exc.code, exc.message, seq, session)
+
+
+Message: TypeAlias = Union[  # noqa: UP007 - a runtime alias used with isinstance
+    Open,
+    Frame,
+    Subscribe,
+    Unsubscribe,
+    Describe,
+    Reset,
+    Close,
+    GetStats,
+    Opened,
+    Subscribed,
+    Description,
+    Closed,
+    LabeledFrame,
+    Stats,
+    Error,
+]
+
+CLIENT_MESSAGES: tuple[type, ...] = (
+    Open,
+    Frame,
+    Subscribe,
+    Unsubscribe,
+    Describe,
+    Reset,
+    Close,
+    GetStats,
+)
+"""Message types a client may send to a server."""
+
+SERVER_MESSAGES: tuple[type, ...] = (
+    Opened,
+    Subscribed,
+    Description,
+    Closed,
+    LabeledFrame,
+    Stats,
+    Error,
+)
+"""Message types a server sends to clients."""
+
+MESSAGE_TYPES: tuple[type, ...] = CLIENT_MESSAGES + SERVER_MESSAGES
+
+
+def _values_equal(a: object, b: object) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        if not (isinstance(a, np.ndarray) and isinstance(b, np.ndarray)):
+            return False
+        return (
+            a.dtype == b.dtype
+            and a.shape == b.shape
+            and bool(np.array_equal(a, b, equal_nan=a.dtype.kind == "f"))
+        )
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return len(a) == len(b) and all(_values_equal(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        return a.keys() == b.keys() and all(_values_equal(a[k], b[k]) for k in a)
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    if type(a) in (*MESSAGE_TYPES, SubjectInfo, SubjectFrame):
+        return messages_equal(a, b)
+    return type(a) is type(b) and a == b
+
+
+def messages_equal(a: object, b: object) -> bool:
+    """True if two messages (or sub-messages) have the same type and equal fields (NaN == NaN)."""
+    if type(a) is not type(b) or not hasattr(a, "__dataclass_fields__"):
+        return False
+    return all(_values_equal(getattr(a, f.name), getattr(b, f.name)) for f in fields(a))  # type: ignore[arg-type]
