@@ -5,6 +5,14 @@ The wire format is specified in ``docs/protocol.md``.
 """
 
 from mocaplabel.errors import ProtocolError
+from mocaplabel.protocol.codec import (
+    TYPE_NAMES,
+    decode,
+    decode_datagram,
+    decode_json,
+    encode,
+    encode_json,
+)
 from mocaplabel.protocol.limits import (
     MAX_DATAGRAM_BYTES,
     MAX_MARKERS,
@@ -69,6 +77,7 @@ __all__ = [
     "MESSAGE_TYPES",
     "PROTOCOL_VERSION",
     "SERVER_MESSAGES",
+    "TYPE_NAMES",
     "Close",
     "Closed",
     "Describe",
@@ -90,6 +99,11 @@ __all__ = [
     "Subscribed",
     "Unsubscribe",
     "check_name",
+    "decode",
+    "decode_datagram",
+    "decode_json",
+    "encode",
+    "encode_json",
     "messages_equal",
     "split_label",
 ]
