@@ -57,6 +57,16 @@ from mocaplabel.protocol.messages import (
     messages_equal,
     split_label,
 )
+from mocaplabel.protocol.osc import (
+    PRESETS,
+    PROFILES,
+    OscEncoder,
+    Preset,
+    convert_points,
+    join_time,
+    osc_datagrams,
+    split_time,
+)
 
 __all__ = [
     "CLIENT_MESSAGES",
@@ -75,6 +85,8 @@ __all__ = [
     "MAX_SUBJECTS",
     "MAX_TEXT_BYTES",
     "MESSAGE_TYPES",
+    "PRESETS",
+    "PROFILES",
     "PROTOCOL_VERSION",
     "SERVER_MESSAGES",
     "TYPE_NAMES",
@@ -90,6 +102,8 @@ __all__ = [
     "Message",
     "Open",
     "Opened",
+    "OscEncoder",
+    "Preset",
     "ProtocolError",
     "Reset",
     "Stats",
@@ -99,11 +113,15 @@ __all__ = [
     "Subscribed",
     "Unsubscribe",
     "check_name",
+    "convert_points",
     "decode",
     "decode_datagram",
     "decode_json",
     "encode",
     "encode_json",
+    "join_time",
     "messages_equal",
+    "osc_datagrams",
     "split_label",
+    "split_time",
 ]
