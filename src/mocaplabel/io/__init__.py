@@ -16,6 +16,7 @@ from pathlib import Path
 
 from mocaplabel.errors import FileFormatError
 from mocaplabel.io.c3d import read_c3d, write_c3d
+from mocaplabel.io.model import read_model, write_model
 from mocaplabel.io.recording import Recording, is_unlabeled, split_label
 from mocaplabel.io.trc import read_trc, write_trc
 
@@ -24,10 +25,12 @@ __all__ = [
     "is_unlabeled",
     "read",
     "read_c3d",
+    "read_model",
     "read_trc",
     "split_label",
     "write",
     "write_c3d",
+    "write_model",
     "write_trc",
 ]
 
