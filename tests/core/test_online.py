@@ -83,6 +83,30 @@ def test_trains_after_the_bootstrap_window() -> None:
     assert min(len(b) for b in lab.bodies_ or []) >= 3
 
 
+def test_process_noise_adapts_to_motion_faster_than_training() -> None:
+    """Markers moving faster than in training get a larger q (and keep their labels)."""
+    rate = 120.0
+    t = np.arange(200) / rate
+    base = np.array([[0.0, 0.0, 0.0], [100.0, 0.0, 0.0], [0.0, 100.0, 0.0], [0.0, 0.0, 100.0]])
+    # still for 60 frames (training), then the whole body swings 300 mm back and forth at 1.5 Hz
+    sway = 150 * (1 - np.cos(2 * np.pi * 1.5 * np.maximum(t - 0.5, 0.0)))
+    swing = np.stack([sway, np.zeros_like(t), np.zeros_like(t)], axis=1)
+    frames = base[None] + swing[:, None, :]
+    labels = ["A:a", "A:b", "A:c", "A:d"]
+    qs = {}
+    for beta in (0.0, 0.2):
+        lab = OnlineLabeler(OnlineParams(train_frames=40, noise_adaptation=beta))
+        lab.start(labels, frames[0], rate)
+        hits = 0
+        for k in range(1, 200):
+            r = lab.label(frames[k])
+            hits += int((r.point_index == np.arange(4)).all())
+        assert lab.kalman_ is not None
+        qs[beta] = lab.kalman_.q.copy()
+        assert hits == 199  # labels stay right either way on this clean case
+    assert np.all(qs[0.2] > 2.0 * qs[0.0])
+
+
 def test_interface_errors() -> None:
     """label() before start() and malformed frames raise our errors."""
     lab = OnlineLabeler()

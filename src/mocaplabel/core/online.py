@@ -74,6 +74,13 @@ class OnlineParams:
     ``rescue_chi2``: markers Algorithm 1 leaves unassigned take an unclaimed point within this
     squared Mahalanobis distance (0 disables). ``min_innovation_sd_mm``: floor of the gate's
     innovation deviation, so a filter that converged on a calm stretch still admits a jolt.
+    ``recovered_growth``: how fast the ``R`` of a fed-back recovered position grows with the frames
+    the marker has been unseen (``R = recovered_sd² (1 + growth · unseen)²``).
+    ``template_from_recovered``: let recovered positions refresh a body's recent shape (off: a
+    wrong recovery would otherwise become the shape the next recovery copies).
+    ``noise_adaptation``: rate ``β`` of the innovation-matching adaptation of each marker's process
+    noise (0 disables); ``nis_clip`` caps one frame's normalised innovation; ``q_max`` (mm²/s⁴)
+    caps the adapted acceleration variance.
     """
 
     train_frames: int = 50
@@ -94,6 +101,11 @@ class OnlineParams:
     bootstrap_predict: bool = True
     rescue_chi2: float = 9.0
     min_innovation_sd_mm: float = 3.0
+    recovered_growth: float = 1.0
+    template_from_recovered: bool = False
+    noise_adaptation: float = 0.2
+    nis_clip: float = 50.0
+    q_max: float = 4.0e10
     cluster: ClusterParams = field(default_factory=ClusterParams)
     fit: FitParams = field(default_factory=FitParams)
 
@@ -302,6 +314,8 @@ class OnlineLabeler:
         vel = np.where(seen[-1][:, None] & seen[-2][:, None], (last - prev) / dt, 0.0)
         self.kalman_ = KalmanBank.create(last, vel, q, p.measurement_sd_mm**2, vel_var=1.0e4)
         self._unseen = np.where(seen[-1], 0, 1).astype(np.intp)
+        self._q_floor = q.copy()
+        self._nis = np.ones(len(self._labels))
 
         # Recent shape of every body, for recovery (displacement vectors / Kabsch template).
         table = bs.markers
@@ -314,6 +328,22 @@ class OnlineLabeler:
             len(bodies),
             len(self._labels),
         )
+
+    def _adapt_noise(self, kal: KalmanBank, measured: npt.NDArray[np.bool_], y: FloatArray) -> None:
+        """Covariance matching: scale each marker's ``q`` until its innovations fit ``S``.
+
+        The training window is calm; a foot in swing or a hand in a throw is not. The normalised
+        innovation squared ``ν = |y - x⁻|² / (3 S)`` (Eq. 4's ``S``) should average 1; its moving
+        average ``ν̄`` multiplies ``q`` by ``ν̄^β`` each frame, bounded below by the learned ``q``.
+        """
+        p = self.params
+        beta = p.noise_adaptation
+        s = kal.innovation_var()
+        innov2 = np.where(measured[:, None], y - kal.pos, 0.0) ** 2
+        nis = np.minimum(innov2.sum(axis=1) / (3.0 * s), p.nis_clip)
+        self._nis = np.where(measured, (1.0 - beta) * self._nis + beta * nis, self._nis)
+        q = kal.q * np.where(measured, self._nis**beta, 1.0)
+        kal.q = np.clip(q, self._q_floor, p.q_max)
 
     def _unflatten(self, values: FloatArray) -> FloatArray:
         out = np.full(self._pair_valid.shape, np.nan)
@@ -405,10 +435,14 @@ class OnlineLabeler:
         positions[recovered] = rec[recovered]
 
         # 4. updates: motion model (Eq. 3-4), structure model (Eq. 1-2), recent shapes
+        if p.noise_adaptation > 0:
+            self._adapt_noise(kal, measured, positions)
         kal.update(measured, np.where(measured[:, None], positions, 0.0))
         if by_model.any() and p.recovered_sd_mm > 0:
             # the longer a marker is unseen, the less its model estimate is trusted
-            r_rec = p.recovered_sd_mm**2 * (1.0 + unseen.astype(np.float64)) ** 2
+            r_rec = (
+                p.recovered_sd_mm**2 * (1.0 + p.recovered_growth * unseen.astype(np.float64)) ** 2
+            )
             kal.update(~measured & by_model, np.where(by_model[:, None], rec, 0.0), r_rec)
         kal.damp_velocity(~measured, p.velocity_decay)
         self._unseen = unseen
@@ -420,7 +454,9 @@ class OnlineLabeler:
         enough = cnt_w >= 3
         self._body_mean = np.where(enough, mean_w, self._train_mean)
         self._body_sd = np.where(enough, sd_w, self._train_sd)
-        self._update_template(positions, measured | recovered)
+        self._update_template(
+            positions, (measured | recovered) if p.template_from_recovered else measured
+        )
 
         confidence = np.where(measured, np.clip(fit.marker_score, 0.0, 1.0), rec_conf)
         estimates = np.where(recovered[:, None], positions, np.nan)
