@@ -511,6 +511,10 @@ def decode(data: bytes | bytearray | memoryview, *, max_bytes: int = MAX_MESSAGE
         raise _bad("trailing bytes after the message", ErrorCode.BAD_MESSAGE) from exc
     except ValueError as exc:
         text = str(exc)
+        if "max_ext_len" in text:
+            raise _bad(
+                "msgpack ext types are not used by this protocol", ErrorCode.BAD_MESSAGE
+            ) from exc
         if "exceeds max" in text:
             raise _bad(
                 f"a length in the message is over its limit ({text})", ErrorCode.TOO_LARGE
