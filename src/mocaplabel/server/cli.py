@@ -1,0 +1,60 @@
+"""The ``mocaplabel serve`` command: options (one per :class:`~.config.ServerConfig` field) and
+the function that runs the server until SIGINT or SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import os
+import sys
+
+from mocaplabel.server.config import ENV_CONFIG, SETTINGS
+
+HELP = "run the streaming server (UDP/WebSocket ingest, WebSocket and OSC output)"
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    """Add ``--config`` and one flag per setting (flags > MOCAPLABEL_* env > TOML > defaults)."""
+    p.description = (
+        f"{HELP}. Every setting can also come from the environment (MOCAPLABEL_<NAME>, e.g. "
+        "MOCAPLABEL_WS_PORT) or from a TOML file (key <name>, top level or under [server]); "
+        "flags win over the environment, which wins over the file."
+    )
+    p.add_argument(
+        "--config",
+        metavar="SERVER.toml",
+        help=f"TOML file with settings (default: ${ENV_CONFIG} if set)",
+    )
+    for setting in SETTINGS:
+        p.add_argument(
+            setting.flag,
+            dest=setting.name,
+            metavar=setting.metavar,
+            help=f"{setting.help} [{setting.env}]",
+        )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Resolve the configuration, serve until SIGINT/SIGTERM, shut down gracefully (exit 0)."""
+    from mocaplabel.server.app import Server
+    from mocaplabel.server.config import resolve
+
+    flags = {s.name: getattr(args, s.name) for s in SETTINGS}
+    config = resolve(flags, os.environ, args.config)
+    if getattr(args, "verbose", 0) == 0:
+        # The server's start-up, stats and shutdown lines are INFO: show them by default.
+        logging.getLogger("mocaplabel.server").setLevel(logging.INFO)
+    server = Server(config)
+
+    async def main() -> None:
+        await server.start()
+        sys.stdout.write(
+            f"mocaplabel serve: UDP {config.host}:{server.udp_port}, "
+            f"WebSocket ws://{config.host}:{server.ws_port}\n"
+        )
+        sys.stdout.flush()
+        await server.serve_forever()
+
+    asyncio.run(main())
+    return 0

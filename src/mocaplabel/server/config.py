@@ -1,0 +1,290 @@
+"""Server configuration, resolved once: command-line flags over environment over TOML over defaults.
+
+Every setting is a field of :class:`ServerConfig`. The same name is used everywhere:
+``udp_port`` is the flag ``--udp-port``, the environment variable ``MOCAPLABEL_UDP_PORT`` and the
+TOML key ``udp_port`` (top level or in a ``[server]`` table). :func:`resolve` merges the four
+sources; :data:`SETTINGS` describes each setting (type, help) so the ``serve`` command can list
+them all in ``--help``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import ipaddress
+import os
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mocaplabel.errors import ConfigError
+
+#: Environment variable prefix: ``MOCAPLABEL_<SETTING NAME IN CAPITALS>``.
+ENV_PREFIX = "MOCAPLABEL_"
+#: Environment variable naming the TOML file when ``--config`` is not given.
+ENV_CONFIG = "MOCAPLABEL_CONFIG"
+
+#: OSC datagram profiles by name (bytes): design §3 (1,472 default, 4,096 OscJack/OscCore).
+OSC_PROFILES = {"default": 1472, "oscjack": 4096}
+OSC_PRESETS = ("unity", "unreal", "raw")
+#: Largest UDP payload (IPv4).
+_UDP_MAX = 65507
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """Everything the server can be told. Times in seconds, sizes in bytes unless named otherwise.
+
+    ``host``: address every socket binds (default loopback only). ``udp_port`` / ``ws_port``:
+    ingest ports (0 = any free port; the server reports the bound ones). ``osc_targets``:
+    ``host:port`` destinations of the OSC output, ``osc_preset`` its axes/units
+    (``unity``, ``unreal``, ``raw``), ``osc_profile`` its largest datagram (bytes), and
+    ``osc_unlabeled`` whether unlabeled points are sent. ``max_sessions``, ``max_connections``,
+    ``max_subscribers`` (per session): resource bounds. ``subscriber_queue``: labeled frames
+    buffered per WebSocket subscriber (oldest dropped beyond). ``lossless_queue``: frames waiting
+    per lossless session. ``max_message_bytes`` / ``max_datagram_bytes``: largest WebSocket
+    message / UDP datagram accepted. ``stats_interval``: period of the stats log lines
+    (0 = never). ``latency_window``: frames kept for the latency percentiles.
+    ``worker_start_timeout``: how long a labeling worker may take to start.
+    ``shutdown_timeout``: how long shutdown waits for in-flight frames and subscribers.
+    ``error_log_interval``: at most one log line per this period for bad UDP input.
+    """
+
+    host: str = "127.0.0.1"
+    udp_port: int = 7600
+    ws_port: int = 7601
+    osc_targets: tuple[str, ...] = ()
+    osc_preset: str = "raw"
+    osc_profile: int = 1472
+    osc_unlabeled: bool = True
+    max_sessions: int = 16
+    max_connections: int = 128
+    max_subscribers: int = 32
+    subscriber_queue: int = 64
+    lossless_queue: int = 256
+    max_message_bytes: int = 4 * 1024 * 1024
+    max_datagram_bytes: int = _UDP_MAX
+    stats_interval: float = 30.0
+    latency_window: int = 4096
+    worker_start_timeout: float = 60.0
+    shutdown_timeout: float = 5.0
+    error_log_interval: float = 5.0
+
+    def __post_init__(self) -> None:
+        try:
+            ipaddress.ip_address(self.host)
+        except ValueError:
+            if not self.host or any(c.isspace() for c in self.host):
+                raise ConfigError(
+                    f"host must be an address or host name, got {self.host!r}"
+                ) from None
+        for name in ("udp_port", "ws_port"):
+            port = getattr(self, name)
+            if not 0 <= port <= 65535:
+                raise ConfigError(f"{name} must be in 0..65535, got {port}")
+        for target in self.osc_targets:
+            parse_target(target)
+        if self.osc_preset not in OSC_PRESETS:
+            raise ConfigError(
+                f"osc_preset must be one of {', '.join(OSC_PRESETS)}, got {self.osc_preset!r}"
+            )
+        if not 64 <= self.osc_profile <= _UDP_MAX:
+            raise ConfigError(f"osc_profile must be 64..{_UDP_MAX} bytes, got {self.osc_profile}")
+        for name in (
+            "max_sessions",
+            "max_connections",
+            "max_subscribers",
+            "subscriber_queue",
+            "lossless_queue",
+            "latency_window",
+        ):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if not 1024 <= self.max_message_bytes <= 64 * 1024 * 1024:
+            raise ConfigError(
+                f"max_message_bytes must be 1 KiB..64 MiB, got {self.max_message_bytes}"
+            )
+        if not 64 <= self.max_datagram_bytes <= _UDP_MAX:
+            raise ConfigError(
+                f"max_datagram_bytes must be 64..{_UDP_MAX}, got {self.max_datagram_bytes}"
+            )
+        for name in ("stats_interval", "error_log_interval"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0 seconds, got {getattr(self, name)}")
+        for name in ("worker_start_timeout", "shutdown_timeout"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name} must be > 0 seconds, got {getattr(self, name)}")
+
+
+def parse_target(text: str) -> tuple[str, int]:
+    """``"host:port"`` → ``(host, port)``; :class:`ConfigError` saying what is wrong."""
+    host, sep, port_text = text.rpartition(":")
+    if not sep or not host or not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
+        raise ConfigError(f"an OSC target must be host:port with port 1..65535, got {text!r}")
+    return host.strip("[]"), int(port_text)
+
+
+# ------------------------------------------------------------------ settings table --------------
+def _parse_bool(text: str) -> bool:
+    low = text.strip().lower()
+    if low in ("1", "true", "yes", "on"):
+        return True
+    if low in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"not a boolean: {text!r}")
+
+
+def _parse_profile(text: str) -> int:
+    return OSC_PROFILES[text] if text in OSC_PROFILES else int(text)
+
+
+def _parse_targets(text: str) -> tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One configurable field: how to parse it from text, and its help line."""
+
+    name: str
+    kind: type
+    parse: Callable[[str], Any]
+    help: str
+    metavar: str
+
+    @property
+    def flag(self) -> str:
+        return "--" + self.name.replace("_", "-")
+
+    @property
+    def env(self) -> str:
+        return ENV_PREFIX + self.name.upper()
+
+
+_HELP: dict[str, tuple[str, str]] = {
+    "host": ("address to bind (default 127.0.0.1: this machine only)", "ADDR"),
+    "udp_port": ("UDP frame ingest port, 0 = any free port (default 7600)", "PORT"),
+    "ws_port": ("WebSocket port for control, ingest and subscriptions (default 7601)", "PORT"),
+    "osc_targets": ("OSC destinations, comma-separated host:port (default none)", "HOST:PORT,..."),
+    "osc_preset": ("OSC axes and units: unity, unreal or raw (default raw)", "PRESET"),
+    "osc_profile": ("largest OSC datagram: default (1472), oscjack (4096) or bytes", "PROFILE"),
+    "osc_unlabeled": ("send unlabeled points over OSC: true/false (default true)", "BOOL"),
+    "max_sessions": ("most sessions open at once (default 16)", "N"),
+    "max_connections": ("most WebSocket connections at once (default 128)", "N"),
+    "max_subscribers": ("most subscribers per session (default 32)", "N"),
+    "subscriber_queue": ("labeled frames buffered per subscriber, oldest dropped (64)", "N"),
+    "lossless_queue": ("frames waiting per lossless session (default 256)", "N"),
+    "max_message_bytes": ("largest WebSocket message accepted (default 4 MiB)", "BYTES"),
+    "max_datagram_bytes": ("largest UDP datagram accepted (default 65507)", "BYTES"),
+    "stats_interval": ("seconds between stats log lines, 0 = never (default 30)", "S"),
+    "latency_window": ("frames kept per session for latency p50/p99 (default 4096)", "N"),
+    "worker_start_timeout": ("seconds a labeling worker may take to start (default 60)", "S"),
+    "shutdown_timeout": ("seconds shutdown waits for in-flight work (default 5)", "S"),
+    "error_log_interval": ("seconds between log lines about bad UDP input (default 5)", "S"),
+}
+
+
+def _make_settings() -> tuple[Setting, ...]:
+    out = []
+    for f in dataclasses.fields(ServerConfig):
+        default = f.default
+        parse: Callable[[str], Any]
+        kind: type
+        if f.name == "osc_profile":
+            kind, parse = int, _parse_profile
+        elif f.name == "osc_targets":
+            kind, parse = tuple, _parse_targets
+        elif isinstance(default, bool):
+            kind, parse = bool, _parse_bool
+        elif isinstance(default, int):
+            kind, parse = int, int
+        elif isinstance(default, float):
+            kind, parse = float, float
+        else:
+            kind, parse = str, str
+        help_text, metavar = _HELP[f.name]
+        out.append(Setting(f.name, kind, parse, help_text, metavar))
+    return tuple(out)
+
+
+#: Every setting of :class:`ServerConfig`, in field order.
+SETTINGS: tuple[Setting, ...] = _make_settings()
+_BY_NAME = {s.name: s for s in SETTINGS}
+
+
+def _from_text(setting: Setting, text: str, source: str) -> Any:
+    try:
+        return setting.parse(text)
+    except (ValueError, KeyError) as exc:
+        raise ConfigError(f"{source}: bad value {text!r} for {setting.name}: {exc}") from exc
+
+
+def _from_toml_value(setting: Setting, value: object, source: str) -> Any:
+    if isinstance(value, str) and setting.kind is not str:
+        return _from_text(setting, value, source)
+    if setting.kind is tuple:
+        if isinstance(value, list) and all(isinstance(v, str) for v in value):
+            return tuple(value)
+    elif setting.kind is float:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+    elif setting.kind is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif isinstance(value, setting.kind):
+        return value
+    raise ConfigError(f"{source}: {setting.name} must be a {setting.kind.__name__}, got {value!r}")
+
+
+def load_toml(path: Path) -> dict[str, Any]:
+    """Settings from a TOML file: top-level keys or a ``[server]`` table; unknown keys refused."""
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc.strerror or exc}") from exc
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    table = data.get("server", data)
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: [server] must be a table")
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        if key == "server" and table is data:
+            continue
+        if key not in _BY_NAME:
+            raise ConfigError(f"{path}: unknown setting {key!r}; valid: {', '.join(_BY_NAME)}")
+        out[key] = _from_toml_value(_BY_NAME[key], value, str(path))
+    return out
+
+
+def resolve(
+    flags: Mapping[str, Any] | None = None,
+    env: Mapping[str, str] | None = None,
+    toml_path: str | Path | None = None,
+) -> ServerConfig:
+    """Merge the sources: ``flags`` (values that are ``None`` count as not given) over ``env``
+    (``MOCAPLABEL_*``; default :data:`os.environ`) over the TOML file (``toml_path``, else
+    ``$MOCAPLABEL_CONFIG``, else none) over the defaults."""
+    env = os.environ if env is None else env
+    values: dict[str, Any] = {}
+    if toml_path is None and env.get(ENV_CONFIG):
+        toml_path = env[ENV_CONFIG]
+    if toml_path is not None:
+        values.update(load_toml(Path(toml_path)))
+    for setting in SETTINGS:
+        if setting.env in env:
+            values[setting.name] = _from_text(setting, env[setting.env], setting.env)
+    for name, value in (flags or {}).items():
+        if value is None:
+            continue
+        if name not in _BY_NAME:
+            raise ConfigError(f"unknown setting {name!r}")
+        values[name] = (
+            _from_text(_BY_NAME[name], value, name)
+            if isinstance(value, str) and (_BY_NAME[name].kind is not str)
+            else value
+        )
+    if isinstance(values.get("osc_targets"), list):
+        values["osc_targets"] = tuple(values["osc_targets"])
+    return ServerConfig(**values)

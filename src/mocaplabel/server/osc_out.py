@@ -1,0 +1,134 @@
+"""OSC output: every labeled frame, as design §3's bundles, to each configured ``host:port``.
+
+The datagrams are built by :func:`mocaplabel.protocol.osc.osc_datagrams` (python-osc builders,
+split to the profile's size, in the chosen axis/unit preset) and sent from a non-blocking UDP
+socket: a full socket buffer or an unreachable target costs a counted drop, never a wait.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import socket
+import time
+from dataclasses import dataclass
+
+from mocaplabel.errors import ConfigError, MocapLabelError
+from mocaplabel.protocol.messages import LabeledFrame
+from mocaplabel.protocol.osc import osc_datagrams
+from mocaplabel.server.config import parse_target
+
+log = logging.getLogger("mocaplabel.server.osc")
+
+
+@dataclass
+class _Target:
+    text: str
+    address: tuple[str, int] | tuple[str, int, int, int]
+    sock: socket.socket
+
+
+class RateLimitedLog:
+    """Logs at most one warning per ``interval`` seconds, counting the ones it held back."""
+
+    def __init__(self, logger: logging.Logger, interval: float) -> None:
+        self._logger = logger
+        self._interval = interval
+        self._last = -float("inf")
+        self._held = 0
+
+    def warning(self, msg: str, *args: object) -> None:
+        now = time.monotonic()
+        if now - self._last >= self._interval:
+            if self._held:
+                msg += f" (and {self._held} more since the last report)"
+            self._logger.warning(msg, *args)
+            self._last = now
+            self._held = 0
+        else:
+            self._held += 1
+
+
+class OscPublisher:
+    """Sends labeled frames over OSC to ``targets`` (``"host:port"`` strings).
+
+    ``preset``: ``unity``, ``unreal`` or ``raw``; ``profile``: largest datagram in bytes;
+    ``include_unlabeled``: send the packed unlabeled points. Counters: ``datagrams_sent``,
+    ``send_errors``, ``frames_failed`` (frames that could not be built).
+    """
+
+    def __init__(
+        self,
+        targets: tuple[str, ...],
+        *,
+        preset: str = "raw",
+        profile: int = 1472,
+        include_unlabeled: bool = True,
+        error_log_interval: float = 5.0,
+    ) -> None:
+        self.targets = targets
+        self.preset = preset
+        self.profile = profile
+        self.include_unlabeled = include_unlabeled
+        self._targets: list[_Target] = []
+        self.datagrams_sent = 0
+        self.send_errors = 0
+        self.frames_failed = 0
+        self._errors = RateLimitedLog(log, error_log_interval)
+
+    async def start(self) -> None:
+        """Resolve the targets and open one non-blocking UDP socket per target."""
+        loop = asyncio.get_running_loop()
+        for text in self.targets:
+            host, port = parse_target(text)
+            try:
+                infos = await loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+            except OSError as exc:
+                self.close()
+                raise ConfigError(f"cannot resolve OSC target {text!r}: {exc}") from exc
+            family, _, proto, _, address = infos[0]
+            sock = socket.socket(family, socket.SOCK_DGRAM, proto)
+            sock.setblocking(False)
+            self._targets.append(_Target(text, address, sock))  # type: ignore[arg-type]
+        if self._targets:
+            log.info(
+                "OSC output to %s (%s preset, %d-byte datagrams)",
+                ", ".join(self.targets),
+                self.preset,
+                self.profile,
+            )
+
+    def publish(self, frame: LabeledFrame, units: str) -> None:
+        """Send one labeled frame (``units``: the session's units) to every target."""
+        if not self._targets:
+            return
+        try:
+            datagrams = osc_datagrams(
+                frame,
+                preset=self.preset,  # type: ignore[arg-type]  # checked by ServerConfig
+                units=units,
+                profile=self.profile,
+                include_unlabeled=self.include_unlabeled,
+            )
+        except MocapLabelError as exc:
+            self.frames_failed += 1
+            self._errors.warning(
+                "session %s: cannot build OSC for frame %d: %s", frame.session, frame.seq, exc
+            )
+            return
+        for target in self._targets:
+            for data in datagrams:
+                try:
+                    target.sock.sendto(data, target.address)
+                except OSError as exc:  # buffer full, target unreachable (ICMP), ...
+                    self.send_errors += 1
+                    self._errors.warning("OSC send to %s failed: %s", target.text, exc)
+                else:
+                    self.datagrams_sent += 1
+
+    def close(self) -> None:
+        for target in self._targets:
+            with contextlib.suppress(OSError):
+                target.sock.close()
+        self._targets.clear()

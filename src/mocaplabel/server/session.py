@@ -1,0 +1,348 @@
+"""A labeling session: its worker process, its frame scheduling, its subscribers and its stats.
+
+Scheduling (design §3, real time means drop, not block): at most one frame is in the worker at
+a time. In ``realtime`` mode one more waits in a one-slot "latest" buffer; a newer frame
+replaces it and the replaced one is counted in ``frames_skipped`` (the published frame carries
+how many were skipped before it). In ``lossless`` mode frames wait in a bounded queue:
+WebSocket ingest waits for room (backpressure), UDP ingest counts ``frames_dropped`` when full.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mocaplabel.errors import MocapLabelError
+from mocaplabel.protocol.messages import (
+    Frame,
+    LabeledFrame,
+    Open,
+    SubjectFrame,
+    SubjectInfo,
+    split_label,
+)
+from mocaplabel.server.fanout import Subscriber
+from mocaplabel.server.worker import WorkerError, WorkerHandle, WorkerSpec
+
+log = logging.getLogger("mocaplabel.server.session")
+
+
+def now_us() -> int:
+    """The server's wall clock in microseconds since the Unix epoch."""
+    return time.time_ns() // 1000
+
+
+class SessionClosed(MocapLabelError):
+    """The session stopped while a frame waited for room."""
+
+
+@dataclass
+class _Pending:
+    token: int
+    frame: Frame
+    receive_us: int
+    skipped: int
+
+
+def subject_infos(labels: tuple[str, ...]) -> tuple[tuple[SubjectInfo, ...], list[np.ndarray]]:
+    """Subjects of ``Subject:Marker`` labels in first-appearance order, and each one's marker
+    indices into ``labels``."""
+    order: dict[str, list[int]] = {}
+    markers: dict[str, list[str]] = {}
+    for i, label in enumerate(labels):
+        subject, marker = split_label(label)
+        order.setdefault(subject, []).append(i)
+        markers.setdefault(subject, []).append(marker)
+    infos = tuple(SubjectInfo(name, tuple(markers[name])) for name in order)
+    return infos, [np.asarray(idx, dtype=np.intp) for idx in order.values()]
+
+
+class Session:
+    """One open session. Created by the server, started with :meth:`start`.
+
+    ``publish(session, frame)`` is called with every labeled frame; ``failed(session, reason)``
+    once if the worker dies. ``state`` is ``starting``, ``open``, ``closing`` or ``closed``.
+    """
+
+    def __init__(
+        self,
+        open_msg: Open,
+        *,
+        queue_size: int,
+        latency_window: int,
+        publish: Callable[[Session, LabeledFrame], None],
+        failed: Callable[[Session, str], None],
+    ) -> None:
+        self.open_msg = open_msg
+        self.name = open_msg.session
+        self.mode = open_msg.mode
+        self.rate = open_msg.rate
+        self.units = open_msg.units
+        self.state = "starting"
+        self.subjects: tuple[SubjectInfo, ...] = ()
+        self.subscribers: dict[str, Subscriber] = {}
+        self._subject_index: list[np.ndarray] = []
+        self._publish = publish
+        self._failed = failed
+        self._queue_size = queue_size
+        self._log = logging.LoggerAdapter(log, {"session": self.name})
+        first = open_msg.first_points
+        assert first is not None  # sessions from models are refused before this point
+        self._worker = WorkerHandle(
+            WorkerSpec(
+                session=self.name,
+                labeler=open_msg.labeler,
+                labels=open_msg.labels,
+                first_points=np.asarray(first),
+                rate=open_msg.rate,
+                units=open_msg.units,
+                train_frames=open_msg.train_frames,
+                log_level=log.getEffectiveLevel(),
+            ),
+            self._on_worker,
+            self._on_worker_exit,
+        )
+        self._inflight: _Pending | None = None
+        self._latest: _Pending | None = None
+        self._queue: deque[_Pending] = deque()
+        self._space = asyncio.Event()
+        self._space.set()
+        self._idle = asyncio.Event()
+        self._idle.set()
+        self._token = 0
+        self._skipped_since_publish = 0
+        self._resetting: asyncio.Future[None] | None = None
+        self._latency_ms: deque[float] = deque(maxlen=latency_window)
+        self.frames_in = 0
+        self.frames_labeled = 0
+        self.frames_skipped = 0
+        self.frames_dropped = 0
+        self.frames_rejected = 0
+        self.frames_failed = 0
+        self.started_us = now_us()
+
+    # ------------------------------------------------------------------ life cycle --------------
+    async def start(self, timeout: float) -> tuple[SubjectInfo, ...]:
+        """Start the worker; returns the subjects. :class:`WorkerError` if it cannot start."""
+        labels = await self._worker.start(timeout)
+        self.subjects, self._subject_index = subject_infos(labels)
+        if self.state == "starting":
+            self.state = "open"
+            self._log.info(
+                "session %s open: %d subjects, %s mode", self.name, len(self.subjects), self.mode
+            )
+        return self.subjects
+
+    async def drain(self, timeout: float) -> None:
+        """Wait (up to ``timeout`` s) until every accepted frame is labeled and published."""
+        if self._worker.alive:
+            try:
+                await asyncio.wait_for(self._idle.wait(), timeout)
+            except TimeoutError:
+                self._log.warning("session %s: frames still in flight at shutdown", self.name)
+
+    async def close(self, timeout: float) -> None:
+        """Stop the worker (no more frames are accepted)."""
+        self.state = "closed"
+        self._queue.clear()
+        self._latest = None
+        self._space.set()
+        self._idle.set()
+        await self._worker.stop(timeout)
+
+    async def reset(self, timeout: float) -> None:
+        """Restart the labeler from the session's labeled first frame (frames waiting are
+        discarded). :class:`WorkerError` if the worker cannot restart."""
+        if self._resetting is not None:
+            await asyncio.wait_for(asyncio.shield(self._resetting), timeout)
+            return
+        self._queue.clear()
+        self._latest = None
+        self._space.set()
+        self._resetting = asyncio.get_running_loop().create_future()
+        try:
+            self._worker.send(("reset",))
+            await asyncio.wait_for(asyncio.shield(self._resetting), timeout)
+        finally:
+            self._resetting = None
+            self._dispatch()
+
+    # ------------------------------------------------------------------ frames ------------------
+    @property
+    def accepting(self) -> bool:
+        return self.state == "open" and self._worker.alive
+
+    def submit(self, frame: Frame, receive_us: int) -> bool:
+        """Accept a frame without waiting. Returns False if a lossless queue is full (counted in
+        ``frames_dropped``)."""
+        self.frames_in += 1
+        if self.mode == "lossless":
+            if len(self._queue) >= self._queue_size:
+                self.frames_dropped += 1
+                return False
+            self._enqueue(frame, receive_us)
+            return True
+        item = self._new_pending(frame, receive_us)
+        if self._inflight is None and self._resetting is None:
+            self._send(item)
+        else:
+            if self._latest is not None:
+                self.frames_skipped += 1
+                self._skipped_since_publish += 1
+            self._latest = item
+            self._idle.clear()
+        return True
+
+    async def submit_wait(self, frame: Frame, receive_us: int) -> None:
+        """Accept a frame, waiting for room in a lossless queue (WebSocket backpressure)."""
+        if self.mode != "lossless":
+            self.submit(frame, receive_us)
+            return
+        while len(self._queue) >= self._queue_size:
+            self._space.clear()
+            await self._space.wait()
+            if not self.accepting:
+                raise SessionClosed(f"session {self.name!r} closed while the frame waited")
+        self.frames_in += 1
+        self._enqueue(frame, receive_us)
+
+    def _new_pending(self, frame: Frame, receive_us: int) -> _Pending:
+        self._token += 1
+        return _Pending(self._token, frame, receive_us, 0)
+
+    def _enqueue(self, frame: Frame, receive_us: int) -> None:
+        self._queue.append(self._new_pending(frame, receive_us))
+        self._idle.clear()
+        self._dispatch()
+
+    def _dispatch(self) -> None:
+        if self._inflight is not None or self._resetting is not None or not self._worker.alive:
+            return
+        item: _Pending | None = None
+        if self._queue:
+            item = self._queue.popleft()
+            if len(self._queue) < self._queue_size:
+                self._space.set()
+        elif self._latest is not None:
+            item, self._latest = self._latest, None
+        if item is None:
+            self._idle.set()
+            return
+        self._send(item)
+
+    def _send(self, item: _Pending) -> None:
+        item.skipped = self._skipped_since_publish
+        self._skipped_since_publish = 0
+        self._inflight = item
+        self._idle.clear()
+        try:
+            self._worker.send(("frame", item.token, item.frame.points))
+        except WorkerError:
+            self._inflight = None
+
+    # ------------------------------------------------------------------ worker replies ----------
+    def _on_worker(self, msg: tuple[Any, ...]) -> None:
+        kind = msg[0]
+        if kind == "result":
+            self._on_result(msg)
+        elif kind == "frame_failed":
+            item, self._inflight = self._inflight, None
+            self.frames_failed += 1
+            seq = item.frame.seq if item is not None else None
+            self._log.warning("session %s: labeling failed on frame %s: %s", self.name, seq, msg[2])
+            self._dispatch()
+        elif kind in ("reset_done", "reset_failed"):
+            fut = self._resetting
+            if fut is not None and not fut.done():
+                if kind == "reset_done":
+                    fut.set_result(None)
+                else:
+                    fut.set_exception(WorkerError(str(msg[1])))
+
+    def _on_result(self, msg: tuple[Any, ...]) -> None:
+        _, token, positions, flags, point_index, confidence, unl_index, unl_ids = msg
+        item, self._inflight = self._inflight, None
+        if item is None or item.token != token:
+            self._log.error("session %s: unexpected result %s from the worker", self.name, token)
+            self._dispatch()
+            return
+        frame = item.frame
+        try:
+            subjects = tuple(
+                SubjectFrame(
+                    info.name, positions[idx], flags[idx], point_index[idx], confidence[idx]
+                )
+                for info, idx in zip(self.subjects, self._subject_index, strict=True)
+            )
+            ids = unl_ids if frame.track_ids is None else frame.track_ids[unl_index]
+            publish_us = now_us()
+            labeled = LabeledFrame(
+                session=self.name,
+                seq=frame.seq,
+                source_frame=frame.source_frame,
+                source_time_us=frame.source_time_us,
+                receive_time_us=item.receive_us,
+                publish_time_us=publish_us,
+                subjects=subjects,
+                unlabeled=frame.points[unl_index],
+                unlabeled_ids=ids,
+                unlabeled_index=unl_index,
+                skipped=item.skipped,
+            )
+        except MocapLabelError as exc:
+            self.frames_failed += 1
+            self._log.error("session %s: bad result for frame %d: %s", self.name, frame.seq, exc)
+            self._dispatch()
+            return
+        self.frames_labeled += 1
+        self._latency_ms.append((publish_us - item.receive_us) / 1000.0)
+        self._dispatch()
+        self._publish(self, labeled)
+
+    def _on_worker_exit(self, reason: str) -> None:
+        self._inflight = None
+        self._queue.clear()
+        self._latest = None
+        self._space.set()
+        self._idle.set()
+        if self.state in ("open", "starting"):
+            self.state = "closed"
+            self._failed(self, reason)
+
+    # ------------------------------------------------------------------ stats -------------------
+    def latency_percentiles(self) -> tuple[float, float]:
+        """(p50, p99) of receive → publish time, ms, over the recent frames (NaN if none)."""
+        if not self._latency_ms:
+            return float("nan"), float("nan")
+        p50, p99 = np.percentile(np.fromiter(self._latency_ms, dtype=np.float64), [50, 99])
+        return float(p50), float(p99)
+
+    def latency_samples(self) -> list[float]:
+        return list(self._latency_ms)
+
+    def stats(self) -> dict[str, int | float]:
+        """This session's counters (docs/protocol.md lists the keys)."""
+        p50, p99 = self.latency_percentiles()
+        values: dict[str, int | float] = {
+            "frames_in": self.frames_in,
+            "frames_labeled": self.frames_labeled,
+            "frames_skipped": self.frames_skipped,
+            "frames_dropped": self.frames_dropped,
+            "frames_rejected": self.frames_rejected,
+            "frames_failed": self.frames_failed,
+            "queued": len(self._queue) + (self._latest is not None),
+            "subscribers": len(self.subscribers),
+            "latency_p50_ms": p50,
+            "latency_p99_ms": p99,
+            "uptime_s": (now_us() - self.started_us) / 1e6,
+        }
+        for sub in self.subscribers.values():
+            values[f"dropped_{sub.id}"] = sub.dropped
+        return values

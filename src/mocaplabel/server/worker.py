@@ -1,0 +1,287 @@
+"""One labeling worker process per session, so the event loop never waits on labeling.
+
+The worker is started with the ``spawn`` method (explicitly: no inherited sockets, loops or
+threads) and talks to the server over a :func:`multiprocessing.Pipe` of small tuples:
+
+server → worker: ``("frame", token, points_f32 (N, 3) in session units)``, ``("reset",)``,
+``("stop",)``.
+
+worker → server: ``("ready", labels)`` or ``("start_failed", message)`` once at start;
+``("result", token, positions_f32 (M, 3), flags_u8 (M,), point_index_i32 (M,),
+confidence_f32 (M,), unlabeled_index_i32 (U,), unlabeled_ids_i32 (U,))`` or
+``("frame_failed", token, message)`` per frame; ``("reset_done",)`` or
+``("reset_failed", message)``.
+
+:class:`WorkerHandle` is the server side: :meth:`WorkerHandle.start` spawns the process and
+waits (without blocking the loop) for ``ready``; replies arrive through ``loop.add_reader`` on the
+pipe and are handed to the ``on_message`` callback; a worker that dies is reported once through
+``on_exit``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import logging
+import multiprocessing
+import multiprocessing.connection
+import signal
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from mocaplabel.errors import MocapLabelError
+
+log = logging.getLogger("mocaplabel.server.worker")
+
+#: The start method, stated explicitly (design: no fork of an asyncio process).
+START_METHOD = "spawn"
+#: Millimetres per session unit.
+UNIT_SCALE = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+
+
+class WorkerError(MocapLabelError):
+    """A labeling worker could not start, or stopped unexpectedly."""
+
+
+@dataclass(frozen=True, eq=False)
+class WorkerSpec:
+    """What a worker needs to build and start its labeler (picklable).
+
+    ``first_points`` ``(M, 3)`` in ``units`` (NaN = marker absent); ``rate`` in Hz.
+    """
+
+    session: str
+    labeler: str
+    labels: tuple[str, ...]
+    first_points: npt.NDArray[np.float32]
+    rate: float
+    units: str = "mm"
+    train_frames: int = 50
+    log_level: int = logging.WARNING
+
+
+# ------------------------------------------------------------------ the worker process ----------
+def build_labeler(spec: WorkerSpec) -> Any:
+    """The labeler of ``spec``: a registered name; ``train_frames`` applies to the online ones."""
+    from mocaplabel.core.online import OnlineLabeler
+    from mocaplabel.core.registry import make_labeler
+
+    labeler = make_labeler(spec.labeler)
+    if isinstance(labeler, OnlineLabeler) and labeler.params.train_frames != spec.train_frames:
+        params = dataclasses.replace(labeler.params, train_frames=spec.train_frames)
+        labeler = OnlineLabeler(params, name=labeler.name)
+    scale = UNIT_SCALE[spec.units]
+    first = np.asarray(spec.first_points, dtype=np.float64) * scale
+    labeler.start(spec.labels, first, spec.rate)
+    return labeler
+
+
+def worker_main(conn: multiprocessing.connection.Connection, spec: WorkerSpec) -> None:
+    """Entry point of the worker process: start the labeler, then label frames until told to stop.
+
+    Errors are replied, never raised: the process ends only on ``stop`` or when the pipe closes.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server stops its workers itself
+    root = logging.getLogger("mocaplabel")
+    if not root.handlers:  # a spawned process starts with no logging set up
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter(f"%(name)s [{spec.session}]: %(message)s"))
+        root.addHandler(handler)
+        root.setLevel(spec.log_level)
+    from mocaplabel.core.tracks import UnlabeledTracker
+
+    try:
+        labeler = build_labeler(spec)
+    except Exception as exc:  # anything the labeler raises is a bad Open for the client
+        conn.send(("start_failed", f"{type(exc).__name__}: {exc}"))
+        conn.close()
+        return
+    tracker = UnlabeledTracker()
+    scale = UNIT_SCALE[spec.units]
+    conn.send(("ready", tuple(labeler.labels)))
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        kind = msg[0]
+        if kind == "stop":
+            conn.close()
+            return
+        if kind == "reset":
+            try:
+                labeler = build_labeler(spec)
+                tracker.reset()
+            except Exception as exc:
+                conn.send(("reset_failed", f"{type(exc).__name__}: {exc}"))
+            else:
+                conn.send(("reset_done",))
+            continue
+        _, token, points = msg
+        try:
+            pts = np.asarray(points, dtype=np.float64) * scale
+            result = labeler.label(pts)
+            unl = np.asarray(result.unlabeled, dtype=np.intp)
+            ids = tracker.update(pts[unl])
+            reply = (
+                "result",
+                token,
+                (np.asarray(result.positions) / scale).astype(np.float32),
+                np.asarray(result.flags, dtype=np.uint8),
+                np.asarray(result.point_index, dtype=np.int32),
+                np.clip(np.nan_to_num(result.confidence), 0.0, 1.0).astype(np.float32),
+                unl.astype(np.int32),
+                ids,
+            )
+        except Exception as exc:  # a labeler bug must not kill the session
+            conn.send(("frame_failed", token, f"{type(exc).__name__}: {exc}"))
+            continue
+        conn.send(reply)
+
+
+# ------------------------------------------------------------------ the server side -------------
+class WorkerHandle:
+    """The server's end of one worker process (use from the event loop thread only)."""
+
+    def __init__(
+        self,
+        spec: WorkerSpec,
+        on_message: Callable[[tuple[Any, ...]], None],
+        on_exit: Callable[[str], None],
+    ) -> None:
+        self.spec = spec
+        self._on_message = on_message
+        self._on_exit = on_exit
+        self._ctx: Any = multiprocessing.get_context(START_METHOD)
+        self._conn: multiprocessing.connection.Connection | None = None
+        self._process: Any = None
+        self._ready: asyncio.Future[tuple[str, ...]] | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stopping = False
+        self._exited = False
+
+    @property
+    def pid(self) -> int | None:
+        return None if self._process is None else self._process.pid
+
+    @property
+    def alive(self) -> bool:
+        return self._conn is not None and not self._exited
+
+    async def start(self, timeout: float) -> tuple[str, ...]:
+        """Spawn the worker and wait until its labeler started; returns the labeler's labels.
+
+        :class:`WorkerError` with the worker's message if the labeler cannot start.
+        """
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        parent, child = self._ctx.Pipe(duplex=True)
+        self._conn = parent
+        self._ready = loop.create_future()
+        self._process = self._ctx.Process(
+            target=worker_main,
+            args=(child, self.spec),
+            name=f"mocaplabel-worker-{self.spec.session}",
+            daemon=True,
+        )
+        await loop.run_in_executor(None, self._process.start)
+        child.close()
+        loop.add_reader(parent.fileno(), self._readable)
+        try:
+            return await asyncio.wait_for(asyncio.shield(self._ready), timeout)
+        except TimeoutError:
+            await self.stop(1.0)
+            raise WorkerError(f"the labeling worker did not start within {timeout:g} s") from None
+        except WorkerError:
+            await self.stop(1.0)
+            raise
+
+    def send(self, msg: tuple[Any, ...]) -> None:
+        """Send one message to the worker (at most one frame is ever in the pipe, so this
+        does not wait). :class:`WorkerError` if the worker is gone."""
+        if self._conn is None or self._exited:
+            raise WorkerError("the labeling worker is not running")
+        try:
+            self._conn.send(msg)
+        except (OSError, ValueError) as exc:
+            self._gone(f"cannot reach the labeling worker: {exc}")
+            raise WorkerError("the labeling worker is not running") from exc
+
+    def _readable(self) -> None:
+        conn = self._conn
+        if conn is None:
+            return
+        try:
+            while conn.poll():
+                msg = conn.recv()
+                self._dispatch(msg)
+                if self._conn is None:
+                    return
+        except (EOFError, OSError):
+            code = None if self._process is None else self._process.exitcode
+            self._gone(
+                "the labeling worker stopped"
+                if self._stopping
+                else f"the labeling worker stopped unexpectedly (exit code {code})"
+            )
+
+    def _dispatch(self, msg: tuple[Any, ...]) -> None:
+        kind = msg[0]
+        if kind == "ready":
+            if self._ready is not None and not self._ready.done():
+                self._ready.set_result(tuple(msg[1]))
+        elif kind == "start_failed":
+            if self._ready is not None and not self._ready.done():
+                self._ready.set_exception(WorkerError(str(msg[1])))
+        else:
+            self._on_message(msg)
+
+    def _gone(self, reason: str) -> None:
+        if self._exited:
+            return
+        self._exited = True
+        self._detach()
+        if self._ready is not None and not self._ready.done():
+            self._ready.set_exception(WorkerError(reason))
+            return
+        if not self._stopping:
+            log.error("session %s: %s", self.spec.session, reason)
+            self._on_exit(reason)
+
+    def _detach(self) -> None:
+        conn, self._conn = self._conn, None
+        if conn is None:
+            return
+        if self._loop is not None:
+            with contextlib.suppress(Exception):
+                self._loop.remove_reader(conn.fileno())
+        with contextlib.suppress(OSError):
+            conn.close()
+
+    async def stop(self, timeout: float) -> None:
+        """Ask the worker to stop, wait up to ``timeout`` s, then terminate it if needed."""
+        self._stopping = True
+        if self._conn is not None and not self._exited:
+            with contextlib.suppress(OSError, ValueError):
+                self._conn.send(("stop",))
+        self._exited = True
+        self._detach()
+        proc, self._process = self._process, None
+        if proc is None:
+            return
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(None, proc.join, timeout)
+        if proc.exitcode is None:
+            log.warning("session %s: worker did not stop in time; terminating", self.spec.session)
+            proc.terminate()
+            await loop.run_in_executor(None, proc.join, 2.0)
+            if proc.exitcode is None:
+                proc.kill()
+                await loop.run_in_executor(None, proc.join, 2.0)
+        with contextlib.suppress(ValueError):
+            proc.close()
