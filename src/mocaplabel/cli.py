@@ -487,6 +487,11 @@ COMMANDS: dict[str, Command] = {
         _configure_train,
         cmd_train,
     ),
+    "serve": Command(
+        "run the streaming server (UDP/WebSocket ingest, WebSocket and OSC output)",
+        lambda p: importlib.import_module("mocaplabel.server.cli").configure(p),
+        lambda args: importlib.import_module("mocaplabel.server.cli").run(args),
+    ),
 }
 
 
