@@ -70,6 +70,8 @@ class IdentifyParams:
     of a found subject left without a point (its bodies could not be matched, e.g. a body-mate
     was occluded) takes the free point that fits its distances to at least ``fill_min_mates``
     placed markers whose ``A`` to it is at most ``fill_sd_mm`` (0 mates disables).
+    ``link_sd_mm``, ``link_mm``: pairs across bodies with ``A`` at most ``link_sd_mm`` are
+    rigid links, held to ``tol_sd·A + tol_mm + link_mm`` (the bodies' own test, a little wider).
     """
 
     tol_sd: float = 3.0
@@ -80,13 +82,15 @@ class IdentifyParams:
     max_missing: int = 1
     min_present: int = 3
     max_partials: int = 20000
-    keep_per_body: int = 8
+    keep_per_body: int = 12
     seeds: int = 6
-    min_body_score: float = 0.3
+    min_body_score: float = 0.1
     min_subject_score: float = 0.15
     min_bodies: int = 2
     mirror_margin_mm: float = 3.0
-    fill_sd_mm: float = 8.0
+    fill_sd_mm: float = 15.0
+    link_sd_mm: float = 15.0
+    link_mm: float = 5.0
     fill_min_mates: int = 2
 
     def __post_init__(self) -> None:
@@ -218,18 +222,22 @@ def _growth_order(mean: FloatArray, tol: FloatArray) -> IntArray:
 def _kabsch_rms(shape: FloatArray, pts: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Batched RMS of the best proper and improper fits of ``shape`` to each row of ``pts``.
 
-    ``shape`` is ``(n, 3)``, ``pts`` ``(K, n, 3)``, ``w`` ``(K, n)`` weights (0 = absent).
+    ``shape`` is ``(n, 3)`` or ``(K, n, 3)``, ``pts`` ``(K, n, 3)``, ``w`` ``(K, n)`` weights
+    (0 = absent). Returns ``(proper, improper)``, each ``(K,)`` mm.
     """
-    ws = w.sum(axis=1)[:, None, None]
-    s = np.nan_to_num(shape)[None]
-    cs = (w[:, :, None] * s).sum(axis=1, keepdims=True) / ws
-    cp = (w[:, :, None] * pts).sum(axis=1, keepdims=True) / ws
-    a = (s - cs) * w[:, :, None]
-    b = (pts - cp) * w[:, :, None]
-    h = np.einsum("kni,knj->kij", a, pts - cp)
+    ws = np.maximum(w.sum(axis=1), 1e-12)[:, None, None]
+    s = np.nan_to_num(shape)
+    if s.ndim == 2:
+        s = s[None]
+    wk = w[:, :, None]
+    cs = (wk * s).sum(axis=1, keepdims=True) / ws
+    cp = (wk * pts).sum(axis=1, keepdims=True) / ws
+    a = (s - cs) * wk
+    q = pts - cp
+    h = np.einsum("kni,knj->kij", a, q)
     sv = np.linalg.svd(h, compute_uv=False)
     det = np.linalg.det(h)
-    ss = (a * (s - cs)).sum(axis=(1, 2)) + (b * (pts - cp)).sum(axis=(1, 2))
+    ss = (a * (s - cs)).sum(axis=(1, 2)) + (wk * q * q).sum(axis=(1, 2))
     top = sv[:, 0] + sv[:, 1]
     # min over rotations of Σ w|R s - p|² = ss - 2(σ1 + σ2 ± σ3); the sign of det(H) decides
     # which of the two (proper / improper) reaches σ1 + σ2 + σ3.
@@ -369,8 +377,12 @@ def _match_body(
         pp = pts[np.maximum(rows_b[test], 0)]
         proper, improper = _kabsch_rms(shape, pp, w[test])
         mirrored = proper > improper + p.mirror_margin_mm
-        bad = np.flatnonzero(test)[mirrored]
-        score[bad] = -1.0
+        # a swap of two symmetric markers is a reflection too: weigh each match by its proper
+        # fit to the body shape, against the body's typical deformation
+        spread2 = float(np.mean(a_b[np.triu_indices(n, 1)] ** 2)) + p.score_sd_floor_mm**2
+        rows_t = np.flatnonzero(test)
+        score[rows_t] *= np.exp(-(proper**2) / (2.0 * spread2))
+        score[rows_t[mirrored]] = -1.0
     order_s = np.argsort(-score, kind="stable")
     order_s = order_s[score[order_s] >= p.min_body_score][: p.keep_per_body]
     return _BodyMatches(rows_b[order_s], score[order_s])
@@ -385,6 +397,31 @@ class _Hyp:
     points: IntArray  # real points used
 
 
+def _body_links(model: SubjectModel) -> FloatArray:
+    """``(B, B)``: how rigidly two bodies are attached, the smallest ``A`` over their pairs.
+
+    0 when they share a marker; ``inf`` when no pair was ever co-visible. Cached per model.
+    """
+    hit = _LINKS.get(id(model.mean))
+    if hit is not None and hit[0].mean is model.mean:
+        return hit[1]
+    sd = np.where(np.isfinite(model.sd), model.sd, np.inf)
+    nb = len(model.bodies)
+    links = np.full((nb, nb), np.inf)
+    arrays = model.body_arrays()
+    for i in range(nb):
+        for j in range(nb):
+            if i != j:
+                links[i, j] = float(sd[np.ix_(arrays[i], arrays[j])].min())
+    if len(_LINKS) > 256:
+        _LINKS.clear()
+    _LINKS[id(model.mean)] = (model, links)
+    return links
+
+
+_LINKS: dict[int, tuple[SubjectModel, FloatArray]] = {}
+
+
 def _grow(
     g: _Graph,
     model: SubjectModel,
@@ -396,65 +433,94 @@ def _grow(
     known_pos: FloatArray,
     p: IdentifyParams,
 ) -> _Hyp:
-    """Grow one hypothesis: the seed body match, then every other body best-first if consistent."""
+    """Grow one hypothesis from the seed body match (or the known markers) over the skeleton.
+
+    The next body is the one most rigidly attached to those placed (shared markers first), so
+    each is checked against its close neighbours: shared markers on the same point, no point
+    for two markers, pairs with ``A <= link_sd_mm`` within ``tol_sd·A + tol_mm + link_mm`` of
+    ``D``, every pair within its widened training range. Among consistent matches the one that
+    also fits its rigid neighbours best (Eq. 5 over those pairs) wins.
+    """
     m = model.n_markers
     margin = p.cross_margin_mm + p.cross_margin_frac * model.dist_max
     lo = model.dist_min - margin
     hi = model.dist_max + margin
+    sd_all = np.where(np.isfinite(model.sd), model.sd, np.inf)
+    links = _body_links(model)
     assign = np.full(m, -1, dtype=np.intp)
     pos = known_pos.copy()
-    used_by: dict[int, int] = {}
+    owner = np.full(g.pts.shape[0], -1, dtype=np.intp)  # marker of this subject using a point
+    is_placed = np.all(np.isfinite(pos), axis=1)
     body_score = np.zeros(len(bodies))
-    order = sorted(
-        (b for b in range(len(bodies)) if consider[b] and matches[b].score.size),
-        key=lambda b: -float(matches[b].score[0]),
-    )
-    if seed is not None:
-        order = [seed[0]] + [b for b in order if b != seed[0]]
-    for b in order:
+    remaining = [b for b in range(len(bodies)) if consider[b] and matches[b].score.size]
+    done: list[int] = []
+    # bodies holding known markers count as placed for the ordering
+    anchored = [b for b in range(len(bodies)) if np.any(is_placed[bodies[b]])]
+    first = True
+    while remaining:
+        if first and seed is not None:
+            b = seed[0]
+        else:
+            near = done + anchored
+            if near:
+                attach = links[np.ix_(remaining, near)].min(axis=1)
+                best = -np.array([float(matches[x].score[0]) for x in remaining])
+                b = remaining[int(np.lexsort((best, attach))[0])]
+            else:
+                b = max(remaining, key=lambda x: float(matches[x].score[0]))
+        remaining.remove(b)
         mt = matches[b]
         ok = usable[b].copy()
-        if seed is not None and b == seed[0]:
+        if first and seed is not None:
             ok[:] = False
             ok[seed[1]] = usable[b][seed[1]]
+        first = False
         if not ok.any():
             continue
         body = bodies[b]
         rows = mt.rows
         present = rows >= 0
         for j, mk in enumerate(body):
-            col_pts = rows[:, j]
             cur = assign[mk]
-            ok &= ~present[:, j] | (cur < 0) | (col_pts == cur)
-            # a known marker's slot must be its virtual point (checked in matching) or absent
+            ok &= ~present[:, j] | (cur < 0) | (rows[:, j] == cur)
         # a point may not serve two markers of this subject
-        if used_by:
-            upts = np.fromiter(used_by.keys(), dtype=np.intp)
-            umk = np.fromiter(used_by.values(), dtype=np.intp)
-            hit = (rows[:, :, None] == upts[None, None, :]) & (body[None, :, None] != umk)
-            ok &= ~np.any(hit, axis=(1, 2))
+        o = owner[np.maximum(rows, 0)]
+        ok &= ~np.any(present & (o >= 0) & (o != body[None]), axis=1)
         # cross-body distances to markers already placed (or known)
-        placed = np.flatnonzero(np.all(np.isfinite(pos), axis=1))
-        placed = placed[~np.isin(placed, body)]
+        was = is_placed[body]
+        is_placed[body] = False
+        placed = np.flatnonzero(is_placed)
+        is_placed[body] = was
+        bonus = np.zeros(rows.shape[0])
         if placed.size and ok.any():
-            lo_b = lo[np.ix_(body, placed)]
-            hi_b = hi[np.ix_(body, placed)]
             rp = g.pts[np.maximum(rows, 0)]
             d = np.linalg.norm(rp[:, :, None, :] - pos[placed][None, None], axis=3)
-            viol = (d < lo_b[None]) | (d > hi_b[None])  # NaN range (never co-visible): no test
+            # NaN range (never co-visible): no test
+            viol = (d < lo[np.ix_(body, placed)][None]) | (d > hi[np.ix_(body, placed)][None])
+            a_c = sd_all[np.ix_(body, placed)]
+            rigid = a_c <= p.link_sd_mm
+            dev = d - model.mean[np.ix_(body, placed)][None]
+            if rigid.any():
+                tight = np.abs(dev) > (p.tol_sd * a_c + p.tol_mm + p.link_mm)[None]
+                viol |= tight & rigid[None]
+                gauss = np.exp(-(dev**2) / (2.0 * (a_c**2 + p.score_sd_floor_mm**2))[None])
+                use = rigid[None] & present[:, :, None]
+                bonus = np.where(use, gauss, 0.0).sum(axis=(1, 2)) / max(int(rigid.sum()), 1)
             viol &= present[:, :, None]
             ok &= ~np.any(viol, axis=(1, 2))
         pick = np.flatnonzero(ok)
         if pick.size == 0:
             continue
-        r = int(pick[0])
+        r = int(pick[int(np.argmax(mt.score[pick] + bonus[pick]))])
         body_score[b] = mt.score[r]
+        done.append(b)
         for j, mk in enumerate(body):
             pt = int(rows[r, j])
             if pt >= 0:
                 assign[mk] = pt
                 pos[mk] = g.pts[pt]
-                used_by[pt] = int(mk)
+                owner[pt] = mk
+                is_placed[mk] = True
     n_consider = max(int(np.count_nonzero(consider)), 1)
     score = float(body_score[consider].sum() / n_consider)
     if _mirror_vote(model, pos, p) > 0:
@@ -511,14 +577,10 @@ def _mirror_vote(model: SubjectModel, pos: FloatArray, p: IdentifyParams) -> int
     if not full.any():
         return 0
     pts = np.nan_to_num(pos[slot[full]])
-    votes = 0
-    for k, g in enumerate(np.flatnonzero(full)):
-        proper, improper = _kabsch_rms(shapes[g], pts[k : k + 1], w[g : g + 1])
-        if proper[0] > improper[0] + p.mirror_margin_mm:
-            votes += 1
-        elif improper[0] > proper[0] + p.mirror_margin_mm:
-            votes -= 1
-    return votes
+    proper, improper = _kabsch_rms(shapes[full], pts, w[full])
+    mirrored = proper > improper + p.mirror_margin_mm
+    upright = improper > proper + p.mirror_margin_mm
+    return int(np.count_nonzero(mirrored)) - int(np.count_nonzero(upright))
 
 
 def _seeds(matches: list[_BodyMatches], usable: list[BoolArray], n: int) -> list[tuple[int, int]]:
@@ -540,12 +602,13 @@ def _fill(
     known_pos: FloatArray,
     taken: BoolArray,
     p: IdentifyParams,
-) -> None:
+) -> bool:
     """Give wanted, unplaced markers of a found subject the free point their rigid mates imply.
 
-    Updates ``h.assign`` and ``taken`` in place. Candidates come from the neighbour graph of one
-    mate; every mate's distance must match ``D`` within ``tol_sd·A + tol_mm``; markers take
-    points best-first (Eq. 5 over their mates), one point per marker.
+    Updates ``h.assign`` and ``taken`` in place; returns whether a marker was placed. Candidates
+    lie in the ring around one mate; every mate's distance must match ``D`` within
+    ``tol_sd·A + tol_mm``; markers take points best-first (Eq. 5 over their mates), one point
+    per marker.
     """
     pos = known_pos.copy()
     placed = h.assign >= 0
@@ -577,11 +640,14 @@ def _fill(
         best = int(np.argmax(sc))
         offers.append((float(sc[best]), int(m), int(cand[best])))
     offers.sort(key=lambda x: -x[0])
+    changed = False
     for score, mk, pt in offers:
         if score < p.min_body_score or taken[pt] or h.assign[mk] >= 0:
             continue
         h.assign[mk] = pt
         taken[pt] = True
+        changed = True
+    return changed
 
 
 def identify(
@@ -731,7 +797,9 @@ def identify(
     # 4. markers of found subjects whose bodies could not be matched (a mate was hidden)
     if p.fill_min_mates > 0:
         for k, h in chosen.items():
-            _fill(g, models[k], h, want[k], kpos[k], taken, p)
+            for _ in range(3):  # a filled marker can be the mate another one needs
+                if not _fill(g, models[k], h, want[k], kpos[k], taken, p):
+                    break
 
     subjects = []
     for k, model in enumerate(models):
