@@ -23,6 +23,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import linear_sum_assignment
 
+from mocaplabel.core.model import ModelParams, SubjectModel, fit_subject_model
 from mocaplabel.core.online import OnlineLabeler, OnlineParams, train_bodies
 from mocaplabel.core.registry import make_labeler
 from mocaplabel.core.structure import ClusterParams, pair_distance_stats
@@ -579,3 +580,86 @@ def _body_colours(n: int) -> list[tuple[float, float, float, float]]:
         light(2 * i + 1) for i in range(10) if i != 7
     ]
     return [tuple(float(c) for c in palette[i % len(palette)]) for i in range(n)]  # type: ignore[misc]
+
+
+# ================================================================ subject models ============
+def model_name(subject: str, recording: Recording) -> str:
+    """Model name of ``subject`` of ``recording``: the prefix, else the file's stem."""
+    if subject:
+        return subject
+    stem = Path(recording.source).stem if recording.source else ""
+    return stem.replace(":", "_") or "Subject"
+
+
+def train_models(
+    path: PathLike,
+    *,
+    subject: str | None = None,
+    frames: tuple[int | None, int | None] | None = None,
+    params: ModelParams | None = None,
+    name: str | None = None,
+) -> list[SubjectModel]:
+    """One :class:`~mocaplabel.core.model.SubjectModel` per subject of a labeled recording.
+
+    ``frames`` is a ``(start, stop)`` range like a slice; the default is the whole recording
+    (a model is trained on everything the subject did). ``subject`` keeps one subject prefix;
+    ``name`` renames the model (one subject only). Models are named by :func:`model_name`.
+    """
+    params = params or ModelParams()
+    rec = read(path)
+    labeled = np.flatnonzero(rec.labeled)
+    if labeled.size == 0:
+        raise InputError(f"{path}: no labeled (Subject:Marker) channels to train from")
+    rec = rec.select(labeled)
+    names = rec.subject_names()
+    if subject is not None:
+        if subject not in names:
+            raise InputError(
+                f"{path}: no subject {subject!r}; subjects: " + ", ".join(repr(n) for n in names)
+            )
+        names = (subject,)
+    if name is not None and len(names) > 1:
+        raise InputError(f"{path}: a model name needs one subject (--subject); found {names}")
+    start, stop = frames if frames is not None else (0, None)
+    start = 0 if start is None else start
+    stop = rec.n_frames if stop is None else min(stop, rec.n_frames)
+    if start < 0 or start >= rec.n_frames or stop - start < 3:
+        raise InputError(
+            f"{path}: frame range {start}:{stop} is empty, shorter than 3 frames or outside "
+            f"the recording's {rec.n_frames} frames"
+        )
+    out = []
+    for s in names:
+        sub = rec.subject(s).frames(start, stop)
+        window = sub.positions.copy()
+        window[~(sub.residuals >= 0)] = np.nan
+        out.append(
+            fit_subject_model(
+                window,
+                sub.marker_names,
+                name or model_name(s, rec),
+                rec.rate,
+                params,
+                source=Path(str(path)).name,
+                frames=(start, stop),
+            )
+        )
+    return out
+
+
+def model_paths(output: PathLike, models: list[SubjectModel]) -> list[Path]:
+    """Where ``train -o OUTPUT`` writes: ``OUTPUT`` for one model, ``OUTPUT-stem_Name.json``
+    (beside it) for each of several."""
+    out = Path(output)
+    if len(models) == 1:
+        return [out]
+    return [out.with_name(f"{out.stem}_{m.name}{out.suffix or '.json'}") for m in models]
+
+
+def format_model(model: SubjectModel, path: PathLike) -> str:
+    """One line describing a written model."""
+    return (
+        f"model: {path} ({model.name}: {model.n_markers} markers, {len(model.bodies)} rigid "
+        f"bodies, frames {model.frames[0]}:{model.frames[1]} of {model.source} at "
+        f"{model.rate:g} Hz)"
+    )
