@@ -400,12 +400,26 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
         type=_frame_range,
         metavar="A:B",
         help="training frames, a range like a Python slice (default: 0:50, the "
-        "first 50 frames, the paper's training window)",
+        "first 50 frames, the paper's training window; with -o: the whole recording)",
+    )
+    p.add_argument(
+        "-o",
+        "--output",
+        metavar="SUBJECT.json",
+        help="write a subject model file (docs/model-format.md) for `label --model`; with "
+        "several subjects and no --subject, one file per subject, named "
+        "SUBJECT_<Name>.json beside it",
+    )
+    p.add_argument(
+        "--name",
+        metavar="NAME",
+        help="subject name stored in the model (default: the subject prefix, or the "
+        "file name when labels have none); needs one subject",
     )
     p.add_argument(
         "--show",
         action="store_true",
-        help="print each subject's rigid bodies (default when --plot is not given)",
+        help="print each subject's rigid bodies (default when neither --plot nor -o is given)",
     )
     p.add_argument(
         "--plot",
@@ -445,9 +459,27 @@ def cmd_train(args: argparse.Namespace) -> int:
         params = ClusterParams(**overrides)
     except MocapLabelError as exc:
         raise ConfigError(str(exc)) from exc
-    summary = train_structure(
-        args.recording, subject=args.subject, frames=args.frames, params=params
-    )
+    if args.output:
+        from mocaplabel.core.model import ModelParams
+        from mocaplabel.io import write_model
+        from mocaplabel.jobs import format_model, model_paths, train_models
+
+        models = train_models(
+            args.recording,
+            subject=args.subject,
+            frames=args.frames,
+            params=ModelParams(cluster=params),
+            name=args.name,
+        )
+        for model, path in zip(models, model_paths(args.output, models), strict=True):
+            write_model(path, model)
+            _emit(format_model(model, path))
+        if not (args.show or args.plot):
+            return 0
+    elif args.name is not None:
+        raise ConfigError("--name names the model written by -o/--output")
+    frames = args.frames if args.frames is not None or not args.output else (0, None)
+    summary = train_structure(args.recording, subject=args.subject, frames=frames, params=params)
     if args.show or not args.plot:
         _emit(format_train_summary(summary))
     if args.plot:
@@ -483,7 +515,7 @@ COMMANDS: dict[str, Command] = {
         cmd_label,
     ),
     "train": Command(
-        "train and show subjects' structure models (rigid bodies) from a labeled recording",
+        "train subject models (rigid bodies; -o writes a model file) from a labeled recording",
         _configure_train,
         cmd_train,
     ),
