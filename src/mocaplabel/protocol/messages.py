@@ -317,10 +317,10 @@ class Frame:
     track_ids: NDArray[np.int32] | None = None
 
     def __post_init__(self) -> None:
-        check_name(self.session, "session")
         seq = _int(self.seq, "seq", 0, UINT32_MAX)
         _set(self, "seq", seq)
         try:
+            check_name(self.session, "session")
             points = _points(self.points, "points", max_rows=MAX_POINTS_PER_FRAME, finite=True)
             _set(self, "points", points)
             _set(self, "source_frame", _int(self.source_frame, "source_frame", -1, INT64_MAX))
@@ -569,10 +569,10 @@ class LabeledFrame:
     skipped: int = 0
 
     def __post_init__(self) -> None:
-        check_name(self.session, "session")
         seq = _int(self.seq, "seq", 0, UINT32_MAX)
         _set(self, "seq", seq)
         try:
+            check_name(self.session, "session")
             for name in ("source_frame", "source_time_us", "receive_time_us", "publish_time_us"):
                 _set(self, name, _int(getattr(self, name), name, -1, INT64_MAX))
             subjects = _tuple(self.subjects, "subjects", MAX_SUBJECTS)
