@@ -8,9 +8,11 @@ reason, workers stop.
 
 WebSocket messages are msgpack (binary frames) or JSON (text frames); replies use the format of
 the request, labeled frames the format asked for in ``Subscribe``. Replies: ``Open`` →
-``Opened`` once the labeling worker is ready; ``Subscribe`` → ``Subscribed``; ``Describe`` and
-``Reset`` → ``Description``; ``Close`` → ``Closed`` (also sent to the session's subscribers);
-``GetStats`` → ``Stats``; ``Frame`` and ``Unsubscribe`` → nothing unless wrong. Anything wrong
+``Opened`` once the labeling worker is ready; ``Subscribe`` → ``Subscribed``; ``Describe`` →
+``Description``; ``Close`` → ``Closed`` (also sent to the session's subscribers); ``GetStats``
+→ ``Stats``; ``Frame``, ``Unsubscribe`` and ``Reset`` → nothing unless wrong. ``Reset``
+restarts the labeler from the session's labeled first frame once the frame in the worker is
+done; frames waiting are discarded. Anything wrong
 → ``Error`` saying what. UDP datagrams carry one msgpack ``Frame`` each; bad ones are counted
 and logged (rate-limited), never answered.
 """
@@ -22,6 +24,7 @@ import contextlib
 import itertools
 import logging
 import signal
+import socket
 import time
 from collections.abc import Callable
 from typing import Any, ClassVar
@@ -63,6 +66,8 @@ log = logging.getLogger("mocaplabel.server")
 #: Close code and reason sent to WebSocket clients when the server stops.
 SHUTDOWN_CODE = 1001
 SHUTDOWN_REASON = "server shutting down"
+#: Receive buffer asked for the UDP socket (the kernel may cap it at net.core.rmem_max).
+UDP_RECEIVE_BUFFER = 4 * 1024 * 1024
 
 
 def open_from_models(msg: Open) -> Error:
@@ -128,7 +133,7 @@ class Server:
         self.counters: dict[str, int] = dict.fromkeys(
             (
                 "udp_datagrams",
-                "udp_rejected",
+                "datagrams_rejected",
                 "ws_messages",
                 "ws_rejected",
                 "ws_connections_total",
@@ -168,6 +173,10 @@ class Server:
             lambda: _UdpProtocol(self), local_addr=(cfg.host, cfg.udp_port)
         )
         self._udp = transport
+        with contextlib.suppress(OSError, AttributeError):  # best effort: absorb bursts
+            transport.get_extra_info("socket").setsockopt(
+                socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER
+            )
         self._ws = await serve(
             self._handle,
             cfg.host,
@@ -233,7 +242,9 @@ class Server:
     def stats(self, session: str | None = None) -> dict[str, int | float]:
         """Counters of one session, or of the whole server (``session`` None)."""
         if session is not None:
-            return self.sessions[session].stats()
+            values = self.sessions[session].stats()
+            values["osc_targets"] = len(self.config.osc_targets)
+            return values
         values: dict[str, int | float] = dict(self.counters)
         totals = dict.fromkeys(
             (
@@ -255,7 +266,9 @@ class Server:
                 totals[key] += int(st[key])
             samples.extend(s.latency_samples())
         values.update(totals)
-        values["frames_rejected"] += self.counters["udp_rejected"] + self.counters["ws_rejected"]
+        values["frames_rejected"] += (
+            self.counters["datagrams_rejected"] + self.counters["ws_rejected"]
+        )
         values["sessions"] = len(self.sessions)
         values["connections"] = len(self._connections)
         values["subscribers"] = sum(len(c.subscriptions) for c in self._connections.values())
@@ -344,7 +357,7 @@ class Server:
                     msg.seq,
                 )
         except ProtocolError as exc:
-            self.counters["udp_rejected"] += 1
+            self.counters["datagrams_rejected"] += 1
             self._udp_log.warning("bad UDP datagram from %s:%s: %s", addr[0], addr[1], exc)
             return
         if not session.submit(msg, receive_us):
@@ -644,7 +657,6 @@ class Server:
                 session=session.name,
             )
             return
-        await self._reply(conn, self._description(session), as_json)
 
     async def _ws_close(self, conn: _Connection, msg: Any, as_json: bool, receive_us: int) -> None:
         name = msg.session
