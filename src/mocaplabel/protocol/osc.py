@@ -17,6 +17,7 @@ flags are then packed in the same big-endian layout, vectorised); datagrams are 
 
 from __future__ import annotations
 
+import functools
 import struct
 from collections.abc import Mapping, Sequence
 from typing import Any, Literal, TypeAlias
@@ -109,9 +110,16 @@ def build_message(address: str, args: Sequence[tuple[Any, str]]) -> bytes:
         raise _bad(f"cannot build OSC message {address!r}: {exc}") from exc
 
 
+def _element(message: bytes) -> bytes:
+    """A bundle element: the message's big-endian int32 size, then the message."""
+    return struct.pack(">i", len(message)) + message
+
+
+@functools.lru_cache(maxsize=16384)
 def _template(address: str) -> bytes:
-    """Address and ``,fffi`` type tags of a marker message (its dgram without the 16 arg bytes)."""
-    return build_message(address, [(0.0, "f"), (0.0, "f"), (0.0, "f"), (0, "i")])[:-16]
+    """A marker message's bundle element without its 16 argument bytes: the element size, the
+    address and the ``,fffi`` type tags."""
+    return _element(build_message(address, [(0.0, "f"), (0.0, "f"), (0.0, "f"), (0, "i")]))[:-16]
 
 
 class OscEncoder:
@@ -166,15 +174,17 @@ class OscEncoder:
             self._templates[key] = templates
         return templates
 
-    def _head_messages(self, frame: LabeledFrame) -> list[bytes]:
-        """The header message, then one message per visible marker, in subject order."""
+    def _head_elements(self, frame: LabeledFrame) -> list[bytes]:
+        """Bundle elements of the header, then of every visible marker, in subject order."""
         session = frame.session
         number = frame_number(frame)
         hi, lo = split_time(frame_time_us(frame))
         out = [
-            build_message(
-                f"/mocap/{session}/frame",
-                [(number, "i"), (hi, "i"), (lo, "i"), (len(frame.subjects), "i")],
+            _element(
+                build_message(
+                    f"/mocap/{session}/frame",
+                    [(number, "i"), (hi, "i"), (lo, "i"), (len(frame.subjects), "i")],
+                )
             )
         ]
         for subject in frame.subjects:
@@ -197,9 +207,9 @@ class OscEncoder:
 
         Raises ProtocolError TOO_LARGE only if a single message cannot fit in a datagram.
         """
-        messages = self._head_messages(frame)
+        elements = self._head_elements(frame)
         end = build_message(f"/mocap/{frame.session}/frame/end", [(frame_number(frame), "i")])
-        return _pack(messages, end, frame, self)
+        return _pack(elements, _element(end), frame, self)
 
 
 def _unlabeled_message(
@@ -222,8 +232,9 @@ def _padded_string_size(text: str) -> int:
 
 
 def _pack(
-    messages: list[bytes], end: bytes, frame: LabeledFrame, encoder: OscEncoder
+    elements: list[bytes], end: bytes, frame: LabeledFrame, encoder: OscEncoder
 ) -> list[bytes]:
+    """Pack bundle elements greedily into datagrams of at most ``encoder.profile`` bytes."""
     profile = encoder.profile
     capacity = profile - len(BUNDLE_HEADER)
     datagrams: list[bytes] = []
@@ -236,21 +247,30 @@ def _pack(
             datagrams.append(BUNDLE_HEADER + b"".join(current))
         current, used = [], 0
 
-    def add(message: bytes) -> None:
+    def too_large(size: int) -> ProtocolError:
+        return _bad(
+            f"an OSC message of {size - 4} bytes cannot fit a {profile}-byte datagram",
+            ErrorCode.TOO_LARGE,
+        )
+
+    def add(element: bytes) -> None:
         nonlocal used
-        size = 4 + len(message)
+        size = len(element)
         if size > capacity:
-            raise _bad(
-                f"an OSC message of {len(message)} bytes cannot fit a {profile}-byte datagram",
-                ErrorCode.TOO_LARGE,
-            )
+            raise too_large(size)
         if used + size > capacity:
             flush()
-        current.append(struct.pack(">i", len(message)) + message)
+        current.append(element)
         used += size
 
-    for message in messages:
-        add(message)
+    for element in elements:  # inlined add(): this loop runs once per visible marker
+        size = len(element)
+        if used + size > capacity:
+            if size > capacity:
+                raise too_large(size)
+            flush()
+        current.append(element)
+        used += size
     u = frame.unlabeled.shape[0]
     if encoder.include_unlabeled and u:
         address = f"/mocap/{frame.session}/unlabeled"
@@ -270,8 +290,10 @@ def _pack(
                 fits = per_full
             stop = min(u, first + fits)
             add(
-                _unlabeled_message(
-                    address, first, u, xyz[first:stop], frame.unlabeled_ids[first:stop]
+                _element(
+                    _unlabeled_message(
+                        address, first, u, xyz[first:stop], frame.unlabeled_ids[first:stop]
+                    )
                 )
             )
             first = stop
