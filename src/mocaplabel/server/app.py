@@ -242,9 +242,9 @@ class Server:
     def stats(self, session: str | None = None) -> dict[str, int | float]:
         """Counters of one session, or of the whole server (``session`` None)."""
         if session is not None:
-            values = self.sessions[session].stats()
-            values["osc_targets"] = len(self.config.osc_targets)
-            return values
+            one = self.sessions[session].stats()
+            one["osc_targets"] = len(self.config.osc_targets)
+            return one
         values: dict[str, int | float] = dict(self.counters)
         totals = dict.fromkeys(
             (
