@@ -70,8 +70,10 @@ class IdentifyParams:
     of a found subject left without a point (its bodies could not be matched, e.g. a body-mate
     was occluded) takes the free point that fits its distances to at least ``fill_min_mates``
     placed markers whose ``A`` to it is at most ``fill_sd_mm`` (0 mates disables).
-    ``link_sd_mm``, ``link_mm``: pairs across bodies with ``A`` at most ``link_sd_mm`` are
-    rigid links, held to ``tol_sd·A + tol_mm + link_mm`` (the bodies' own test, a little wider).
+    ``link_sd_mm``, ``link_mm``, ``link_min_share``: pairs across bodies with ``A`` at most
+    ``link_sd_mm`` are rigid links; a body match is kept when at least ``link_min_share`` of its
+    links to placed markers lie within ``tol_sd·A + tol_mm + link_mm`` of ``D`` (links are as
+    rigid as the training motion made them, so a new motion may break a few).
     """
 
     tol_sd: float = 3.0
@@ -90,7 +92,8 @@ class IdentifyParams:
     mirror_margin_mm: float = 3.0
     fill_sd_mm: float = 15.0
     link_sd_mm: float = 15.0
-    link_mm: float = 5.0
+    link_mm: float = 20.0
+    link_min_share: float = 0.5
     fill_min_mates: int = 2
 
     def __post_init__(self) -> None:
@@ -500,14 +503,16 @@ def _grow(
             a_c = sd_all[np.ix_(body, placed)]
             rigid = a_c <= p.link_sd_mm
             dev = d - model.mean[np.ix_(body, placed)][None]
-            if rigid.any():
-                tight = np.abs(dev) > (p.tol_sd * a_c + p.tol_mm + p.link_mm)[None]
-                viol |= tight & rigid[None]
-                gauss = np.exp(-(dev**2) / (2.0 * (a_c**2 + p.score_sd_floor_mm**2))[None])
-                use = rigid[None] & present[:, :, None]
-                bonus = np.where(use, gauss, 0.0).sum(axis=(1, 2)) / max(int(rigid.sum()), 1)
             viol &= present[:, :, None]
             ok &= ~np.any(viol, axis=(1, 2))
+            if rigid.any():
+                use = rigid[None] & present[:, :, None]
+                fits = np.abs(dev) <= (p.tol_sd * a_c + p.tol_mm + p.link_mm)[None]
+                n_use = np.maximum(use.sum(axis=(1, 2)), 1)
+                share = np.where(use, fits, False).sum(axis=(1, 2)) / n_use
+                ok &= (share >= p.link_min_share) | ~np.any(use, axis=(1, 2))
+                gauss = np.exp(-(dev**2) / (2.0 * (a_c**2 + p.score_sd_floor_mm**2))[None])
+                bonus = np.where(use, gauss, 0.0).sum(axis=(1, 2)) / max(int(rigid.sum()), 1)
         pick = np.flatnonzero(ok)
         if pick.size == 0:
             continue
