@@ -33,13 +33,13 @@ def small_scene(n_subjects: int = 2) -> Scene:
 
 
 def open_msg(scene: Scene, name: str, mode: str = "lossless", **kw: Any) -> Open:
+    kw.setdefault("train_frames", TRAIN)
     return Open(
         name,
         scene.rate,
         mode=mode,  # type: ignore[arg-type]
         labels=scene.labels,
         first_points=scene.first_frame().astype(np.float32),
-        train_frames=TRAIN,
         **kw,
     )
 

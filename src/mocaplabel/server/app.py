@@ -298,7 +298,7 @@ class Server:
     def _on_labeled(self, session: Session, frame: LabeledFrame) -> None:
         if session.subscribers:
             publish(frame, session.subscribers.values())
-        self._osc.publish(frame, session.units)
+        self._osc.publish(frame, session.units, session.subjects)
 
     def _on_failed(self, session: Session, reason: str) -> None:
         self.counters["sessions_failed"] += 1
@@ -322,6 +322,7 @@ class Server:
         session = self.sessions.pop(name, None)
         if session is None:
             return
+        self._osc.forget(name)
         for key, value in session.stats().items():
             if key.startswith("frames_") and isinstance(value, int):
                 self._closed_totals[key] = self._closed_totals.get(key, 0) + value
@@ -516,6 +517,14 @@ class Server:
             return Error(
                 ErrorCode.OVERLOADED,
                 f"too many sessions (limit {self.config.max_sessions})",
+                session=name,
+            )
+        first = msg.first_points
+        if first is not None and not np.any(np.all(np.isfinite(first), axis=1)):
+            return Error(
+                ErrorCode.BAD_OPEN,
+                "first_points has no visible marker (every row is NaN): the labeler needs a "
+                "labeled first frame",
                 session=name,
             )
         if msg.labeler not in labeler_names():

@@ -1,7 +1,8 @@
 """OSC output: every labeled frame, as design §3's bundles, to each configured ``host:port``.
 
-The datagrams are built by :func:`mocaplabel.protocol.osc.osc_datagrams` (python-osc builders,
-split to the profile's size, in the chosen axis/unit preset) and sent from a non-blocking UDP
+The datagrams are built by :class:`mocaplabel.protocol.osc.OscEncoder` (one per session, so
+address templates are cached; python-osc builders, split to the profile's size, in the chosen
+axis/unit preset) and sent from a non-blocking UDP
 socket: a full socket buffer or an unreachable target costs a counted drop, never a wait.
 """
 
@@ -15,8 +16,8 @@ import time
 from dataclasses import dataclass
 
 from mocaplabel.errors import ConfigError, MocapLabelError
-from mocaplabel.protocol.messages import LabeledFrame
-from mocaplabel.protocol.osc import osc_datagrams
+from mocaplabel.protocol.messages import LabeledFrame, SubjectInfo
+from mocaplabel.protocol.osc import OscEncoder
 from mocaplabel.server.config import parse_target
 
 log = logging.getLogger("mocaplabel.server.osc")
@@ -72,6 +73,7 @@ class OscPublisher:
         self.profile = profile
         self.include_unlabeled = include_unlabeled
         self._targets: list[_Target] = []
+        self._encoders: dict[str, OscEncoder] = {}
         self.datagrams_sent = 0
         self.send_errors = 0
         self.frames_failed = 0
@@ -99,18 +101,22 @@ class OscPublisher:
                 self.profile,
             )
 
-    def publish(self, frame: LabeledFrame, units: str) -> None:
-        """Send one labeled frame (``units``: the session's units) to every target."""
+    def publish(self, frame: LabeledFrame, units: str, subjects: tuple[SubjectInfo, ...]) -> None:
+        """Send one labeled frame to every target (``units``: the session's; ``subjects``: its
+        marker names, from which the addresses are made)."""
         if not self._targets:
             return
         try:
-            datagrams = osc_datagrams(
-                frame,
-                preset=self.preset,  # type: ignore[arg-type]  # checked by ServerConfig
-                units=units,
-                profile=self.profile,
-                include_unlabeled=self.include_unlabeled,
-            )
+            encoder = self._encoders.get(frame.session)
+            if encoder is None:
+                encoder = self._encoders[frame.session] = OscEncoder(
+                    subjects,
+                    preset=self.preset,  # type: ignore[arg-type]  # checked by ServerConfig
+                    units=units,
+                    profile=self.profile,
+                    include_unlabeled=self.include_unlabeled,
+                )
+            datagrams = encoder.datagrams(frame)
         except MocapLabelError as exc:
             self.frames_failed += 1
             self._errors.warning(
@@ -126,6 +132,10 @@ class OscPublisher:
                     self._errors.warning("OSC send to %s failed: %s", target.text, exc)
                 else:
                     self.datagrams_sent += 1
+
+    def forget(self, session: str) -> None:
+        """Drop the cached encoder of a closed session."""
+        self._encoders.pop(session, None)
 
     def close(self) -> None:
         for target in self._targets:
