@@ -335,6 +335,40 @@ def test_nan_and_inf_in_json() -> None:
     rejects(text.replace("1.0,2.0,3.0", "1.0,1e39,3.0"), ErrorCode.BAD_POINTS)  # float32 overflow
 
 
+def test_json_integers_beyond_the_float_range() -> None:
+    big = "1" + "0" * 400
+    text = encode_json(frame())
+    rejects(text.replace("1.0,2.0,3.0", f"{big},2.0,3.0"), ErrorCode.BAD_POINTS)
+    rejects(text.replace("1.0,2.0,3.0", f"-{big},2.0,3.0"), ErrorCode.BAD_POINTS)
+    desc = encode_json(Description("s", 10.0, "realtime", ()))
+    rejects(desc.replace('"rate":10.0', f'"rate":{big}'), ErrorCode.BAD_FIELD)
+    lf = encode_json(doc_examples.EXAMPLES["labeled_frame"]())
+    rejects(
+        lf.replace('"confidence":[0.75,0.0]', f'"confidence":[{big},0.0]'), ErrorCode.BAD_POINTS
+    )
+    stats = encode_json(Stats(None, {"a": 1}))
+    rejects(stats.replace('"a":1', f'"a":{big}'), ErrorCode.BAD_FIELD)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        '{"v":1,"type":"close","session":"a\\ud800"}',
+        '{"v":1,"type":"stats","values":{"a\\ud800":1}}',
+        '{"v":1,"type":"open","session":"s","rate":1,"models":["\\ud800"]}',
+    ],
+)
+def test_json_lone_surrogates_are_bad_fields(text: str) -> None:
+    rejects(text, ErrorCode.BAD_FIELD)
+
+
+def test_free_text_with_lone_surrogates_is_replaced() -> None:
+    err = decode_json('{"v":1,"type":"error","code":1,"message":"a\\ud800","session":"\\udfff"}')
+    assert err == Error(ErrorCode.BAD_MESSAGE, "a?", None, "?")
+    closed = Closed("s", "bye \udfff")
+    assert closed.reason == "bye ?" and messages_equal(decode(encode(closed)), closed)
+
+
 def test_json_wrong_types() -> None:
     text = encode_json(frame())
     rejects(text.replace('"seq":5', '"seq":5.0'), ErrorCode.BAD_FIELD)

@@ -325,6 +325,11 @@ def _json_number(value: object, what: str, *, integer: bool, allow_null: bool) -
         _expect(value, int, what, "an integer")
     else:
         _expect(value, int | float, what, "a number")
+        if isinstance(value, int):
+            try:
+                return float(value)
+            except OverflowError:  # an integer literal beyond the float range
+                return math.inf if value > 0 else -math.inf
     assert isinstance(value, int | float)
     return value
 

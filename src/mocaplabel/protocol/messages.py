@@ -93,12 +93,17 @@ def check_name(value: object, what: str, *, allow_colon: bool = True) -> str:
 
 
 def _text(value: object, what: str, *, limit: int = MAX_TEXT_BYTES, truncate: bool = False) -> str:
+    """``value`` if it is a string of at most ``limit`` UTF-8 bytes. With ``truncate`` (free
+    text the server writes), longer text is cut and lone surrogates are replaced instead."""
     if not isinstance(value, str):
         raise _bad(f"{what} must be a string, got {type(value).__name__}")
     try:
         encoded = value.encode("utf-8")
     except UnicodeEncodeError as exc:
-        raise _bad(f"{what} is not valid Unicode") from exc
+        if not truncate:
+            raise _bad(f"{what} is not valid Unicode") from exc
+        encoded = value.encode("utf-8", "replace")  # lone surrogates become "?"
+        value = encoded.decode("utf-8")
     if len(encoded) > limit:
         if truncate:
             return encoded[:limit].decode("utf-8", "ignore")
@@ -120,7 +125,10 @@ def _int(value: object, what: str, low: int, high: int) -> int:
 def _float(value: object, what: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
         raise _bad(f"{what} must be a number, got {type(value).__name__}")
-    return float(value)
+    try:
+        return float(value)
+    except OverflowError:  # an integer beyond the float range
+        return math.inf if value > 0 else -math.inf
 
 
 def _choice(value: object, what: str, choices: tuple[str, ...]) -> str:
@@ -638,7 +646,7 @@ def _stats_values(value: object) -> Mapping[str, int | float]:
                 f"stats key {key!r} must be a non-empty string of at most "
                 f"{2 * MAX_NAME_LENGTH} bytes"
             )
-        if _STAT_KEY.match(key) is None:
+        if _STAT_KEY.match(key) is None or not key.isprintable():
             raise _bad(
                 f"stats key {key!r} must start with a-z and hold no whitespace or OSC syntax"
             )
