@@ -80,6 +80,14 @@ def instance_name(name: str, k: int) -> str:
 
 
 def _readonly(a: npt.ArrayLike, dtype: type, shape: tuple[int, ...], what: str) -> Any:
+    if (
+        isinstance(a, np.ndarray)
+        and a.dtype == dtype
+        and a.shape == shape
+        and not a.flags.writeable
+        and a.flags.owndata
+    ):
+        return a  # already validated and frozen (e.g. by renamed): share, do not copy
     try:
         arr: npt.NDArray[Any] = np.array(a, dtype=dtype)
     except (TypeError, ValueError) as exc:

@@ -1,0 +1,247 @@
+"""Automatic identification from subject models: any pose, several people, ghosts, mirrors."""
+
+from __future__ import annotations
+
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mocaplabel.core.identify import Identification, IdentifyParams, identify, label_points
+from mocaplabel.core.model import SubjectModel, fit_subject_model
+from mocaplabel.errors import InputError
+from mocaplabel.io.recording import split_label
+from mocaplabel.sim.scene import Scene
+from mocaplabel.sim.synthetic import synthetic_subject
+from tests.conftest import require_shared
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@cache
+def ada_recording() -> FloatArray:
+    return synthetic_subject("Ada", "mix", n_frames=900, seed=1).positions
+
+
+@cache
+def ada() -> SubjectModel:
+    rec = synthetic_subject("Ada", "mix", n_frames=900, seed=1)
+    return fit_subject_model(rec.positions, rec.marker_names, "Ada", rec.rate)
+
+
+def shuffled(x: FloatArray, seed: int) -> tuple[FloatArray, npt.NDArray[np.intp]]:
+    """Points in random order and, per marker, the index of its point."""
+    perm = np.random.default_rng(seed).permutation(x.shape[0])
+    return x[perm], np.argsort(perm)
+
+
+def test_single_subject_any_rigid_motion() -> None:
+    """Every marker is found in any orientation and position, from no labeled frame."""
+    model = ada()
+    for k, t in enumerate([40, 300, 610, 880]):
+        rot = Rotation.random(random_state=k).as_matrix()
+        x = ada_recording()[t] @ rot.T + np.array([3000.0, -2000.0, 500.0]) * k
+        pts, where = shuffled(x, k)
+        found = identify([model], pts).subjects[0]
+        assert np.array_equal(found.assign, where), f"frame {t}"
+        assert found.found and found.score > 0.8
+        assert np.all(found.body_found)
+
+
+def test_missing_markers_and_ghosts() -> None:
+    """Hidden markers are left unassigned; ghosts near the body are not taken."""
+    model = ada()
+    rng = np.random.default_rng(5)
+    x = ada_recording()[450]
+    hidden = np.array([2, 17, 30])
+    keep = np.setdiff1d(np.arange(45), hidden)
+    ghosts = x[rng.choice(45, 6)] + rng.normal(0.0, 40.0, (6, 3))
+    pts = np.concatenate([x[keep], ghosts])
+    found = identify([model], pts).subjects[0]
+    assert np.all(found.assign[hidden] == -1)
+    assert np.array_equal(found.assign[keep], np.arange(keep.size))
+    assert not np.any(found.assign >= keep.size)  # no ghost labeled
+
+
+def test_mirrored_subject_is_rejected() -> None:
+    """Distances cannot tell a subject from its mirror image; the template's handedness can."""
+    model = ada()
+    for t in (100, 500):
+        pts = ada_recording()[t] * np.array([-1.0, 1.0, 1.0])
+        found = identify([model], pts).subjects[0]
+        assert not found.found
+
+
+def test_two_instances_of_one_model() -> None:
+    """--count 2: one model, two people wearing the marker set; both found, points disjoint."""
+    model = ada()
+    a = ada_recording()[200]
+    b = ada_recording()[700] + np.array([1500.0, 300.0, 0.0])
+    pts, where = shuffled(np.concatenate([a, b]), 7)
+    twins = model.instances(2)
+    ident = identify(twins, pts)
+    got = {tuple(s.assign) for s in ident.subjects}
+    assert got == {tuple(where[:45]), tuple(where[45:])}
+    labels = label_points(twins, ident)
+    assert sum(x is not None for x in labels) == 90
+    assert {split_label(x)[0] for x in labels if x} == {"Ada", "Ada_2"}
+
+
+def test_exclude_wanted_and_known_reacquire_one_body() -> None:
+    """Re-acquisition: one lost body is found given the tracked markers; nothing else moves."""
+    model = ada()
+    x = ada_recording()[333]
+    pts, where = shuffled(x, 3)
+    body = list(model.bodies[5])
+    wanted = np.zeros(45, dtype=bool)
+    wanted[body] = True
+    known = x.copy()
+    known[body] = np.nan
+    exclude = np.ones(45, dtype=bool)
+    exclude[where[body]] = False
+    found = identify([model], pts, exclude=exclude, wanted=[wanted], known=[known]).subjects[0]
+    assert np.array_equal(found.assign[body], where[body])
+    assert np.all(found.assign[~wanted] == -1)
+
+
+def test_known_markers_pick_the_right_person() -> None:
+    """With two people of one model, the tracked markers decide whose body a lost one is."""
+    model = ada()
+    a = ada_recording()[200]
+    b = ada_recording()[200] + np.array([700.0, 0.0, 0.0])  # same pose, 0.7 m apart
+    pts = np.concatenate([a, b])
+    body = list(model.bodies[3])
+    wanted = np.zeros(45, dtype=bool)
+    wanted[body] = True
+    known = b.copy()
+    known[body] = np.nan
+    exclude = np.ones(90, dtype=bool)
+    exclude[body] = False
+    exclude[45 + np.array(body)] = False
+    found = identify([model], pts, exclude=exclude, wanted=[wanted], known=[known]).subjects[0]
+    assert np.array_equal(found.assign[body], 45 + np.array(body))
+
+
+def test_nothing_to_find() -> None:
+    model = ada()
+    empty = identify([model], np.zeros((0, 3)))
+    assert not empty.subjects[0].found and empty.taken().shape == (0,)
+    noise = np.random.default_rng(0).uniform(-2000, 2000, (60, 3))
+    assert identify([model], noise).subjects[0].n_found < 10
+
+
+def test_bad_arguments() -> None:
+    model = ada()
+    with pytest.raises(InputError, match=r"\(P, 3\)"):
+        identify([model], np.zeros((4, 2)))
+    with pytest.raises(InputError, match="exclude"):
+        identify([model], np.zeros((4, 3)), exclude=np.zeros(3, dtype=bool))
+    with pytest.raises(InputError, match="wanted"):
+        identify([model], np.zeros((4, 3)), wanted=[np.ones(3, dtype=bool)])
+    with pytest.raises(InputError, match="known"):
+        identify([model], np.zeros((4, 3)), known=[])
+    with pytest.raises(InputError):
+        IdentifyParams(tol_mm=0.0)
+
+
+def scene_models(scene: Scene) -> list[SubjectModel]:
+    """One model per scene subject, trained on its true trajectories."""
+    out = []
+    subj = scene.marker_subject
+    for k, name in enumerate(scene.subjects):
+        idx = np.flatnonzero(subj == k)
+        markers = [split_label(scene.labels[i])[1] for i in idx]
+        out.append(fit_subject_model(scene.truth[:, idx], markers, name, scene.rate))
+    return out
+
+
+def cold_start_accuracy(
+    scene: Scene, models: list[SubjectModel], frames: npt.NDArray[np.intp]
+) -> tuple[float, float, int]:
+    """Share of real points labeled right, share labeled wrong, subjects found (all frames)."""
+    subj = scene.marker_subject
+    offset = [int(np.flatnonzero(subj == k)[0]) for k in range(len(models))]
+    right = wrong = total = found = 0
+    for t in frames:
+        truth = scene.frame_truth(int(t))
+        ident: Identification = identify(models, scene.frame(int(t)))
+        label = np.full(truth.size, -1)
+        for k, s in enumerate(ident.subjects):
+            ok = s.assign >= 0
+            label[s.assign[ok]] = offset[k] + np.flatnonzero(ok)
+            found += s.found
+        real = truth >= 0
+        total += int(real.sum())
+        right += int(np.sum(label[real] == truth[real]))
+        wrong += int(np.sum((label[real] >= 0) & (label[real] != truth[real])))
+    return right / total, wrong / total, found
+
+
+def test_five_synthetic_people_close_together() -> None:
+    """5 people meeting (350 mm apart), 1 ghost/frame, 3 % occluded: ≥ 98 % right, ≤ 0.5 % wrong."""
+    from mocaplabel.sim.presets import synthetic_scene
+
+    scene = synthetic_scene(5, n_frames=600, seed=3)
+    models = scene_models(scene)
+    frames = np.linspace(100, scene.n_frames - 1, 6).astype(np.intp)
+    right, wrong, found = cold_start_accuracy(scene, models, frames)
+    assert found == 5 * frames.size
+    assert right >= 0.98
+    assert wrong <= 0.005
+
+
+def test_cmu_hdm05_cold_start() -> None:
+    """The five real CMU/HDM05 performers, per-frame cold start: ≥ 95 % right, ≤ 2 % wrong."""
+    from mocaplabel.sim.presets import named_scene
+
+    scene = named_scene("cmu-hdm05", require_shared(), n_frames=600, seed=0)
+    models = scene_models(scene)
+    frames = np.linspace(100, scene.n_frames - 1, 5).astype(np.intp)
+    right, wrong, found = cold_start_accuracy(scene, models, frames)
+    assert found == 5 * frames.size
+    assert right >= 0.95
+    assert wrong <= 0.02
+
+
+def _labeled(path: Path) -> tuple[FloatArray, tuple[str, ...], float]:
+    from mocaplabel.io import read
+
+    rec = read(path)
+    rec = rec.select(np.flatnonzero(rec.labeled))
+    pos = rec.positions.copy()
+    pos[~(rec.residuals >= 0)] = np.nan
+    return pos, rec.marker_names, rec.rate
+
+
+def _frames_identified(
+    model: SubjectModel, pos: FloatArray, frames: npt.NDArray[np.intp]
+) -> tuple[float, float]:
+    """Share of points right over the frames and share of frames fully right (one subject)."""
+    right = total = full = 0
+    for k, t in enumerate(frames):
+        seen = np.flatnonzero(np.all(np.isfinite(pos[t]), axis=1))
+        pts, where = shuffled(pos[t, seen], k)
+        s = identify([model], pts).subjects[0]
+        ok = int(np.sum(s.assign[seen] == where))
+        right += ok
+        total += seen.size
+        full += ok == seen.size
+    return right / total, full / frames.size
+
+
+def test_clouthier62_model_identifies_the_subject() -> None:
+    """Model from the whole Clouthier recording: single frames of it are identified (≥ 99 %);
+    a model from its second half (prone) on frames of the first (kneeling), another motion of
+    the same person and marker set: ≥ 80 % of points right."""
+    pos, markers, rate = _labeled(require_shared() / "clouthier62_KneeltoProne01.c3d")
+    whole = fit_subject_model(pos, markers, "C62", rate)
+    frames = np.linspace(0, pos.shape[0] - 1, 12).astype(np.intp)
+    right, full = _frames_identified(whole, pos, frames)
+    assert right >= 0.99 and full >= 0.75
+    half = pos.shape[0] // 2
+    second = fit_subject_model(pos[half:], markers, "C62", rate)
+    right, _ = _frames_identified(second, pos, np.linspace(0, half - 1, 12).astype(np.intp))
+    assert right >= 0.8
