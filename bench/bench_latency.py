@@ -1,0 +1,249 @@
+"""End-to-end latency of the streaming server: frame sent → labeled frame received, over loopback.
+
+A real ``mocaplabel serve`` process (started here on free ports) labels a synthetic scene
+(``mocaplabel.sim.presets.synthetic_scene``, 5 subjects of 45 markers by default, 120 Hz, default
+degradation) streamed in real time — each frame sent at its capture time — in ``realtime`` mode,
+as a capture system would. The client here sends every frame (over UDP, then in a second session
+over WebSocket) and subscribes over WebSocket (msgpack); the latency of a frame is the client's
+:func:`time.perf_counter` from just before the send to the arrival of its labeled frame. The
+frames of the labeler's bootstrap (closest-point tracking and the training call) are reported
+apart from the frames after training. The server's own view (receive → publish, its ``stats``)
+and the frames it skipped because the labeler was behind are reported too.
+
+From the repository root: ``python bench/bench_latency.py [--subjects 5] [--frames 1200]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import re
+import socket
+import sys
+import time
+from collections.abc import AsyncIterator, Sequence
+from typing import Any
+
+import numpy as np
+
+from mocaplabel.protocol import codec
+from mocaplabel.protocol.messages import (
+    Close,
+    Frame,
+    GetStats,
+    LabeledFrame,
+    Open,
+    Opened,
+    Stats,
+    Subscribe,
+    Subscribed,
+)
+from mocaplabel.sim.presets import synthetic_scene
+from mocaplabel.sim.scene import Scene
+
+SUBJECTS = 5
+N_FRAMES = 1200
+RATE = 120.0
+TRAIN_FRAMES = 50
+TIMEOUT_S = 120.0
+
+
+@contextlib.asynccontextmanager
+async def serve() -> AsyncIterator[tuple[int, int]]:
+    """A ``mocaplabel serve`` process on free loopback ports: yields (udp_port, ws_port)."""
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "mocaplabel",
+        "serve",
+        "--udp-port",
+        "0",
+        "--ws-port",
+        "0",
+        "--stats-interval",
+        "0",
+        stdout=asyncio.subprocess.PIPE,
+    )
+    try:
+        assert proc.stdout is not None
+        line = (await asyncio.wait_for(proc.stdout.readline(), TIMEOUT_S)).decode()
+        found = re.search(r"UDP [\d.]+:(\d+), WebSocket ws://[\d.]+:(\d+)", line)
+        if found is None:
+            raise RuntimeError(f"unexpected start-up line from mocaplabel serve: {line!r}")
+        yield int(found.group(1)), int(found.group(2))
+    finally:
+        if proc.returncode is None:
+            proc.terminate()
+            await asyncio.wait_for(proc.wait(), TIMEOUT_S)
+
+
+async def run_session(
+    scene: Scene, transport: str, udp_port: int, ws_port: int, frames: int
+) -> dict[str, Any]:
+    """Stream ``frames`` frames in real time; latencies (ms) of the frames that came back."""
+    from websockets.asyncio.client import connect
+
+    name = f"bench-{transport}"
+    sent: dict[int, float] = {}
+    back: dict[int, float] = {}
+    async with connect(f"ws://127.0.0.1:{ws_port}", max_size=None) as ws:
+
+        async def request(msg: Any, kind: type) -> Any:
+            await ws.send(codec.encode(msg))
+            data = await asyncio.wait_for(ws.recv(), TIMEOUT_S)
+            reply = codec.decode_json(data) if isinstance(data, str) else codec.decode(data)
+            if not isinstance(reply, kind):
+                raise RuntimeError(f"expected {kind.__name__}, got {reply!r}")
+            return reply
+
+        await request(
+            Open(
+                name,
+                scene.rate,
+                mode="realtime",
+                labels=scene.labels,
+                first_points=scene.first_frame().astype(np.float32),
+                train_frames=TRAIN_FRAMES,
+            ),
+            Opened,
+        )
+        await request(Subscribe(name), Subscribed)
+        payloads = [
+            codec.encode(
+                Frame(
+                    name,
+                    t,
+                    scene.frame(t).astype(np.float32),
+                    source_frame=t,
+                    source_time_us=int(t * 1e6 / scene.rate),
+                )
+            )
+            for t in range(1, frames + 1)
+        ]
+        done = asyncio.Event()
+        stats_box: list[Stats] = []
+
+        async def receive() -> None:
+            while True:
+                data = await ws.recv()
+                now = time.perf_counter()
+                msg = codec.decode(data) if isinstance(data, bytes) else codec.decode_json(data)
+                if isinstance(msg, LabeledFrame):
+                    back[msg.seq] = now
+                    if msg.seq == frames:
+                        done.set()
+                elif isinstance(msg, Stats):
+                    stats_box.append(msg)
+
+        receiver = asyncio.create_task(receive())
+        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        t0 = time.perf_counter() + 0.05
+        try:
+            for t, payload in enumerate(payloads, start=1):
+                delay = t0 + (t - 1) / scene.rate - time.perf_counter()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                sent[t] = time.perf_counter()
+                if transport == "udp":
+                    udp.sendto(payload, ("127.0.0.1", udp_port))
+                else:
+                    await ws.send(payload)
+            await asyncio.wait_for(done.wait(), TIMEOUT_S)
+            await ws.send(codec.encode(GetStats(name)))
+            while not stats_box:
+                await asyncio.sleep(0.01)
+            await ws.send(codec.encode(Close(name)))
+        finally:
+            receiver.cancel()
+            udp.close()
+    seqs = sorted(back)
+    lat = np.array([(back[s] - sent[s]) * 1e3 for s in seqs])
+    trained = np.array([s > TRAIN_FRAMES for s in seqs])
+    return {
+        "transport": transport,
+        "sent": frames,
+        "received": len(seqs),
+        "all": lat,
+        "trained": lat[trained],
+        "boot": lat[~trained],
+        "stats": dict(stats_box[0].values),
+    }
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    widths = [max(len(r[i]) for r in (header, *rows)) for i in range(len(header))]
+    return ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in (header, *rows)]
+
+
+def measure(subjects: int, frames: int) -> str:
+    scene = synthetic_scene(subjects, n_frames=max(frames + 1, 600), rate=RATE, seed=0)
+
+    async def both() -> list[dict[str, Any]]:
+        async with serve() as (udp_port, ws_port):
+            return [
+                await run_session(scene, transport, udp_port, ws_port, frames)
+                for transport in ("udp", "websocket")
+            ]
+
+    results = asyncio.run(both())
+    header = (
+        "ingest",
+        "frames",
+        "labeled back",
+        "skipped",
+        "p50 ms",
+        "p99 ms",
+        "max ms",
+        "server p50 ms",
+        "server p99 ms",
+        "boot p50 ms",
+    )
+    rows = []
+    for r in results:
+        tr = r["trained"]
+        st = r["stats"]
+        rows.append(
+            (
+                r["transport"],
+                str(r["sent"]),
+                str(r["received"]),
+                str(st.get("frames_skipped", "?")),
+                f"{np.percentile(tr, 50):.2f}",
+                f"{np.percentile(tr, 99):.2f}",
+                f"{tr.max():.2f}",
+                f"{st.get('latency_p50_ms', float('nan')):.2f}",
+                f"{st.get('latency_p99_ms', float('nan')):.2f}",
+                f"{np.percentile(r['boot'], 50):.2f}" if r["boot"].size else "-",
+            )
+        )
+    lines = _table(header, rows)
+    lines += [
+        "",
+        f"{subjects} subjects x {scene.n_markers // subjects} markers "
+        f"(~{scene.n_points[:frames].mean():.0f} points/frame), {frames} frames paced at "
+        f"{RATE:g} Hz, realtime mode, one mocaplabel serve process, loopback;",
+        f"p50/p99/max: client send -> labeled frame received (WebSocket msgpack), frames after "
+        f"the {TRAIN_FRAMES}-frame bootstrap; server p50/p99: its receive -> publish (all frames).",
+    ]
+    return "\n".join(lines)
+
+
+def _parse(argv: Sequence[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="bench_latency", description=__doc__.splitlines()[0])
+    ap.add_argument("--subjects", type=int, default=SUBJECTS)
+    ap.add_argument("--frames", type=int, default=N_FRAMES)
+    args = ap.parse_args(list(argv))
+    if args.frames <= TRAIN_FRAMES + 10 or args.subjects < 1:
+        ap.error(f"need --frames > {TRAIN_FRAMES + 10} and --subjects >= 1")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> str:
+    """The latency report (``argv``: options, or none for the defaults)."""
+    args = _parse(argv or [])
+    return measure(args.subjects, args.frames)
+
+
+if __name__ == "__main__":
+    print(main(sys.argv[1:]))
