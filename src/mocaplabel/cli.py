@@ -308,12 +308,26 @@ def _configure_label(p: argparse.ArgumentParser) -> None:
         help="unlabeled recording: each frame's points are its channels with data "
         "(channel names are ignored)",
     )
-    p.add_argument(
+    start = p.add_mutually_exclusive_group(required=True)
+    start.add_argument(
         "--first-frame",
-        required=True,
         metavar="LABELED.c3d",
         help="labeled recording whose first frame names INPUT's first-frame points "
         "(Subject:Marker channels, matched by position)",
+    )
+    start.add_argument(
+        "--model",
+        action="append",
+        metavar="SUBJECT.json",
+        help="subject model file from 'mocaplabel train -o' (repeat for several subjects): "
+        "label with no labeled frame, subjects found by identification",
+    )
+    p.add_argument(
+        "--count",
+        type=_positive_int,
+        default=1,
+        metavar="N",
+        help="with --model: people wearing each model's marker set (default: 1)",
     )
     p.add_argument(
         "-o",
@@ -350,6 +364,10 @@ def cmd_label(args: argparse.Namespace) -> int:
     from mocaplabel.core.registry import BASELINE
     from mocaplabel.jobs import format_label_summary, label_file, make_job_labeler
 
+    if args.model:
+        return _label_with_models(args)
+    if args.count != 1:
+        raise ConfigError("--count needs --model")
     name = BASELINE if args.baseline else args.labeler
     labeler = make_job_labeler(name, train_frames=args.train_frames)
     if not args.match_tol > 0:
@@ -363,6 +381,25 @@ def cmd_label(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     _emit(format_label_summary(summary))
+    return 0
+
+
+def _label_with_models(args: argparse.Namespace) -> int:
+    from mocaplabel.jobs import format_consistency, format_label_summary, label_file_models
+
+    if args.baseline or args.labeler or args.train_frames:
+        raise ConfigError(
+            "--model labels with the online labeler; drop --baseline, --labeler and --train-frames"
+        )
+    summary, report = label_file_models(
+        args.input,
+        args.model,
+        args.output,
+        count=args.count,
+        progress=not args.no_progress,
+    )
+    _emit(format_label_summary(summary))
+    _emit(format_consistency(report))
     return 0
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -225,31 +226,185 @@ def label_file(
     log.info("first frame: %d of %d labeled markers matched", n_matched, n_labeled)
 
     labeler.start(labels, first, rec.rate)
-    out_labels = tuple(labeler.labels)
-    m, n_frames = len(out_labels), rec.n_frames
-    if out_labels != labels:
+    if tuple(labeler.labels) != labels:
         raise InputError(f"labeler {labeler.name!r} changed the label order")  # pragma: no cover
+    return _label_frames(
+        labeler,
+        clouds,
+        rec.rate,
+        input_path,
+        output_path,
+        first=(first, match),
+        first_frame_labeled=n_labeled,
+        progress=progress,
+        wall0=wall0,
+    )
+
+
+def label_file_models(
+    input_path: PathLike,
+    model_paths: Sequence[PathLike],
+    output_path: PathLike,
+    *,
+    count: int = 1,
+    params: OnlineParams | None = None,
+    progress: bool = False,
+) -> tuple[LabelSummary, ConsistencyReport]:
+    """Label ``input_path`` from subject model files alone (no labeled frame) into ``output_path``.
+
+    Each model is used ``count`` times (subjects ``Name``, ``Name_2``, ...). The output has the
+    same channels and residual convention as :func:`label_file`. Also returns a
+    :class:`ConsistencyReport` of the labeled result against the models.
+    """
+    from mocaplabel.io.model import read_model
+
+    wall0 = time.perf_counter()
+    if count < 1:
+        raise ConfigError(f"--count must be at least 1, got {count}")
+    if not model_paths:
+        raise ConfigError("at least one --model file is needed")
+    models = [inst for path in model_paths for inst in read_model(path).instances(count)]
+    names = [m.name for m in models]
+    if len(set(names)) != len(names):
+        raise ConfigError(
+            f"two models have the same subject name ({', '.join(names)}): rename one (train --name)"
+        )
+    rec = read(input_path)
+    if rec.n_frames == 0:
+        raise InputError(f"{input_path}: the recording has no frames")
+    clouds = frame_points(rec)
+    labeler = OnlineLabeler(params)
+    labeler.start_models(models, rec.rate)
+    summary = _label_frames(
+        labeler, clouds, rec.rate, input_path, output_path, first=None,
+        first_frame_labeled=0, progress=progress, wall0=wall0,
+    )  # fmt: skip
+    out = read(output_path)
+    return summary, check_consistency(models, out)
+
+
+@dataclass(frozen=True)
+class ConsistencyReport:
+    """Self-consistency of a labeled result against its subject models.
+
+    ``duplicate_labels``: frames where one label sits on two points (must be 0).
+    ``pairs_checked``: rigid-body marker pairs measured together, summed over frames;
+    ``pairs_out_of_range``: those whose distance lies outside the model's training range
+    widened by ``margin_mm``. ``labeled_share``: labeled points / all input points.
+    """
+
+    frames: int
+    duplicate_labels: int
+    pairs_checked: int
+    pairs_out_of_range: int
+    margin_mm: float
+    labeled_points: int
+    input_points: int
+
+    @property
+    def labeled_share(self) -> float:
+        return self.labeled_points / self.input_points if self.input_points else 0.0
+
+    @property
+    def out_of_range_share(self) -> float:
+        return self.pairs_out_of_range / self.pairs_checked if self.pairs_checked else 0.0
+
+
+def check_consistency(
+    models: Sequence[SubjectModel], labeled: Recording, *, margin_mm: float = 10.0
+) -> ConsistencyReport:
+    """Check a labeled recording (as :func:`label_file_models` writes it) against ``models``."""
+    index = {label: i for i, label in enumerate(labeled.labels)}
+    measured = labeled.residuals > 0
+    checked = out_of_range = 0
+    for model in models:
+        cols = np.array([index.get(label, -1) for label in model.labels])
+        for body in model.bodies:
+            b = np.array(body)
+            for x in range(len(b)):
+                for y in range(x + 1, len(b)):
+                    i, j = b[x], b[y]
+                    if cols[i] < 0 or cols[j] < 0:
+                        continue
+                    both = measured[:, cols[i]] & measured[:, cols[j]]
+                    d = np.linalg.norm(
+                        labeled.positions[both, cols[i]] - labeled.positions[both, cols[j]], axis=1
+                    )
+                    lo = model.dist_min[i, j] - margin_mm
+                    hi = model.dist_max[i, j] + margin_mm
+                    checked += int(both.sum())
+                    out_of_range += int(np.count_nonzero((d < lo) | (d > hi)))
+    # one label per point: two labeled channels of a frame at the same position
+    lab_cols = np.array([i for i, name in enumerate(labeled.labels) if ":" in name])
+    dup = 0
+    for t in range(labeled.n_frames):
+        p = labeled.positions[t, lab_cols][measured[t, lab_cols]]
+        if p.shape[0] > 1 and np.unique(p, axis=0).shape[0] < p.shape[0]:
+            dup += 1
+    all_pts = int(np.count_nonzero(measured))
+    return ConsistencyReport(
+        frames=labeled.n_frames,
+        duplicate_labels=dup,
+        pairs_checked=checked,
+        pairs_out_of_range=out_of_range,
+        margin_mm=margin_mm,
+        labeled_points=int(np.count_nonzero(measured[:, lab_cols])) if lab_cols.size else 0,
+        input_points=all_pts,
+    )
+
+
+def format_consistency(r: ConsistencyReport) -> str:
+    """The self-consistency lines ``mocaplabel label --model`` prints."""
+    return (
+        f"labeled points: {r.labeled_points} of {r.input_points} ({100 * r.labeled_share:.1f} %)\n"
+        f"labels used twice in a frame: {r.duplicate_labels} of {r.frames} frames\n"
+        f"rigid-body distances outside the model's range (+/- {r.margin_mm:g} mm): "
+        f"{r.pairs_out_of_range} of {r.pairs_checked} ({100 * r.out_of_range_share:.2f} %)"
+    )
+
+
+def _label_frames(
+    labeler: Labeler,
+    clouds: list[FloatArray],
+    rate: float,
+    input_path: PathLike,
+    output_path: PathLike,
+    *,
+    first: tuple[FloatArray, IntArray] | None,
+    first_frame_labeled: int,
+    progress: bool,
+    wall0: float,
+) -> LabelSummary:
+    """Run ``labeler`` over the frames (from frame 1 when ``first`` gives frame 0), write C3D."""
+    out_labels = tuple(labeler.labels)
+    m, n_frames = len(out_labels), len(clouds)
     pos = np.full((n_frames, m, 3), np.nan)
     res = np.full((n_frames, m), -1.0)
-    pos[0] = first
-    res[0, match >= 0] = MEASURED_RESIDUAL
     tracks = _UnlabeledTracks(n_frames)
-    taken0 = np.zeros(clouds[0].shape[0], dtype=bool)
-    taken0[match[match >= 0]] = True
-    tracks.push(0, clouds[0][~taken0])
-    n_unlabeled = int((~taken0).sum())
+    n_unlabeled = 0
+    n_matched = 0
+    if first is not None:
+        first_pos, match = first
+        pos[0] = first_pos
+        res[0, match >= 0] = MEASURED_RESIDUAL
+        taken0 = np.zeros(clouds[0].shape[0], dtype=bool)
+        taken0[match[match >= 0]] = True
+        tracks.push(0, clouds[0][~taken0])
+        n_unlabeled = int((~taken0).sum())
+        n_matched = int((match >= 0).sum())
 
     from tqdm import tqdm
 
     label_seconds = 0.0
+    start = 1 if first is not None else 0
     with tqdm(
-        total=n_frames - 1,
+        total=n_frames - start,
         desc=f"labeling ({labeler.name})",
         unit="frame",
         disable=None if progress else True,  # None: off when stderr is not a terminal
         leave=False,
     ) as bar:
-        for t in range(1, n_frames):
+        for t in range(start, n_frames):
             pts = clouds[t]
             t0 = time.perf_counter()
             result = labeler.label(pts)
@@ -272,7 +427,7 @@ def label_file(
     out = Recording(
         labels=out_labels + extra,
         positions=np.concatenate([pos, upos], axis=1),
-        rate=rec.rate,
+        rate=rate,
         residuals=np.concatenate([res, ures], axis=1),
         source=str(output_path),
     )
@@ -281,10 +436,10 @@ def label_file(
         input_path=str(input_path),
         output_path=str(output_path),
         labeler=labeler.name,
-        rate=rec.rate,
+        rate=rate,
         frames=n_frames,
         markers=m,
-        first_frame_labeled=n_labeled,
+        first_frame_labeled=first_frame_labeled,
         first_frame_matched=n_matched,
         measured=int((res > 0).sum()),
         recovered=int((res == 0).sum()),

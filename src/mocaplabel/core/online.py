@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -47,6 +48,10 @@ from mocaplabel.core.types import (
     check_points,
 )
 from mocaplabel.errors import InputError, LabelingError
+
+if TYPE_CHECKING:  # model.py builds on train_bodies below: imported where used, not here
+    from mocaplabel.core.identify import IdentifyParams
+    from mocaplabel.core.model import SubjectModel
 
 log = logging.getLogger("mocaplabel.core.online")
 
@@ -81,6 +86,13 @@ class OnlineParams:
     ``noise_adaptation``: rate ``β`` of the innovation-matching adaptation of each marker's process
     noise (0 disables); ``nis_clip`` caps one frame's normalised innovation; ``q_max`` (mm²/s⁴)
     caps the adapted acceleration variance.
+    ``reacquire``: look for lost markers with :func:`~mocaplabel.core.identify.identify` (from
+    the subject models, or from models fitted to the training window); a marker is lost when
+    its filter never started or it has been unseen for ``reacquire_frames`` frames.
+    ``identify_every``: frames between identification runs while some subject is tracked (a
+    subject that lost ``reidentify_fraction`` of its markers is looked for every frame, afresh:
+    its remaining labels are replaced when identification finds ``reidentify_min_markers``);
+    ``identify``: its parameters.
     """
 
     train_frames: int = 50
@@ -106,6 +118,12 @@ class OnlineParams:
     noise_adaptation: float = 0.2
     nis_clip: float = 50.0
     q_max: float = 4.0e10
+    reacquire: bool = True
+    reacquire_frames: int = 10
+    identify_every: int = 2
+    reidentify_fraction: float = 0.5
+    reidentify_min_markers: int = 6
+    identify: IdentifyParams | None = None
     cluster: ClusterParams = field(default_factory=ClusterParams)
     fit: FitParams = field(default_factory=FitParams)
 
@@ -126,6 +144,9 @@ class OnlineLabeler:
     Implements the :class:`~mocaplabel.core.types.Labeler` interface. Learned state carries a
     trailing underscore: ``bodies_`` (marker-index arrays), ``training_report_``, ``kalman_``.
     """
+
+    _models: tuple[SubjectModel, ...] | None
+    _body_mean: FloatArray | None
 
     def __init__(self, params: OnlineParams | None = None, *, name: str | None = None) -> None:
         self.params = params or OnlineParams()
@@ -161,6 +182,55 @@ class OnlineLabeler:
         self._boot = ClosestPointLabeler(self.params.bootstrap_gate_mm)
         self._boot.start(self._labels, self._first, rate)
         self._train_buf.append(self._first.copy())
+        self._started = True
+
+    def start_models(self, models: Sequence[SubjectModel], rate: float) -> None:
+        """Start from subject models alone: no labeled frame, no training window.
+
+        Every subject is found by identification (:func:`~mocaplabel.core.identify.identify`)
+        in the frames that follow; its bodies, ``D``/``A`` and process noise come from its model.
+        Subject names must be unique (use :meth:`SubjectModel.instances` for ``--count N``).
+        """
+        if not models:
+            raise InputError("at least one subject model is needed")
+        names = [m.name for m in models]
+        if len(set(names)) != len(names):
+            raise InputError(f"subject names must be unique, got {names}")
+        if not np.isfinite(rate) or rate <= 0:
+            raise InputError(f"frame rate must be a positive number, got {rate!r}")
+        self._reset_state()
+        self._models = tuple(models)
+        self._labels = tuple(label for m in models for label in m.labels)
+        sizes = [m.n_markers for m in models]
+        self._model_offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
+        self._subject_of = np.repeat(np.arange(len(models)), sizes).astype(np.intp)
+        self._rate = float(rate)
+        n = len(self._labels)
+        mean_all = np.full((n, n), np.nan)
+        sd_all = np.full((n, n), np.nan)
+        bodies: list[IntArray] = []
+        for k, model in enumerate(models):
+            off = int(self._model_offsets[k])
+            idx = np.arange(off, off + model.n_markers)
+            mean_all[np.ix_(idx, idx)] = model.mean
+            sd_all[np.ix_(idx, idx)] = model.sd
+            bodies.extend(b + off for b in model.body_arrays())
+        self._setup_bodies(bodies)
+        self._train_mean = np.where(self._pair_valid, mean_all[self._mi, self._mj], np.nan)
+        self._train_sd = np.where(self._pair_valid, sd_all[self._mi, self._mj], np.nan)
+        self._body_mean = self._train_mean.copy()
+        self._body_sd = self._train_sd.copy()
+        q = np.concatenate([m.process_noise for m in models]) * self.params.accel_inflation
+        q = np.maximum(q, self.params.accel_floor**2)
+        self._start_motion(np.full((n, 3), np.nan), np.zeros((n, 3)), q)
+        # each body's recent shape starts as its model shape (refreshed once it is measured)
+        table = self._bodyset.markers
+        b = 0
+        for model in models:
+            for shape in model.body_shapes:
+                self._template[b, : shape.shape[0]] = shape
+                b += 1
+        assert b == table.shape[0]
         self._started = True
 
     def label(self, points: FloatArray) -> FrameResult:
@@ -200,9 +270,13 @@ class OnlineLabeler:
         self.training_reports_: list[TrainingReport] = []
         self.kalman_: KalmanBank | None = None
         self._frame = 0
-        self._body_mean: FloatArray | None = None
+        self._body_mean = None
         self._train_buf: list[FloatArray] = []
         self._windows_tried = 0
+        self._models = None
+        self._model_offsets = np.zeros(1, dtype=np.intp)
+        self._last_identify = -1_000_000
+        self._findable_: npt.NDArray[np.bool_] | None = None
 
     def _bootstrap(self, pts: FloatArray) -> FrameResult:
         # Closest point to a constant-velocity prediction rather than to the last position: the
@@ -283,7 +357,8 @@ class OnlineLabeler:
         log.warning("training window rejected: %s", "; ".join(report.problems))
         self._train_buf = [window[-1]]
 
-    def _fit_models(self, window: FloatArray, bodies: list[IntArray]) -> None:
+    def _setup_bodies(self, bodies: list[IntArray]) -> None:
+        """Index tables of the rigid bodies, the sliding window and the empty recent shapes."""
         p = self.params
         self.bodies_ = bodies
         bs = BodySet.from_lists(bodies)
@@ -297,6 +372,20 @@ class OnlineLabeler:
         self._stats = SlidingPairStats(
             mi.ravel()[flat], mj.ravel()[flat], p.window or p.train_frames
         )
+        self._template = np.full((*bs.markers.shape, 3), np.nan)
+
+    def _start_motion(self, pos: FloatArray, vel: FloatArray, q: FloatArray) -> None:
+        """One Kalman filter per marker (Eq. 3-4); NaN rows start when first measured."""
+        p = self.params
+        self.kalman_ = KalmanBank.create(pos, vel, q, p.measurement_sd_mm**2, vel_var=1.0e4)
+        alive = np.all(np.isfinite(pos), axis=1)
+        self._unseen = np.where(alive, 0, 1_000_000).astype(np.intp)
+        self._q_floor = q.copy()
+        self._nis = np.ones(len(self._labels))
+
+    def _fit_models(self, window: FloatArray, bodies: list[IntArray]) -> None:
+        p = self.params
+        self._setup_bodies(bodies)
         seen = np.all(np.isfinite(window), axis=2)
         for t in range(window.shape[0]):
             self._stats.push(np.nan_to_num(window[t]), seen[t])
@@ -312,22 +401,118 @@ class OnlineLabeler:
         last = _last_known(window)
         prev = _last_known(window[:-1]) if window.shape[0] > 1 else last
         vel = np.where(seen[-1][:, None] & seen[-2][:, None], (last - prev) / dt, 0.0)
-        self.kalman_ = KalmanBank.create(last, vel, q, p.measurement_sd_mm**2, vel_var=1.0e4)
+        self._start_motion(last, vel, q)
         self._unseen = np.where(seen[-1], 0, 1).astype(np.intp)
-        self._q_floor = q.copy()
-        self._nis = np.ones(len(self._labels))
 
         # Recent shape of every body, for recovery (displacement vectors / Kabsch template).
-        table = bs.markers
-        self._template = np.full((*table.shape, 3), np.nan)
         for t in range(window.shape[0]):
             self._update_template(window[t], seen[t])
+        if p.reacquire:
+            self._models = self._window_models(window)
         log.info(
             "trained on %d frames: %d rigid bodies for %d markers",
             window.shape[0],
             len(bodies),
             len(self._labels),
         )
+
+    def _window_models(self, window: FloatArray) -> tuple[SubjectModel, ...] | None:
+        """Subject models fitted to the training window, so lost markers can be found again."""
+        from mocaplabel.core.model import fit_subject_model
+        from mocaplabel.errors import TrainingError
+
+        models: list[SubjectModel] = []
+        offsets = [0]
+        for s in range(int(self._subject_of.max()) + 1):
+            idx = np.flatnonzero(self._subject_of == s)
+            if idx.size == 0 or not np.array_equal(idx, np.arange(offsets[-1], idx[-1] + 1)):
+                return None  # subjects must be contiguous blocks of labels
+            name = self._labels[idx[0]].partition(":")[0] or f"subject{s}"
+            markers = [self._labels[i].partition(":")[2] or self._labels[i] for i in idx]
+            try:
+                models.append(fit_subject_model(window[:, idx], markers, name, self._rate))
+            except (TrainingError, InputError) as exc:
+                log.warning("no re-acquisition model for %s: %s", name, exc)
+                return None
+            offsets.append(int(idx[-1]) + 1)
+        self._model_offsets = np.array(offsets, dtype=np.intp)
+        return tuple(models)
+
+    def _findable(self) -> npt.NDArray[np.bool_]:
+        """Markers in some body of their subject model (the only ones identification finds)."""
+        if self._findable_ is None:
+            out = np.zeros(len(self._labels), dtype=bool)
+            for k, model in enumerate(self._models or ()):
+                for b in model.bodies:
+                    out[int(self._model_offsets[k]) + np.array(b, dtype=np.intp)] = True
+            self._findable_ = out
+        return self._findable_
+
+    def _reacquire(self, pts: FloatArray, assign: IntArray, kal: KalmanBank) -> None:
+        """Find lost markers again by identification against the subject models (in place).
+
+        Lost: never started, or unseen for ``reacquire_frames``. The markers measured this frame
+        anchor their subjects; the points they took are excluded. Found markers restart their
+        filters at the new point.
+        """
+        from mocaplabel.core.identify import identify
+
+        p = self.params
+        models = self._models
+        assert models is not None
+        stale = (~kal.alive | (self._unseen + 1 >= p.reacquire_frames)) & self._findable()
+        lost = (assign < 0) & stale
+        if not stale.any() or pts.shape[0] == 0:
+            return
+        off = self._model_offsets
+        findable = self._findable()
+        n_models = len(models)
+        # a subject that lost most of its markers is identified afresh, its remaining labels
+        # included (they may be wrong: points of a returning subject taken one by one)
+        whole = np.array(
+            [
+                stale[off[k] : off[k + 1]].sum()
+                >= p.reidentify_fraction * max(1, findable[off[k] : off[k + 1]].sum())
+                for k in range(n_models)
+            ]
+        )
+        if not whole.any() and self._frame - self._last_identify < p.identify_every:
+            return
+        self._last_identify = self._frame
+        have = assign >= 0
+        in_whole = np.repeat(whole, np.diff(off))
+        exclude = np.zeros(pts.shape[0], dtype=bool)
+        exclude[assign[have & ~in_whole]] = True
+        pos = np.full((len(self._labels), 3), np.nan)
+        pos[have] = pts[assign[have]]
+        looked = [k for k in range(n_models) if whole[k] or lost[off[k] : off[k + 1]].any()]
+        wanted = [
+            findable[off[k] : off[k + 1]] if whole[k] else lost[off[k] : off[k + 1]] for k in looked
+        ]
+        known = [None if whole[k] else pos[off[k] : off[k + 1]] for k in looked]
+        ident = identify(
+            [models[k] for k in looked],
+            pts,
+            params=p.identify,
+            exclude=exclude,
+            wanted=wanted,
+            known=known,
+        )
+        for k, want, found in zip(looked, wanted, ident.subjects, strict=True):
+            block = slice(int(off[k]), int(off[k + 1]))
+            if whole[k]:
+                if found.n_found < p.reidentify_min_markers:
+                    continue
+                old = assign[block].copy()
+                assign[block] = found.assign
+                changed = off[k] + np.flatnonzero((found.assign >= 0) & (found.assign != old))
+                kal.alive[changed] = False
+                continue
+            got = (found.assign >= 0) & want
+            idx = off[k] + np.flatnonzero(got)
+            if idx.size:
+                assign[idx] = found.assign[got]
+                kal.alive[idx] = False  # restart at the new point (KalmanBank.update)
 
     def _adapt_noise(self, kal: KalmanBank, measured: npt.NDArray[np.bool_], y: FloatArray) -> None:
         """Covariance matching: scale each marker's ``q`` until its innovations fit ``S``.
@@ -397,6 +582,8 @@ class OnlineLabeler:
             s_raw = kal.innovation_var()
             ratio = np.maximum(s_raw, p.min_innovation_sd_mm**2) / s_raw
             _rescue(assign, cand, cm2 * ratio[:, None], p.rescue_chi2)  # the filter's own gate
+        if p.reacquire and self._models is not None:
+            self._reacquire(pts, assign, kal)
         measured = assign >= 0
 
         # 3. recovery of markers left without a point
@@ -436,7 +623,7 @@ class OnlineLabeler:
 
         # 4. updates: motion model (Eq. 3-4), structure model (Eq. 1-2), recent shapes
         if p.noise_adaptation > 0:
-            self._adapt_noise(kal, measured, positions)
+            self._adapt_noise(kal, measured & kal.alive, positions)
         kal.update(measured, np.where(measured[:, None], positions, 0.0))
         if by_model.any() and p.recovered_sd_mm > 0:
             # the longer a marker is unseen, the less its model estimate is trusted

@@ -1,0 +1,95 @@
+"""The online labeler started from subject models alone: identification, then tracking."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocaplabel.core.model import SubjectModel, fit_subject_model
+from mocaplabel.core.online import OnlineLabeler
+from mocaplabel.errors import InputError
+from mocaplabel.sim.presets import synthetic_scene
+from mocaplabel.sim.scene import Scene
+
+
+def scene_models(scene: Scene) -> list[SubjectModel]:
+    """One model per subject, trained on that subject's ground-truth trajectories."""
+    subject = [label.partition(":")[0] for label in scene.labels]
+    models = []
+    for name in dict.fromkeys(subject):
+        idx = [i for i, s in enumerate(subject) if s == name]
+        markers = [scene.labels[i].partition(":")[2] for i in idx]
+        models.append(fit_subject_model(scene.truth[:, idx], markers, name, scene.rate))
+    return models
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return synthetic_scene(3, n_frames=420, seed=5)
+
+
+def test_starts_with_no_labeled_frame_and_labels_like_a_first_frame_start(scene: Scene) -> None:
+    """From models alone every subject is found within 10 frames and labeling is accurate."""
+    lab = OnlineLabeler()
+    lab.start_models(scene_models(scene), scene.rate)
+    assert lab.labels == scene.labels
+    correct = total = 0
+    found_at: dict[int, int] = {}
+    subject_of = np.array([label.partition(":")[0] for label in scene.labels])
+    for t in range(1, scene.n_frames):
+        pts, truth = scene.frame(t), scene.frame_truth(t)
+        r = lab.label(pts)
+        real = np.flatnonzero(truth >= 0)
+        ok = r.point_index[truth[real]] == real
+        correct += int(ok.sum())
+        total += real.size
+        for s, name in enumerate(dict.fromkeys(subject_of)):
+            mine = subject_of[truth[real]] == name
+            if s not in found_at and mine.any() and ok[mine].mean() > 0.9:
+                found_at[s] = t
+    assert len(found_at) == 3
+    assert max(found_at.values()) <= 10
+    assert correct / total > 0.97
+
+
+def test_a_subject_hidden_for_a_second_is_relabeled_when_it_returns(scene: Scene) -> None:
+    """All of one subject's points vanish for 120 frames (1 s); back, it is relabeled in 10."""
+    lab = OnlineLabeler()
+    lab.start_models(scene_models(scene), scene.rate)
+    hidden = np.array(
+        [label.startswith(scene.labels[0].partition(":")[0] + ":") for label in scene.labels]
+    )
+    back_ok = []
+    stolen = 0
+    for t in range(1, 330):
+        pts, truth = scene.frame(t), scene.frame_truth(t)
+        if 150 <= t < 270:
+            keep = ~((truth >= 0) & hidden[np.maximum(truth, 0)])
+            pts, truth = pts[keep], truth[keep]
+        r = lab.label(pts)
+        if 150 <= t < 270:
+            # the hidden subject's labels on someone else's real points
+            taken = r.point_index[hidden]
+            taken = taken[taken >= 0]
+            stolen += int(np.count_nonzero(truth[taken] >= 0))
+        if t >= 270:
+            real = np.flatnonzero((truth >= 0) & hidden[np.maximum(truth, 0)])
+            back_ok.append(float(np.mean(r.point_index[truth[real]] == real)))
+    assert stolen <= 0.01 * 120 * int(hidden.sum())  # hidden labels on others' points: rare
+    assert max(back_ok[:10]) > 0.9  # found again within 10 frames
+    assert np.mean(back_ok[10:]) > 0.9  # and kept
+
+
+def test_model_start_errors() -> None:
+    """No models, duplicate subject names or a bad rate are refused with InputError."""
+    scene = synthetic_scene(1, n_frames=240, seed=1)
+    (model,) = scene_models(scene)
+    lab = OnlineLabeler()
+    with pytest.raises(InputError):
+        lab.start_models([], 120.0)
+    with pytest.raises(InputError, match="unique"):
+        lab.start_models([model, model], 120.0)
+    with pytest.raises(InputError, match="rate"):
+        lab.start_models([model], 0.0)
+    lab.start_models(model.instances(2), 120.0)
+    assert len(lab.labels) == 2 * model.n_markers
