@@ -6,6 +6,7 @@ import asyncio
 import os
 import re
 import signal
+import socket
 import sys
 from pathlib import Path
 
@@ -17,8 +18,10 @@ from mocaplabel.cli import main
 from mocaplabel.errors import ConfigError
 from mocaplabel.protocol.messages import Closed, LabeledFrame, Opened, Subscribe, Subscribed
 from mocaplabel.server.config import ServerConfig, resolve
+from mocaplabel.server.health import check
+from mocaplabel.server.health import main as health_main
 from mocaplabel.sim.scene import Scene
-from tests.server.conftest import TIMEOUT, Client, frame_msg, open_msg
+from tests.server.conftest import TIMEOUT, Client, frame_msg, open_msg, running
 
 
 def test_precedence_flags_over_env_over_toml_over_defaults(tmp_path: Path) -> None:
@@ -129,3 +132,23 @@ async def test_sigterm_closes_subscribers_with_a_reason_and_exits_zero(scene: Sc
         if proc.returncode is None:
             proc.kill()
             await proc.wait()
+
+
+def test_docker_example_config_is_valid() -> None:
+    path = Path(__file__).resolve().parents[2] / "docker" / "server.toml"
+    config = resolve({}, {}, path)
+    assert config.max_sessions == 8
+
+
+async def test_health_check_asks_a_running_server_for_stats() -> None:
+    async with running() as server:
+        stats = await check(f"ws://127.0.0.1:{server.ws_port}")
+    assert stats.session is None and stats.values["sessions"] == 0
+
+
+def test_health_check_fails_when_nothing_listens(capsys: pytest.CaptureFixture[str]) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # bound but not listening: connection refused
+        assert health_main([f"ws://127.0.0.1:{port}"]) == 1
+    assert "mocaplabel health" in capsys.readouterr().err
