@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint typecheck pytest bench clean
+.PHONY: demo test lint typecheck pytest bench clean osc-tools
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -26,8 +26,21 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-pytest: $(STAMP)
+pytest: $(STAMP) osc-tools
 	$(BIN)/pytest -q
+
+# The server's OSC test receives with oscdump (Debian's liblo-tools): installed when missing, as
+# root or with passwordless sudo; otherwise that one test is skipped and says why.
+osc-tools:
+	@command -v oscdump >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=; \
+	  elif command -v sudo >/dev/null 2>&1 && sudo -n true 2>/dev/null; then SUDO="sudo -n"; \
+	  else echo "oscdump not found and liblo-tools cannot be installed here (not root, no" \
+	    "passwordless sudo): run 'sudo apt-get install liblo-tools' for the OSC test" >&2; exit 0; fi; \
+	  echo "installing liblo-tools (oscdump) for the OSC test"; \
+	  $$SUDO apt-get install -y -qq liblo-tools >/dev/null 2>&1 \
+	    || { $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq liblo-tools; } \
+	    || echo "could not install liblo-tools: the OSC test will be skipped" >&2; }
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
