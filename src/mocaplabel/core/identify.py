@@ -190,9 +190,11 @@ def _build_graph(
 ) -> _Graph:
     allp = np.concatenate([pts, virt]) if virt.size else pts
     n = allp.shape[0]
-    if n >= 2 and radius > 0:
-        tree = cKDTree(allp)
-        pairs = tree.query_pairs(radius, output_type="ndarray").astype(np.intp)
+    # only points that can take a marker are nodes: free real points and the known positions
+    nodes = np.concatenate([np.flatnonzero(~exclude), pts.shape[0] + np.arange(virt.shape[0])])
+    if nodes.size >= 2 and radius > 0:
+        tree = cKDTree(allp[nodes])
+        pairs = nodes[tree.query_pairs(radius, output_type="ndarray").astype(np.intp)]
     else:
         pairs = np.zeros((0, 2), dtype=np.intp)
     src = np.concatenate([pairs[:, 0], pairs[:, 1]])
@@ -767,9 +769,11 @@ def identify(
 
     def hypotheses(k: int) -> list[_Hyp]:
         us = usable_rows(k)
+        # a subject with tracked markers grows from them; otherwise from its best body matches
         has_known = bool(np.all(np.isfinite(kpos[k]), axis=1).any())
-        seeds: list[tuple[int, int] | None] = [None] if has_known else []
-        seeds += _seeds(all_matches[k], us, p.seeds)
+        seeds: list[tuple[int, int] | None] = (
+            [None] if has_known else list(_seeds(all_matches[k], us, p.seeds))
+        )
         return [
             _grow(g, models[k], all_bodies[k], all_matches[k], us, consider[k], s, kpos[k], p)
             for s in seeds
