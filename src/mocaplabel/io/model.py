@@ -20,9 +20,25 @@ from mocaplabel.errors import FileFormatError, InputError, ModelError
 MAX_MODEL_BYTES = 64 * 1024 * 1024
 
 
+def _compact(value: Any) -> str:
+    return json.dumps(value, allow_nan=False, separators=(", ", ": "))
+
+
+def _value(value: Any, indent: str) -> str:
+    """A field's JSON: lists of lists one row per line, everything else on one line."""
+    if isinstance(value, list) and value and all(isinstance(v, list) for v in value):
+        inner = indent + "  "
+        rows = ",\n".join(inner + _value(v, inner) for v in value)
+        return "[\n" + rows + "\n" + indent + "]"
+    return _compact(value)
+
+
 def model_json(model: SubjectModel) -> str:
-    """The JSON text of a model file (stable key order, NaN written as ``null``)."""
-    return json.dumps(model.to_dict(), indent=1, allow_nan=False) + "\n"
+    """The JSON text of a model file: the fields in a fixed order, one per line, matrices one row
+    per line (readable and diff-friendly), NaN written as ``null``."""
+    fields = model.to_dict()
+    body = ",\n".join(f"  {_compact(k)}: {_value(v, '  ')}" for k, v in fields.items())
+    return "{\n" + body + "\n}\n"
 
 
 def write_model(path: str | os.PathLike[str], model: SubjectModel) -> None:
