@@ -61,3 +61,43 @@ class ProtocolError(MocapLabelError):
         self.seq = seq
         where = "" if seq is None else f" (seq {seq})"
         super().__init__(f"{code.name}: {message}{where}")
+
+
+class ClientError(MocapLabelError):
+    """Base class of the errors :mod:`mocaplabel.client` raises (and replay, record, demo)."""
+
+
+class ConnectionRefused(ClientError):
+    """The server could not be reached: nothing listens there (closed port), a bad URL, or the
+    WebSocket handshake failed. The message names the address."""
+
+
+class ConnectionLost(ClientError):
+    """The connection to the server closed (server stopped, network gone) while in use."""
+
+
+class ServerError(ClientError):
+    """The server answered a request with an ``error`` message.
+
+    ``code`` is its :class:`~mocaplabel.protocol.limits.ErrorCode`, ``message`` the server's
+    text, ``session`` and ``seq`` what it concerned when known.
+    """
+
+    def __init__(
+        self,
+        code: ErrorCode,
+        message: str,
+        *,
+        session: str | None = None,
+        seq: int | None = None,
+    ) -> None:
+        self.code = code
+        self.message = message
+        self.session = session
+        self.seq = seq
+        where = "" if session is None else f" (session {session!r})"
+        super().__init__(f"server error {code.name}: {message}{where}")
+
+
+class OpenRefused(ServerError):
+    """The server refused to open a session (it answered ``open`` with an ``error``)."""
