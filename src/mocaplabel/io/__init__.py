@@ -18,14 +18,19 @@ from mocaplabel.errors import FileFormatError
 from mocaplabel.io.c3d import read_c3d, write_c3d
 from mocaplabel.io.model import read_model, write_model
 from mocaplabel.io.recording import Recording, is_unlabeled, split_label
+from mocaplabel.io.stream import StreamRecord, StreamWriter, iter_stream, read_stream
 from mocaplabel.io.trc import read_trc, write_trc
 
 __all__ = [
     "Recording",
+    "StreamRecord",
+    "StreamWriter",
     "is_unlabeled",
+    "iter_stream",
     "read",
     "read_c3d",
     "read_model",
+    "read_stream",
     "read_trc",
     "split_label",
     "write",
