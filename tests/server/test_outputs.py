@@ -54,6 +54,22 @@ async def read_line(proc: asyncio.subprocess.Process) -> str:
     return line.decode("utf-8", "replace")
 
 
+async def wait_until_listening(dump: asyncio.subprocess.Process, port: int) -> None:
+    """Send a probe message until oscdump prints it (it has no other sign of being ready)."""
+    from pythonosc.osc_message_builder import OscMessageBuilder
+
+    probe = OscMessageBuilder("/probe").build().dgram
+    assert dump.stdout is not None
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for _ in range(200):
+            s.sendto(probe, ("127.0.0.1", port))
+            with contextlib.suppress(TimeoutError):
+                line = await asyncio.wait_for(dump.stdout.readline(), 0.1)
+                if b"/probe" in line:
+                    return
+    raise AssertionError("oscdump did not start listening")
+
+
 async def test_osc_reaches_oscdump_with_the_spec_layout(scene: Scene) -> None:
     oscdump = shutil.which("oscdump")
     if oscdump is None:
@@ -67,6 +83,7 @@ async def test_osc_reaches_oscdump_with_the_spec_layout(scene: Scene) -> None:
         osc_targets=(f"127.0.0.1:{dump_port}", f"127.0.0.1:{raw_port}"), osc_preset="unity"
     )
     async with process(oscdump, "-L", str(dump_port)) as dump, running(config) as server:
+        await wait_until_listening(dump, dump_port)
         async with client(server) as c:
             await c.send(open_msg(scene, "osc"))
             await c.expect(Opened)
@@ -81,6 +98,8 @@ async def test_osc_reaches_oscdump_with_the_spec_layout(scene: Scene) -> None:
         while ends < n:
             fields = (await read_line(dump)).split()
             at = next(i for i, f in enumerate(fields) if f.startswith("/"))
+            if fields[at] == "/probe":  # late echoes of wait_until_listening
+                continue
             messages.append(fields[at:])
             ends += fields[at] == "/mocap/osc/frame/end"
         datagrams: list[bytes] = []
