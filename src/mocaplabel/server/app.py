@@ -12,9 +12,17 @@ the request, labeled frames the format asked for in ``Subscribe``. Replies: ``Op
 ``Description``; ``Close`` → ``Closed`` (also sent to the session's subscribers); ``GetStats``
 → ``Stats``; ``Frame``, ``Unsubscribe`` and ``Reset`` → nothing unless wrong. ``Reset``
 restarts the labeler from the session's labeled first frame once the frame in the worker is
-done; frames waiting are discarded. Anything wrong
-→ ``Error`` saying what. UDP datagrams carry one msgpack ``Frame`` each; bad ones are counted
-and logged (rate-limited), never answered.
+done; frames waiting are discarded. Anything wrong → ``Error`` saying what. UDP datagrams carry
+one msgpack ``Frame`` each; bad ones are counted and logged (rate-limited), never answered.
+
+While a session starts (its worker loads, ~1 s) it already exists: a second ``Open`` gets
+``SESSION_EXISTS``, ``Subscribe`` is accepted, frames get ``NOT_ALLOWED``. Sessions outlive the
+connection that opened them (UDP senders need no connection): they end with ``Close``, when
+their worker dies (subscribers get ``Error`` ``INTERNAL`` then ``Closed``) or with the server.
+Sizes are bounded by :class:`~mocaplabel.server.config.ServerConfig`: sessions, connections,
+subscribers per session, each subscriber's queue, each lossless queue, message and datagram
+bytes (a WebSocket message over ``max_message_bytes`` gets ``TOO_LARGE``; one over twice that is
+refused by the WebSocket layer, which closes the connection with code 1009).
 """
 
 from __future__ import annotations
