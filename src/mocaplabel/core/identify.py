@@ -518,6 +518,8 @@ def _grow(
         pick = np.flatnonzero(ok)
         if pick.size == 0:
             continue
+        if pick.size > 1 and placed.size:
+            pick = _upright(model, body, rows[pick], pick, placed, pos, g.pts, p)
         r = int(pick[int(np.argmax(mt.score[pick] + bonus[pick]))])
         body_score[b] = mt.score[r]
         done.append(b)
@@ -534,6 +536,50 @@ def _grow(
         score = 0.0
     real = assign[(assign >= 0) & (assign < g.n_real)]
     return _Hyp(assign, body_score, score, np.unique(real))
+
+
+def _upright(
+    model: SubjectModel,
+    body: IntArray,
+    rows: IntArray,
+    pick: IntArray,
+    placed: IntArray,
+    pos: FloatArray,
+    pts: FloatArray,
+    p: IdentifyParams,
+) -> IntArray:
+    """Drop candidate matches that are mirror images relative to their placed neighbours.
+
+    Swapping two symmetric markers of a small body (inner/outer wrist) is a reflection that
+    distances cannot see: the body plus its two most rigidly attached placed markers is fitted
+    to the template pose with and without reflection. Keeps ``pick`` if all would go.
+    """
+    sd = np.where(np.isfinite(model.sd), model.sd, np.inf)
+    tmpl_ok = np.all(np.isfinite(model.template), axis=1)
+    cand = placed[tmpl_ok[placed]]
+    if cand.size == 0:
+        return pick
+    worst = sd[np.ix_(cand, body)].max(axis=1)
+    ext = cand[np.argsort(worst, kind="stable")[:2]]
+    ext = ext[np.isfinite(sd[np.ix_(ext, body)].max(axis=1))]
+    if ext.size == 0:
+        return pick
+    grp = np.concatenate([body, ext])
+    shape = np.nan_to_num(model.template[grp])
+    k = rows.shape[0]
+    p_body = pts[np.maximum(rows, 0)]
+    p_ext = np.broadcast_to(pos[ext], (k, ext.size, 3))
+    xyz = np.concatenate([p_body, p_ext], axis=1)
+    w = np.concatenate(
+        [(rows >= 0) & tmpl_ok[body][None], np.ones((k, ext.size), dtype=bool)], axis=1
+    ).astype(np.float64)
+    test = w.sum(axis=1) >= 4
+    if not test.any():
+        return pick
+    proper, improper = _kabsch_rms(shape, xyz[test], w[test])
+    bad = np.zeros(k, dtype=bool)
+    bad[np.flatnonzero(test)] = proper > improper + p.mirror_margin_mm
+    return pick[~bad] if not np.all(bad) else pick
 
 
 _GROUPS: dict[int, tuple[SubjectModel, FloatArray, IntArray]] = {}
