@@ -51,6 +51,14 @@ def test_single_subject_any_rigid_motion() -> None:
         assert np.all(found.body_found)
 
 
+def test_chain_ranges_option() -> None:
+    """Motion-independent cross-body bounds find the same single subject."""
+    model = ada()
+    pts, where = shuffled(ada_recording()[610], 2)
+    found = identify([model], pts, params=IdentifyParams(chain_ranges=True)).subjects[0]
+    assert np.array_equal(found.assign, where)
+
+
 def test_missing_markers_and_ghosts() -> None:
     """Hidden markers are left unassigned; ghosts near the body are not taken."""
     model = ada()

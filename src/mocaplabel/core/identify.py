@@ -73,7 +73,11 @@ class IdentifyParams:
     ``link_sd_mm``, ``link_mm``, ``link_min_share``: pairs across bodies with ``A`` at most
     ``link_sd_mm`` are rigid links; a body match is kept when at least ``link_min_share`` of its
     links to placed markers lie within ``tol_sd·A + tol_mm + link_mm`` of ``D`` (links are as
-    rigid as the training motion made them, so a new motion may break a few).
+    rigid as the training motion made them, so a new motion may break a few). A match of 4+
+    markers scoring at least ``strong_score`` is distinctive enough to skip the link test
+    (``> 1`` disables). ``chain_ranges``: replace the training ranges of cross-body pairs by
+    motion-independent upper bounds (the shortest chain of rigid links, no lower bound): better
+    on motions unlike the training one, worse among look-alike people (off by default).
     """
 
     tol_sd: float = 3.0
@@ -94,6 +98,8 @@ class IdentifyParams:
     link_sd_mm: float = 15.0
     link_mm: float = 20.0
     link_min_share: float = 0.5
+    strong_score: float = 0.7
+    chain_ranges: bool = False
     fill_min_mates: int = 2
 
     def __post_init__(self) -> None:
@@ -425,6 +431,29 @@ def _body_links(model: SubjectModel) -> FloatArray:
 
 
 _LINKS: dict[int, tuple[SubjectModel, FloatArray]] = {}
+_CHAIN: dict[int, tuple[SubjectModel, FloatArray]] = {}
+
+
+def _chain_bound(model: SubjectModel, link_sd: float) -> FloatArray:
+    """Upper bound of each pair's distance in any pose: the shortest chain of rigid links.
+
+    By the triangle inequality ``d(i, j) <= Σ d`` along any path; over pairs with
+    ``A <= link_sd`` taken at their largest training distance, the shortest such path (Floyd-
+    Warshall) bounds ``d(i, j)`` however the subject moves, as long as links stay rigid.
+    """
+    hit = _CHAIN.get(id(model.mean))
+    if hit is not None and hit[0].mean is model.mean:
+        return hit[1]
+    rigid = np.isfinite(model.sd) & (model.sd <= link_sd)
+    dist = np.where(rigid, model.dist_max, np.inf)
+    np.fill_diagonal(dist, 0.0)
+    for k in range(dist.shape[0]):
+        dist = np.minimum(dist, dist[:, k : k + 1] + dist[k : k + 1, :])
+    dist = np.where(np.isfinite(model.mean), np.maximum(dist, model.dist_max), np.nan)
+    if len(_CHAIN) > 256:
+        _CHAIN.clear()
+    _CHAIN[id(model.mean)] = (model, dist)
+    return dist
 
 
 def _grow(
@@ -448,8 +477,12 @@ def _grow(
     """
     m = model.n_markers
     margin = p.cross_margin_mm + p.cross_margin_frac * model.dist_max
-    lo = model.dist_min - margin
-    hi = model.dist_max + margin
+    if p.chain_ranges:
+        lo = np.where(np.isfinite(model.dist_min), -np.inf, np.nan)
+        hi = _chain_bound(model, p.link_sd_mm) + margin
+    else:
+        lo = model.dist_min - margin
+        hi = model.dist_max + margin
     sd_all = np.where(np.isfinite(model.sd), model.sd, np.inf)
     links = _body_links(model)
     assign = np.full(m, -1, dtype=np.intp)
@@ -512,7 +545,9 @@ def _grow(
                 fits = np.abs(dev) <= (p.tol_sd * a_c + p.tol_mm + p.link_mm)[None]
                 n_use = np.maximum(use.sum(axis=(1, 2)), 1)
                 share = np.where(use, fits, False).sum(axis=(1, 2)) / n_use
-                ok &= (share >= p.link_min_share) | ~np.any(use, axis=(1, 2))
+                # a distinctive match (4+ markers fitting the body well) needs no links
+                strong = (np.sum(present, axis=1) >= 4) & (mt.score >= p.strong_score)
+                ok &= (share >= p.link_min_share) | ~np.any(use, axis=(1, 2)) | strong
                 gauss = np.exp(-(dev**2) / (2.0 * (a_c**2 + p.score_sd_floor_mm**2))[None])
                 bonus = np.where(use, gauss, 0.0).sum(axis=(1, 2)) / max(int(rigid.sum()), 1)
         pick = np.flatnonzero(ok)
