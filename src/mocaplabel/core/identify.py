@@ -184,6 +184,8 @@ class _Graph:
     indptr: IntArray
     dst: IntArray
     dist: FloatArray
+    key: FloatArray  # src * span + dist, sorted: the ring [lo, hi] around a point is one slice
+    span: float
 
 
 def _build_graph(
@@ -205,15 +207,17 @@ def _build_graph(
         pairs = np.zeros((0, 2), dtype=np.intp)
     src = np.concatenate([pairs[:, 0], pairs[:, 1]])
     dst = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    order = np.argsort(src, kind="stable")
-    src, dst = src[order], dst[order]
+    dist = np.linalg.norm(allp[src] - allp[dst], axis=1)
+    order = np.lexsort((dist, src))  # by point, then by distance: rings are slices
+    src, dst, dist = src[order], dst[order], dist[order]
     indptr = np.zeros(n + 1, dtype=np.intp)
     np.cumsum(np.bincount(src, minlength=n), out=indptr[1:])
-    dist = np.linalg.norm(allp[src] - allp[dst], axis=1)
+    span = 2.0 * radius + 1.0
+    key = src * span + dist
     owner_model = np.concatenate([np.full(pts.shape[0], -1, dtype=np.intp), v_model])
     owner_marker = np.concatenate([np.full(pts.shape[0], -1, dtype=np.intp), v_marker])
     free = np.concatenate([~exclude, np.zeros(virt.shape[0], dtype=bool)])
-    return _Graph(allp, pts.shape[0], owner_model, owner_marker, free, indptr, dst, dist)
+    return _Graph(allp, pts.shape[0], owner_model, owner_marker, free, indptr, dst, dist, key, span)
 
 
 # ---------------------------------------------------------------------- body matching --------
@@ -317,8 +321,13 @@ def _match_body(
             col = np.argmax(present[r_has], axis=1)
             anchor = partial[r_has, col]
             a_slot = order[col]
-            starts = g.indptr[anchor]
-            lens = g.indptr[anchor + 1] - starts
+            ring_d = d_b[s, a_slot]
+            ring_t = tol[s, a_slot]
+            base = anchor * g.span
+            starts = np.searchsorted(g.key, base + np.maximum(ring_d - ring_t, 0.0), "left")
+            ends = np.searchsorted(g.key, base + ring_d + ring_t, "right")
+            ends = np.minimum(ends, g.indptr[anchor + 1])
+            lens = np.maximum(ends - starts, 0)
             total = int(lens.sum())
             if total:
                 rep = np.repeat(np.arange(r_has.size), lens)
@@ -484,6 +493,7 @@ def _grow(
         lo = model.dist_min - margin
         hi = model.dist_max + margin
     sd_all = np.where(np.isfinite(model.sd), model.sd, np.inf)
+    stack = np.stack([lo, hi, sd_all, model.mean])
     links = _body_links(model)
     assign = np.full(m, -1, dtype=np.intp)
     pos = known_pos.copy()
@@ -534,10 +544,11 @@ def _grow(
             rp = g.pts[np.maximum(rows, 0)]
             d = np.linalg.norm(rp[:, :, None, :] - pos[placed][None, None], axis=3)
             # NaN range (never co-visible): no test
-            viol = (d < lo[np.ix_(body, placed)][None]) | (d > hi[np.ix_(body, placed)][None])
-            a_c = sd_all[np.ix_(body, placed)]
+            sub = stack[:, body][:, :, placed]  # lo, hi, A, D of the body x placed pairs
+            viol = (d < sub[0][None]) | (d > sub[1][None])
+            a_c = sub[2]
             rigid = a_c <= p.link_sd_mm
-            dev = d - model.mean[np.ix_(body, placed)][None]
+            dev = d - sub[3][None]
             viol &= present[:, :, None]
             ok &= ~np.any(viol, axis=(1, 2))
             if rigid.any():
