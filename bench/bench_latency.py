@@ -47,6 +47,9 @@ N_FRAMES = 1200
 RATE = 120.0
 TRAIN_FRAMES = 50
 TIMEOUT_S = 120.0
+#: The online labeler (the product), and the closest-point baseline, whose labeling is so cheap
+#: that its latency is mostly the server's own cost (transport, scheduling, encoding).
+LABELERS = ("online", "closest-point")
 
 
 @contextlib.asynccontextmanager
@@ -79,12 +82,12 @@ async def serve() -> AsyncIterator[tuple[int, int]]:
 
 
 async def run_session(
-    scene: Scene, transport: str, udp_port: int, ws_port: int, frames: int
+    scene: Scene, transport: str, labeler: str, udp_port: int, ws_port: int, frames: int
 ) -> dict[str, Any]:
     """Stream ``frames`` frames in real time; latencies (ms) of the frames that came back."""
     from websockets.asyncio.client import connect
 
-    name = f"bench-{transport}"
+    name = f"bench-{transport}-{labeler}"
     sent: dict[int, float] = {}
     back: dict[int, float] = {}
     async with connect(f"ws://127.0.0.1:{ws_port}", max_size=None) as ws:
@@ -105,6 +108,7 @@ async def run_session(
                 labels=scene.labels,
                 first_points=scene.first_frame().astype(np.float32),
                 train_frames=TRAIN_FRAMES,
+                labeler=labeler,
             ),
             Opened,
         )
@@ -162,6 +166,7 @@ async def run_session(
     trained = np.array([s > TRAIN_FRAMES for s in seqs])
     return {
         "transport": transport,
+        "labeler": labeler,
         "sent": frames,
         "received": len(seqs),
         "all": lat,
@@ -176,18 +181,20 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
     return ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in (header, *rows)]
 
 
-def measure(subjects: int, frames: int) -> str:
+def measure(subjects: int, frames: int, labelers: Sequence[str] = LABELERS) -> str:
     scene = synthetic_scene(subjects, n_frames=max(frames + 1, 600), rate=RATE, seed=0)
 
     async def both() -> list[dict[str, Any]]:
         async with serve() as (udp_port, ws_port):
             return [
-                await run_session(scene, transport, udp_port, ws_port, frames)
+                await run_session(scene, transport, labeler, udp_port, ws_port, frames)
+                for labeler in labelers
                 for transport in ("udp", "websocket")
             ]
 
     results = asyncio.run(both())
     header = (
+        "labeler",
         "ingest",
         "frames",
         "labeled back",
@@ -205,6 +212,7 @@ def measure(subjects: int, frames: int) -> str:
         st = r["stats"]
         rows.append(
             (
+                r["labeler"],
                 r["transport"],
                 str(r["sent"]),
                 str(r["received"]),
@@ -224,7 +232,8 @@ def measure(subjects: int, frames: int) -> str:
         f"(~{scene.n_points[:frames].mean():.0f} points/frame), {frames} frames paced at "
         f"{RATE:g} Hz, realtime mode, one mocaplabel serve process, loopback;",
         f"p50/p99/max: client send -> labeled frame received (WebSocket msgpack), frames after "
-        f"the {TRAIN_FRAMES}-frame bootstrap; server p50/p99: its receive -> publish (all frames).",
+        f"the {TRAIN_FRAMES}-frame bootstrap; server p50/p99: its receive -> publish (all frames);",
+        "skipped: frames the server dropped because the labeler was still busy (realtime mode).",
     ]
     return "\n".join(lines)
 
@@ -233,6 +242,7 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="bench_latency", description=__doc__.splitlines()[0])
     ap.add_argument("--subjects", type=int, default=SUBJECTS)
     ap.add_argument("--frames", type=int, default=N_FRAMES)
+    ap.add_argument("--labelers", nargs="+", default=list(LABELERS), metavar="NAME")
     args = ap.parse_args(list(argv))
     if args.frames <= TRAIN_FRAMES + 10 or args.subjects < 1:
         ap.error(f"need --frames > {TRAIN_FRAMES + 10} and --subjects >= 1")
@@ -242,7 +252,7 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> str:
     """The latency report (``argv``: options, or none for the defaults)."""
     args = _parse(argv or [])
-    return measure(args.subjects, args.frames)
+    return measure(args.subjects, args.frames, args.labelers)
 
 
 if __name__ == "__main__":
