@@ -92,7 +92,12 @@ class OnlineParams:
     ``identify_every``: frames between identification runs while some subject is tracked (a
     subject that lost ``reidentify_fraction`` of its markers is looked for every frame, afresh:
     its remaining labels are replaced when identification finds ``reidentify_min_markers``);
-    ``identify``: its parameters.
+    ``identify``: its parameters. ``suspect_frames``: frames in a row a body may disagree with
+    the trained structure (most of its measured pairs off ``D`` by more than
+    ``suspect_tol_sd·A + suspect_tol_mm``) before its labels are dropped and re-identified (0
+    disables; in first-frame mode only after the first refit). ``refit_seconds``,
+    ``refit_times``: after training, the rigid bodies and ``D``/``A`` are learned again from
+    each of the first ``refit_times`` windows of this many seconds of tracked frames.
     """
 
     train_frames: int = 50
@@ -122,6 +127,11 @@ class OnlineParams:
     reacquire_frames: int = 10
     identify_every: int = 2
     reidentify_fraction: float = 0.5
+    suspect_frames: int = 3
+    refit_seconds: float = 4.0
+    refit_times: int = 2
+    suspect_tol_sd: float = 4.0
+    suspect_tol_mm: float = 15.0
     reidentify_min_markers: int = 6
     identify: IdentifyParams | None = None
     cluster: ClusterParams = field(default_factory=ClusterParams)
@@ -200,6 +210,7 @@ class OnlineLabeler:
             raise InputError(f"frame rate must be a positive number, got {rate!r}")
         self._reset_state()
         self._models = tuple(models)
+        self._from_models = True
         self._labels = tuple(label for m in models for label in m.labels)
         sizes = [m.n_markers for m in models]
         self._model_offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
@@ -277,6 +288,10 @@ class OnlineLabeler:
         self._model_offsets = np.zeros(1, dtype=np.intp)
         self._last_identify = -1_000_000
         self._findable_: npt.NDArray[np.bool_] | None = None
+        self._history: FloatArray | None = None
+        self._hist_n = 0
+        self._refits = 0
+        self._from_models = False
 
     def _bootstrap(self, pts: FloatArray) -> FrameResult:
         # Closest point to a constant-velocity prediction rather than to the last position: the
@@ -373,6 +388,7 @@ class OnlineLabeler:
             mi.ravel()[flat], mj.ravel()[flat], p.window or p.train_frames
         )
         self._template = np.full((*bs.markers.shape, 3), np.nan)
+        self._bad_frames = np.zeros(bs.markers.shape[0], dtype=np.intp)
 
     def _start_motion(self, pos: FloatArray, vel: FloatArray, q: FloatArray) -> None:
         """One Kalman filter per marker (Eq. 3-4); NaN rows start when first measured."""
@@ -409,12 +425,66 @@ class OnlineLabeler:
             self._update_template(window[t], seen[t])
         if p.reacquire:
             self._models = self._window_models(window)
+        h = round(p.refit_seconds * self._rate)
+        if h >= 2 * p.train_frames and p.refit_times > 0:
+            self._history = np.full((h, len(self._labels), 3), np.nan)
         log.info(
             "trained on %d frames: %d rigid bodies for %d markers",
             window.shape[0],
             len(bodies),
             len(self._labels),
         )
+
+    def _remember(self, positions: FloatArray, measured: npt.NDArray[np.bool_]) -> None:
+        """Keep the labeled frames since training; refit the structure when enough have come."""
+        hist = self._history
+        if hist is None:
+            return
+        h = hist.shape[0]
+        hist[self._hist_n % h] = np.where(measured[:, None], positions, np.nan)
+        self._hist_n += 1
+        if self._hist_n % h == 0:
+            order = np.roll(np.arange(h), -(self._hist_n % h))
+            self._refit(hist[order])
+            self._refits += 1
+            if self._refits >= self.params.refit_times:
+                self._history = None
+
+    def _refit(self, window: FloatArray) -> None:
+        """Re-learn the rigid bodies and ``D``/``A`` from a longer labeled window (Eq. 1-2).
+
+        The bootstrap's 50 frames are calm: pairs across a joint look rigid in them. Seconds of
+        tracked motion tell the rigid bodies apart from the rest; the motion model is kept.
+        """
+        p = self.params
+        bodies, _ = train_bodies(
+            window, self._subject_of, p.cluster, min_frames=max(3, window.shape[0] // 5)
+        )
+        if not bodies:
+            return
+        n = len(self._labels)
+        mean_all = np.full((n, n), np.nan)
+        sd_all = np.full((n, n), np.nan)
+        for s in np.unique(self._subject_of):
+            idx = np.flatnonzero(self._subject_of == s)
+            m_s, sd_s, _ = pair_distance_stats(window[:, idx])
+            mean_all[np.ix_(idx, idx)] = m_s
+            sd_all[np.ix_(idx, idx)] = sd_s
+        self._setup_bodies(bodies)
+        self._train_mean = np.where(self._pair_valid, mean_all[self._mi, self._mj], np.nan)
+        self._train_sd = np.where(self._pair_valid, sd_all[self._mi, self._mj], np.nan)
+        self._body_mean = self._train_mean.copy()
+        self._body_sd = self._train_sd.copy()
+        seen = np.all(np.isfinite(window), axis=2)
+        tail = max(0, window.shape[0] - (p.window or p.train_frames))
+        for t in range(window.shape[0]):
+            if t >= tail:
+                self._stats.push(np.nan_to_num(window[t]), seen[t])
+            self._update_template(window[t], seen[t])
+        if p.reacquire:
+            self._models = self._window_models(window)
+            self._findable_ = None
+        log.info("refitted on %d tracked frames: %d rigid bodies", window.shape[0], len(bodies))
 
     def _window_models(self, window: FloatArray) -> tuple[SubjectModel, ...] | None:
         """Subject models fitted to the training window, so lost markers can be found again."""
@@ -437,6 +507,41 @@ class OnlineLabeler:
             offsets.append(int(idx[-1]) + 1)
         self._model_offsets = np.array(offsets, dtype=np.intp)
         return tuple(models)
+
+    def _check_bodies(self, pts: FloatArray, assign: IntArray) -> None:
+        """Drop the labels of bodies that keep disagreeing with the fixed structure model.
+
+        A pair of a body is off when its distance differs from the trained ``D`` (not the sliding
+        window, which would learn a mistake) by more than ``suspect_tol_sd·A + suspect_tol_mm``;
+        a body with most of its measured pairs off for ``suspect_frames`` frames in a row loses
+        its labels and those of the bodies it shares markers with, which are then marked lost so
+        identification places them again (in place on ``assign``).
+        """
+        p = self.params
+        bs = self._bodyset
+        has = assign >= 0
+        both = self._pair_valid & has[self._mi] & has[self._mj]
+        if not both.any():
+            self._bad_frames[:] = 0
+            return
+        pi = pts[np.maximum(assign, 0)]
+        d = np.linalg.norm(pi[self._mi] - pi[self._mj], axis=2)  # D' of every body pair
+        tol = p.suspect_tol_sd * np.nan_to_num(self._train_sd, nan=0.0) + p.suspect_tol_mm
+        off = both & (np.abs(d - np.nan_to_num(self._train_mean, nan=0.0)) > tol)
+        n_both = both.sum(axis=1)
+        bad = (n_both >= 2) & (2 * off.sum(axis=1) > n_both)
+        self._bad_frames = np.where(bad, self._bad_frames + 1, 0)
+        hit = self._bad_frames >= p.suspect_frames
+        if not hit.any():
+            return
+        table = bs.markers
+        drop = np.zeros(len(self._labels), dtype=bool)
+        drop[table[hit][table[hit] >= 0]] = True
+        touching = np.any((table >= 0) & drop[np.maximum(table, 0)], axis=1)
+        drop[table[touching][table[touching] >= 0]] = True
+        self._bad_frames[touching] = 0
+        assign[drop] = -1
+        self._unseen[drop] = np.maximum(self._unseen[drop], p.reacquire_frames)
 
     def _findable(self) -> npt.NDArray[np.bool_]:
         """Markers in some body of their subject model (the only ones identification finds)."""
@@ -583,6 +688,8 @@ class OnlineLabeler:
             ratio = np.maximum(s_raw, p.min_innovation_sd_mm**2) / s_raw
             _rescue(assign, cand, cm2 * ratio[:, None], p.rescue_chi2)  # the filter's own gate
         if p.reacquire and self._models is not None:
+            if p.suspect_frames > 0 and (self._refits > 0 or self._from_models):
+                self._check_bodies(pts, assign)
             self._reacquire(pts, assign, kal)
         measured = assign >= 0
 
@@ -644,6 +751,7 @@ class OnlineLabeler:
         self._update_template(
             positions, (measured | recovered) if p.template_from_recovered else measured
         )
+        self._remember(positions, measured)
 
         confidence = np.where(measured, np.clip(fit.marker_score, 0.0, 1.0), rec_conf)
         estimates = np.where(recovered[:, None], positions, np.nan)
