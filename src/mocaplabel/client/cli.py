@@ -1,0 +1,260 @@
+"""The ``mocaplabel replay`` and ``mocaplabel record`` commands (options and runners)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import signal
+import sys
+from collections.abc import Awaitable, Callable, Iterator
+from typing import Any, TypeVar
+from urllib.parse import urlsplit
+
+from mocaplabel.errors import ConfigError
+
+from .session import DEFAULT_UDP_PORT, DEFAULT_WS_URL
+
+REPLAY_HELP = "stream a C3D, TRC or stream file to a server (labels stripped); --check scores it"
+RECORD_HELP = "write a session's labeled frames to a C3D or stream file"
+WS_PORT = 7601
+T = TypeVar("T")
+
+
+def _cli_types() -> Any:
+    from mocaplabel import cli
+
+    return cli
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def targets(to: str, ws: str | None) -> tuple[str, str | None]:
+    """``--to`` and ``--ws`` as (WebSocket URL for control, UDP ``host:port`` for frames or
+    None). ``--to udp://HOST:PORT`` sends frames over UDP and controls over ``--ws`` (default
+    ``ws://HOST:7601``); ``--to ws://HOST:PORT`` does everything over WebSocket."""
+    parts = urlsplit(to)
+    if parts.scheme in ("ws", "wss"):
+        if ws is not None:
+            raise ConfigError("--ws applies only with --to udp://HOST:PORT")
+        return to, None
+    if parts.scheme == "udp":
+        try:
+            port = parts.port
+        except ValueError:
+            port = None
+        if not parts.hostname or port is None:
+            raise ConfigError(f"--to udp://HOST:PORT needs a host and a port, got {to!r}")
+        return ws or f"ws://{parts.hostname}:{WS_PORT}", f"{parts.hostname}:{port}"
+    raise ConfigError(f"--to must be udp://HOST:PORT or ws://HOST:PORT, got {to!r}")
+
+
+def configure_replay(p: argparse.ArgumentParser) -> None:
+    cli = _cli_types()
+    p.description = (
+        f"{REPLAY_HELP}. Paced at the recording's rate (x --speed), or --fast: lossless, as fast "
+        "as the server labels. The session opens from the file's own labeled first frame "
+        "(default) or from --model files; a stream file is sent exactly as recorded."
+    )
+    p.add_argument("file", metavar="FILE", help="a .c3d, .trc or .stream file")
+    p.add_argument(
+        "--to",
+        default=DEFAULT_WS_URL,
+        metavar="URL",
+        help=f"udp://HOST:PORT or ws://HOST:PORT (default: {DEFAULT_WS_URL}; the server's UDP "
+        f"port is {DEFAULT_UDP_PORT})",
+    )
+    p.add_argument(
+        "--ws",
+        metavar="URL",
+        help=f"with --to udp://HOST:PORT: the WebSocket for opening the session "
+        f"(default: ws://HOST:{WS_PORT})",
+    )
+    p.add_argument("--session", metavar="NAME", help="session name (default: from FILE)")
+    how = p.add_mutually_exclusive_group()
+    how.add_argument(
+        "--first-frame",
+        action="store_true",
+        help="open from the file's own labeled first frame (the default)",
+    )
+    how.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        metavar="M.json",
+        help="open from subject model files instead (repeatable)",
+    )
+    p.add_argument("--count", type=cli._positive_int, default=1, metavar="N",
+                   help="people per --model (default: 1)")  # fmt: skip
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=_positive_float, default=1.0, metavar="X",
+                      help="play X times the recording's rate (default: 1)")  # fmt: skip
+    pace.add_argument("--fast", action="store_true",
+                      help="lossless mode, as fast as the server labels")  # fmt: skip
+    p.add_argument("--lossless", action="store_true",
+                   help="lossless session (label every frame) at the recording's pace")  # fmt: skip
+    p.add_argument("--loop", action="store_true",
+                   help="start again at the end, until Ctrl-C (tracking is reset)")  # fmt: skip
+    p.add_argument("--frames", type=cli._frame_range, metavar="A:B",
+                   help="replay only frames A..B-1 of a C3D/TRC file")  # fmt: skip
+    p.add_argument("--noise", type=cli._nonneg_float, default=0.0, metavar="MM",
+                   help="add Gaussian jitter, mm sd per axis (default: 0)")  # fmt: skip
+    p.add_argument("--occlude", type=cli._fraction, default=0.0, metavar="FRACTION",
+                   help="hide this fraction of marker samples in bursts (default: 0)")  # fmt: skip
+    p.add_argument("--ghosts", type=cli._nonneg_float, default=0.0, metavar="RATE",
+                   help="mean ghost points added per frame (default: 0)")  # fmt: skip
+    p.add_argument("--downsample", type=cli._positive_int, default=1, metavar="K",
+                   help="keep every K-th frame (default: 1)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0, help="seed of the shuffling and degradations")
+    p.add_argument("--train-frames", type=cli._positive_int, default=50, metavar="N",
+                   help="the labeler's training window (default: 50)")  # fmt: skip
+    p.add_argument("--labeler", default="online", metavar="NAME",
+                   help="labeling algorithm on the server (default: online)")  # fmt: skip
+    p.add_argument("--check", action="store_true",
+                   help="subscribe: live accuracy against the file's labels")  # fmt: skip
+    p.add_argument("--keep-open", action="store_true",
+                   help="leave the session open at the end")  # fmt: skip
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+@contextlib.contextmanager
+def _status_printer(enabled: bool) -> Iterator[Callable[[str], None]]:
+    tty = sys.stderr.isatty()
+    shown = False
+
+    def show(line: str) -> None:
+        nonlocal shown
+        if not enabled:
+            return
+        if tty:
+            sys.stderr.write("\r" + line + "\x1b[K")
+        else:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+        shown = True
+
+    try:
+        yield show
+    finally:
+        if tty and shown:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def run_until_interrupted(make: Callable[[asyncio.Event], Awaitable[T]]) -> T:
+    """Run ``make(stop)`` on a new event loop; SIGINT/SIGTERM set ``stop`` so it can finish
+    cleanly (a second Ctrl-C interrupts at once)."""
+
+    async def main() -> T:
+        loop = asyncio.get_running_loop()
+        stop = asyncio.Event()
+        installed = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.add_signal_handler(sig, _stopper(loop, stop, sig))
+                installed.append(sig)
+        try:
+            return await make(stop)
+        finally:
+            for sig in installed:
+                loop.remove_signal_handler(sig)
+
+    return asyncio.run(main())
+
+
+def _stopper(loop: asyncio.AbstractEventLoop, stop: asyncio.Event, sig: int) -> Callable[[], None]:
+    def handler() -> None:
+        if stop.is_set():  # second signal: give up at once
+            loop.remove_signal_handler(sig)
+            signal.raise_signal(sig)
+        stop.set()
+
+    return handler
+
+
+def run_replay_command(args: argparse.Namespace) -> int:
+    from .replay import format_status, load_replay, run_replay
+
+    url, udp = targets(args.to, args.ws)
+    plan = load_replay(
+        args.file,
+        session=args.session,
+        mode="lossless" if args.lossless or args.fast else "realtime",
+        models=args.model,
+        count=args.count,
+        noise_mm=args.noise,
+        occlusion=args.occlude,
+        ghost_rate=args.ghosts,
+        downsample=args.downsample,
+        seed=args.seed,
+        frames=args.frames or (None, None),
+        train_frames=args.train_frames,
+        labeler=args.labeler,
+    )
+    sys.stdout.write(
+        f"replaying {plan.source}: {len(plan.frames)} frames at {plan.rate:g} Hz to session "
+        f"{plan.session!r} ({url}{', frames over UDP ' + udp if udp else ''})\n"
+    )
+    sys.stdout.flush()
+    with _status_printer(not args.quiet) as show:
+        report = run_until_interrupted(
+            lambda stop: run_replay(
+                plan,
+                url,
+                udp=udp,
+                speed=args.speed,
+                fast=args.fast,
+                loop=args.loop,
+                check=args.check,
+                close=not args.keep_open,
+                stop=stop,
+                status=lambda p: show(format_status(p)),
+            )
+        )
+    sys.stdout.write(report.format() + "\n")
+    return 0
+
+
+def configure_record(p: argparse.ArgumentParser) -> None:
+    cli = _cli_types()
+    p.description = (
+        f"{RECORD_HELP}: C3D with one channel per marker (residual > 0 measured, 0 recovered, "
+        "-1 missing) and *ID channels for unlabeled points, or a stream file of labeled_frame "
+        "messages. Ends after --frames or --duration, when the session closes, or on Ctrl-C."
+    )
+    p.add_argument("--session", required=True, metavar="NAME", help="the session to record")
+    p.add_argument("-o", "--output", required=True, metavar="FILE.c3d|FILE.stream",
+                   help="output file (by suffix)")  # fmt: skip
+    p.add_argument("--server", default=DEFAULT_WS_URL, metavar="URL",
+                   help=f"the server's WebSocket (default: {DEFAULT_WS_URL})")  # fmt: skip
+    until = p.add_mutually_exclusive_group()
+    until.add_argument("--frames", type=cli._positive_int, metavar="N",
+                       help="stop after N labeled frames")  # fmt: skip
+    until.add_argument("--duration", type=_positive_float, metavar="S",
+                       help="stop after S seconds")  # fmt: skip
+
+
+def run_record_command(args: argparse.Namespace) -> int:
+    from .record import output_kind, record_session
+
+    output_kind(args.output)
+    summary = run_until_interrupted(
+        lambda stop: record_session(
+            args.server,
+            args.session,
+            args.output,
+            frames=args.frames,
+            duration=args.duration,
+            stop=stop,
+        )
+    )
+    sys.stdout.write(summary.format() + "\n")
+    return 0

@@ -1,0 +1,111 @@
+"""Recording a session's ingest to a stream file (``docs/stream-format.md``).
+
+An :class:`IngestRecorder` writes the session's ``open`` message and then every frame the
+session accepted, each with the server's receive time. ``mocaplabel replay FILE.stream`` sends
+exactly those frames again, so a lossless session replayed from its recording labels exactly
+as the original did. Recording never disturbs the session: a write error (disk full, size
+limit) is logged once and recording stops, the session goes on.
+
+The server calls, for a session with recording on::
+
+    rec = IngestRecorder.open(ingest_path(record_dir, name, now_us), open_msg, receive_us)
+    rec.frame(frame, receive_us)   # for each frame the session accepted
+    rec.close()                    # when the session closes (or the server stops)
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import os
+import re
+from pathlib import Path
+
+from mocaplabel.errors import FileFormatError, InputError
+from mocaplabel.io.stream import DEFAULT_MAX_BYTES, StreamWriter
+from mocaplabel.protocol.messages import Frame, Open
+
+log = logging.getLogger("mocaplabel.server.recorder")
+
+
+def ingest_path(record_dir: str | os.PathLike[str], session: str, time_us: int) -> Path:
+    """Where a session's ingest recording goes: ``<record_dir>/<session>-<UTC time>.stream``
+    (characters unsafe in file names replaced by ``_``; ``time_us`` µs since the Unix epoch)."""
+    stamp = _dt.datetime.fromtimestamp(time_us / 1e6, tz=_dt.UTC).strftime("%Y%m%dT%H%M%S")
+    safe = re.sub(r"[^A-Za-z0-9._-]", "_", session)[:64] or "session"
+    return Path(record_dir) / f"{safe}-{stamp}.stream"
+
+
+class IngestRecorder:
+    """Writes one session's ingest to a stream file (see the module docstring).
+
+    :attr:`frames` counts frames written, :attr:`failed` says whether recording stopped on an
+    error. The file appears at :attr:`path` when :meth:`close` is called (until then it is a
+    hidden ``.partial`` file beside it).
+    """
+
+    def __init__(self, writer: StreamWriter, session: str) -> None:
+        self._writer: StreamWriter | None = writer
+        self.session = session
+        self.path = writer.path
+        self.frames = 0
+        self.failed = False
+
+    @classmethod
+    def open(
+        cls,
+        path: str | os.PathLike[str],
+        open_msg: Open,
+        receive_us: int = -1,
+        *,
+        max_bytes: int = DEFAULT_MAX_BYTES,
+    ) -> IngestRecorder:
+        """Start recording session ``open_msg.session`` to ``path``. Raises
+        :class:`FileFormatError` when the file cannot be created (the caller decides whether
+        that refuses the session or only logs)."""
+        if not isinstance(open_msg, Open):
+            raise InputError(f"an ingest recording starts with an Open, got {open_msg!r}")
+        writer = StreamWriter(path, max_bytes=max_bytes)
+        writer.write(open_msg, receive_us)
+        log.info("session %s: recording ingest to %s", open_msg.session, writer.path)
+        return cls(writer, open_msg.session)
+
+    def frame(self, msg: Frame, receive_us: int) -> None:
+        """Record one accepted frame (never raises: errors stop the recording, logged once)."""
+        writer = self._writer
+        if writer is None:
+            return
+        if msg.session != self.session:
+            log.warning("recorder of %s given a frame of %s: ignored", self.session, msg.session)
+            return
+        try:
+            if writer.write(msg, receive_us):
+                self.frames += 1
+            elif writer.refused == 1:
+                log.warning(
+                    "session %s: ingest recording full (%d bytes): frames after %d not recorded",
+                    self.session,
+                    writer.max_bytes,
+                    self.frames,
+                )
+        except (FileFormatError, InputError) as exc:
+            self.failed = True
+            self._writer = None
+            log.error("session %s: ingest recording stopped: %s", self.session, exc)
+
+    def close(self) -> None:
+        """Finish the file (rename it into place). Idempotent; never raises."""
+        writer, self._writer = self._writer, None
+        if writer is None:
+            return
+        try:
+            writer.close()
+            log.info(
+                "session %s: ingest recording %s closed (%d frames)",
+                self.session,
+                self.path,
+                self.frames,
+            )
+        except FileFormatError as exc:
+            self.failed = True
+            log.error("session %s: ingest recording lost: %s", self.session, exc)
