@@ -561,6 +561,16 @@ COMMANDS: dict[str, Command] = {
         lambda p: importlib.import_module("mocaplabel.server.cli").configure(p),
         lambda args: importlib.import_module("mocaplabel.server.cli").run(args),
     ),
+    "replay": Command(
+        "stream a C3D, TRC or stream file to a server (labels stripped); --check scores it",
+        lambda p: importlib.import_module("mocaplabel.client.cli").configure_replay(p),
+        lambda args: importlib.import_module("mocaplabel.client.cli").run_replay_command(args),
+    ),
+    "record": Command(
+        "write a session's labeled frames to a C3D or stream file",
+        lambda p: importlib.import_module("mocaplabel.client.cli").configure_record(p),
+        lambda args: importlib.import_module("mocaplabel.client.cli").run_record_command(args),
+    ),
 }
 
 
