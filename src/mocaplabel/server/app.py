@@ -65,7 +65,8 @@ from mocaplabel.protocol.messages import (
 )
 from mocaplabel.server.config import ServerConfig
 from mocaplabel.server.fanout import Payload, Subscriber, encode_for, publish
-from mocaplabel.server.osc_out import OscPublisher, RateLimitedLog
+from mocaplabel.server.logs import RateLimitedLog
+from mocaplabel.server.osc_out import OscPublisher
 from mocaplabel.server.session import Session, SessionClosed, now_us
 from mocaplabel.server.worker import WorkerError
 

@@ -12,13 +12,13 @@ import asyncio
 import contextlib
 import logging
 import socket
-import time
 from dataclasses import dataclass
 
 from mocaplabel.errors import ConfigError, MocapLabelError
 from mocaplabel.protocol.messages import LabeledFrame, SubjectInfo
 from mocaplabel.protocol.osc import OscEncoder
 from mocaplabel.server.config import parse_target
+from mocaplabel.server.logs import RateLimitedLog
 
 log = logging.getLogger("mocaplabel.server.osc")
 
@@ -28,27 +28,6 @@ class _Target:
     text: str
     address: tuple[str, int] | tuple[str, int, int, int]
     sock: socket.socket
-
-
-class RateLimitedLog:
-    """Logs at most one warning per ``interval`` seconds, counting the ones it held back."""
-
-    def __init__(self, logger: logging.Logger, interval: float) -> None:
-        self._logger = logger
-        self._interval = interval
-        self._last = -float("inf")
-        self._held = 0
-
-    def warning(self, msg: str, *args: object) -> None:
-        now = time.monotonic()
-        if now - self._last >= self._interval:
-            if self._held:
-                msg += f" (and {self._held} more since the last report)"
-            self._logger.warning(msg, *args)
-            self._last = now
-            self._held = 0
-        else:
-            self._held += 1
 
 
 class OscPublisher:
