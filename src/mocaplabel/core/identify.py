@@ -33,6 +33,7 @@ tracked ones is matched with those markers fixed.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -78,6 +79,9 @@ class IdentifyParams:
     (``> 1`` disables). ``chain_ranges``: replace the training ranges of cross-body pairs by
     motion-independent upper bounds (the shortest chain of rigid links, no lower bound): better
     on motions unlike the training one, worse among look-alike people (off by default).
+    ``relaxed_pass``: after the main pass, look again for the bodies still missing of each found
+    subject with ``chain_ranges``, anchored on the markers found (tracked neighbours keep
+    look-alikes apart).
     """
 
     tol_sd: float = 3.0
@@ -100,6 +104,7 @@ class IdentifyParams:
     link_min_share: float = 0.5
     strong_score: float = 0.7
     chain_ranges: bool = False
+    relaxed_pass: bool = True
     fill_min_mates: int = 2
 
     def __post_init__(self) -> None:
@@ -901,6 +906,32 @@ def identify(
             for _ in range(3):  # a filled marker can be the mate another one needs
                 if not _fill(g, models[k], h, want[k], kpos[k], taken, p):
                     break
+
+    # 5. bodies still missing: a relaxed pass (motion-independent ranges) anchored on the
+    # markers found, for motions unlike the training one
+    if p.relaxed_pass:
+        relaxed = dataclasses.replace(p, chain_ranges=True, relaxed_pass=False)
+        for k, h in chosen.items():
+            missing = want[k] & (h.assign < 0)
+            if not any(missing[list(b)].any() for b in models[k].bodies):
+                continue
+            anchor = kpos[k].copy()
+            placed = h.assign >= 0
+            anchor[placed] = g.pts[h.assign[placed]]
+            more = identify(
+                [models[k]],
+                pts,
+                params=relaxed,
+                exclude=ex | taken[:n_pts],
+                wanted=[missing],
+                known=[anchor],
+            ).subjects[0]
+            new = more.assign >= 0
+            if new.any():
+                h.assign[new] = more.assign[new]
+                taken[more.assign[new]] = True
+                h.body_score = np.maximum(h.body_score, more.body_score)
+                h.score = float(h.body_score[consider[k]].sum() / max(int(consider[k].sum()), 1))
 
     subjects = []
     for k, model in enumerate(models):
