@@ -204,6 +204,7 @@ def measure(subjects: int, frames: int, labelers: Sequence[str] = LABELERS) -> s
         "max ms",
         "server p50 ms",
         "server p99 ms",
+        "labeling p50/p99/max ms",
         "boot p50 ms",
     )
     rows = []
@@ -222,6 +223,9 @@ def measure(subjects: int, frames: int, labelers: Sequence[str] = LABELERS) -> s
                 f"{tr.max():.2f}",
                 f"{st.get('latency_p50_ms', float('nan')):.2f}",
                 f"{st.get('latency_p99_ms', float('nan')):.2f}",
+                f"{st.get('labeling_p50_ms', float('nan')):.2f}/"
+                f"{st.get('labeling_p99_ms', float('nan')):.2f}/"
+                f"{st.get('labeling_max_ms', float('nan')):.0f}",
                 f"{np.percentile(r['boot'], 50):.2f}" if r["boot"].size else "-",
             )
         )
@@ -233,7 +237,9 @@ def measure(subjects: int, frames: int, labelers: Sequence[str] = LABELERS) -> s
         f"{RATE:g} Hz, realtime mode, one mocaplabel serve process, loopback;",
         f"p50/p99/max: client send -> labeled frame received (WebSocket msgpack), frames after "
         f"the {TRAIN_FRAMES}-frame bootstrap; server p50/p99: its receive -> publish (all frames);",
-        "skipped: frames the server dropped because the labeler was still busy (realtime mode).",
+        "labeling: the worker's time in label() alone, frames it labeled (server stats); "
+        "skipped: frames the server",
+        "dropped because the labeler was still busy (realtime mode).",
     ]
     return "\n".join(lines)
 

@@ -69,7 +69,8 @@ async def test_lossless_websocket_stream_equals_offline_labels(scene: Scene) -> 
         assert stats["frames_in"] == stats["frames_labeled"] == len(frames)
         assert stats["frames_skipped"] == 0
         assert stats["subscribers"] == 2
-        assert stats["latency_p50_ms"] <= stats["latency_p99_ms"]
+        assert stats["latency_p50_ms"] <= stats["latency_p99_ms"] <= stats["latency_max_ms"]
+        assert 0 < stats["labeling_p50_ms"] <= stats["labeling_max_ms"]
         await js.send(Unsubscribe("ws-lossless"))
         await ctl.send(Close("ws-lossless"))
         closed = await ctl.expect(Closed)

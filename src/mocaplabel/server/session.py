@@ -120,6 +120,7 @@ class Session:
         self._skipped_since_publish = 0
         self._resetting: asyncio.Future[None] | None = None
         self._latency_ms: deque[float] = deque(maxlen=latency_window)
+        self._label_ms: deque[float] = deque(maxlen=latency_window)
         self.frames_in = 0
         self.frames_labeled = 0
         self.frames_skipped = 0
@@ -267,7 +268,8 @@ class Session:
                     fut.set_exception(WorkerError(str(msg[1])))
 
     def _on_result(self, msg: tuple[Any, ...]) -> None:
-        _, token, positions, flags, point_index, confidence, unl_index, unl_ids = msg
+        _, token, positions, flags, point_index, confidence, unl_index, unl_ids, label_ms = msg
+        self._label_ms.append(float(label_ms))
         item, self._inflight = self._inflight, None
         if item is None or item.token != token:
             self._log.error("session %s: unexpected result %s from the worker", self.name, token)
@@ -319,17 +321,16 @@ class Session:
     # ------------------------------------------------------------------ stats -------------------
     def latency_percentiles(self) -> tuple[float, float]:
         """(p50, p99) of receive → publish time, ms, over the recent frames (NaN if none)."""
-        if not self._latency_ms:
-            return float("nan"), float("nan")
-        p50, p99 = np.percentile(np.fromiter(self._latency_ms, dtype=np.float64), [50, 99])
-        return float(p50), float(p99)
+        return _percentiles(self._latency_ms)
 
     def latency_samples(self) -> list[float]:
         return list(self._latency_ms)
 
     def stats(self) -> dict[str, int | float]:
-        """This session's counters (docs/protocol.md lists the keys)."""
+        """This session's counters (docs/protocol.md lists the keys; ``labeling_*_ms`` are the
+        worker's time in the labeler alone, ``latency_*_ms`` the server's receive → publish)."""
         p50, p99 = self.latency_percentiles()
+        label_p50, label_p99 = _percentiles(self._label_ms)
         values: dict[str, int | float] = {
             "frames_in": self.frames_in,
             "frames_labeled": self.frames_labeled,
@@ -341,8 +342,19 @@ class Session:
             "subscribers": len(self.subscribers),
             "latency_p50_ms": p50,
             "latency_p99_ms": p99,
+            "latency_max_ms": max(self._latency_ms, default=float("nan")),
+            "labeling_p50_ms": label_p50,
+            "labeling_p99_ms": label_p99,
+            "labeling_max_ms": max(self._label_ms, default=float("nan")),
             "uptime_s": (now_us() - self.started_us) / 1e6,
         }
         for sub in self.subscribers.values():
             values[f"dropped_{sub.id}"] = sub.dropped
         return values
+
+
+def _percentiles(samples: deque[float]) -> tuple[float, float]:
+    if not samples:
+        return float("nan"), float("nan")
+    p50, p99 = np.percentile(np.fromiter(samples, dtype=np.float64), [50, 99])
+    return float(p50), float(p99)

@@ -8,7 +8,7 @@ server → worker: ``("frame", token, points_f32 (N, 3) in session units)``, ``(
 
 worker → server: ``("ready", labels)`` or ``("start_failed", message)`` once at start;
 ``("result", token, positions_f32 (M, 3), flags_u8 (M,), point_index_i32 (M,),
-confidence_f32 (M,), unlabeled_index_i32 (U,), unlabeled_ids_i32 (U,))`` or
+confidence_f32 (M,), unlabeled_index_i32 (U,), unlabeled_ids_i32 (U,), label_ms)`` or
 ``("frame_failed", token, message)`` per frame; ``("reset_done",)`` or
 ``("reset_failed", message)``.
 
@@ -27,6 +27,7 @@ import logging
 import multiprocessing
 import multiprocessing.connection
 import signal
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -125,7 +126,9 @@ def worker_main(conn: multiprocessing.connection.Connection, spec: WorkerSpec) -
         _, token, points = msg
         try:
             pts = np.asarray(points, dtype=np.float64) * scale
+            start = time.perf_counter()
             result = labeler.label(pts)
+            label_ms = (time.perf_counter() - start) * 1e3
             unl = np.asarray(result.unlabeled, dtype=np.intp)
             ids = tracker.update(pts[unl])
             reply = (
@@ -137,6 +140,7 @@ def worker_main(conn: multiprocessing.connection.Connection, spec: WorkerSpec) -
                 np.clip(np.nan_to_num(result.confidence), 0.0, 1.0).astype(np.float32),
                 unl.astype(np.int32),
                 ids,
+                label_ms,
             )
         except Exception as exc:  # a labeler bug must not kill the session
             conn.send(("frame_failed", token, f"{type(exc).__name__}: {exc}"))
