@@ -273,14 +273,61 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 # --- demo ----------------------------------------------------------------------------------
 def _configure_demo(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Start a server here, stream a synthetic scene of interacting people to it in real "
+        "time, subscribe, and show fps, accuracy, latency, skipped and dropped frames; "
+        "Ctrl-C (or --duration) stops it with a summary. --offline runs the labelers in-process "
+        "instead and prints the accuracy table (online vs closest point)."
+    )
     p.add_argument("--subjects", type=_positive_int, default=5, help="people (default: 5)")
-    p.add_argument("--frames", type=_positive_int, default=DEMO_FRAMES, metavar="N",
-                   help=f"scene length at 120 Hz (default: {DEMO_FRAMES})")  # fmt: skip
+    p.add_argument("--rate", type=float, default=120.0, metavar="HZ",
+                   help="capture rate (default: 120)")  # fmt: skip
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="stream S seconds, then the summary (default: until Ctrl-C)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--ws-port", type=int, default=7601, metavar="PORT",
+                   help="the server's WebSocket port (default: 7601; 0: any free)")  # fmt: skip
+    p.add_argument("--udp-port", type=int, default=7600, metavar="PORT",
+                   help="the server's UDP port (default: 7600; 0: any free)")  # fmt: skip
+    p.add_argument("--osc", default="127.0.0.1:9000", metavar="HOST:PORT",
+                   help="OSC target (default: 127.0.0.1:9000)")  # fmt: skip
+    p.add_argument("--no-osc", action="store_true", help="no OSC output")
+    p.add_argument("--osc-preset", default="unity", choices=("unity", "unreal", "raw"),
+                   help="OSC axes and units (default: unity)")  # fmt: skip
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument("--offline", action="store_true",
+                   help="no server: label in-process and print the accuracy table")  # fmt: skip
+    p.add_argument("--frames", type=_positive_int, default=DEMO_FRAMES, metavar="N",
+                   help=f"--offline: scene length at 120 Hz (default: {DEMO_FRAMES})")  # fmt: skip
+    p.add_argument("--no-progress", action="store_true", help="--offline: no progress bars")
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    """The live demo (server, streamed synthetic scene, status line, summary), or --offline."""
+    if args.offline:
+        return _demo_offline(args)
+    from mocaplabel.client.cli import run_until_interrupted, status_printer
+    from mocaplabel.demo import DemoConfig, run_demo
+
+    cfg = DemoConfig(
+        subjects=args.subjects,
+        rate=args.rate,
+        duration=args.duration,
+        seed=args.seed,
+        ws_port=args.ws_port,
+        udp_port=args.udp_port,
+        osc=None if args.no_osc else args.osc,
+        osc_preset=args.osc_preset,
+    )
+    with status_printer(not args.quiet) as show:
+        summary = run_until_interrupted(
+            lambda stop: run_demo(cfg, stop=stop, emit=_emit, status=show)
+        )
+    _emit(summary.format())
+    return 0
+
+
+def _demo_offline(args: argparse.Namespace) -> int:
     """Label a synthetic multi-person scene with the best labeler beside the baseline."""
     from mocaplabel.core.registry import BASELINE, best_labeler_name
     from mocaplabel.eval.report import format_table
@@ -542,7 +589,7 @@ COMMANDS: dict[str, Command] = {
         cmd_eval,
     ),
     "demo": Command(
-        "label a 5-person synthetic scene with the best labeler beside the baseline",
+        "live demo: a server labeling 5 synthetic people streamed in real time (--offline)",
         _configure_demo,
         cmd_demo,
     ),
