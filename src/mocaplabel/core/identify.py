@@ -26,6 +26,16 @@ markers. It works in any pose and position, so it starts the labeler cold and re
    applied to several people (``--count N``, :meth:`SubjectModel.instances`) are separate
    entries; the instances are assigned one after the other.
 
+4. **Fill.** A marker of a found subject whose bodies could not be matched (a body-mate was
+   hidden) takes the free point that fits its distances to its rigid mates.
+5. **Relaxed pass.** Bodies still missing are looked for again with motion-independent ranges
+   (the shortest chain of rigid links bounds every distance), anchored on the markers found:
+   for motions unlike the training one.
+
+Cost: the body growth and the subject hypotheses are vectorised over candidates; Python loops
+run over bodies and seeds only. A cold start of 5 subjects x 41-45 markers takes 0.1-0.3 s;
+one lost body of a tracked subject about 2 ms (``bench/bench_identify.py``).
+
 ``known`` positions (markers the online labeler already tracks) anchor a subject: its lost bodies
 are then only accepted where they fit the tracked ones, and a body that shares markers with
 tracked ones is matched with those markers fixed.
