@@ -126,7 +126,7 @@ def configure_replay(p: argparse.ArgumentParser) -> None:
 
 
 @contextlib.contextmanager
-def _status_printer(enabled: bool) -> Iterator[Callable[[str], None]]:
+def status_printer(enabled: bool) -> Iterator[Callable[[str], None]]:
     tty = sys.stderr.isatty()
     shown = False
 
@@ -204,7 +204,7 @@ def run_replay_command(args: argparse.Namespace) -> int:
         f"{plan.session!r} ({url}{', frames over UDP ' + udp if udp else ''})\n"
     )
     sys.stdout.flush()
-    with _status_printer(not args.quiet) as show:
+    with status_printer(not args.quiet) as show:
         report = run_until_interrupted(
             lambda stop: run_replay(
                 plan,
