@@ -132,8 +132,8 @@ def test_eval_json_file(
 def test_demo_prints_accuracy_table(
     fake_presets: types.ModuleType, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """demo labels a synthetic scene and prints the accuracy table."""
-    assert main(["demo", "--frames", "60", "--subjects", "2", "--no-progress"]) == 0
+    """demo --offline labels a synthetic scene and prints the accuracy table."""
+    assert main(["demo", "--offline", "--frames", "60", "--subjects", "2", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "closest-point" in out and "acc %" in out
 
@@ -143,7 +143,7 @@ def test_demo_on_real_synthetic_scene(capsys: pytest.CaptureFixture[str]) -> Non
     _real_presets()
     from mocaplabel.core.registry import best_labeler_name
 
-    assert main(["demo", "--frames", "300", "--subjects", "2", "--no-progress"]) == 0
+    assert main(["demo", "--offline", "--frames", "300", "--subjects", "2", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "closest-point" in out and best_labeler_name() in out
 
