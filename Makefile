@@ -15,7 +15,7 @@ $(STAMP): $(BIN)/python pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/mocaplabel demo
+	$(BIN)/mocaplabel demo --duration 20
 
 test: lint typecheck pytest
 
