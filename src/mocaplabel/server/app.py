@@ -42,7 +42,7 @@ from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
 from mocaplabel.core.registry import labeler_names
-from mocaplabel.errors import ProtocolError
+from mocaplabel.errors import MocapLabelError, ProtocolError
 from mocaplabel.protocol import codec
 from mocaplabel.protocol.limits import ErrorCode
 from mocaplabel.protocol.messages import (
@@ -67,6 +67,7 @@ from mocaplabel.server.config import ServerConfig
 from mocaplabel.server.fanout import Payload, Subscriber, encode_for, publish
 from mocaplabel.server.logs import RateLimitedLog
 from mocaplabel.server.osc_out import OscPublisher
+from mocaplabel.server.recorder import IngestRecorder, ingest_path
 from mocaplabel.server.session import Session, SessionClosed, now_us
 from mocaplabel.server.worker import WorkerError
 
@@ -507,7 +508,7 @@ class Server:
         # is accepted, frames get NOT_ALLOWED until the worker is ready. Starting takes ~1 s:
         # it runs apart so this connection keeps reading.
         self.sessions[msg.session] = session
-        self._spawn(self._start_session(conn, session, as_json))
+        self._spawn(self._start_session(conn, session, as_json, receive_us))
 
     def _check_open(self, msg: Open) -> Error | None:
         """The error reply for an Open that cannot start, or None."""
@@ -544,7 +545,9 @@ class Server:
             )
         return None
 
-    async def _start_session(self, conn: _Connection, session: Session, as_json: bool) -> None:
+    async def _start_session(
+        self, conn: _Connection, session: Session, as_json: bool, receive_us: int
+    ) -> None:
         cfg = self.config
         name = session.name
         try:
@@ -573,7 +576,17 @@ class Server:
             )
             return
         self.counters["sessions_opened"] += 1
+        if cfg.record_dir:
+            self._start_recording(session, receive_us)
         await self._reply(conn, Opened(name, subjects), as_json)
+
+    def _start_recording(self, session: Session, receive_us: int) -> None:
+        """Record the session's ingest; a file that cannot be created is logged, not fatal."""
+        path = ingest_path(self.config.record_dir, session.name, receive_us)
+        try:
+            session.recorder = IngestRecorder.open(path, session.open_msg, receive_us)
+        except MocapLabelError as exc:
+            log.error("session %s: not recording ingest: %s", session.name, exc)
 
     async def _ws_subscribe(
         self, conn: _Connection, msg: Any, as_json: bool, receive_us: int

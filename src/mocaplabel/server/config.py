@@ -49,6 +49,8 @@ class ServerConfig:
     ``worker_start_timeout``: how long a labeling worker may take to start.
     ``shutdown_timeout``: how long shutdown waits for in-flight frames and subscribers.
     ``error_log_interval``: at most one log line per this period for bad UDP input.
+    ``record_dir``: when not empty, each session's ingest (its open message and every frame it
+    accepted) is written to a stream file there (:mod:`mocaplabel.server.recorder`).
     """
 
     host: str = "127.0.0.1"
@@ -70,6 +72,7 @@ class ServerConfig:
     worker_start_timeout: float = 60.0
     shutdown_timeout: float = 5.0
     error_log_interval: float = 5.0
+    record_dir: str = ""
 
     def __post_init__(self) -> None:
         try:
@@ -182,6 +185,7 @@ _HELP: dict[str, tuple[str, str]] = {
     "worker_start_timeout": ("seconds a labeling worker may take to start (default 60)", "S"),
     "shutdown_timeout": ("seconds shutdown waits for in-flight work (default 5)", "S"),
     "error_log_interval": ("seconds between log lines about bad UDP input (default 5)", "S"),
+    "record_dir": ("record each session's ingest to a stream file in DIR (default: off)", "DIR"),
 }
 
 

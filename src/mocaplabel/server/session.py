@@ -29,6 +29,7 @@ from mocaplabel.protocol.messages import (
     split_label,
 )
 from mocaplabel.server.fanout import Subscriber
+from mocaplabel.server.recorder import IngestRecorder
 from mocaplabel.server.worker import WorkerError, WorkerHandle, WorkerSpec
 
 log = logging.getLogger("mocaplabel.server.session")
@@ -128,6 +129,8 @@ class Session:
         self.frames_rejected = 0
         self.frames_failed = 0
         self.started_us = now_us()
+        #: Writes the accepted frames to a stream file when the server records ingest.
+        self.recorder: IngestRecorder | None = None
 
     # ------------------------------------------------------------------ life cycle --------------
     async def start(self, timeout: float) -> tuple[SubjectInfo, ...]:
@@ -156,6 +159,8 @@ class Session:
         self._latest = None
         self._space.set()
         self._idle.set()
+        if self.recorder is not None:
+            self.recorder.close()
         await self._worker.stop(timeout)
 
     async def reset(self, timeout: float) -> None:
@@ -190,6 +195,8 @@ class Session:
                 return False
             self._enqueue(frame, receive_us)
             return True
+        if self.recorder is not None:
+            self.recorder.frame(frame, receive_us)
         item = self._new_pending(frame, receive_us)
         if self._inflight is None and self._resetting is None:
             self._send(item)
@@ -219,6 +226,8 @@ class Session:
         return _Pending(self._token, frame, receive_us, 0)
 
     def _enqueue(self, frame: Frame, receive_us: int) -> None:
+        if self.recorder is not None:
+            self.recorder.frame(frame, receive_us)
         self._queue.append(self._new_pending(frame, receive_us))
         self._idle.clear()
         self._dispatch()
