@@ -226,6 +226,12 @@ def _configure_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--approach", type=_nonneg_float, metavar="MM",
                    help="closest approach between people, mm (default: the preset's)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument(
+        "--with-models",
+        action="store_true",
+        help="also run the online labeler started from subject models (no labeled "
+        "frame), trained on each subject's trajectories in the scene",
+    )
     p.add_argument("--json", metavar="FILE", help="write the report as JSON to FILE ('-': stdout)")
     p.add_argument("--plots", default="eval-out", metavar="DIR",
                    help="folder for the Fig. 6 and Fig. 8 PNGs (default: ./eval-out)")  # fmt: skip
@@ -263,6 +269,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
         return cache[k]
 
     factors = _downsample_factors(make_scene(1).rate, args.rates)
+    if args.with_models:
+        from mocaplabel.core.online import ModelStartLabeler
+        from mocaplabel.eval.run import models_from_truth
+
+        models = models_from_truth(make_scene(1))
+        labelers = {**labelers, "online-models": lambda: ModelStartLabeler(models)}
     report = evaluate_rates(
         make_scene, factors, labelers, progress=not args.no_progress, scene_name=args.scene
     )

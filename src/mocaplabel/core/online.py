@@ -827,3 +827,42 @@ def _last_known(window: FloatArray) -> FloatArray:
     out = window[t, np.arange(window.shape[1])]
     out[~seen.any(axis=0)] = np.nan
     return out
+
+
+class ModelStartLabeler:
+    """The online labeler started from subject models, behind the first-frame interface.
+
+    For side-by-side evaluations: :meth:`start` ignores the labeled frame (only its labels are
+    checked against the models') and starts from ``models`` alone, so every subject is found
+    by identification.
+    """
+
+    def __init__(
+        self,
+        models: Sequence[SubjectModel],
+        params: OnlineParams | None = None,
+        *,
+        name: str = "online-models",
+    ) -> None:
+        self.name = name
+        self.models = tuple(models)
+        self.online = OnlineLabeler(params, name=name)
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return self.online.labels
+
+    def start(self, labels: Sequence[str], first_frame: FloatArray, rate: float) -> None:
+        expected = tuple(label for m in self.models for label in m.labels)
+        if tuple(labels) != expected:
+            raise InputError(
+                f"the models' {len(expected)} labels are not the frame's {len(labels)} labels "
+                "in the same order"
+            )
+        self.online.start_models(self.models, rate)
+
+    def label(self, points: FloatArray) -> FrameResult:
+        return self.online.label(points)
+
+    def body_scale(self) -> FloatArray:
+        return self.online.body_scale()

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from mocaplabel.core.model import SubjectModel, fit_subject_model
 from mocaplabel.core.registry import BASELINE, LABELERS
 from mocaplabel.core.types import FloatArray, FrameResult, Labeler
 from mocaplabel.errors import InputError
@@ -215,3 +216,18 @@ def evaluate_rates(
     if scene_name is not None:
         info["name"] = scene_name
     return EvalReport(runs=merged.runs, scene=info)
+
+
+def models_from_truth(scene: Scene) -> list[SubjectModel]:
+    """One subject model per subject of ``scene``, trained on its ground-truth trajectories.
+
+    The models see the same take they will label (a calibration take of the same motion):
+    what a model start costs or gains against a labeled first frame, not cross-motion transfer.
+    """
+    subject = [label.partition(":")[0] for label in scene.labels]
+    models = []
+    for name in dict.fromkeys(subject):
+        idx = [i for i, s in enumerate(subject) if s == name]
+        markers = [scene.labels[i].partition(":")[2] for i in idx]
+        models.append(fit_subject_model(scene.truth[:, idx], markers, name, scene.rate))
+    return models
