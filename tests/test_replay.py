@@ -196,6 +196,25 @@ def test_replay_and_record_commands(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert "--to must be udp://HOST:PORT or ws://HOST:PORT" in capsys.readouterr().err
 
 
+async def test_loops_reset_tracking_and_label_every_pass() -> None:
+    """Two lossless passes: the second, after a reset, labels exactly like the first."""
+    scene = small_scene()
+    plan = plan_from_scene(scene, "loop", mode="lossless", train_frames=TRAIN)
+    plan = ReplayPlan(plan.source, plan.open, plan.frames[:30], plan.rate, plan.truth_labels,
+                      plan.truth[:30] if plan.truth else None)  # fmt: skip
+    got: list[LabeledResult] = []
+    async with running() as server:
+        report = await run_replay(
+            plan, _url(server.ws_port), fast=True, loops=2, check=True, collect=got
+        )
+    assert report.loops == 2 and report.frames_sent == report.frames_labeled == 60
+    assert [r.seq for r in got] == list(range(60))
+    for a, b in zip(got[:30], got[30:], strict=True):
+        np.testing.assert_array_equal(a.point_index, b.point_index)
+        np.testing.assert_array_equal(a.positions, b.positions)
+    assert report.accuracy > 0.9
+
+
 def test_replay_input_errors(tmp_path: Path) -> None:
     scene = small_scene()
     unlabeled = tmp_path / "u.c3d"

@@ -503,6 +503,9 @@ async def run_replay(
         try:
             while (n_loops is None or done_loops < n_loops) and not stop.is_set():
                 if done_loops > 0:
+                    if sub is not None and plan.open.mode == "lossless":
+                        # a reset discards the frames still waiting: let them be labeled first
+                        await _settle(lambda: received + meter.skipped, sent, consumer, stop)
                     await client.reset(plan.session)
                 t0 = time.perf_counter()
                 for i, frame in enumerate(plan.frames):
