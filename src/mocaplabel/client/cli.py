@@ -187,7 +187,7 @@ def run_replay_command(args: argparse.Namespace) -> int:
     plan = load_replay(
         args.file,
         session=args.session,
-        mode="lossless" if args.lossless or args.fast else "realtime",
+        mode="lossless" if args.lossless or args.fast else None,
         models=args.model,
         count=args.count,
         noise_mm=args.noise,

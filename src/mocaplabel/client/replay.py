@@ -163,7 +163,7 @@ def load_replay(
     path: str | os.PathLike[str],
     *,
     session: str | None = None,
-    mode: Mode = "realtime",
+    mode: Mode | None = None,
     models: Sequence[str | os.PathLike[str]] = (),
     count: int = 1,
     noise_mm: float = 0.0,
@@ -178,6 +178,7 @@ def load_replay(
     """The plan for a C3D, TRC or stream file (see the module docstring).
 
     ``session`` names the session (default: from the file name; a stream file keeps its own).
+    ``mode`` is the session's (default: ``realtime``; a stream file keeps its recorded one).
     ``models`` (model file paths) open the session from models instead of the first frame,
     ``count`` people per model. The degradations (``noise_mm`` sd per axis, ``occlusion``
     fraction of samples hidden in bursts, ``ghost_rate`` ghosts per frame, ``downsample``
@@ -228,7 +229,7 @@ def load_replay(
     return plan_from_scene(
         scene,
         name,
-        mode=mode,
+        mode=mode or "realtime",
         train_frames=train_frames,
         labeler=labeler,
         source=str(p),
@@ -258,6 +259,8 @@ def _stream_plan(path: Path, session: str | None, mode: Mode | None) -> ReplayPl
         )
     if not frames:
         raise FileFormatError(path, f"no frame of session {opened.session!r} was recorded")
+    if mode is not None and mode != opened.mode:
+        opened = replace(opened, mode=mode)
     plan = ReplayPlan(
         str(path),
         opened,
