@@ -97,7 +97,8 @@ class OnlineParams:
     ``suspect_tol_sd·A + suspect_tol_mm``) before its labels are dropped and re-identified (0
     disables; in first-frame mode only after the first refit). ``refit_seconds``,
     ``refit_times``: after training, the rigid bodies and ``D``/``A`` are learned again from
-    each of the first ``refit_times`` windows of this many seconds of tracked frames.
+    each of the first ``refit_times`` windows of this many seconds of tracked frames, at most
+    ``refit_max_frames`` of them, evenly spaced.
     """
 
     train_frames: int = 50
@@ -129,6 +130,7 @@ class OnlineParams:
     reidentify_fraction: float = 0.5
     suspect_frames: int = 3
     refit_seconds: float = 4.0
+    refit_max_frames: int = 120
     refit_times: int = 2
     suspect_tol_sd: float = 4.0
     suspect_tol_mm: float = 15.0
@@ -444,8 +446,9 @@ class OnlineLabeler:
         hist[self._hist_n % h] = np.where(measured[:, None], positions, np.nan)
         self._hist_n += 1
         if self._hist_n % h == 0:
-            order = np.roll(np.arange(h), -(self._hist_n % h))
-            self._refit(hist[order])
+            # the statistics barely change with every frame; the cost does (Eq. 1-2 over M²)
+            step = max(1, -(-h // self.params.refit_max_frames))
+            self._refit(hist[::step])
             self._refits += 1
             if self._refits >= self.params.refit_times:
                 self._history = None
