@@ -80,19 +80,6 @@ SHUTDOWN_REASON = "server shutting down"
 UDP_RECEIVE_BUFFER = 4 * 1024 * 1024
 
 
-def open_from_models(msg: Open) -> Error:
-    """Sessions from model files (``Open.models``) — a later issue; replace this function.
-
-    Returns the error reply for now. A replacement would build subject models from
-    ``msg.models`` (``msg.count`` copies each) and start a session from them.
-    """
-    return Error(
-        ErrorCode.BAD_OPEN,
-        "sessions from model files are not supported yet; open with labels and first_points",
-        session=msg.session,
-    )
-
-
 class _Connection:
     """One WebSocket client: its socket and its subscriptions (session → subscriber)."""
 
@@ -515,8 +502,6 @@ class Server:
         name = msg.session
         if self._stopping:
             return Error(ErrorCode.NOT_ALLOWED, SHUTDOWN_REASON, session=name)
-        if msg.models:
-            return open_from_models(msg)
         if name in self.sessions:
             return Error(
                 ErrorCode.SESSION_EXISTS,

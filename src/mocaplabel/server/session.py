@@ -95,7 +95,8 @@ class Session:
         self._queue_size = queue_size
         self._log = logging.LoggerAdapter(log, {"session": self.name})
         first = open_msg.first_points
-        assert first is not None  # sessions from models are refused before this point
+        if first is None:  # a session from subject models
+            first = np.zeros((0, 3), dtype=np.float32)
         self._worker = WorkerHandle(
             WorkerSpec(
                 session=self.name,
@@ -106,6 +107,8 @@ class Session:
                 units=open_msg.units,
                 train_frames=open_msg.train_frames,
                 log_level=log.getEffectiveLevel(),
+                models=open_msg.models,
+                count=open_msg.count,
             ),
             self._on_worker,
             self._on_worker_exit,

@@ -64,6 +64,10 @@ class WorkerSpec:
     units: str = "mm"
     train_frames: int = 50
     log_level: int = logging.WARNING
+    #: subject-model JSON texts (``Open.models``); when given, ``labels``/``first_points`` are
+    #: unused and each model is used ``count`` times
+    models: tuple[str, ...] = ()
+    count: int = 1
 
 
 # ------------------------------------------------------------------ the worker process ----------
@@ -73,12 +77,35 @@ def build_labeler(spec: WorkerSpec) -> Any:
     from mocaplabel.core.registry import make_labeler
 
     labeler = make_labeler(spec.labeler)
+    if spec.models:
+        return _start_from_models(labeler, spec)
     if isinstance(labeler, OnlineLabeler) and labeler.params.train_frames != spec.train_frames:
         params = dataclasses.replace(labeler.params, train_frames=spec.train_frames)
         labeler = OnlineLabeler(params, name=labeler.name)
     scale = UNIT_SCALE[spec.units]
     first = np.asarray(spec.first_points, dtype=np.float64) * scale
     labeler.start(spec.labels, first, spec.rate)
+    return labeler
+
+
+def _start_from_models(labeler: Any, spec: WorkerSpec) -> Any:
+    """Start an online labeler from the session's subject models (no labeled frame)."""
+    import json
+
+    from mocaplabel.core.model import SubjectModel
+    from mocaplabel.core.online import OnlineLabeler
+    from mocaplabel.errors import InputError
+
+    if not isinstance(labeler, OnlineLabeler):
+        raise InputError(f"labeler {spec.labeler!r} cannot start from subject models; use 'online'")
+    models: list[SubjectModel] = []
+    for k, text in enumerate(spec.models):
+        try:
+            data = json.loads(text)
+        except ValueError as exc:
+            raise InputError(f"model {k}: not JSON: {exc}") from exc
+        models.extend(SubjectModel.from_dict(data).instances(spec.count))
+    labeler.start_models(models, spec.rate)
     return labeler
 
 
