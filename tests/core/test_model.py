@@ -164,3 +164,23 @@ def test_from_dict_names_the_bad_field(edit: Any, message: str) -> None:
 def test_from_dict_rejects_non_objects() -> None:
     with pytest.raises(ModelError, match="JSON object"):
         SubjectModel.from_dict([1, 2])  # type: ignore[arg-type]
+
+
+def test_model_stack_lays_models_side_by_side() -> None:
+    from mocaplabel.core.model import ModelStack
+
+    twins = ada().instances(2)
+    stack = ModelStack.of(twins)
+    assert stack.labels[:1] == ("Ada:LFHD",) and stack.labels[45] == "Ada_2:LFHD"
+    assert np.array_equal(stack.offsets, [0, 45, 90])
+    assert np.array_equal(stack.subject_of, np.repeat([0, 1], 45))
+    assert len(stack.bodies) == 2 * len(ada().bodies)
+    assert np.array_equal(stack.bodies[len(ada().bodies)], np.array(ada().bodies[0]) + 45)
+    np.testing.assert_array_equal(stack.mean[45:, 45:], ada().mean)
+    assert np.all(np.isnan(stack.mean[:45, 45:]))
+    parts = stack.split(stack.process_noise)
+    assert [p.shape for p in parts] == [(45,), (45,)]
+    with pytest.raises(InputError, match="differ"):
+        ModelStack.of([ada(), ada()])
+    with pytest.raises(InputError):
+        ModelStack.of([])

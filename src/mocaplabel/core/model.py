@@ -570,3 +570,60 @@ def fit_subject_model(
         frames=frames if frames is not None else (0, t),
         rate=float(rate),
     )
+
+
+@dataclass(frozen=True, eq=False)
+class ModelStack:
+    """Several subject models laid side by side, in the online labeler's global marker order.
+
+    ``labels``: ``Subject:Marker`` of every marker of every model, model after model (``N``).
+    ``subject_of``: ``(N,)`` index of each marker's model; ``offsets``: ``(len(models) + 1,)``,
+    model ``k`` owns markers ``offsets[k]:offsets[k + 1]``. ``bodies``: every model's rigid
+    bodies as global index arrays. ``mean``/``sd``: ``(N, N)`` mm, ``D``/``A`` within each
+    subject, NaN across subjects. ``process_noise``: ``(N,)`` mm²/s⁴.
+    """
+
+    models: tuple[SubjectModel, ...]
+    labels: tuple[str, ...]
+    subject_of: IntArray
+    offsets: IntArray
+    bodies: tuple[IntArray, ...]
+    mean: FloatArray
+    sd: FloatArray
+    process_noise: FloatArray
+
+    @classmethod
+    def of(cls, models: Sequence[SubjectModel]) -> ModelStack:
+        """Stack ``models`` (subject names must differ: use :meth:`SubjectModel.instances`)."""
+        models = tuple(models)
+        if not models:
+            raise InputError("at least one subject model is needed")
+        names = [m.name for m in models]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise InputError(f"subject names must differ, got {dup} more than once")
+        sizes = np.array([m.n_markers for m in models], dtype=np.intp)
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
+        n = int(offsets[-1])
+        mean = np.full((n, n), np.nan)
+        sd = np.full((n, n), np.nan)
+        bodies: list[IntArray] = []
+        for k, m in enumerate(models):
+            sl = slice(int(offsets[k]), int(offsets[k + 1]))
+            mean[sl, sl] = m.mean
+            sd[sl, sl] = m.sd
+            bodies += [b + offsets[k] for b in m.body_arrays()]
+        return cls(
+            models=models,
+            labels=tuple(label for m in models for label in m.labels),
+            subject_of=np.repeat(np.arange(len(models), dtype=np.intp), sizes),
+            offsets=offsets,
+            bodies=tuple(bodies),
+            mean=mean,
+            sd=sd,
+            process_noise=np.concatenate([m.process_noise for m in models]),
+        )
+
+    def split(self, values: npt.NDArray[Any]) -> list[npt.NDArray[Any]]:
+        """Per model, its slice of a per-marker array (first axis ``N``)."""
+        return [values[self.offsets[k] : self.offsets[k + 1]] for k in range(len(self.models))]
