@@ -145,3 +145,26 @@ def test_real_recordings_scene() -> None:
     acc = {run.labeler: run.metrics.accuracy for run in report.runs}
     assert acc["online"] >= 0.93
     assert acc["online"] - acc["closest-point"] >= 0.1
+
+
+def test_elapsed_frames_keep_tracking_when_frames_are_dropped() -> None:
+    """A real-time server drops frames and says how many passed: labels stay right."""
+    scene = synthetic_scene(2, n_frames=400, seed=6)
+    accs = {}
+    for tell in (False, True):
+        lab = OnlineLabeler()
+        lab.start(scene.labels, scene.first_frame(), scene.rate)
+        for t in range(1, 80):
+            lab.label(scene.frame(t))
+        correct = total = 0
+        for t in range(80, 400, 3):  # two frames of three dropped
+            r = lab.label(scene.frame(t), elapsed=3 if tell else 1)
+            truth = scene.frame_truth(t)
+            real = np.flatnonzero(truth >= 0)
+            correct += int(np.count_nonzero(r.point_index[truth[real]] == real))
+            total += real.size
+        accs[tell] = correct / total
+    assert accs[True] > 0.97
+    assert accs[True] >= accs[False]
+    with pytest.raises(InputError, match="elapsed"):
+        lab.label(scene.frame(1), elapsed=0)

@@ -246,14 +246,19 @@ class OnlineLabeler:
         assert b == table.shape[0]
         self._started = True
 
-    def label(self, points: FloatArray) -> FrameResult:
+    def label(self, points: FloatArray, *, elapsed: int = 1) -> FrameResult:
+        """Label the next frame; ``elapsed`` frames have passed since the previous call (a
+        real-time server that dropped frames says how many, so the motion model predicts far
+        enough)."""
         if not self._started:
             raise LabelingError("label() called before start(): start from a labeled frame first")
         pts = check_points(points)  # raises InputError on bad shape, type or values
+        if int(elapsed) != elapsed or elapsed < 1:
+            raise InputError(f"elapsed must be a positive number of frames, got {elapsed!r}")
         self._frame += 1
         if self.bodies_ is None:
             return self._bootstrap(pts)
-        return self._track(pts)
+        return self._track(pts, int(elapsed))
 
     # ------------------------------------------------------------------ extras ----------------
     @property
@@ -653,12 +658,12 @@ class OnlineLabeler:
                 (table[full] >= 0)[:, :, None], positions[slot[full]], np.nan
             )
 
-    def _track(self, pts: FloatArray) -> FrameResult:
+    def _track(self, pts: FloatArray, elapsed: int = 1) -> FrameResult:
         p = self.params
         kal = self.kalman_
         assert kal is not None
         n_markers = len(self._labels)
-        dt = 1.0 / self._rate
+        dt = elapsed / self._rate
         kal.predict(dt)
 
         # 1. candidates from the motion model: Mahalanobis gate, best K (Eq. 3-4)
@@ -722,7 +727,7 @@ class OnlineLabeler:
             mk, bsel, ssel = mk[first], bsel[first], ssel[first]
             rec[mk] = est[bsel, ssel]
             rec_conf[mk] = 0.5 * n_seen[bsel] / np.maximum(self._bodyset.sizes[bsel], 1)
-        unseen = self._unseen + 1
+        unseen = self._unseen + elapsed
         unseen[measured] = 0
         by_model = np.all(np.isfinite(rec), axis=1)
         predict = ~measured & ~by_model & kal.alive & (unseen <= p.predict_frames)
@@ -864,8 +869,8 @@ class ModelStartLabeler:
             )
         self.online.start_models(self.models, rate)
 
-    def label(self, points: FloatArray) -> FrameResult:
-        return self.online.label(points)
+    def label(self, points: FloatArray, *, elapsed: int = 1) -> FrameResult:
+        return self.online.label(points, elapsed=elapsed)
 
     def body_scale(self) -> FloatArray:
         return self.online.body_scale()

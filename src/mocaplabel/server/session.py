@@ -256,7 +256,8 @@ class Session:
         self._inflight = item
         self._idle.clear()
         try:
-            self._worker.send(("frame", item.token, item.frame.points))
+            # frames since the one labeled before (those skipped in between, plus this one)
+            self._worker.send(("frame", item.token, item.frame.points, item.skipped + 1))
         except WorkerError:
             self._inflight = None
 

@@ -121,6 +121,7 @@ def worker_main(conn: multiprocessing.connection.Connection, spec: WorkerSpec) -
         handler.setFormatter(logging.Formatter(f"%(name)s [{spec.session}]: %(message)s"))
         root.addHandler(handler)
         root.setLevel(spec.log_level)
+    from mocaplabel.core.online import OnlineLabeler
     from mocaplabel.core.tracks import UnlabeledTracker
 
     try:
@@ -150,11 +151,14 @@ def worker_main(conn: multiprocessing.connection.Connection, spec: WorkerSpec) -
             else:
                 conn.send(("reset_done",))
             continue
-        _, token, points = msg
+        _, token, points, elapsed = msg
         try:
             pts = np.asarray(points, dtype=np.float64) * scale
             start = time.perf_counter()
-            result = labeler.label(pts)
+            if elapsed > 1 and isinstance(labeler, OnlineLabeler):
+                result = labeler.label(pts, elapsed=elapsed)  # frames were skipped
+            else:
+                result = labeler.label(pts)
             label_ms = (time.perf_counter() - start) * 1e3
             unl = np.asarray(result.unlabeled, dtype=np.intp)
             ids = tracker.update(pts[unl])
