@@ -32,12 +32,10 @@ from mocaplabel.protocol.messages import (
     Opened,
     messages_equal,
 )
-from mocaplabel.server.recorder import IngestRecorder, ingest_path
-from mocaplabel.server.session import now_us
 from mocaplabel.sim.scene import Scene
 from tests.client.test_client import server_in_thread
 from tests.conftest import require_shared
-from tests.server.conftest import TRAIN, running, small_scene
+from tests.server.conftest import TRAIN, make_config, running, small_scene
 
 SHARED_FILE = "cmu_02_05_punch_strike.c3d"
 
@@ -113,7 +111,7 @@ async def test_shared_recording_replay_equals_offline_labels() -> None:
 
 
 async def test_ingest_recording_replays_exactly(tmp_path: Path) -> None:
-    """A lossless session fed by a client and recorded by IngestRecorder (as the server does);
+    """A lossless session fed by a client, its ingest recorded by the server (record_dir);
     replaying the stream file sends the same frames and gives the same labeled frames. record
     meanwhile writes the labeled output to C3D and to a stream file."""
     scene = small_scene()
@@ -122,11 +120,11 @@ async def test_ingest_recording_replays_exactly(tmp_path: Path) -> None:
                       plan.truth[:50] if plan.truth else None)  # fmt: skip
     c3d, labeled_stream = tmp_path / "out.c3d", tmp_path / "out.stream"
     original: list[LabeledResult] = []
-    async with running() as server:
+    record_dir = tmp_path / "ingest"
+    record_dir.mkdir()
+    async with running(make_config(record_dir=str(record_dir))) as server:
         url = _url(server.ws_port)
         async with await AsyncClient.connect(url) as client:
-            path = ingest_path(tmp_path, "orig", now_us())
-            recorder = IngestRecorder.open(path, plan.open, now_us())
             opened = await client.open_message(plan.open)
             sub = await client.subscribe("orig")
             recorders = [
@@ -137,11 +135,10 @@ async def test_ingest_recording_replays_exactly(tmp_path: Path) -> None:
                 await asyncio.sleep(0.02)
             for frame in plan.frames:
                 await client.send_frame(frame)
-                recorder.frame(frame, now_us())
             original = [await sub.next(timeout=60) for _ in plan.frames]
             summaries = await asyncio.gather(*recorders)
-            recorder.close()
-        assert recorder.frames == len(plan.frames) and path.exists()
+            await client.close_session("orig")  # the server finishes the recording
+        (path,) = record_dir.glob("orig-*.stream")
         replayed = load_replay(path, session="again")
         assert replayed.session == "again" and len(replayed.frames) == len(plan.frames)
         for a, b in zip(replayed.frames, plan.frames, strict=True):
@@ -213,6 +210,28 @@ async def test_loops_reset_tracking_and_label_every_pass() -> None:
         np.testing.assert_array_equal(a.point_index, b.point_index)
         np.testing.assert_array_equal(a.positions, b.positions)
     assert report.accuracy > 0.9
+
+
+async def test_replay_opens_from_model_files(tmp_path: Path) -> None:
+    """--model: the session starts from subject model files (no labeled frame); every frame
+    of the recording is sent and scored against its labels."""
+    from mocaplabel.eval.run import models_from_truth
+    from mocaplabel.io import write_model
+
+    scene = small_scene()
+    paths = []
+    for model in models_from_truth(scene):
+        paths.append(tmp_path / f"{model.name}.json")
+        write_model(paths[-1], model)
+    take = tmp_path / "take.c3d"
+    write_c3d(take, Recording(scene.labels, scene.truth[:60], scene.rate))
+    plan = load_replay(take, models=paths, mode="lossless")
+    assert plan.open.models and not plan.open.labels and len(plan.frames) == 60
+    async with running() as server:
+        report = await run_replay(plan, _url(server.ws_port), fast=True, check=True)
+    assert report.frames_labeled == 60 and report.accuracy > 0.8
+    with pytest.raises(FileFormatError):
+        load_replay(take, models=[tmp_path / "missing.json"])
 
 
 def test_replay_input_errors(tmp_path: Path) -> None:
