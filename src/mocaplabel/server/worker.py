@@ -121,8 +121,6 @@ def worker_main(conn: multiprocessing.connection.Connection, spec: WorkerSpec) -
         handler.setFormatter(logging.Formatter(f"%(name)s [{spec.session}]: %(message)s"))
         root.addHandler(handler)
         root.setLevel(spec.log_level)
-    from mocaplabel.core.online import OnlineLabeler
-    from mocaplabel.core.tracks import UnlabeledTracker
 
     try:
         labeler = build_labeler(spec)
@@ -130,6 +128,17 @@ def worker_main(conn: multiprocessing.connection.Connection, spec: WorkerSpec) -
         conn.send(("start_failed", f"{type(exc).__name__}: {exc}"))
         conn.close()
         return
+    try:
+        _serve(conn, spec, labeler)
+    except (EOFError, OSError):  # BrokenPipeError included: the server closed the pipe
+        return
+
+
+def _serve(conn: multiprocessing.connection.Connection, spec: WorkerSpec, labeler: Any) -> None:
+    """Label frames from the pipe until ``stop`` or the pipe closes."""
+    from mocaplabel.core.online import OnlineLabeler
+    from mocaplabel.core.tracks import UnlabeledTracker
+
     tracker = UnlabeledTracker()
     scale = UNIT_SCALE[spec.units]
     conn.send(("ready", tuple(labeler.labels)))
