@@ -424,7 +424,10 @@ class OnlineLabeler:
         last = _last_known(window)
         prev = _last_known(window[:-1]) if window.shape[0] > 1 else last
         vel = np.where(seen[-1][:, None] & seen[-2][:, None], (last - prev) / dt, 0.0)
-        self._start_motion(last, vel, q)
+        # a marker lost during the bootstrap starts unborn (found again by identification),
+        # not alive at a position it left long ago
+        recent = np.any(seen[-p.predict_frames :], axis=0)
+        self._start_motion(np.where(recent[:, None], last, np.nan), vel, q)
         self._unseen = np.where(seen[-1], 0, 1).astype(np.intp)
 
         # Recent shape of every body, for recovery (displacement vectors / Kabsch template).
