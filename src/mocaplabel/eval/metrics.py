@@ -11,22 +11,31 @@ Definitions (frame ``t``, point ``p`` of that frame, marker ``m``):
   and its true position, in mm and relative to its rigid body's largest marker-pair distance
   (the paper's Fig. 8), together with the length of the occlusion gap the sample lies in.
 
+A labeler started from subject models cannot know which of several identical people (one
+model applied ``--count N`` times, as QTM does) is ``Ada`` and which ``Ada_2``: their names are
+arbitrary but must stay consistent. Given such groups of *interchangeable* subjects,
+:func:`score` first finds the ONE permutation of names within each group that fits the whole
+run best (:func:`match_instances`) and then scores literally; a swap that changes mid-run is
+still counted wrong.
+
 Everything is kept per frame (and per recovered sample) so plots and JSON can be made.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import pdist
 
 from mocaplabel.core.types import FLAG_RECOVERED, FloatArray, FrameResult, IntArray, Labeler
 from mocaplabel.errors import InputError
+from mocaplabel.io.recording import split_label
 from mocaplabel.sim.scene import GHOST, Scene
 
 logger = logging.getLogger("mocaplabel.eval")
@@ -60,6 +69,11 @@ class Metrics:
     ``frame_ghosts`` ghost points, ``frame_ghost_labeled`` ghosts given a label.
     Per recovered sample (``R``): frame, marker, error in mm and relative to ``body_scale``,
     and the length in frames of the occlusion gap it lies in.
+
+    ``instance_permutation`` maps each labeler subject that was scored as an interchangeable
+    instance to the scene subject it was matched to over the whole run (``{"Ada": "Ada_2",
+    "Ada_2": "Ada"}`` for a swap; identity entries when the names already fit); it is empty
+    when the labels were compared literally.
     """
 
     frames: IntArray
@@ -79,6 +93,17 @@ class Metrics:
     recovery_gap: IntArray
     body_scale: FloatArray
     body_scale_source: str
+    instance_permutation: Mapping[str, str] = field(default_factory=dict)
+
+    @property
+    def instances_matched(self) -> bool:
+        """True when instances of one performer were matched by name over the run."""
+        return bool(self.instance_permutation)
+
+    @property
+    def instances_swapped(self) -> dict[str, str]:
+        """The non-identity part of :attr:`instance_permutation` (labeler → scene subject)."""
+        return {a: b for a, b in self.instance_permutation.items() if a != b}
 
     # --- totals ----------------------------------------------------------------------------
     @property
@@ -270,6 +295,114 @@ def labeler_body_scale(labeler: Labeler, n_markers: int) -> FloatArray | None:
     return arr
 
 
+def labeler_interchangeable(labeler: Labeler) -> list[list[str]] | None:
+    """The labeler's optional ``interchangeable_subjects()`` (groups of subject names), if any."""
+    attr: Any = getattr(labeler, "interchangeable_subjects", None)
+    if attr is None:
+        return None
+    value = attr() if callable(attr) else attr
+    if value is None:
+        return None
+    try:
+        groups = [[str(name) for name in group] for group in value]
+    except TypeError as exc:
+        raise InputError(
+            f"{labeler.name}: interchangeable_subjects must be groups of subject names"
+        ) from exc
+    return groups
+
+
+def _instance_groups(
+    scene: Scene, interchangeable: Sequence[Sequence[str]]
+) -> list[tuple[list[str], list[dict[str, int]]]]:
+    """Validated groups of two or more subjects, each with its markers' scene indices by name."""
+    columns: dict[str, dict[str, int]] = {}
+    for i, label in enumerate(scene.labels):
+        subject, marker = split_label(label)
+        columns.setdefault(subject, {})[marker] = i
+    seen: set[str] = set()
+    out = []
+    for group in interchangeable:
+        if isinstance(group, str):
+            raise InputError(
+                f"interchangeable groups must be lists of subject names, got {group!r}"
+            )
+        names = list(group)
+        for name in names:
+            if name not in columns:
+                raise InputError(
+                    f"interchangeable subject {name!r} is not in the scene "
+                    f"(subjects: {', '.join(columns)})"
+                )
+            if name in seen:
+                raise InputError(f"subject {name!r} is in more than one interchangeable group")
+            seen.add(name)
+        if len(names) < 2:
+            continue
+        markers = set(columns[names[0]])
+        for name in names[1:]:
+            if set(columns[name]) != markers:
+                raise InputError(
+                    f"interchangeable subjects {names[0]!r} and {name!r} have different markers"
+                )
+        out.append((names, [columns[name] for name in names]))
+    return out
+
+
+def match_instances(
+    scene: Scene,
+    point_index: IntArray,
+    frames: IntArray,
+    interchangeable: Sequence[Sequence[str]],
+) -> tuple[IntArray, dict[str, str]]:
+    """The best single renaming of interchangeable instances over the whole run.
+
+    ``point_index`` ``(F, M)`` is the labeler's answer in scene marker order for scene frames
+    ``frames``. Within each group, instance ``i`` of the labeler is matched to scene subject
+    ``j`` by the Hungarian method, maximising the number of (frame, marker) samples where ``i``'s
+    label for a marker took ``j``'s point of the same marker. Returns ``columns`` ``(M,)``: scene
+    marker ``m`` is to be scored with the labeler's column ``columns[m]`` (scene order), and the
+    permutation (labeler subject → scene subject) of every subject in a group of two or more.
+    """
+    n_markers = scene.n_markers
+    columns: IntArray = np.arange(n_markers, dtype=np.intp)
+    permutation: dict[str, str] = {}
+    groups = _instance_groups(scene, interchangeable)
+    if not groups:
+        return columns, permutation
+    labeled = point_index >= 0
+    truth_of_pick = np.take_along_axis(
+        scene.point_marker[frames], np.where(labeled, point_index, 0), axis=1
+    )
+    truth_of_pick = np.where(labeled, truth_of_pick, GHOST)
+    for names, cols in groups:
+        markers = sorted(cols[0])
+        k = len(names)
+        hits = np.zeros((k, k), dtype=np.int64)
+        for i in range(k):  # loop over instance pairs (a handful), not samples
+            picks = truth_of_pick[:, [cols[i][mk] for mk in markers]]  # (F, n_markers)
+            for j in range(k):
+                target = np.array([cols[j][mk] for mk in markers], dtype=np.intp)
+                hits[i, j] = int((picks == target).sum())
+        rows, assigned = linear_sum_assignment(hits, maximize=True)
+        for i, j in zip(rows.tolist(), assigned.tolist(), strict=True):
+            permutation[names[i]] = names[j]
+            for mk in markers:
+                columns[cols[j][mk]] = cols[i][mk]
+        logger.debug("instances %s matched as %s (hits %s)", names, permutation, hits.tolist())
+    return columns, permutation
+
+
+def _check_points(scene: Scene, pidx: IntArray, frames: IntArray) -> None:
+    n_points = scene.n_points[frames]
+    if (pidx >= n_points[:, None]).any():
+        f, m = np.argwhere(pidx >= n_points[:, None])[0]
+        raise InputError(
+            f"result for frame {frames[f]} gives marker {scene.labels[m]} point {pidx[f, m]}, "
+            f"but the frame has {n_points[f]} points"
+        )
+
+
 def score(
     scene: Scene,
     results: Sequence[FrameResult],
@@ -277,6 +410,7 @@ def score(
     start: int = 1,
     body_scale: FloatArray | None = None,
     labels: Sequence[str] | None = None,
+    interchangeable: Sequence[Sequence[str]] | None = None,
 ) -> Metrics:
     """Score ``results[i]``, the labeler's answer for frame ``start + i`` of ``scene``.
 
@@ -284,6 +418,11 @@ def score(
     ``None`` the subject's largest pair distance in the first frame is used instead (see
     :attr:`Metrics.body_scale_source`). ``labels`` is the labeler's marker order when it differs
     from ``scene.labels`` (it must name the same markers).
+
+    ``interchangeable``: groups of subject names that are instances of one model (see
+    :func:`labeler_interchangeable`); when given, the one renaming of instances within each
+    group that fits the whole run best (:func:`match_instances`) is applied before scoring and
+    recorded in :attr:`Metrics.instance_permutation`. ``None`` compares labels literally.
     """
     n_markers = scene.n_markers
     n_frames = len(results)
@@ -304,6 +443,16 @@ def score(
             )
 
     frames = np.arange(start, start + n_frames, dtype=np.intp)
+    permutation: dict[str, str] = {}
+    if interchangeable is not None:
+        raw = (
+            np.stack([r.point_index for r in results])[:, order]
+            if n_frames
+            else np.zeros((0, n_markers), dtype=np.intp)
+        )
+        _check_points(scene, raw, frames)
+        columns, permutation = match_instances(scene, raw, frames, interchangeable)
+        order = order[columns]
     if n_frames:
         pidx = np.stack([r.point_index for r in results])[:, order]  # (F, M)
         flags = np.stack([r.flags for r in results])[:, order]
@@ -312,13 +461,7 @@ def score(
         pidx = np.zeros((0, n_markers), dtype=np.intp)
         flags = np.zeros((0, n_markers), dtype=np.uint8)
         pos = np.zeros((0, n_markers, 3))
-    n_points = scene.n_points[frames]
-    if (pidx >= n_points[:, None]).any():
-        f, m = np.argwhere(pidx >= n_points[:, None])[0]
-        raise InputError(
-            f"result for frame {frames[f]} gives marker {scene.labels[m]} point {pidx[f, m]}, "
-            f"but the frame has {n_points[f]} points"
-        )
+    _check_points(scene, pidx, frames)
 
     point_marker = scene.point_marker[frames]  # (F, Pmax), GHOST / PAD beyond real markers
     labeled = pidx >= 0
@@ -377,6 +520,7 @@ def score(
         recovery_gap=gaps.astype(np.intp),
         body_scale=scale,
         body_scale_source=source,
+        instance_permutation=permutation,
     )
     logger.debug(
         "scored %d frames: accuracy %.4f, %d recovered samples",

@@ -13,6 +13,7 @@ values such as the precision of a labeler that gave no label are ``null``)::
           "counts": {"real": .., "correct": .., "labels": .., "ghosts": .., "ghost_labeled": ..,
                      "hidden": .., "recovered": ..},
           "subject_accuracy": {"S1": 0.99, ...},
+          "instance_permutation": {"Ada": "Ada_2", "Ada_2": "Ada", ...} or {},
           "recovery": {"median_mm": .., "mean_mm": .., "p90_mm": .., "median_rel": ..,
                        "mean_rel": .., "p90_rel": .., "coverage": .., "body_scale_source": "..",
                        "by_gap": {"gap_lo": [..], "gap_hi": [..], "n": [..], "q25": [..],
@@ -26,6 +27,10 @@ values such as the precision of a labeler that gave no label are ``null``)::
 
 Accuracies, precision, recall, rates and coverage are fractions in ``[0, 1]`` (the table shows
 percentages); relative recovery errors are fractions of the rigid body's largest pair distance.
+``instance_permutation`` (labeler subject → scene subject) is non-empty when instances of one
+performer were matched by name over the whole run before scoring (a labeler started from one
+model per performer, QTM's ``--count`` semantics); the table marks such rows with
+:data:`MATCHED_MARK` and explains it below.
 """
 
 from __future__ import annotations
@@ -39,6 +44,9 @@ import numpy as np
 from mocaplabel.eval.run import EvalReport, LabelerRun
 
 SCHEMA = "mocaplabel.eval/1"
+
+#: Appended to the labeler cell of a run scored with instances matched by name.
+MATCHED_MARK = "*"
 
 COLUMNS = (
     "labeler",
@@ -90,7 +98,7 @@ def table_rows(report: EvalReport) -> list[list[str]]:
         m = r.metrics
         rows.append(
             [
-                r.labeler,
+                r.labeler + (MATCHED_MARK if m.instances_matched else ""),
                 f"{r.rate:g}",
                 str(m.n_frames),
                 _fmt(m.accuracy, 100),
@@ -106,6 +114,25 @@ def table_rows(report: EvalReport) -> list[list[str]]:
             ]
         )
     return rows
+
+
+def matched_notes(report: EvalReport) -> list[str]:
+    """Footnotes for runs scored with instances matched by name (one per labeler)."""
+    notes = []
+    for name in report.labelers:
+        runs = [r for r in report.runs if r.labeler == name and r.metrics.instances_matched]
+        if not runs:
+            continue
+        notes.append(
+            f"{MATCHED_MARK} {name}: instances of one performer matched by name over the whole "
+            "run (QTM --count semantics)"
+        )
+        for r in runs:
+            swaps = r.metrics.instances_swapped
+            if swaps:
+                text = ", ".join(f"{a} as {b}" for a, b in swaps.items())
+                notes.append(f"  {r.rate:g} Hz: scored {text}")
+    return notes
 
 
 def format_table(report: EvalReport) -> str:
@@ -129,6 +156,7 @@ def format_table(report: EvalReport) -> str:
         )
     if any(r.metrics.n_recovered == 0 for r in report.runs):
         notes.append("'-' in recovery columns: no hidden marker was recovered")
+    notes += matched_notes(report)
     scene = report.scene
     if scene:
         name = scene.get("name") or scene.get("kind") or scene.get("source") or "?"
@@ -160,6 +188,7 @@ def run_to_json(run: LabelerRun) -> dict[str, Any]:
             "recovered": m.n_recovered,
         },
         "subject_accuracy": m.subject_accuracy,
+        "instance_permutation": dict(m.instance_permutation),
         "recovery": {
             "median_mm": m.recovery_median_mm,
             "mean_mm": m.recovery_mean_mm,

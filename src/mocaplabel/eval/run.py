@@ -18,11 +18,17 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from mocaplabel.core.model import SubjectModel, fit_subject_model
+from mocaplabel.core.model import SubjectModel, fit_subject_model, instance_name
 from mocaplabel.core.registry import BASELINE, LABELERS
 from mocaplabel.core.types import FloatArray, FrameResult, Labeler
 from mocaplabel.errors import InputError
-from mocaplabel.eval.metrics import Metrics, labeler_body_scale, score
+from mocaplabel.eval.metrics import (
+    Metrics,
+    labeler_body_scale,
+    labeler_interchangeable,
+    score,
+)
+from mocaplabel.io.recording import split_label
 from mocaplabel.sim.scene import Scene
 
 logger = logging.getLogger("mocaplabel.eval")
@@ -128,6 +134,47 @@ def run_labeler(
     return results, times * 1e3
 
 
+def same_model(a: SubjectModel, b: SubjectModel) -> bool:
+    """True when ``a`` and ``b`` are one model under two names (shared or equal arrays)."""
+    if a is b:
+        return True
+    if a.markers != b.markers or a.bodies != b.bodies or len(a.body_shapes) != len(b.body_shapes):
+        return False
+    arrays = ("mean", "sd", "count", "dist_min", "dist_max", "process_noise", "template")
+    pairs = [(getattr(a, k), getattr(b, k)) for k in arrays]
+    pairs += list(zip(a.body_shapes, b.body_shapes, strict=True))
+    return all(x is y or np.array_equal(x, y, equal_nan=True) for x, y in pairs)
+
+
+def interchangeable_groups(labeler: Labeler) -> list[list[str]] | None:
+    """Groups of the labeler's subjects that are instances of one model, or ``None``.
+
+    A labeler's own ``interchangeable_subjects()`` is used when it has one; otherwise a labeler
+    started from subject models (a ``models`` attribute of
+    :class:`~mocaplabel.core.model.SubjectModel`, as
+    :class:`~mocaplabel.core.online.ModelStartLabeler` has) is grouped by :func:`same_model`,
+    in the order of its models (every subject once; single-model groups included). Any other
+    labeler gets ``None``: its labels are compared literally.
+    """
+    declared = labeler_interchangeable(labeler)
+    if declared is not None:
+        return declared
+    models: Any = getattr(labeler, "models", None)
+    if not isinstance(models, Sequence) or not models:
+        return None
+    if not all(isinstance(m, SubjectModel) for m in models):
+        return None
+    groups: list[tuple[SubjectModel, list[str]]] = []
+    for model in models:
+        for first, names in groups:
+            if same_model(first, model):
+                names.append(model.name)
+                break
+        else:
+            groups.append((model, [model.name]))
+    return [names for _, names in groups]
+
+
 def evaluate(
     scene: Scene,
     labelers: Mapping[str, Callable[[], Labeler]],
@@ -139,7 +186,9 @@ def evaluate(
     """Run and score every labeler on ``scene``; the baseline is added if it is not among them.
 
     ``downsample`` only records how the scene was made (its frame rate is ``scene.rate``);
-    ``scene_name`` is recorded in the report's scene description.
+    ``scene_name`` is recorded in the report's scene description. A labeler whose subjects
+    include instances of one model (:func:`interchangeable_groups`) is scored with those
+    instances matched by name over the whole run (:func:`~mocaplabel.eval.metrics.score`).
     """
     if scene.n_frames < 2:
         raise InputError("a scene needs at least two frames to evaluate (one to start from)")
@@ -157,6 +206,7 @@ def evaluate(
             start=1,
             body_scale=labeler_body_scale(labeler, scene.n_markers),
             labels=labeler.labels,
+            interchangeable=interchangeable_groups(labeler),
         )
         runs.append(LabelerRun(name, scene.rate, downsample, metrics, times))
         logger.info(
@@ -218,16 +268,71 @@ def evaluate_rates(
     return EvalReport(runs=merged.runs, scene=info)
 
 
+def performer_name(subject: str) -> str:
+    """The performer a scene subject is an instance of: ``Ada_2`` → ``Ada``, ``Ada`` → ``Ada``.
+
+    The inverse of :func:`~mocaplabel.core.model.instance_name` for instances ``k >= 1``
+    (suffixes ``_2``, ``_3``, ...); other names are their own performer.
+    """
+    base, sep, suffix = subject.rpartition("_")
+    if sep and base and suffix.isdigit() and not suffix.startswith("0"):
+        k = int(suffix) - 1
+        if k >= 1 and instance_name(base, k) == subject:
+            return base
+    return subject
+
+
 def models_from_truth(scene: Scene) -> list[SubjectModel]:
-    """One subject model per subject of ``scene``, trained on its ground-truth trajectories.
+    """One subject model per performer of ``scene``, as one copy per scene subject, in order.
+
+    Subjects that are instances of one performer (``Nick01``, ``Nick01_2``, ... see
+    :func:`performer_name`; the same recording placed several times) share ONE model trained
+    on the pooled ground truth of all of them (their ``(T, M, 3)`` mm trajectories concatenated
+    along time, a NaN frame between instances so no velocity spans two of them), and get
+    :meth:`~mocaplabel.core.model.SubjectModel.renamed` copies of it named after the scene's
+    subjects, so the labeler's labels equal the scene's and instances are truly identical
+    models (as QTM applies one AIM model ``--count N`` times). Instances whose marker names
+    differ are not pooled: each gets its own model.
 
     The models see the same take they will label (a calibration take of the same motion):
     what a model start costs or gains against a labeled first frame, not cross-motion transfer.
     """
-    subject = [label.partition(":")[0] for label in scene.labels]
-    models = []
-    for name in dict.fromkeys(subject):
-        idx = [i for i, s in enumerate(subject) if s == name]
-        markers = [scene.labels[i].partition(":")[2] for i in idx]
-        models.append(fit_subject_model(scene.truth[:, idx], markers, name, scene.rate))
-    return models
+    subject_of = [split_label(label)[0] for label in scene.labels]
+    marker_of = [split_label(label)[1] for label in scene.labels]
+    columns: dict[str, list[int]] = {}
+    for i, s in enumerate(subject_of):
+        columns.setdefault(s, []).append(i)
+    markers = {s: [marker_of[i] for i in idx] for s, idx in columns.items()}
+
+    pools: dict[str, list[str]] = {}
+    for s in columns:
+        pools.setdefault(performer_name(s), []).append(s)
+    groups: list[list[str]] = []
+    for base, members in pools.items():
+        if all(markers[m] == markers[members[0]] for m in members):
+            groups.append(members)
+        else:
+            logger.warning(
+                "subjects %s look like instances of %r but have different markers: one model each",
+                ", ".join(members),
+                base,
+            )
+            groups += [[m] for m in members]
+
+    trained: dict[str, SubjectModel] = {}
+    for members in groups:
+        blocks = []
+        for k, s in enumerate(members):
+            if k:
+                blocks.append(np.full((1, len(columns[s]), 3), np.nan))
+            blocks.append(scene.truth[:, columns[s]])
+        pooled = np.concatenate(blocks, axis=0)
+        base = performer_name(members[0]) if len(members) > 1 else members[0]
+        model = fit_subject_model(pooled, markers[members[0]], base, scene.rate)
+        if len(members) > 1:
+            logger.info(
+                "one model for %s, trained on %d pooled frames", ", ".join(members), len(pooled)
+            )
+        for s in members:
+            trained[s] = model
+    return [trained[s].renamed(s) for s in columns]
