@@ -21,10 +21,12 @@ from mocaplabel.eval.run import (
     interchangeable_groups,
     models_from_truth,
     performer_name,
+    reordered,
     run_labeler,
     same_model,
 )
 from mocaplabel.eval.toy import scene_from_truth
+from mocaplabel.sim.compose import mirror_left_right
 from mocaplabel.sim.presets import _finish, synthetic_scene
 from mocaplabel.sim.scene import Scene
 from mocaplabel.sim.synthetic import synthetic_subject
@@ -133,6 +135,45 @@ def test_one_model_per_performer_pooled_over_its_instances(
     assert not same_model(ada, ben)
     labels = tuple(label for m in twin_models for label in m.labels)
     assert labels == twin_scene.labels
+
+
+def test_a_mirrored_instance_gets_the_same_model_in_its_marker_order() -> None:
+    """As the real presets do, copy 2 is mirrored: left/right names swapped in place."""
+    ada = synthetic_subject("Ada", "wave", n_frames=N_FRAMES, seed=3)
+    mirrored = mirror_left_right(ada)
+    assert mirrored.marker_names != ada.marker_names
+    scene = _finish(
+        [ada, mirrored],
+        TWINS,
+        [0.0, 1.5],
+        n_frames=N_FRAMES,
+        rate=120.0,
+        downsample=1,
+        noise_mm=0.5,
+        occlusion_fraction=0.03,
+        ghost_rate=1.0,
+        closest_approach_mm=350.0,
+        seed=2,
+    )
+    models = models_from_truth(scene)
+    assert tuple(label for m in models for label in m.labels) == scene.labels
+    first, second = models
+    assert first.markers != second.markers and same_model(first, second)
+    back = reordered(second, first.markers)
+    assert back.bodies == first.bodies
+    np.testing.assert_array_equal(back.mean, first.mean)
+    for a, b in zip(back.body_shapes, first.body_shapes, strict=True):
+        np.testing.assert_array_equal(a, b)
+    lab = ModelStartLabeler(models)
+    assert interchangeable_groups(lab) == [TWINS]
+    results, _ = run_labeler(scene, lab, progress=False)
+    matched = score(scene, results, interchangeable=[TWINS])
+    assert matched.accuracy > 0.97 and set(matched.instance_permutation) == set(TWINS)
+
+
+def test_reordered_refuses_other_markers(twin_models: list[SubjectModel]) -> None:
+    with pytest.raises(InputError, match="not the model's markers"):
+        reordered(twin_models[0], ["X", *twin_models[0].markers[1:]])
 
 
 def test_different_performers_keep_their_own_models() -> None:

@@ -8,6 +8,7 @@ evaluation, so each labeler's cost can be given as a ratio to it (design §5).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import sys
 import time
@@ -134,11 +135,56 @@ def run_labeler(
     return results, times * 1e3
 
 
+def reordered(model: SubjectModel, markers: Sequence[str]) -> SubjectModel:
+    """``model`` with its markers in the order ``markers`` (the same names, permuted).
+
+    Pair matrices, per-marker arrays, body indices and body shapes follow the markers; bodies
+    keep their order. A mirrored copy of a performer (left and right names swapped in place)
+    lists the same markers in another order, and the labeler needs its scene order.
+    """
+    names = tuple(markers)
+    if names == model.markers:
+        return model
+    if sorted(names) != sorted(model.markers) or len(set(names)) != len(names):
+        raise InputError(f"{model.name}: {len(names)} markers are not the model's markers")
+    where = {x: i for i, x in enumerate(model.markers)}
+    perm = np.array([where[x] for x in names], dtype=np.intp)  # new i <- old perm[i]
+    new_of = np.empty_like(perm)
+    new_of[perm] = np.arange(perm.size)
+    bodies = []
+    shapes = []
+    for body, shape in zip(model.bodies, model.body_shapes, strict=True):
+        new = sorted(int(new_of[i]) for i in body)
+        bodies.append(tuple(new))
+        shapes.append(shape[[body.index(int(perm[i])) for i in new]])
+    square = np.ix_(perm, perm)
+    return dataclasses.replace(
+        model,
+        markers=names,
+        bodies=tuple(bodies),
+        mean=model.mean[square],
+        sd=model.sd[square],
+        count=model.count[square],
+        dist_min=model.dist_min[square],
+        dist_max=model.dist_max[square],
+        process_noise=model.process_noise[perm],
+        template=model.template[perm],
+        body_shapes=tuple(shapes),
+    )
+
+
 def same_model(a: SubjectModel, b: SubjectModel) -> bool:
-    """True when ``a`` and ``b`` are one model under two names (shared or equal arrays)."""
+    """True when ``a`` and ``b`` are one model under two names (shared or equal arrays).
+
+    The marker order may differ (a mirrored instance): ``b`` is compared in ``a``'s order.
+    """
     if a is b:
         return True
-    if a.markers != b.markers or a.bodies != b.bodies or len(a.body_shapes) != len(b.body_shapes):
+    if a.markers != b.markers:
+        if sorted(a.markers) != sorted(b.markers):
+            return False
+        b = reordered(b, a.markers)
+    if a.bodies != b.bodies or len(a.body_shapes) != len(b.body_shapes):
         return False
     arrays = ("mean", "sd", "count", "dist_min", "dist_max", "process_noise", "template")
     pairs = [(getattr(a, k), getattr(b, k)) for k in arrays]
@@ -288,28 +334,28 @@ def models_from_truth(scene: Scene) -> list[SubjectModel]:
     Subjects that are instances of one performer (``Nick01``, ``Nick01_2``, ... see
     :func:`performer_name`; the same recording placed several times) share ONE model trained
     on the pooled ground truth of all of them (their ``(T, M, 3)`` mm trajectories concatenated
-    along time, a NaN frame between instances so no velocity spans two of them), and get
-    :meth:`~mocaplabel.core.model.SubjectModel.renamed` copies of it named after the scene's
-    subjects, so the labeler's labels equal the scene's and instances are truly identical
-    models (as QTM applies one AIM model ``--count N`` times). Instances whose marker names
-    differ are not pooled: each gets its own model.
+    along time by marker name, a NaN frame between instances so no velocity spans two of
+    them), and get :meth:`~mocaplabel.core.model.SubjectModel.renamed` copies of it named
+    after the scene's subjects, so the labeler's labels equal the scene's and instances are
+    truly identical models (as QTM applies one AIM model ``--count N`` times): the same arrays,
+    or, for an instance that lists its markers in another order (a mirrored copy), the same
+    model :func:`reordered` to that order. Instances whose marker sets differ are not pooled:
+    each gets its own model.
 
     The models see the same take they will label (a calibration take of the same motion):
     what a model start costs or gains against a labeled first frame, not cross-motion transfer.
     """
-    subject_of = [split_label(label)[0] for label in scene.labels]
-    marker_of = [split_label(label)[1] for label in scene.labels]
-    columns: dict[str, list[int]] = {}
-    for i, s in enumerate(subject_of):
-        columns.setdefault(s, []).append(i)
-    markers = {s: [marker_of[i] for i in idx] for s, idx in columns.items()}
+    columns: dict[str, dict[str, int]] = {}  # subject -> marker -> scene column, scene order
+    for i, label in enumerate(scene.labels):
+        subject, marker = split_label(label)
+        columns.setdefault(subject, {})[marker] = i
 
     pools: dict[str, list[str]] = {}
     for s in columns:
         pools.setdefault(performer_name(s), []).append(s)
     groups: list[list[str]] = []
     for base, members in pools.items():
-        if all(markers[m] == markers[members[0]] for m in members):
+        if all(set(columns[m]) == set(columns[members[0]]) for m in members):
             groups.append(members)
         else:
             logger.warning(
@@ -321,18 +367,19 @@ def models_from_truth(scene: Scene) -> list[SubjectModel]:
 
     trained: dict[str, SubjectModel] = {}
     for members in groups:
+        markers = list(columns[members[0]])
         blocks = []
         for k, s in enumerate(members):
             if k:
-                blocks.append(np.full((1, len(columns[s]), 3), np.nan))
-            blocks.append(scene.truth[:, columns[s]])
+                blocks.append(np.full((1, len(markers), 3), np.nan))
+            blocks.append(scene.truth[:, [columns[s][x] for x in markers]])
         pooled = np.concatenate(blocks, axis=0)
         base = performer_name(members[0]) if len(members) > 1 else members[0]
-        model = fit_subject_model(pooled, markers[members[0]], base, scene.rate)
+        model = fit_subject_model(pooled, markers, base, scene.rate)
         if len(members) > 1:
             logger.info(
                 "one model for %s, trained on %d pooled frames", ", ".join(members), len(pooled)
             )
         for s in members:
             trained[s] = model
-    return [trained[s].renamed(s) for s in columns]
+    return [reordered(trained[s], list(columns[s])).renamed(s) for s in columns]
