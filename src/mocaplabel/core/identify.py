@@ -45,8 +45,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TypeVar, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -60,6 +61,7 @@ log = logging.getLogger("mocaplabel.core.identify")
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
 BoolArray = npt.NDArray[np.bool_]
+_T = TypeVar("_T")
 
 
 @dataclass(frozen=True)
@@ -285,59 +287,137 @@ class _BodyMatches:
     score: FloatArray  # (K,) Eq. 5
 
 
-def _match_body(
-    g: _Graph,
-    k: int,
-    body: IntArray,
-    shape: FloatArray,
-    mean: FloatArray,
-    sd: FloatArray,
-    known: BoolArray,
-    p: IdentifyParams,
-) -> _BodyMatches:
-    """Candidate matches of one rigid body (model ``k``), best first."""
-    n = body.size
-    d_b = mean[np.ix_(body, body)]
-    a_b = np.nan_to_num(sd[np.ix_(body, body)], nan=0.0)
-    tol = p.tol_sd * a_b + p.tol_mm
-    var2 = 2.0 * (a_b**2 + p.score_sd_floor_mm**2)
-    order = _growth_order(d_b, tol)
-    need = min(p.min_present, n)
-    max_missing = min(p.max_missing, n - need)
+_PER_MODEL: dict[tuple[object, ...], tuple[SubjectModel, object]] = {}
+
+
+def _per_model(model: SubjectModel, key: tuple[object, ...], make: Callable[[], _T]) -> _T:
+    """``make()`` computed once per model (its arrays) and ``key`` (the parameters it uses)."""
+    full = (id(model.mean), *key)
+    hit = _PER_MODEL.get(full)
+    if hit is not None and hit[0].mean is model.mean:
+        return cast(_T, hit[1])
+    value = make()
+    if len(_PER_MODEL) > 1024:
+        _PER_MODEL.clear()
+    _PER_MODEL[full] = (model, value)
+    return value
+
+
+@dataclass(frozen=True, eq=False)
+class _BodyTables:
+    """Every body of a model padded to ``W`` slots, in growth order (``(B, W)``, ``(B, W, W)``).
+
+    ``marker``: model marker per slot (-1 = padding); ``inv``: body-order column of each
+    growth-order slot; ``d``, ``tol``, ``var2``: the pairs' ``D``, tolerance and Eq. 5 ``2A²``;
+    ``shape``/``shape_ok``: body shape per slot; ``size``, ``need``, ``max_missing``,
+    ``n_pairs``, ``spread2`` per body.
+    """
+
+    marker: IntArray
+    inv: IntArray
+    d: FloatArray
+    tol: FloatArray
+    var2: FloatArray
+    shape: FloatArray
+    shape_ok: BoolArray
+    size: IntArray
+    need: IntArray
+    max_missing: IntArray
+    n_pairs: FloatArray
+    spread2: FloatArray
+
+
+def _body_tables(model: SubjectModel, p: IdentifyParams) -> _BodyTables:
+    def make() -> _BodyTables:
+        nb = len(model.bodies)
+        w = max((len(b) for b in model.bodies), default=2)
+        marker = np.full((nb, w), -1, dtype=np.intp)
+        inv = np.zeros((nb, w), dtype=np.intp)
+        d = np.zeros((nb, w, w))
+        tol = np.full((nb, w, w), np.inf)
+        var2 = np.ones((nb, w, w))
+        shape = np.zeros((nb, w, 3))
+        shape_ok = np.zeros((nb, w), dtype=bool)
+        size = np.zeros(nb, dtype=np.intp)
+        need = np.zeros(nb, dtype=np.intp)
+        max_missing = np.zeros(nb, dtype=np.intp)
+        n_pairs = np.ones(nb)
+        spread2 = np.ones(nb)
+        for b, members in enumerate(model.body_arrays()):
+            n = members.size
+            d_b = model.mean[np.ix_(members, members)]
+            a_b = np.nan_to_num(model.sd[np.ix_(members, members)], nan=0.0)
+            t_b = p.tol_sd * a_b + p.tol_mm
+            order = _growth_order(d_b, t_b)
+            marker[b, :n] = members[order]
+            inv[b, :n] = np.argsort(order)
+            d[b, :n, :n] = d_b[np.ix_(order, order)]
+            tol[b, :n, :n] = t_b[np.ix_(order, order)]
+            var2[b, :n, :n] = 2.0 * (a_b[np.ix_(order, order)] ** 2 + p.score_sd_floor_mm**2)
+            s_b = model.body_shapes[b][order]
+            shape_ok[b, :n] = np.all(np.isfinite(s_b), axis=1)
+            shape[b, :n] = np.nan_to_num(s_b)
+            size[b] = n
+            need[b] = min(p.min_present, n)
+            max_missing[b] = min(p.max_missing, n - need[b])
+            n_pairs[b] = n * (n - 1) / 2
+            spread2[b] = float(np.mean(a_b[np.triu_indices(n, 1)] ** 2)) + p.score_sd_floor_mm**2
+        return _BodyTables(
+            marker, inv, d, tol, var2, shape, shape_ok, size, need, max_missing, n_pairs, spread2
+        )
+
+    key = ("bodies", p.tol_sd, p.tol_mm, p.score_sd_floor_mm, p.min_present, p.max_missing)
+    return _per_model(model, key, make)
+
+
+def _ranks(group: IntArray, value: FloatArray) -> tuple[IntArray, IntArray]:
+    """Rows sorted by group then by ``value`` descending, and each one's rank in its group."""
+    o = np.lexsort((-value, group))
+    g = group[o]
+    first = np.r_[0, np.flatnonzero(g[1:] != g[:-1]) + 1]
+    start = np.repeat(first, np.diff(np.r_[first, g.size]))
+    return o, np.arange(g.size) - start
+
+
+def _match_bodies(
+    g: _Graph, k: int, model: SubjectModel, which: IntArray, p: IdentifyParams
+) -> dict[int, _BodyMatches]:
+    """Candidate matches of the bodies ``which`` of model ``k``, best first, all grown at once.
+
+    Every partial match is a row (its body, a point per growth-order slot or -1); each step
+    extends all rows of all bodies by one slot, vectorised: candidates in the ring around the
+    row's first placed point, checked against every placed one.
+    """
+    t = _body_tables(model, p)
+    out: dict[int, _BodyMatches] = {}
+    if which.size == 0:
+        return out
+    w = t.marker.shape[1]
     pts = g.pts
-    n_all = pts.shape[0]
-    # per body slot, which points may take it: free real points, or its own known position
-    slot_known = known[body]
-    virt_of = np.full(n, -1, dtype=np.intp)
-    if slot_known.any():
-        vmask = g.owner_model == k
-        for sl in np.flatnonzero(slot_known):
-            hit = np.flatnonzero(vmask & (g.owner_marker == body[sl]))
-            virt_of[sl] = hit[0] if hit.size else -1
-
-    def allowed(cand: IntArray, s: int) -> BoolArray:
-        if virt_of[s] >= 0:
-            return cand == virt_of[s]
-        return g.free[cand]
-
-    partial = np.zeros((1, 0), dtype=np.intp)
-    acc = np.zeros(1)
-    miss = np.zeros(1, dtype=np.intp)
-    for step in range(n):
-        s = int(order[step])
+    # per slot, the model's own known (virtual) point, if any
+    vmap = np.full(model.n_markers, -1, dtype=np.intp)
+    vk = np.flatnonzero(g.owner_model == k)
+    vmap[g.owner_marker[vk]] = vk
+    virt = np.where(t.marker >= 0, vmap[np.maximum(t.marker, 0)], -1)
+    pool = np.flatnonzero(g.free)
+    bid = which.astype(np.intp)
+    partial = np.zeros((bid.size, 0), dtype=np.intp)
+    acc = np.zeros(bid.size)
+    miss = np.zeros(bid.size, dtype=np.intp)
+    for c in range(w):
+        active = t.size[bid] > c
         present = partial >= 0
-        has = np.any(present, axis=1) if step else np.zeros(partial.shape[0], dtype=bool)
+        has = np.any(present, axis=1) if c else np.zeros(bid.size, dtype=bool)
         new_rows: list[IntArray] = []
         new_pts: list[IntArray] = []
         new_acc: list[FloatArray] = []
-        # rows with an anchor: neighbours of the anchor point in the ring around D
-        r_has = np.flatnonzero(has)
+        r_has = np.flatnonzero(active & has)
         if r_has.size:
+            bh = bid[r_has]
             col = np.argmax(present[r_has], axis=1)
             anchor = partial[r_has, col]
-            a_slot = order[col]
-            ring_d = d_b[s, a_slot]
-            ring_t = tol[s, a_slot]
+            ring_d = t.d[bh, c, col]
+            ring_t = t.tol[bh, c, col]
             base = anchor * g.span
             starts = np.searchsorted(g.key, base + np.maximum(ring_d - ring_t, 0.0), "left")
             ends = np.searchsorted(g.key, base + ring_d + ring_t, "right")
@@ -346,81 +426,90 @@ def _match_body(
             total = int(lens.sum())
             if total:
                 rep = np.repeat(np.arange(r_has.size), lens)
-                off = np.arange(total) - np.repeat(np.cumsum(lens) - lens, lens)
-                e = np.repeat(starts, lens) + off
+                e = np.repeat(starts - (np.cumsum(lens) - lens), lens) + np.arange(total)
                 cand = g.dst[e]
-                ring = d_b[s, a_slot][rep]
-                ok = np.abs(g.dist[e] - ring) <= tol[s, a_slot][rep]
-                ok &= allowed(cand, s)
-                rep, cand = rep[ok], cand[ok]
-                rows = r_has[rep]
-                sc = acc[rows].copy()
-                good = np.ones(rows.size, dtype=bool)
-                for c in range(step):
-                    pc = partial[rows, c]
+                ok = np.abs(g.dist[e] - ring_d[rep]) <= ring_t[rep]
+                vs = virt[bh[rep], c]
+                ok &= np.where(vs >= 0, cand == vs, g.free[cand])
+                rows = r_has[rep[ok]]
+                cand = cand[ok]
+                if c:
+                    pc = partial[rows]  # (R, c)
                     here = pc >= 0
-                    d = np.linalg.norm(pts[cand] - pts[np.maximum(pc, 0)], axis=1)
-                    dev = d - d_b[s, order[c]]
-                    good &= ~here | ((np.abs(dev) <= tol[s, order[c]]) & (pc != cand))
-                    sc += np.where(here, np.exp(-(dev**2) / var2[s, order[c]]), 0.0)
-                new_rows.append(rows[good])
-                new_pts.append(cand[good])
-                new_acc.append(sc[good])
-        # rows with nothing placed yet: any allowed point
-        r_none = np.flatnonzero(~has)
+                    dd = np.linalg.norm(pts[cand][:, None, :] - pts[np.maximum(pc, 0)], axis=2)
+                    br = bid[rows]
+                    dev = dd - t.d[br, c, :c]
+                    fit = (np.abs(dev) <= t.tol[br, c, :c]) & (pc != cand[:, None])
+                    good = np.all(~here | fit, axis=1)
+                    sc = acc[rows] + np.where(here, np.exp(-(dev**2) / t.var2[br, c, :c]), 0.0).sum(
+                        axis=1
+                    )
+                    new_rows.append(rows[good])
+                    new_pts.append(cand[good])
+                    new_acc.append(sc[good])
+        r_none = np.flatnonzero(active & ~has)
         if r_none.size:
-            pool = np.flatnonzero(allowed(np.arange(n_all), s))
-            new_rows.append(np.repeat(r_none, pool.size))
-            new_pts.append(np.tile(pool, r_none.size))
-            new_acc.append(np.repeat(acc[r_none], pool.size))
-        # the marker may be absent
-        r_miss = np.flatnonzero(miss < max_missing)
+            vs = virt[bid[r_none], c]
+            fixed = r_none[vs >= 0]
+            new_rows.append(fixed)
+            new_pts.append(vs[vs >= 0])
+            new_acc.append(acc[fixed])
+            open_ = r_none[vs < 0]
+            new_rows.append(np.repeat(open_, pool.size))
+            new_pts.append(np.tile(pool, open_.size))
+            new_acc.append(np.repeat(acc[open_], pool.size))
+        # the slot may be absent (padding slots of smaller bodies are "absent" for free)
+        r_miss = np.flatnonzero(~active | (miss < t.max_missing[bid]))
         new_rows.append(r_miss)
         new_pts.append(np.full(r_miss.size, -1, dtype=np.intp))
         new_acc.append(acc[r_miss])
         rows = np.concatenate(new_rows)
         if rows.size == 0:
-            return _BodyMatches(np.zeros((0, n), dtype=np.intp), np.zeros(0))
+            break
         cand = np.concatenate(new_pts)
         acc = np.concatenate(new_acc)
+        miss = miss[rows] + ((cand < 0) & active[rows])
         partial = np.concatenate([partial[rows], cand[:, None]], axis=1)
-        miss = miss[rows] + (cand < 0)
+        bid = bid[rows]
         # rows that can no longer reach `need` present markers are dropped
-        alive = (step + 1 - miss) + (n - step - 1) >= need
-        if partial.shape[0] > p.max_partials:
-            keep = np.argpartition(-(acc + alive * 1e3), p.max_partials - 1)[: p.max_partials]
-            alive_idx = keep[alive[keep]]
-        else:
-            alive_idx = np.flatnonzero(alive)
-        partial, acc, miss = partial[alive_idx], acc[alive_idx], miss[alive_idx]
-    present = partial >= 0
-    enough = present.sum(axis=1) >= need
-    partial, acc, present = partial[enough], acc[enough], present[enough]
-    if partial.shape[0] == 0:
-        return _BodyMatches(np.zeros((0, n), dtype=np.intp), np.zeros(0))
-    n_pairs = n * (n - 1) / 2
-    score = acc / n_pairs  # Eq. 5 (absent markers' pairs count as 0)
-    # reorder columns from growth order back to body order
-    inv = np.argsort(order)
-    rows_b = partial[:, inv]
-    pres_b = present[:, inv]
-    # mirror test (4+ markers present with a known shape)
-    shape_ok = np.all(np.isfinite(shape), axis=1)
-    w = (pres_b & shape_ok[None]).astype(np.float64)
-    test = w.sum(axis=1) >= 4
-    if test.any():
-        pp = pts[np.maximum(rows_b[test], 0)]
-        proper, improper = _kabsch_rms(shape, pp, w[test])
-        mirrored = proper > improper + p.mirror_margin_mm
+        n_b = t.size[bid]
+        alive = np.flatnonzero(
+            np.minimum(c + 1, n_b) - miss + np.maximum(n_b - c - 1, 0) >= t.need[bid]
+        )
+        if alive.size > p.max_partials and np.bincount(bid[alive]).max() > p.max_partials:
+            o, rank = _ranks(bid[alive], acc[alive])
+            alive = alive[o[rank < p.max_partials]]
+        partial, acc, miss, bid = partial[alive], acc[alive], miss[alive], bid[alive]
+    if partial.shape[1] == w and partial.shape[0]:
+        present = partial >= 0
+        enough = present.sum(axis=1) >= t.need[bid]
+        partial, acc, present, bid = partial[enough], acc[enough], present[enough], bid[enough]
+    else:
+        partial = np.zeros((0, w), dtype=np.intp)
+        present = np.zeros((0, w), dtype=bool)
+        acc = np.zeros(0)
+        bid = np.zeros(0, dtype=np.intp)
+    score = acc / t.n_pairs[bid]  # Eq. 5 (absent markers' pairs count as 0)
+    # mirror test (4+ markers present with a known shape), in growth order
+    wgt = (present & t.shape_ok[bid]).astype(np.float64)
+    test = np.flatnonzero(wgt.sum(axis=1) >= 4)
+    if test.size:
+        pp = pts[np.maximum(partial[test], 0)]
+        proper, improper = _kabsch_rms(t.shape[bid[test]], pp, wgt[test])
         # a swap of two symmetric markers is a reflection too: weigh each match by its proper
         # fit to the body shape, against the body's typical deformation
-        spread2 = float(np.mean(a_b[np.triu_indices(n, 1)] ** 2)) + p.score_sd_floor_mm**2
-        rows_t = np.flatnonzero(test)
-        score[rows_t] *= np.exp(-(proper**2) / (2.0 * spread2))
-        score[rows_t[mirrored]] = -1.0
-    order_s = np.argsort(-score, kind="stable")
-    order_s = order_s[score[order_s] >= p.min_body_score][: p.keep_per_body]
-    return _BodyMatches(rows_b[order_s], score[order_s])
+        score[test] *= np.exp(-(proper**2) / (2.0 * t.spread2[bid[test]]))
+        score[test[proper > improper + p.mirror_margin_mm]] = -1.0
+    keep = score >= p.min_body_score
+    o, rank = _ranks(bid[keep], score[keep])
+    sel = np.flatnonzero(keep)[o[rank < p.keep_per_body]]
+    bs = bid[sel]
+    for b in which:
+        mine = sel[bs == b]
+        n = int(t.size[b])
+        rows_b = partial[mine][:, t.inv[b, :n]] if mine.size else np.zeros((0, n), dtype=np.intp)
+        out[int(b)] = _BodyMatches(rows_b, score[mine])
+    return out
 
 
 # ---------------------------------------------------------------------- subjects -------------
@@ -480,6 +569,53 @@ def _chain_bound(model: SubjectModel, link_sd: float) -> FloatArray:
     return dist
 
 
+@dataclass(frozen=True, eq=False)
+class _CrossTables:
+    """Per model and parameters, the ``(M, M)`` tables :func:`_grow` tests pairs against.
+
+    ``stack``: ``lo``, ``hi`` (allowed range), ``A`` (inf where unknown), ``D``, the link fit
+    tolerance, the Eq. 5 ``2(A² + floor²)`` and ``rigid`` (1.0 where ``A <= link_sd_mm``),
+    stacked ``(7, M, M)``. ``sd_inf``: ``A`` with inf where unknown; ``tmpl_ok``: ``(M,)``;
+    ``template``: the template pose with 0 where unknown ``(M, 3)``.
+    """
+
+    stack: FloatArray
+    sd_inf: FloatArray
+    tmpl_ok: BoolArray
+    template: FloatArray
+
+
+def _cross_tables(model: SubjectModel, p: IdentifyParams) -> _CrossTables:
+    def make() -> _CrossTables:
+        margin = p.cross_margin_mm + p.cross_margin_frac * model.dist_max
+        if p.chain_ranges:
+            lo = np.where(np.isfinite(model.dist_min), -np.inf, np.nan)
+            hi = _chain_bound(model, p.link_sd_mm) + margin
+        else:
+            lo = model.dist_min - margin
+            hi = model.dist_max + margin
+        sd_all = np.where(np.isfinite(model.sd), model.sd, np.inf)
+        fit = p.tol_sd * sd_all + p.tol_mm + p.link_mm
+        var2 = 2.0 * (sd_all**2 + p.score_sd_floor_mm**2)
+        rigid = (sd_all <= p.link_sd_mm).astype(np.float64)
+        stack = np.stack([lo, hi, sd_all, model.mean, fit, var2, rigid])
+        tmpl_ok = np.all(np.isfinite(model.template), axis=1)
+        return _CrossTables(stack, sd_all, tmpl_ok, np.nan_to_num(model.template))
+
+    key = (
+        "cross",
+        p.chain_ranges,
+        p.cross_margin_mm,
+        p.cross_margin_frac,
+        p.link_sd_mm,
+        p.tol_sd,
+        p.tol_mm,
+        p.link_mm,
+        p.score_sd_floor_mm,
+    )
+    return _per_model(model, key, make)
+
+
 def _grow(
     g: _Graph,
     model: SubjectModel,
@@ -490,7 +626,8 @@ def _grow(
     seed: tuple[int, int] | None,
     known_pos: FloatArray,
     p: IdentifyParams,
-) -> _Hyp:
+    beat: float = -np.inf,
+) -> _Hyp | None:
     """Grow one hypothesis from the seed body match (or the known markers) over the skeleton.
 
     The next body is the one most rigidly attached to those placed (shared markers first), so
@@ -498,24 +635,32 @@ def _grow(
     for two markers, pairs with ``A <= link_sd_mm`` within ``tol_sd·A + tol_mm + link_mm`` of
     ``D``, every pair within its widened training range. Among consistent matches the one that
     also fits its rigid neighbours best (Eq. 5 over those pairs) wins.
+
+    Returns ``None`` as soon as the hypothesis cannot score above ``beat`` (its bodies so far
+    plus the best usable match of each body left).
     """
     m = model.n_markers
-    margin = p.cross_margin_mm + p.cross_margin_frac * model.dist_max
-    if p.chain_ranges:
-        lo = np.where(np.isfinite(model.dist_min), -np.inf, np.nan)
-        hi = _chain_bound(model, p.link_sd_mm) + margin
-    else:
-        lo = model.dist_min - margin
-        hi = model.dist_max + margin
-    sd_all = np.where(np.isfinite(model.sd), model.sd, np.inf)
-    stack = np.stack([lo, hi, sd_all, model.mean])
+    ct = _cross_tables(model, p)
+    stack = ct.stack
     links = _body_links(model)
     assign = np.full(m, -1, dtype=np.intp)
     pos = known_pos.copy()
     owner = np.full(g.pts.shape[0], -1, dtype=np.intp)  # marker of this subject using a point
     is_placed = np.all(np.isfinite(pos), axis=1)
     body_score = np.zeros(len(bodies))
+    top = np.array([float(mt.score[0]) if mt.score.size else -np.inf for mt in matches])
     remaining = [b for b in range(len(bodies)) if consider[b] and matches[b].score.size]
+    n_consider = max(int(np.count_nonzero(consider)), 1)
+    # the best usable score of each body: the hypothesis's score bound
+    reach = np.zeros(len(bodies))
+    for b in remaining:
+        u = np.flatnonzero(usable[b])
+        reach[b] = matches[b].score[u[0]] if u.size else 0.0
+    if seed is not None:
+        reach[seed[0]] = matches[seed[0]].score[seed[1]] if usable[seed[0]][seed[1]] else 0.0
+    limit = beat * n_consider + 1e-9  # equal is not above: ties go to the first
+    if reach.sum() <= limit:
+        return None
     done: list[int] = []
     # bodies holding known markers count as placed for the ordering
     anchored = [b for b in range(len(bodies)) if np.any(is_placed[bodies[b]])]
@@ -527,71 +672,68 @@ def _grow(
             near = done + anchored
             if near:
                 attach = links[np.ix_(remaining, near)].min(axis=1)
-                best = -np.array([float(matches[x].score[0]) for x in remaining])
-                b = remaining[int(np.lexsort((best, attach))[0])]
+                b = remaining[int(np.lexsort((-top[remaining], attach))[0])]
             else:
-                b = max(remaining, key=lambda x: float(matches[x].score[0]))
+                b = remaining[int(np.argmax(top[remaining]))]
         remaining.remove(b)
+        if body_score.sum() + reach[remaining].sum() + reach[b] <= limit:
+            return None
         mt = matches[b]
-        ok = usable[b].copy()
         if first and seed is not None:
-            ok[:] = False
+            ok = np.zeros(mt.score.size, dtype=bool)
             ok[seed[1]] = usable[b][seed[1]]
+        else:
+            ok = usable[b].copy()
         first = False
         if not ok.any():
             continue
         body = bodies[b]
         rows = mt.rows
         present = rows >= 0
-        for j, mk in enumerate(body):
-            cur = assign[mk]
-            ok &= ~present[:, j] | (cur < 0) | (rows[:, j] == cur)
+        cur = assign[body]
+        ok &= np.all(~present | (cur < 0) | (rows == cur), axis=1)
         # a point may not serve two markers of this subject
         o = owner[np.maximum(rows, 0)]
-        ok &= ~np.any(present & (o >= 0) & (o != body[None]), axis=1)
+        ok &= ~np.any(present & (o >= 0) & (o != body), axis=1)
         # cross-body distances to markers already placed (or known)
-        was = is_placed[body]
-        is_placed[body] = False
-        placed = np.flatnonzero(is_placed)
-        is_placed[body] = was
+        others = is_placed.copy()
+        others[body] = False
+        placed = np.flatnonzero(others)
         bonus = np.zeros(rows.shape[0])
         if placed.size and ok.any():
             rp = g.pts[np.maximum(rows, 0)]
-            d = np.linalg.norm(rp[:, :, None, :] - pos[placed][None, None], axis=3)
+            d = np.linalg.norm(rp[:, :, None, :] - pos[placed], axis=3)
             # NaN range (never co-visible): no test
-            sub = stack[:, body][:, :, placed]  # lo, hi, A, D of the body x placed pairs
-            viol = (d < sub[0][None]) | (d > sub[1][None])
-            a_c = sub[2]
-            rigid = a_c <= p.link_sd_mm
-            dev = d - sub[3][None]
-            viol &= present[:, :, None]
+            lo, hi, _, mean, fit, var2, rigid = stack[:, body][:, :, placed]
+            viol = ((d < lo) | (d > hi)) & present[:, :, None]
             ok &= ~np.any(viol, axis=(1, 2))
-            if rigid.any():
-                use = rigid[None] & present[:, :, None]
-                fits = np.abs(dev) <= (p.tol_sd * a_c + p.tol_mm + p.link_mm)[None]
-                n_use = np.maximum(use.sum(axis=(1, 2)), 1)
-                share = np.where(use, fits, False).sum(axis=(1, 2)) / n_use
+            n_rigid = int(np.count_nonzero(rigid))
+            if n_rigid:
+                dev = d - mean
+                use = (rigid > 0) & present[:, :, None]
+                n_use = use.sum(axis=(1, 2))
+                fits = (use & (np.abs(dev) <= fit)).sum(axis=(1, 2))
                 # a distinctive match (4+ markers fitting the body well) needs no links
-                strong = (np.sum(present, axis=1) >= 4) & (mt.score >= p.strong_score)
-                ok &= (share >= p.link_min_share) | ~np.any(use, axis=(1, 2)) | strong
-                gauss = np.exp(-(dev**2) / (2.0 * (a_c**2 + p.score_sd_floor_mm**2))[None])
-                bonus = np.where(use, gauss, 0.0).sum(axis=(1, 2)) / max(int(rigid.sum()), 1)
+                strong = (present.sum(axis=1) >= 4) & (mt.score >= p.strong_score)
+                ok &= (fits >= p.link_min_share * np.maximum(n_use, 1)) | (n_use == 0) | strong
+                gauss = np.exp(-(dev**2) / var2)
+                bonus = np.where(use, gauss, 0.0).sum(axis=(1, 2)) / n_rigid
         pick = np.flatnonzero(ok)
         if pick.size == 0:
             continue
         if pick.size > 1 and placed.size:
-            pick = _upright(model, body, rows[pick], pick, placed, pos, g.pts, p)
+            pick = _upright(model, ct, body, rows[pick], pick, placed, pos, g.pts, p)
         r = int(pick[int(np.argmax(mt.score[pick] + bonus[pick]))])
         body_score[b] = mt.score[r]
+        reach[b] = 0.0  # counted in body_score now
         done.append(b)
-        for j, mk in enumerate(body):
-            pt = int(rows[r, j])
-            if pt >= 0:
-                assign[mk] = pt
-                pos[mk] = g.pts[pt]
-                owner[pt] = mk
-                is_placed[mk] = True
-    n_consider = max(int(np.count_nonzero(consider)), 1)
+        sel = rows[r] >= 0
+        mk = body[sel]
+        pt = rows[r][sel]
+        assign[mk] = pt
+        pos[mk] = g.pts[pt]
+        owner[pt] = mk
+        is_placed[mk] = True
     score = float(body_score[consider].sum() / n_consider)
     if _mirror_vote(model, pos, p) > 0:
         score = 0.0
@@ -601,6 +743,7 @@ def _grow(
 
 def _upright(
     model: SubjectModel,
+    ct: _CrossTables,
     body: IntArray,
     rows: IntArray,
     pick: IntArray,
@@ -615,18 +758,18 @@ def _upright(
     distances cannot see: the body plus its two most rigidly attached placed markers is fitted
     to the template pose with and without reflection. Keeps ``pick`` if all would go.
     """
-    sd = np.where(np.isfinite(model.sd), model.sd, np.inf)
-    tmpl_ok = np.all(np.isfinite(model.template), axis=1)
+    sd = ct.sd_inf
+    tmpl_ok = ct.tmpl_ok
     cand = placed[tmpl_ok[placed]]
     if cand.size == 0:
         return pick
     worst = sd[np.ix_(cand, body)].max(axis=1)
-    ext = cand[np.argsort(worst, kind="stable")[:2]]
-    ext = ext[np.isfinite(sd[np.ix_(ext, body)].max(axis=1))]
+    best2 = np.argsort(worst, kind="stable")[:2]
+    ext = cand[best2[np.isfinite(worst[best2])]]
     if ext.size == 0:
         return pick
     grp = np.concatenate([body, ext])
-    shape = np.nan_to_num(model.template[grp])
+    shape = ct.template[grp]
     k = rows.shape[0]
     p_body = pts[np.maximum(rows, 0)]
     p_ext = np.broadcast_to(pos[ext], (k, ext.size, 3))
@@ -848,18 +991,21 @@ def identify(
     for k, model in enumerate(models):
         bodies = model.body_arrays()
         kn_mask = np.all(np.isfinite(kpos[k]), axis=1)
+        shared = not kn_mask.any()
+        todo = [
+            b
+            for b in range(len(bodies))
+            if consider[k][b] and not (shared and (id(model.mean), b) in cache)
+        ]
+        fresh = _match_bodies(g, k, model, np.array(todo, dtype=np.intp), p)
         mlist: list[_BodyMatches] = []
         for b, body in enumerate(bodies):
             if not consider[k][b]:
                 mlist.append(_BodyMatches(np.zeros((0, body.size), dtype=np.intp), np.zeros(0)))
                 continue
-            key = (id(model.mean), b)
-            if not kn_mask.any() and key in cache:
-                mlist.append(cache[key])
-                continue
-            mt = _match_body(g, k, body, model.body_shapes[b], model.mean, model.sd, kn_mask, p)
-            if not kn_mask.any():
-                cache[key] = mt
+            mt = fresh[b] if b in fresh else cache[(id(model.mean), b)]
+            if shared:
+                cache[(id(model.mean), b)] = mt
             mlist.append(mt)
         all_matches.append(mlist)
         all_bodies.append(bodies)
@@ -874,6 +1020,13 @@ def identify(
             out.append(~np.any((r >= 0) & taken[np.maximum(r, 0)], axis=1))
         return out
 
+    def acceptable(k: int, h: _Hyp) -> bool:
+        if h.score < p.min_subject_score:
+            return False
+        n_b = int(np.count_nonzero(h.body_score > 0))
+        has_known = bool(np.all(np.isfinite(kpos[k]), axis=1).any())
+        return n_b >= (1 if has_known else min(p.min_bodies, int(consider[k].sum())))
+
     def hypotheses(k: int) -> list[_Hyp]:
         us = usable_rows(k)
         # a subject with tracked markers grows from them; otherwise from its best body matches
@@ -881,17 +1034,20 @@ def identify(
         seeds: list[tuple[int, int] | None] = (
             [None] if has_known else list(_seeds(all_matches[k], us, p.seeds))
         )
-        return [
-            _grow(g, models[k], all_bodies[k], all_matches[k], us, consider[k], s, kpos[k], p)
-            for s in seeds
-        ]
-
-    def acceptable(k: int, h: _Hyp) -> bool:
-        if h.score < p.min_subject_score:
-            return False
-        n_b = int(np.count_nonzero(h.body_score > 0))
-        has_known = bool(np.all(np.isfinite(kpos[k]), axis=1).any())
-        return n_b >= (1 if has_known else min(p.min_bodies, int(consider[k].sum())))
+        # a hypothesis that cannot beat the best acceptable one so far is not grown to the end
+        # (only the best of a subject is ever chosen; ties go to the first)
+        out: list[_Hyp] = []
+        beat = -np.inf
+        for s in seeds:
+            h = _grow(
+                g, models[k], all_bodies[k], all_matches[k], us, consider[k], s, kpos[k], p, beat
+            )
+            if h is None:
+                continue
+            out.append(h)
+            if acceptable(k, h):
+                beat = max(beat, h.score)
+        return out
 
     pending = {k: hypotheses(k) for k in range(n_models) if consider[k].any()}
     chosen: dict[int, _Hyp] = {}
@@ -922,8 +1078,13 @@ def identify(
     if p.relaxed_pass:
         relaxed = dataclasses.replace(p, chain_ranges=True, relaxed_pass=False)
         for k, h in chosen.items():
-            missing = want[k] & (h.assign < 0)
-            if not any(missing[list(b)].any() for b in models[k].bodies):
+            # markers of the bodies not matched (a matched body's absent marker was looked for
+            # with the same body distances already, and by the fill)
+            lost = np.zeros(models[k].n_markers, dtype=bool)
+            for bl in np.flatnonzero(consider[k] & (h.body_score <= 0)):
+                lost[list(models[k].bodies[int(bl)])] = True
+            missing = want[k] & (h.assign < 0) & lost
+            if not missing.any():
                 continue
             anchor = kpos[k].copy()
             placed = h.assign >= 0
