@@ -523,6 +523,23 @@ class TrainSummary:
         )
 
 
+def _labeled_subjects(path: PathLike, subject: str | None) -> tuple[Recording, tuple[str, ...]]:
+    """The labeled channels of ``path`` and its subject names (only ``subject`` if given)."""
+    rec = read(path)
+    labeled = np.flatnonzero(rec.labeled)
+    if labeled.size == 0:
+        raise InputError(f"{path}: no labeled (Subject:Marker) channels to train from")
+    rec = rec.select(labeled)
+    names = tuple(rec.subject_names())
+    if subject is not None:
+        if subject not in names:
+            raise InputError(
+                f"{path}: no subject {subject!r}; subjects: " + ", ".join(repr(n) for n in names)
+            )
+        names = (subject,)
+    return rec, names
+
+
 def train_structure(
     path: PathLike,
     *,
@@ -538,19 +555,9 @@ def train_structure(
     labeler trains (:func:`mocaplabel.core.online.train_bodies`), with ``params``.
     """
     params = params or ClusterParams()
-    rec = read(path)
-    labeled = np.flatnonzero(rec.labeled)
-    if labeled.size == 0:
-        raise InputError(f"{path}: no labeled (Subject:Marker) channels to train from")
-    rec = rec.select(labeled)
-    names = rec.subject_names()
+    rec, names = _labeled_subjects(path, subject)
     if subject is not None:
-        if subject not in names:
-            raise InputError(
-                f"{path}: no subject {subject!r}; subjects: " + ", ".join(repr(n) for n in names)
-            )
         rec = rec.subject(subject)
-        names = (subject,)
     start, stop = frames if frames is not None else (0, TRAIN_FRAMES)
     start = 0 if start is None else start
     stop = rec.n_frames if stop is None else min(stop, rec.n_frames)
@@ -761,18 +768,7 @@ def train_models(
     ``name`` renames the model (one subject only). Models are named by :func:`model_name`.
     """
     params = params or ModelParams()
-    rec = read(path)
-    labeled = np.flatnonzero(rec.labeled)
-    if labeled.size == 0:
-        raise InputError(f"{path}: no labeled (Subject:Marker) channels to train from")
-    rec = rec.select(labeled)
-    names = rec.subject_names()
-    if subject is not None:
-        if subject not in names:
-            raise InputError(
-                f"{path}: no subject {subject!r}; subjects: " + ", ".join(repr(n) for n in names)
-            )
-        names = (subject,)
+    rec, names = _labeled_subjects(path, subject)
     if name is not None and len(names) > 1:
         raise InputError(f"{path}: a model name needs one subject (--subject); found {names}")
     start, stop = frames if frames is not None else (0, None)
