@@ -118,6 +118,7 @@ class IdentifyParams:
     chain_ranges: bool = False
     relaxed_pass: bool = True
     fill_min_mates: int = 2
+    settled_score: float = 0.6
 
     def __post_init__(self) -> None:
         for name in (
@@ -310,7 +311,7 @@ class _BodyTables:
     ``marker``: model marker per slot (-1 = padding); ``inv``: body-order column of each
     growth-order slot; ``d``, ``tol``, ``var2``: the pairs' ``D``, tolerance and Eq. 5 ``2A²``;
     ``shape``/``shape_ok``: body shape per slot; ``size``, ``need``, ``max_missing``,
-    ``n_pairs``, ``spread2`` per body.
+    ``n_pairs``, ``spread2``, ``radius`` (largest ``D`` + tolerance, mm) per body.
     """
 
     marker: IntArray
@@ -325,6 +326,7 @@ class _BodyTables:
     max_missing: IntArray
     n_pairs: FloatArray
     spread2: FloatArray
+    radius: FloatArray
 
 
 def _body_tables(model: SubjectModel, p: IdentifyParams) -> _BodyTables:
@@ -343,6 +345,7 @@ def _body_tables(model: SubjectModel, p: IdentifyParams) -> _BodyTables:
         max_missing = np.zeros(nb, dtype=np.intp)
         n_pairs = np.ones(nb)
         spread2 = np.ones(nb)
+        radius = np.zeros(nb)
         for b, members in enumerate(model.body_arrays()):
             n = members.size
             d_b = model.mean[np.ix_(members, members)]
@@ -362,8 +365,21 @@ def _body_tables(model: SubjectModel, p: IdentifyParams) -> _BodyTables:
             max_missing[b] = min(p.max_missing, n - need[b])
             n_pairs[b] = n * (n - 1) / 2
             spread2[b] = float(np.mean(a_b[np.triu_indices(n, 1)] ** 2)) + p.score_sd_floor_mm**2
+            radius[b] = float(np.nanmax(d_b + t_b))
         return _BodyTables(
-            marker, inv, d, tol, var2, shape, shape_ok, size, need, max_missing, n_pairs, spread2
+            marker,
+            inv,
+            d,
+            tol,
+            var2,
+            shape,
+            shape_ok,
+            size,
+            need,
+            max_missing,
+            n_pairs,
+            spread2,
+            radius,
         )
 
     key = ("bodies", p.tol_sd, p.tol_mm, p.score_sd_floor_mm, p.min_present, p.max_missing)
@@ -576,13 +592,16 @@ class _CrossTables:
     ``stack``: ``lo``, ``hi`` (allowed range), ``A`` (inf where unknown), ``D``, the link fit
     tolerance, the Eq. 5 ``2(A² + floor²)`` and ``rigid`` (1.0 where ``A <= link_sd_mm``),
     stacked ``(7, M, M)``. ``sd_inf``: ``A`` with inf where unknown; ``tmpl_ok``: ``(M,)``;
-    ``template``: the template pose with 0 where unknown ``(M, 3)``.
+    ``template``: the template pose with 0 where unknown ``(M, 3)``; ``attached``: per body,
+    the other markers with a template position, most rigidly attached first (largest ``A`` to
+    the body's markers, finite only).
     """
 
     stack: FloatArray
     sd_inf: FloatArray
     tmpl_ok: BoolArray
     template: FloatArray
+    attached: tuple[IntArray, ...]
 
 
 def _cross_tables(model: SubjectModel, p: IdentifyParams) -> _CrossTables:
@@ -600,7 +619,13 @@ def _cross_tables(model: SubjectModel, p: IdentifyParams) -> _CrossTables:
         rigid = (sd_all <= p.link_sd_mm).astype(np.float64)
         stack = np.stack([lo, hi, sd_all, model.mean, fit, var2, rigid])
         tmpl_ok = np.all(np.isfinite(model.template), axis=1)
-        return _CrossTables(stack, sd_all, tmpl_ok, np.nan_to_num(model.template))
+        attached = []
+        for body in model.body_arrays():
+            cand = np.flatnonzero(tmpl_ok & ~np.isin(np.arange(model.n_markers), body))
+            worst = sd_all[np.ix_(cand, body)].max(axis=1)
+            o = np.argsort(worst, kind="stable")
+            attached.append(cand[o][np.isfinite(worst[o])])
+        return _CrossTables(stack, sd_all, tmpl_ok, np.nan_to_num(model.template), tuple(attached))
 
     key = (
         "cross",
@@ -614,6 +639,23 @@ def _cross_tables(model: SubjectModel, p: IdentifyParams) -> _CrossTables:
         p.score_sd_floor_mm,
     )
     return _per_model(model, key, make)
+
+
+def _bounds(
+    matches: list[_BodyMatches], usable: list[BoolArray], consider: BoolArray
+) -> tuple[FloatArray, FloatArray]:
+    """Per body, its best match's score (-inf: not looked for / none) and best usable one's."""
+    nb = len(matches)
+    top = np.full(nb, -np.inf)
+    reach = np.zeros(nb)
+    for b in range(nb):
+        mt = matches[b]
+        if consider[b] and mt.score.size:
+            top[b] = mt.score[0]
+            u = usable[b]
+            first = int(np.argmax(u))
+            reach[b] = mt.score[first] if u[first] else 0.0
+    return top, reach
 
 
 def _grow(
@@ -640,6 +682,7 @@ def _grow(
     plus the best usable match of each body left).
     """
     m = model.n_markers
+    nb = len(bodies)
     ct = _cross_tables(model, p)
     stack = ct.stack
     links = _body_links(model)
@@ -647,36 +690,35 @@ def _grow(
     pos = known_pos.copy()
     owner = np.full(g.pts.shape[0], -1, dtype=np.intp)  # marker of this subject using a point
     is_placed = np.all(np.isfinite(pos), axis=1)
-    body_score = np.zeros(len(bodies))
-    top = np.array([float(mt.score[0]) if mt.score.size else -np.inf for mt in matches])
-    remaining = [b for b in range(len(bodies)) if consider[b] and matches[b].score.size]
+    body_score = np.zeros(nb)
     n_consider = max(int(np.count_nonzero(consider)), 1)
-    # the best usable score of each body: the hypothesis's score bound
-    reach = np.zeros(len(bodies))
-    for b in remaining:
-        u = np.flatnonzero(usable[b])
-        reach[b] = matches[b].score[u[0]] if u.size else 0.0
+    top, reach0 = _bounds(matches, usable, consider)
+    reach = reach0.copy()  # the best usable score of each body: the hypothesis's score bound
+    rem = np.isfinite(top)
+    attach = np.full(nb, np.inf)  # how rigidly each body is attached to those placed
+    any_near = False
+    if is_placed.any():  # bodies holding known markers count as placed
+        for b in range(nb):
+            if np.any(is_placed[bodies[b]]):
+                attach = np.minimum(attach, links[:, b])
+                any_near = True
     if seed is not None:
         reach[seed[0]] = matches[seed[0]].score[seed[1]] if usable[seed[0]][seed[1]] else 0.0
     limit = beat * n_consider + 1e-9  # equal is not above: ties go to the first
-    if reach.sum() <= limit:
+    if reach[rem].sum() <= limit:
         return None
-    done: list[int] = []
-    # bodies holding known markers count as placed for the ordering
-    anchored = [b for b in range(len(bodies)) if np.any(is_placed[bodies[b]])]
     first = True
-    while remaining:
+    while rem.any():
         if first and seed is not None:
             b = seed[0]
         else:
-            near = done + anchored
-            if near:
-                attach = links[np.ix_(remaining, near)].min(axis=1)
-                b = remaining[int(np.lexsort((-top[remaining], attach))[0])]
+            cand = np.flatnonzero(rem)
+            if any_near:
+                b = int(cand[np.lexsort((-top[cand], attach[cand]))[0]])
             else:
-                b = remaining[int(np.argmax(top[remaining]))]
-        remaining.remove(b)
-        if body_score.sum() + reach[remaining].sum() + reach[b] <= limit:
+                b = int(cand[int(np.argmax(top[cand]))])
+        rem[b] = False
+        if body_score.sum() + reach[rem].sum() + reach[b] <= limit:
             return None
         mt = matches[b]
         if first and seed is not None:
@@ -690,44 +732,45 @@ def _grow(
         body = bodies[b]
         rows = mt.rows
         present = rows >= 0
+        safe = np.maximum(rows, 0)
         cur = assign[body]
         ok &= np.all(~present | (cur < 0) | (rows == cur), axis=1)
         # a point may not serve two markers of this subject
-        o = owner[np.maximum(rows, 0)]
+        o = owner[safe]
         ok &= ~np.any(present & (o >= 0) & (o != body), axis=1)
         # cross-body distances to markers already placed (or known)
         others = is_placed.copy()
         others[body] = False
         placed = np.flatnonzero(others)
-        bonus = np.zeros(rows.shape[0])
+        bonus: FloatArray | None = None
         if placed.size and ok.any():
-            rp = g.pts[np.maximum(rows, 0)]
-            d = np.linalg.norm(rp[:, :, None, :] - pos[placed], axis=3)
+            diff = g.pts[safe][:, :, None, :] - pos[placed]
+            d = np.sqrt(np.einsum("knpi,knpi->knp", diff, diff))
             # NaN range (never co-visible): no test
-            lo, hi, _, mean, fit, var2, rigid = stack[:, body][:, :, placed]
-            viol = ((d < lo) | (d > hi)) & present[:, :, None]
-            ok &= ~np.any(viol, axis=(1, 2))
+            lo, hi, _, mean, fit, var2, rigid = stack[:, body[:, None], placed[None, :]]
+            pres3 = present[:, :, None]
+            ok &= ~np.any(((d < lo) | (d > hi)) & pres3, axis=(1, 2))
             n_rigid = int(np.count_nonzero(rigid))
             if n_rigid:
                 dev = d - mean
-                use = (rigid > 0) & present[:, :, None]
+                use = (rigid > 0) & pres3
                 n_use = use.sum(axis=(1, 2))
                 fits = (use & (np.abs(dev) <= fit)).sum(axis=(1, 2))
                 # a distinctive match (4+ markers fitting the body well) needs no links
                 strong = (present.sum(axis=1) >= 4) & (mt.score >= p.strong_score)
                 ok &= (fits >= p.link_min_share * np.maximum(n_use, 1)) | (n_use == 0) | strong
-                gauss = np.exp(-(dev**2) / var2)
-                bonus = np.where(use, gauss, 0.0).sum(axis=(1, 2)) / n_rigid
+                bonus = (np.exp(-(dev**2) / var2) * use).sum(axis=(1, 2)) / n_rigid
         pick = np.flatnonzero(ok)
         if pick.size == 0:
             continue
         if pick.size > 1 and placed.size:
-            pick = _upright(model, ct, body, rows[pick], pick, placed, pos, g.pts, p)
-        r = int(pick[int(np.argmax(mt.score[pick] + bonus[pick]))])
+            pick = _upright(ct, b, body, rows[pick], pick, others, pos, g.pts, p)
+        value = mt.score[pick] if bonus is None else mt.score[pick] + bonus[pick]
+        r = int(pick[int(np.argmax(value))])
         body_score[b] = mt.score[r]
-        reach[b] = 0.0  # counted in body_score now
-        done.append(b)
-        sel = rows[r] >= 0
+        attach = np.minimum(attach, links[:, b])
+        any_near = True
+        sel = present[r]
         mk = body[sel]
         pt = rows[r][sel]
         assign[mk] = pt
@@ -742,12 +785,12 @@ def _grow(
 
 
 def _upright(
-    model: SubjectModel,
     ct: _CrossTables,
+    b: int,
     body: IntArray,
     rows: IntArray,
     pick: IntArray,
-    placed: IntArray,
+    others: BoolArray,
     pos: FloatArray,
     pts: FloatArray,
     p: IdentifyParams,
@@ -755,34 +798,28 @@ def _upright(
     """Drop candidate matches that are mirror images relative to their placed neighbours.
 
     Swapping two symmetric markers of a small body (inner/outer wrist) is a reflection that
-    distances cannot see: the body plus its two most rigidly attached placed markers is fitted
-    to the template pose with and without reflection. Keeps ``pick`` if all would go.
+    distances cannot see: the body ``b`` plus its two most rigidly attached placed markers
+    (``others``: ``(M,)`` placed outside the body) is fitted to the template pose with and
+    without reflection. Keeps ``pick`` if all would go.
     """
-    sd = ct.sd_inf
-    tmpl_ok = ct.tmpl_ok
-    cand = placed[tmpl_ok[placed]]
-    if cand.size == 0:
-        return pick
-    worst = sd[np.ix_(cand, body)].max(axis=1)
-    best2 = np.argsort(worst, kind="stable")[:2]
-    ext = cand[best2[np.isfinite(worst[best2])]]
+    att = ct.attached[b]
+    ext = att[others[att]][:2]
     if ext.size == 0:
         return pick
     grp = np.concatenate([body, ext])
     shape = ct.template[grp]
     k = rows.shape[0]
-    p_body = pts[np.maximum(rows, 0)]
-    p_ext = np.broadcast_to(pos[ext], (k, ext.size, 3))
-    xyz = np.concatenate([p_body, p_ext], axis=1)
-    w = np.concatenate(
-        [(rows >= 0) & tmpl_ok[body][None], np.ones((k, ext.size), dtype=bool)], axis=1
-    ).astype(np.float64)
+    xyz = np.concatenate(
+        [pts[np.maximum(rows, 0)], np.broadcast_to(pos[ext], (k, ext.size, 3))], axis=1
+    )
+    w = np.ones((k, grp.size))
+    w[:, : body.size] = (rows >= 0) & ct.tmpl_ok[body]
     test = w.sum(axis=1) >= 4
     if not test.any():
         return pick
     proper, improper = _kabsch_rms(shape, xyz[test], w[test])
     bad = np.zeros(k, dtype=bool)
-    bad[np.flatnonzero(test)] = proper > improper + p.mirror_margin_mm
+    bad[test] = proper > improper + p.mirror_margin_mm
     return pick[~bad] if not np.all(bad) else pick
 
 
@@ -842,13 +879,17 @@ def _mirror_vote(model: SubjectModel, pos: FloatArray, p: IdentifyParams) -> int
 
 def _seeds(matches: list[_BodyMatches], usable: list[BoolArray], n: int) -> list[tuple[int, int]]:
     """The ``n`` best usable body matches of a subject (bigger matches first at equal score)."""
-    cands: list[tuple[float, int, int]] = []
-    for b, mt in enumerate(matches):
-        for r in np.flatnonzero(usable[b]):
-            size = int(np.count_nonzero(mt.rows[r] >= 0))
-            cands.append((float(mt.score[r]) * (1.0 + 0.1 * size), b, int(r)))
-    cands.sort(key=lambda x: -x[0])
-    return [(b, r) for _, b, r in cands[:n]]
+    nonempty = [b for b, mt in enumerate(matches) if mt.score.size]
+    if not nonempty:
+        return []
+    score = np.concatenate([matches[b].score for b in nonempty])
+    size = np.concatenate([np.count_nonzero(matches[b].rows >= 0, axis=1) for b in nonempty])
+    body = np.concatenate([np.full(matches[b].score.size, b) for b in nonempty])
+    row = np.concatenate([np.arange(matches[b].score.size) for b in nonempty])
+    ok = np.flatnonzero(np.concatenate([usable[b] for b in nonempty]))
+    value = score[ok] * (1.0 + 0.1 * size[ok])
+    best = ok[np.argsort(-value, kind="stable")[:n]]
+    return [(int(body[i]), int(row[i])) for i in best]
 
 
 def _fill(
@@ -965,11 +1006,8 @@ def identify(
         kn_mask = np.all(np.isfinite(kpos[k]), axis=1)
         cons = np.array([bool(want[k][list(b)].any()) for b in model.bodies], dtype=bool)
         consider.append(cons)
-        for bi in np.flatnonzero(cons):
-            members = np.array(model.bodies[bi], dtype=np.intp)
-            sub = model.mean[np.ix_(members, members)]
-            tol = p.tol_sd * np.nan_to_num(model.sd[np.ix_(members, members)]) + p.tol_mm
-            radius = max(radius, float(np.nanmax(sub + tol)))
+        if cons.any():
+            radius = max(radius, float(_body_tables(model, p).radius[cons].max()))
         for i in np.flatnonzero(kn_mask):
             v_pts.append(kpos[k][i])
             v_model.append(k)
@@ -1036,9 +1074,21 @@ def identify(
         )
         # a hypothesis that cannot beat the best acceptable one so far is not grown to the end
         # (only the best of a subject is ever chosen; ties go to the first)
+        # settled: scores well and matched every body that has a usable match
+        matchable = consider[k] & np.array([bool(u.any()) for u in us])
+
+        def settled(h: _Hyp) -> bool:
+            return h.score >= p.settled_score and bool(np.all(h.body_score[matchable] > 0))
+
         out: list[_Hyp] = []
         beat = -np.inf
         for s in seeds:
+            if s is not None and any(
+                settled(o)
+                and np.array_equal(o.assign[all_bodies[k][s[0]]], all_matches[k][s[0]].rows[s[1]])
+                for o in out
+            ):
+                continue  # a settled hypothesis holds this seed already
             h = _grow(
                 g, models[k], all_bodies[k], all_matches[k], us, consider[k], s, kpos[k], p, beat
             )
