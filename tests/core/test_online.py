@@ -172,16 +172,12 @@ def test_elapsed_frames_keep_tracking_when_frames_are_dropped() -> None:
 
 def test_repair_gives_a_marker_its_own_point_back_from_a_ghost() -> None:
     """Algorithm 1 gave marker 0 a ghost (point 1, far from its prediction) while its own point
-    (point 0, right on the prediction) stayed free; marker 1 took the point marker 2 predicts
-    while marker 2 got nothing. The repair undoes both (marker 1 is then free for the rescue);
-    plausible choices are left alone."""
+    (point 0, right on the prediction) stayed free: the repair gives it back. Marker 1 holds a
+    far point too, but the near one is taken: left alone, as is marker 2's plausible choice."""
     from mocaplabel.core.online import _repair
 
-    cand = np.array([[0, 1], [3, 2], [3, -1], [4, -1]])
-    cm2 = np.array([[0.2, 8.0], [7.5, 1.0], [0.5, np.inf], [1.0, np.inf]])
-    assign = np.array([1, 3, -1, 4])
+    cand = np.array([[0, 1], [3, 2], [2, -1]])
+    cm2 = np.array([[0.2, 8.0], [7.5, 1.0], [0.5, np.inf]])
+    assign = np.array([1, 3, 2])
     _repair(assign, cand, cm2, far=6.0, near=3.0)
-    assert assign.tolist() == [0, -1, 3, 4]
-    calm = np.array([0, 2, 3, 4])
-    _repair(calm, cand, cm2, far=6.0, near=3.0)
-    assert calm.tolist() == [0, 2, 3, 4]
+    assert assign.tolist() == [0, 3, 2]

@@ -77,8 +77,8 @@ class OnlineParams:
     ``bootstrap_gate_mm``: gate of the closest-point bootstrap; ``bootstrap_predict``: match
     to each marker's constant-velocity prediction instead of its last position.
     ``repair_far_chi2``, ``repair_near_chi2``: after Algorithm 1, a marker holding a point outside
-    ``m² > far`` gives it up for a free point inside ``m² < near`` of its prediction, or to an
-    unassigned marker that predicts it that well (0 disables; see :func:`_repair`).
+    ``m² > far`` gives it up for a free point inside ``m² < near`` of its prediction (0
+    disables; see :func:`_repair`).
     ``rescue_chi2``: markers Algorithm 1 leaves unassigned take an unclaimed point within this
     squared Mahalanobis distance (0 disables). ``min_innovation_sd_mm``: floor of the gate's
     innovation deviation, so a filter that converged on a calm stretch still admits a jolt.
@@ -814,43 +814,20 @@ def displacement_labeler() -> OnlineLabeler:
 def _repair(assign: IntArray, cand: IntArray, cm2: FloatArray, far: float, near: float) -> None:
     """Undo Algorithm 1 choices the motion model flatly contradicts (in place).
 
-    Eq. 5 only sees distances: where a body's ``D`` lags its motion, a ghost (or a body-mate's
-    point) can fit the links a little better than the marker's own point. A marker that took a
-    point far outside its prediction (``m² > far``) while a point right on it (``m² < near``) is
-    free takes that point; a point taken that way while a marker left unassigned predicts it
-    (``m² < near``) goes to that marker.
+    Eq. 5 only sees distances: where a body's ``D`` lags its motion, a ghost can fit the links a
+    little better than the marker's own point. A marker that took a point far outside its
+    prediction (``m² > far``) while a point right on it (``m² < near``) is free takes that
+    point. (Handing a point from one marker to another this way was tried and dropped: on
+    near-symmetric bodies one wrong hand-over became a swap that lasted for the rest of a take.)
     """
-    m_idx = np.arange(assign.shape[0])
     hit = (cand == assign[:, None]) & (assign[:, None] >= 0)
     m2_now = np.where(hit.any(axis=1), np.where(hit, cm2, np.inf).min(axis=1), np.inf)
     far_m = (assign >= 0) & (m2_now > far)
     if not far_m.any():
         return
-    n_pts = int(max(cand.max(), assign.max())) + 2
-    owner = np.full(n_pts, -1, dtype=np.intp)
-    owner[assign[assign >= 0]] = m_idx[assign >= 0]
-    # (b) an unassigned marker sure of the point a far marker took gets it
-    free_m = assign < 0
-    close = free_m[:, None] & (cand >= 0) & (cm2 < near)
-    rr, kk = np.nonzero(close)
-    if rr.size:
-        pts_c = cand[rr, kk]
-        taker = owner[pts_c]
-        ok = (taker >= 0) & far_m[np.maximum(taker, 0)]
-        rr, pts_c, taker, val = rr[ok], pts_c[ok], taker[ok], cm2[rr[ok], kk[ok]]
-        order = np.lexsort((val, pts_c))  # per point, the surest free marker first
-        rr, pts_c, taker = rr[order], pts_c[order], taker[order]
-        first = np.concatenate([[True], pts_c[1:] != pts_c[:-1]]) if pts_c.size else pts_c
-        rr, pts_c, taker = rr[first], pts_c[first], taker[first]
-        once = np.unique(rr, return_index=True)[1]  # a marker takes one point
-        rr, pts_c, taker = rr[once], pts_c[once], taker[once]
-        assign[taker] = -1
-        assign[rr] = pts_c
-        owner[pts_c] = rr
-        far_m[taker] = False
-    # (a) a far marker whose own prediction has a free point right on it takes that point
-    free_pt = (cand >= 0) & (owner[np.maximum(cand, 0)] < 0)
-    near_c = far_m[:, None] & free_pt & (cm2 < near)
+    taken = np.zeros(int(max(cand.max(), assign.max())) + 2, dtype=bool)
+    taken[assign[assign >= 0]] = True
+    near_c = far_m[:, None] & (cand >= 0) & ~taken[np.maximum(cand, 0)] & (cm2 < near)
     rows = np.flatnonzero(near_c.any(axis=1))
     if rows.size:
         best = np.argmin(np.where(near_c[rows], cm2[rows], np.inf), axis=1)
