@@ -1065,6 +1065,8 @@ def identify(
         has_known = bool(np.all(np.isfinite(kpos[k]), axis=1).any())
         return n_b >= (1 if has_known else min(p.min_bodies, int(consider[k].sum())))
 
+    memo: dict[int, dict[tuple[int, int] | None, _Hyp | None]] = {k: {} for k in range(n_models)}
+
     def hypotheses(k: int) -> list[_Hyp]:
         us = usable_rows(k)
         # a subject with tracked markers grows from them; otherwise from its best body matches
@@ -1089,9 +1091,23 @@ def identify(
                 for o in out
             ):
                 continue  # a settled hypothesis holds this seed already
-            h = _grow(
-                g, models[k], all_bodies[k], all_matches[k], us, consider[k], s, kpos[k], p, beat
-            )
+            h = memo[k].get(s)
+            if h is None or np.any(taken[h.points]):
+                # grown afresh unless this seed's last hypothesis kept all its points (with
+                # fewer usable matches it would grow the same way)
+                h = _grow(
+                    g,
+                    models[k],
+                    all_bodies[k],
+                    all_matches[k],
+                    us,
+                    consider[k],
+                    s,
+                    kpos[k],
+                    p,
+                    beat,
+                )
+                memo[k][s] = h
             if h is None:
                 continue
             out.append(h)
