@@ -181,3 +181,16 @@ def test_repair_gives_a_marker_its_own_point_back_from_a_ghost() -> None:
     assign = np.array([1, 3, 2])
     _repair(assign, cand, cm2, far=6.0, near=3.0)
     assert assign.tolist() == [0, 3, 2]
+
+
+def test_take_near_gives_free_points_near_the_rigid_estimate() -> None:
+    """Free points within the radius of an estimate are taken one-to-one; taken or far ones not."""
+    from mocaplabel.core.online import _take_near
+
+    pts = np.array([[0.0, 0, 0], [100.0, 0, 0], [3.0, 0, 0], [50.0, 0, 0]])
+    assign = np.array([0, -1, -1, -1])  # marker 0 holds point 0
+    est = np.array([[1.0, 0, 0], [2.0, 0, 0], [80.0, 0, 0]])  # markers 1, 2, 3
+    got = _take_near(pts, assign, np.array([1, 2, 3]), est, radius=10.0)
+    assert sorted(got.tolist()) == [1] or sorted(got.tolist()) == [2]
+    assert sorted(assign[1:3].tolist()) == [-1, 2]  # point 2 once; point 0 was taken
+    assert assign[3] == -1  # nothing within 10 mm of 80

@@ -79,6 +79,9 @@ class OnlineParams:
     ``repair_far_chi2``, ``repair_near_chi2``: after Algorithm 1, a marker holding a point outside
     ``m² > far`` gives it up for a free point inside ``m² < near`` of its prediction (0
     disables; see :func:`_repair`).
+    ``body_gate_mm``: a marker still without a point whose body has three or more measured
+    markers takes the free point within this distance of its Kabsch estimate (0 disables): a
+    hand that outran its filter is found from the markers of its body that did not.
     ``rescue_chi2``: markers Algorithm 1 leaves unassigned take an unclaimed point within this
     squared Mahalanobis distance (0 disables). ``min_innovation_sd_mm``: floor of the gate's
     innovation deviation, so a filter that converged on a calm stretch still admits a jolt.
@@ -121,6 +124,7 @@ class OnlineParams:
     bootstrap_gate_mm: float = 100.0
     bootstrap_predict: bool = True
     rescue_chi2: float = 9.0
+    body_gate_mm: float = 10.0
     repair_far_chi2: float = 6.0
     repair_near_chi2: float = 3.0
     min_innovation_sd_mm: float = 3.0
@@ -737,6 +741,13 @@ class OnlineLabeler:
             mk, bsel, ssel = mk[first], bsel[first], ssel[first]
             rec[mk] = est[bsel, ssel]
             rec_conf[mk] = 0.5 * n_seen[bsel] / np.maximum(self._bodyset.sizes[bsel], 1)
+            if p.body_gate_mm > 0:
+                rigid = n_seen[bsel] >= 3  # a Kabsch fit, not displacement vectors
+                got = _take_near(pts, assign, mk[rigid], rec[mk[rigid]], p.body_gate_mm)
+                if got.size:
+                    measured[got] = True
+                    positions[got] = pts[assign[got]]
+                    rec[got] = np.nan
         unseen = self._unseen + elapsed
         unseen[measured] = 0
         by_model = np.all(np.isfinite(rec), axis=1)
@@ -834,6 +845,35 @@ def _repair(assign: IntArray, cand: IntArray, cm2: FloatArray, far: float, near:
         pts_b = cand[rows, best]
         _, keep = np.unique(pts_b, return_index=True)  # one marker per point
         assign[rows[keep]] = pts_b[keep]
+
+
+def _take_near(
+    pts: FloatArray, assign: IntArray, markers: IntArray, est: FloatArray, radius: float
+) -> IntArray:
+    """Markers without a point take the free point nearest their rigid-body estimate.
+
+    ``est`` ``(n, 3)`` are the Kabsch estimates of ``markers``; a point within ``radius`` mm that
+    no marker took is given, one-to-one (Hungarian on distance). Returns the markers that got one
+    (``assign`` is updated in place).
+    """
+    if markers.size == 0 or pts.shape[0] == 0:
+        return np.zeros(0, dtype=np.intp)
+    free = np.ones(pts.shape[0], dtype=bool)
+    free[assign[assign >= 0]] = False
+    cols = np.flatnonzero(free)
+    if cols.size == 0:
+        return np.zeros(0, dtype=np.intp)
+    d = np.linalg.norm(est[:, None, :] - pts[cols][None, :, :], axis=2)
+    ok = d <= radius
+    rows = np.flatnonzero(ok.any(axis=1))
+    if rows.size == 0:
+        return np.zeros(0, dtype=np.intp)
+    cost = np.where(ok[rows], d[rows], 1.0e9)
+    r, c = linear_sum_assignment(cost)
+    good = cost[r, c] < 1.0e9
+    got = markers[rows[r[good]]]
+    assign[got] = cols[c[good]]
+    return got
 
 
 def _rescue(assign: IntArray, cand: IntArray, cm2: FloatArray, chi2: float) -> None:
