@@ -26,6 +26,7 @@ from mocaplabel.eval.run import (
     same_model,
 )
 from mocaplabel.eval.toy import scene_from_truth
+from mocaplabel.io.recording import Recording
 from mocaplabel.sim.compose import mirror_left_right
 from mocaplabel.sim.presets import _finish, synthetic_scene
 from mocaplabel.sim.scene import Scene
@@ -137,15 +138,21 @@ def test_one_model_per_performer_pooled_over_its_instances(
     assert labels == twin_scene.labels
 
 
-def test_a_mirrored_instance_gets_the_same_model_in_its_marker_order() -> None:
-    """As the real presets do, copy 2 is mirrored: left/right names swapped in place."""
+def test_a_mirrored_copy_is_another_body_and_a_reordered_copy_the_same() -> None:
+    """As the presets do, copy 2 is mirrored (left/right names swapped in place): on the
+    asymmetric marker placement that is another body, so it gets a model of its own; copy 3
+    is the same recording with its channels listed in another order: the pooled model,
+    reordered to that order."""
     ada = synthetic_subject("Ada", "wave", n_frames=N_FRAMES, seed=3)
     mirrored = mirror_left_right(ada)
     assert mirrored.marker_names != ada.marker_names
+    perm = np.random.default_rng(5).permutation(len(ada.labels))
+    shuffled = Recording(tuple(ada.labels[i] for i in perm), ada.positions[:, perm], ada.rate)
+    names = ["Ada", "Ada_2", "Ada_3"]
     scene = _finish(
-        [ada, mirrored],
-        TWINS,
-        [0.0, 1.5],
+        [ada, mirrored, shuffled],
+        names,
+        [0.0, 1.5, 2.5],
         n_frames=N_FRAMES,
         rate=120.0,
         downsample=1,
@@ -157,18 +164,44 @@ def test_a_mirrored_instance_gets_the_same_model_in_its_marker_order() -> None:
     )
     models = models_from_truth(scene)
     assert tuple(label for m in models for label in m.labels) == scene.labels
-    first, second = models
-    assert first.markers != second.markers and same_model(first, second)
-    back = reordered(second, first.markers)
+    first, second, third = models
+    assert first.markers != third.markers and same_model(first, third)
+    assert not same_model(first, second)
+    assert first.frames == (0, 2 * scene.n_frames + 1) and second.frames == (0, scene.n_frames)
+    back = reordered(third, first.markers)
     assert back.bodies == first.bodies
     np.testing.assert_array_equal(back.mean, first.mean)
+    np.testing.assert_array_equal(back.template, first.template)
     for a, b in zip(back.body_shapes, first.body_shapes, strict=True):
         np.testing.assert_array_equal(a, b)
     lab = ModelStartLabeler(models)
-    assert interchangeable_groups(lab) == [TWINS]
+    groups = interchangeable_groups(lab)
+    assert groups == [["Ada", "Ada_3"], ["Ada_2"]]
     results, _ = run_labeler(scene, lab, progress=False)
-    matched = score(scene, results, interchangeable=[TWINS])
-    assert matched.accuracy > 0.97 and set(matched.instance_permutation) == set(TWINS)
+    matched = score(scene, results, interchangeable=groups)
+    assert matched.accuracy > 0.97 and set(matched.instance_permutation) == {"Ada", "Ada_3"}
+
+
+def test_different_people_under_instance_names_are_not_pooled() -> None:
+    """``Ada_2`` named like an instance of ``Ada`` but another body: a model of its own."""
+    ada = synthetic_subject("Ada", "wave", n_frames=N_FRAMES, seed=3)
+    other = synthetic_subject("Ada", "wave", n_frames=N_FRAMES, height_mm=1600.0, seed=9)
+    scene = _finish(
+        [ada, other],
+        TWINS,
+        None,
+        n_frames=N_FRAMES,
+        rate=120.0,
+        downsample=1,
+        noise_mm=0.5,
+        occlusion_fraction=0.03,
+        ghost_rate=1.0,
+        closest_approach_mm=350.0,
+        seed=3,
+    )
+    models = models_from_truth(scene)
+    assert not same_model(models[0], models[1])
+    assert interchangeable_groups(ModelStartLabeler(models)) == [["Ada"], ["Ada_2"]]
 
 
 def test_reordered_refuses_other_markers(twin_models: list[SubjectModel]) -> None:

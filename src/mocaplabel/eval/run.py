@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from mocaplabel.core.model import SubjectModel, fit_subject_model, instance_name
 from mocaplabel.core.registry import BASELINE, LABELERS
+from mocaplabel.core.structure import pair_distance_stats
 from mocaplabel.core.types import FloatArray, FrameResult, Labeler
 from mocaplabel.errors import InputError
 from mocaplabel.eval.metrics import (
@@ -328,6 +329,59 @@ def performer_name(subject: str) -> str:
     return subject
 
 
+#: Pairs whose distance varies less than this (standard deviation, mm) in both instances are
+#: the rigid pairs :func:`models_from_truth` compares before pooling two instances.
+RIGID_PAIR_SD_MM = 5.0
+#: Instances are pooled when the median difference of their rigid pairs' mean distances is at
+#: most this (mm): the same recording placed twice differs by < 0.5 mm, a mirrored copy
+#: (left/right names swapped on an asymmetric marker placement) by 7-9 mm, as two people do.
+POOL_TOLERANCE_MM = 2.0
+#: Fewest rigid pairs two instances must share to be compared (else they are not pooled).
+POOL_MIN_PAIRS = 3
+#: At most this many evenly spaced frames per instance for that comparison.
+POOL_SAMPLE_FRAMES = 300
+
+
+def _alike_instances(
+    scene: Scene, members: Sequence[str], columns: Mapping[str, Mapping[str, int]]
+) -> list[list[str]]:
+    """``members`` (instances of one performer, same markers) split into sets of one body.
+
+    Greedy, in order: an instance joins the first set whose first instance's rigid-pair mean
+    distances agree with its own (:data:`POOL_TOLERANCE_MM`), else starts a new set.
+    """
+    if len(members) < 2:
+        return [list(members)]
+    markers = sorted(columns[members[0]])
+    step = max(1, -(-scene.n_frames // POOL_SAMPLE_FRAMES))
+    stats = {}
+    for s in members:
+        mean, sd, _ = pair_distance_stats(scene.truth[::step, [columns[s][x] for x in markers]])
+        stats[s] = (mean, sd)
+    off = ~np.eye(len(markers), dtype=bool)
+    sets: list[list[str]] = []
+    for s in members:
+        mean, sd = stats[s]
+        for group in sets:
+            ref_mean, ref_sd = stats[group[0]]
+            rigid = off & (sd < RIGID_PAIR_SD_MM) & (ref_sd < RIGID_PAIR_SD_MM)
+            rigid &= np.isfinite(mean) & np.isfinite(ref_mean)
+            if rigid.sum() >= 2 * POOL_MIN_PAIRS:
+                diff = float(np.median(np.abs(mean - ref_mean)[rigid]))
+                if diff <= POOL_TOLERANCE_MM:
+                    group.append(s)
+                    break
+                logger.info(
+                    "%s is not pooled with %s: rigid pair distances differ by %.1f mm (median)",
+                    s,
+                    group[0],
+                    diff,
+                )
+        else:
+            sets.append([s])
+    return sets
+
+
 def models_from_truth(scene: Scene) -> list[SubjectModel]:
     """One subject model per performer of ``scene``, as one copy per scene subject, in order.
 
@@ -367,19 +421,20 @@ def models_from_truth(scene: Scene) -> list[SubjectModel]:
 
     trained: dict[str, SubjectModel] = {}
     for members in groups:
-        markers = list(columns[members[0]])
-        blocks = []
-        for k, s in enumerate(members):
-            if k:
-                blocks.append(np.full((1, len(markers), 3), np.nan))
-            blocks.append(scene.truth[:, [columns[s][x] for x in markers]])
-        pooled = np.concatenate(blocks, axis=0)
-        base = performer_name(members[0]) if len(members) > 1 else members[0]
-        model = fit_subject_model(pooled, markers, base, scene.rate)
-        if len(members) > 1:
-            logger.info(
-                "one model for %s, trained on %d pooled frames", ", ".join(members), len(pooled)
-            )
-        for s in members:
-            trained[s] = model
+        for alike in _alike_instances(scene, members, columns):
+            markers = list(columns[alike[0]])
+            blocks = []
+            for k, s in enumerate(alike):
+                if k:
+                    blocks.append(np.full((1, len(markers), 3), np.nan))
+                blocks.append(scene.truth[:, [columns[s][x] for x in markers]])
+            pooled = np.concatenate(blocks, axis=0)
+            base = performer_name(alike[0]) if len(alike) > 1 else alike[0]
+            model = fit_subject_model(pooled, markers, base, scene.rate)
+            if len(alike) > 1:
+                logger.info(
+                    "one model for %s, trained on %d pooled frames", ", ".join(alike), len(pooled)
+                )
+            for s in alike:
+                trained[s] = model
     return [reordered(trained[s], list(columns[s])).renamed(s) for s in columns]
