@@ -176,7 +176,7 @@ def test_a_mirrored_copy_is_another_body_and_a_reordered_copy_the_same() -> None
         np.testing.assert_array_equal(a, b)
     lab = ModelStartLabeler(models)
     groups = interchangeable_groups(lab)
-    assert groups == [["Ada", "Ada_3"], ["Ada_2"]]
+    assert groups == lab.interchangeable_subjects() == [["Ada", "Ada_3"], ["Ada_2"]]
     results, _ = run_labeler(scene, lab, progress=False)
     matched = score(scene, results, interchangeable=groups)
     assert matched.accuracy > 0.97 and set(matched.instance_permutation) == {"Ada", "Ada_3"}
@@ -223,7 +223,14 @@ def test_groups_of_a_model_start(twin_models: list[SubjectModel]) -> None:
     copy = SubjectModel.from_dict(twin_models[2].to_dict()).renamed("Ben_2")
     assert same_model(twin_models[2], copy) and copy.mean is not twin_models[2].mean
     labeler = ModelStartLabeler([*twin_models, copy])
+    assert labeler.interchangeable_subjects() == [TWINS, ["Ben", "Ben_2"]]
     assert interchangeable_groups(labeler) == [TWINS, ["Ben", "Ben_2"]]
+
+    class Undeclared:  # models but no interchangeable_subjects(): grouped by eval
+        name = "undeclared"
+        models = (*twin_models, copy)
+
+    assert interchangeable_groups(Undeclared()) == [TWINS, ["Ben", "Ben_2"]]  # type: ignore[arg-type]
 
     class Declares:
         name = "declares"
