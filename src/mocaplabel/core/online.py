@@ -123,11 +123,6 @@ class OnlineParams:
     max_training_windows: int = 2
     bootstrap_gate_mm: float = 100.0
     bootstrap_predict: bool = True
-    bootstrap: str = "closest"
-    provisional_size: int = 4
-    provisional_sd_mm: float = 5.0
-    provisional_sd_frac: float = 0.05
-    provisional_accel: float = 8000.0
     rescue_chi2: float = 9.0
     body_gate_mm: float = 10.0
     repair_far_chi2: float = 6.0
@@ -208,43 +203,7 @@ class OnlineLabeler:
         self._boot = ClosestPointLabeler(self.params.bootstrap_gate_mm)
         self._boot.start(self._labels, self._first, rate)
         self._train_buf.append(self._first.copy())
-        if self.params.bootstrap == "structure":
-            self._start_provisional()
         self._started = True
-
-    def _start_provisional(self) -> None:
-        """Bootstrap with the full tracker on a structure read off the labeled first frame.
-
-        Each marker and its ``provisional_size - 1`` nearest markers of the same subject form a
-        body; ``D`` is the first frame's distances and ``A = max(provisional_sd_mm,
-        provisional_sd_frac · D)``: a loose model, but one that closest point lacks, so a fast
-        hand at 30 Hz does not jump to its neighbour's point during the training window.
-        """
-        p = self.params
-        first = self._first
-        ok = np.all(np.isfinite(first), axis=1)
-        d = np.linalg.norm(first[:, None, :] - first[None, :, :], axis=2)
-        same = (self._subject_of[:, None] == self._subject_of[None, :]) & ok[:, None] & ok[None, :]
-        d_nn = np.where(same, d, np.inf)
-        np.fill_diagonal(d_nn, np.inf)
-        k = p.provisional_size - 1
-        nn = np.argsort(d_nn, axis=1)[:, :k]
-        full = np.all(np.isfinite(np.take_along_axis(d_nn, nn, axis=1)), axis=1) & ok
-        rows = {tuple(sorted({int(i), *map(int, nn[i])})) for i in np.flatnonzero(full)}
-        if not rows:
-            return  # too few markers: closest point it is
-        bodies = [np.array(b, dtype=np.intp) for b in sorted(rows)]
-        self._setup_bodies(bodies)
-        mean = np.where(self._pair_valid, d[self._mi, self._mj], np.nan)
-        self._train_mean = mean
-        self._train_sd = np.maximum(p.provisional_sd_mm, p.provisional_sd_frac * mean)
-        self._body_mean = self._train_mean.copy()
-        self._body_sd = self._train_sd.copy()
-        n = len(self._labels)
-        q = np.full(n, p.provisional_accel**2)
-        self._start_motion(first, np.zeros((n, 3)), q)
-        self._update_template(np.nan_to_num(first), ok)
-        self._provisional = True
 
     def start_models(self, models: Sequence[SubjectModel], rate: float) -> None:
         """Start from subject models alone: no labeled frame, no training window.
@@ -308,13 +267,7 @@ class OnlineLabeler:
         self._frame += 1
         if self.bodies_ is None:
             return self._bootstrap(pts)
-        result = self._track(pts, int(elapsed))
-        if self._provisional:
-            self._train_buf.append(np.where(result.measured[:, None], result.positions, np.nan))
-            if len(self._train_buf) >= self.params.train_frames:
-                self._train(np.stack(self._train_buf))  # a rejected window: keep going
-                self._provisional = self.training_report_ is None
-        return result
+        return self._track(pts, int(elapsed))
 
     # ------------------------------------------------------------------ extras ----------------
     @property
@@ -351,7 +304,6 @@ class OnlineLabeler:
         self._model_offsets = np.zeros(1, dtype=np.intp)
         self._last_identify = -1_000_000
         self._findable_: npt.NDArray[np.bool_] | None = None
-        self._provisional = False
         self._history: FloatArray | None = None
         self._hist_n = 0
         self._refits = 0
