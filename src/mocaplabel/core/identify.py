@@ -594,7 +594,7 @@ class _CrossTables:
     stacked ``(7, M, M)``. ``sd_inf``: ``A`` with inf where unknown; ``tmpl_ok``: ``(M,)``;
     ``template``: the template pose with 0 where unknown ``(M, 3)``; ``attached``: per body,
     the other markers with a template position, most rigidly attached first (largest ``A`` to
-    the body's markers, finite only).
+    the body's markers, finite only), and the same padded with -1 ``(B, L)``.
     """
 
     stack: FloatArray
@@ -602,6 +602,7 @@ class _CrossTables:
     tmpl_ok: BoolArray
     template: FloatArray
     attached: tuple[IntArray, ...]
+    attached_pad: IntArray
 
 
 def _cross_tables(model: SubjectModel, p: IdentifyParams) -> _CrossTables:
@@ -625,7 +626,13 @@ def _cross_tables(model: SubjectModel, p: IdentifyParams) -> _CrossTables:
             worst = sd_all[np.ix_(cand, body)].max(axis=1)
             o = np.argsort(worst, kind="stable")
             attached.append(cand[o][np.isfinite(worst[o])])
-        return _CrossTables(stack, sd_all, tmpl_ok, np.nan_to_num(model.template), tuple(attached))
+        width = max((a.size for a in attached), default=1)
+        pad = np.full((len(attached), max(width, 1)), -1, dtype=np.intp)
+        for b, a in enumerate(attached):
+            pad[b, : a.size] = a
+        return _CrossTables(
+            stack, sd_all, tmpl_ok, np.nan_to_num(model.template), tuple(attached), pad
+        )
 
     key = (
         "cross",
@@ -782,6 +789,211 @@ def _grow(
         score = 0.0
     real = assign[(assign >= 0) & (assign < g.n_real)]
     return _Hyp(assign, body_score, score, np.unique(real))
+
+
+@dataclass(frozen=True, eq=False)
+class _Padded:
+    """A subject's body matches padded to ``(B, K, W)``: point per slot (-1), score (-inf pad),
+    and each body's markers ``(B, W)`` (-1 pad)."""
+
+    rows: IntArray
+    score: FloatArray
+    marker: IntArray
+
+
+def _padded(bodies: list[IntArray], matches: list[_BodyMatches]) -> _Padded:
+    nb = len(bodies)
+    kk = max((mt.score.size for mt in matches), default=0)
+    w = max((b.size for b in bodies), default=1)
+    rows = np.full((nb, max(kk, 1), w), -1, dtype=np.intp)
+    score = np.full((nb, max(kk, 1)), -np.inf)
+    marker = np.full((nb, w), -1, dtype=np.intp)
+    for b, (body, mt) in enumerate(zip(bodies, matches, strict=True)):
+        marker[b, : body.size] = body
+        rows[b, : mt.score.size, : body.size] = mt.rows
+        score[b, : mt.score.size] = mt.score
+    return _Padded(rows, score, marker)
+
+
+def _grow_many(
+    g: _Graph,
+    model: SubjectModel,
+    pad: _Padded,
+    usable: list[BoolArray],
+    consider: BoolArray,
+    seeds: list[tuple[int, int]],
+    p: IdentifyParams,
+    beat: float = -np.inf,
+) -> list[_Hyp | None]:
+    """:func:`_grow` from several seeds at once (no known markers), in lockstep.
+
+    Hypothesis ``h`` visits the same bodies in the same order and makes the same choices as
+    ``_grow`` from its seed would; every step is vectorised over the hypotheses.
+    """
+    n_h = len(seeds)
+    m = model.n_markers
+    nb, kk, _ = pad.rows.shape
+    ct = _cross_tables(model, p)
+    stack = ct.stack
+    links = _body_links(model)
+    n_pts = g.pts.shape[0]
+    hs = np.arange(n_h)
+    use_ok = np.zeros((nb, kk), dtype=bool)
+    for bi, u in enumerate(usable):
+        use_ok[bi, : u.size] = u
+    top, reach0 = _bounds_padded(pad, use_ok, consider)
+    n_consider = max(int(np.count_nonzero(consider)), 1)
+    assign = np.full((n_h, m), -1, dtype=np.intp)
+    pos = np.full((n_h, m, 3), np.nan)
+    owner = np.full((n_h, n_pts), -1, dtype=np.intp)
+    is_placed = np.zeros((n_h, m), dtype=bool)
+    body_score = np.zeros((n_h, nb))
+    reach = np.repeat(reach0[None], n_h, axis=0)
+    sb = np.array([s[0] for s in seeds], dtype=np.intp)
+    sr = np.array([s[1] for s in seeds], dtype=np.intp)
+    reach[hs, sb] = np.where(use_ok[sb, sr], pad.score[sb, sr], 0.0)
+    rem = np.repeat(np.isfinite(top)[None], n_h, axis=0)
+    attach = np.full((n_h, nb), np.inf)
+    limit = beat * n_consider + 1e-9
+    alive = reach.sum(axis=1, where=rem) > limit
+    att_pad = ct.attached_pad
+    first = True
+    while True:
+        active = alive & np.any(rem, axis=1)
+        if not active.any():
+            break
+        b: IntArray
+        if first:
+            b = sb.copy()
+        else:
+            m1 = np.min(np.where(rem, attach, np.inf), axis=1)
+            tie = rem & (attach == m1[:, None])
+            b = np.argmax(np.where(tie, top[None], -np.inf), axis=1)
+        b = np.where(active, b, 0)
+        rem[hs[active], b[active]] = False
+        bound = body_score.sum(axis=1) + reach.sum(axis=1, where=rem) + reach[hs, b]
+        alive &= ~active | (bound > limit)
+        active &= alive
+        if first:
+            ok = (np.arange(kk)[None] == sr[:, None]) & use_ok[sb, sr][:, None]
+            first = False
+        else:
+            ok = use_ok[b].copy()
+        ok &= active[:, None]
+        if not ok.any():
+            continue
+        rows = pad.rows[b]  # (H, K, W)
+        present = rows >= 0
+        safe = np.maximum(rows, 0)
+        bm = pad.marker[b]  # (H, W)
+        bvalid = bm >= 0
+        bsafe = np.maximum(bm, 0)
+        cur = np.where(bvalid, np.take_along_axis(assign, bsafe, axis=1), -1)[:, None, :]
+        ok &= np.all(~present | (cur < 0) | (rows == cur), axis=2)
+        o = owner[hs[:, None, None], safe]
+        ok &= ~np.any(present & (o >= 0) & (o != bm[:, None, :]), axis=2)
+        others = is_placed.copy()
+        hh, jj = np.nonzero(bvalid)
+        others[hh, bm[hh, jj]] = False
+        has_placed = np.any(others, axis=1)
+        bonus = np.zeros((n_h, kk))
+        # cross-body tests, on the candidate rows only and the markers placed somewhere
+        th, tk = np.nonzero(ok & has_placed[:, None])
+        if th.size:
+            cols = np.flatnonzero(np.any(others, axis=0))
+            pn = present[th, tk]  # (N, W)
+            pos_n = pos[th][:, cols]  # (N, U, 3)
+            diff = g.pts[safe[th, tk]][:, :, None, :] - pos_n[:, None]
+            d = np.sqrt(np.einsum("nwui,nwui->nwu", diff, diff))  # NaN: not placed
+            lo, hi, _, mean, fit, var2, rigid = stack[:, bsafe[th][:, :, None], cols]
+            pair = bvalid[th][:, :, None] & others[th][:, None, cols]  # (N, W, U)
+            p3 = pn[:, :, None] & pair
+            good = ~np.any(((d < lo) | (d > hi)) & p3, axis=(1, 2))
+            rig = (rigid > 0) & pair
+            n_rigid = np.count_nonzero(rig, axis=(1, 2))
+            dev = d - mean
+            use = rig & pn[:, :, None]
+            n_use = use.sum(axis=(1, 2))
+            fits = (use & (np.abs(dev) <= fit)).sum(axis=(1, 2))
+            strong = (pn.sum(axis=1) >= 4) & (pad.score[b[th], tk] >= p.strong_score)
+            link_ok = (fits >= p.link_min_share * np.maximum(n_use, 1)) | (n_use == 0) | strong
+            good &= link_ok | (n_rigid == 0)
+            ok[th, tk] = good
+            gauss = np.where(use, np.exp(-(dev**2) / var2), 0.0).sum(axis=(1, 2))
+            bonus[th, tk] = np.where(n_rigid > 0, gauss / np.maximum(n_rigid, 1), 0.0)
+        # mirror images relative to the placed neighbours (see _upright)
+        multi = (np.count_nonzero(ok, axis=1) > 1) & has_placed
+        if multi.any():
+            att = att_pad[b]  # (H, L)
+            av = (att >= 0) & np.take_along_axis(others, np.maximum(att, 0), axis=1)
+            first2 = av & (np.cumsum(av, axis=1) <= 2)
+            ext = np.full((n_h, 2), -1, dtype=np.intp)
+            eh, el = np.nonzero(first2)
+            slot = np.cumsum(first2, axis=1)[eh, el] - 1
+            ext[eh, slot] = att[eh, el]
+            ev = ext >= 0
+            multi &= np.any(ev, axis=1)
+            if multi.any():
+                grp = np.concatenate([bm, ext], axis=1)  # (H, W + 2)
+                shape = np.where((grp >= 0)[:, :, None], ct.template[np.maximum(grp, 0)], 0.0)
+                p_ext = np.take_along_axis(pos, np.maximum(ext, 0)[:, :, None], axis=1)
+                p_ext = np.nan_to_num(p_ext)
+                xyz = np.concatenate(
+                    [g.pts[safe], np.broadcast_to(p_ext[:, None], (n_h, kk, 2, 3))], axis=2
+                )
+                wb = present & (bvalid & ct.tmpl_ok[bsafe])[:, None, :]
+                wgt = np.concatenate([wb, np.broadcast_to(ev[:, None, :], (n_h, kk, 2))], axis=2)
+                wgt = wgt.astype(np.float64)
+                test = multi[:, None] & ok & (wgt.sum(axis=2) >= 4)
+                th, tk = np.nonzero(test)
+                bad = np.zeros((n_h, kk), dtype=bool)
+                if th.size:
+                    proper, improper = _kabsch_rms(shape[th], xyz[th, tk], wgt[th, tk])
+                    bad[th, tk] = proper > improper + p.mirror_margin_mm
+                all_bad = ~np.any(ok & ~bad, axis=1)
+                ok &= ~(bad & (multi & ~all_bad)[:, None])
+        got = np.any(ok, axis=1)
+        if not got.any():
+            continue
+        value = np.where(ok, pad.score[b] + bonus, -np.inf)
+        r = np.argmax(value, axis=1)
+        gh = hs[got]
+        gb, gr = b[got], r[got]
+        body_score[gh, gb] = pad.score[gb, gr]
+        attach[gh] = np.minimum(attach[gh], links[gb])
+        sel = present[gh, gr]  # (G, W)
+        ih, jw = np.nonzero(sel)
+        hh2 = gh[ih]
+        mk = bm[gh][ih, jw]
+        pt = rows[gh, gr][ih, jw]
+        assign[hh2, mk] = pt
+        pos[hh2, mk] = g.pts[pt]
+        owner[hh2, pt] = mk
+        is_placed[hh2, mk] = True
+    out: list[_Hyp | None] = []
+    for h in range(n_h):
+        if not alive[h]:
+            out.append(None)
+            continue
+        score = float(body_score[h, consider].sum() / n_consider)
+        if _mirror_vote(model, pos[h], p) > 0:
+            score = 0.0
+        a = assign[h]
+        real = a[(a >= 0) & (a < g.n_real)]
+        out.append(_Hyp(a, body_score[h], score, np.unique(real)))
+    return out
+
+
+def _bounds_padded(
+    pad: _Padded, use_ok: BoolArray, consider: BoolArray
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`_bounds` on padded matches."""
+    has = np.isfinite(pad.score[:, 0]) & consider
+    top = np.where(has, pad.score[:, 0], -np.inf)
+    first = np.argmax(use_ok, axis=1)
+    any_u = np.any(use_ok, axis=1)
+    reach = np.where(has & any_u, pad.score[np.arange(pad.score.shape[0]), first], 0.0)
+    return top, reach
 
 
 def _upright(
@@ -1065,7 +1277,8 @@ def identify(
         has_known = bool(np.all(np.isfinite(kpos[k]), axis=1).any())
         return n_b >= (1 if has_known else min(p.min_bodies, int(consider[k].sum())))
 
-    memo: dict[int, dict[tuple[int, int] | None, _Hyp | None]] = {k: {} for k in range(n_models)}
+    memo: dict[int, dict[tuple[int, int], _Hyp | None]] = {k: {} for k in range(n_models)}
+    padded: dict[int, _Padded] = {}
 
     def hypotheses(k: int) -> list[_Hyp]:
         us = usable_rows(k)
@@ -1084,35 +1297,50 @@ def identify(
 
         out: list[_Hyp] = []
         beat = -np.inf
-        for s in seeds:
-            if s is not None and any(
-                settled(o)
-                and np.array_equal(o.assign[all_bodies[k][s[0]]], all_matches[k][s[0]].rows[s[1]])
-                for o in out
-            ):
-                continue  # a settled hypothesis holds this seed already
-            h = memo[k].get(s)
-            if h is None or np.any(taken[h.points]):
-                # grown afresh unless this seed's last hypothesis kept all its points (with
-                # fewer usable matches it would grow the same way)
+        if has_known or len(seeds) <= 1:
+            for s in seeds:
                 h = _grow(
-                    g,
-                    models[k],
-                    all_bodies[k],
-                    all_matches[k],
-                    us,
-                    consider[k],
-                    s,
-                    kpos[k],
-                    p,
-                    beat,
+                    g, models[k], all_bodies[k], all_matches[k], us, consider[k], s, kpos[k], p
                 )
-                memo[k][s] = h
-            if h is None:
+                if h is not None:
+                    out.append(h)
+            return out
+
+        def holds(o: _Hyp, s: tuple[int, int]) -> bool:
+            body = all_bodies[k][s[0]]
+            return settled(o) and np.array_equal(o.assign[body], all_matches[k][s[0]].rows[s[1]])
+
+        # the first seed alone: if it settles, the seeds it holds are not grown
+        todo: list[tuple[int, int]] = []
+        got: dict[tuple[int, int], _Hyp | None] = {}
+        for i, s in enumerate(seeds):
+            assert s is not None
+            h = memo[k].get(s)
+            if h is not None and not np.any(taken[h.points]):
+                got[s] = h  # this seed's last hypothesis kept all its points
+            elif i == 0:
+                got[s] = _grow(
+                    g, models[k], all_bodies[k], all_matches[k], us, consider[k], s, kpos[k], p
+                )
+            else:
+                todo.append(s)
+        for h in got.values():
+            if h is not None and acceptable(k, h):
+                beat = max(beat, h.score)
+        early = [h for h in got.values() if h is not None]
+        todo = [s for s in todo if not any(holds(o, s) for o in early)]
+        if todo:
+            if k not in padded:
+                padded[k] = _padded(all_bodies[k], all_matches[k])
+            grown = _grow_many(g, models[k], padded[k], us, consider[k], todo, p, beat)
+            got.update(zip(todo, grown, strict=True))
+        memo[k].update(got)
+        for s in seeds:
+            assert s is not None
+            h = got.get(s)
+            if h is None or any(holds(o, s) for o in out):
                 continue
             out.append(h)
-            if acceptable(k, h):
-                beat = max(beat, h.score)
         return out
 
     pending = {k: hypotheses(k) for k in range(n_models) if consider[k].any()}
