@@ -119,6 +119,9 @@ class IdentifyParams:
     relaxed_pass: bool = True
     fill_min_mates: int = 2
     settled_score: float = 0.6
+    strict_upright: bool = False
+    retry_score: float = 0.6
+    retry_seeds: int = 24
 
     def __post_init__(self) -> None:
         for name in (
@@ -613,6 +616,12 @@ def _cross_tables(model: SubjectModel, p: IdentifyParams) -> _CrossTables:
             hi = _chain_bound(model, p.link_sd_mm) + margin
         else:
             lo = model.dist_min - margin
+            import os
+
+            if os.environ.get("XLO") == "none":
+                lo = np.where(np.isfinite(model.dist_min), -np.inf, np.nan)
+            elif os.environ.get("XLO") == "scale":
+                lo = model.dist_min * float(os.environ["XS"]) - margin
             hi = model.dist_max + margin
         sd_all = np.where(np.isfinite(model.sd), model.sd, np.inf)
         fit = p.tol_sd * sd_all + p.tol_mm + p.link_mm
@@ -770,8 +779,10 @@ def _grow(
         pick = np.flatnonzero(ok)
         if pick.size == 0:
             continue
-        if pick.size > 1 and placed.size:
+        if (pick.size > 1 or p.strict_upright) and placed.size:
             pick = _upright(ct, b, body, rows[pick], pick, others, pos, g.pts, p)
+            if pick.size == 0:
+                continue
         value = mt.score[pick] if bonus is None else mt.score[pick] + bonus[pick]
         r = int(pick[int(np.argmax(value))])
         body_score[b] = mt.score[r]
@@ -922,7 +933,7 @@ def _grow_many(
             gauss = np.where(use, np.exp(-(dev**2) / var2), 0.0).sum(axis=(1, 2))
             bonus[th, tk] = np.where(n_rigid > 0, gauss / np.maximum(n_rigid, 1), 0.0)
         # mirror images relative to the placed neighbours (see _upright)
-        multi = (np.count_nonzero(ok, axis=1) > 1) & has_placed
+        multi = (np.count_nonzero(ok, axis=1) > (0 if p.strict_upright else 1)) & has_placed
         if multi.any():
             att = att_pad[b]  # (H, L)
             av = (att >= 0) & np.take_along_axis(others, np.maximum(att, 0), axis=1)
@@ -951,7 +962,8 @@ def _grow_many(
                     proper, improper = _kabsch_rms(shape[th], xyz[th, tk], wgt[th, tk])
                     bad[th, tk] = proper > improper + p.mirror_margin_mm
                 all_bad = ~np.any(ok & ~bad, axis=1)
-                ok &= ~(bad & (multi & ~all_bad)[:, None])
+                keep_all = all_bad & (not p.strict_upright)
+                ok &= ~(bad & (multi & ~keep_all)[:, None])
         got = np.any(ok, axis=1)
         if not got.any():
             continue
@@ -1032,7 +1044,7 @@ def _upright(
     proper, improper = _kabsch_rms(shape, xyz[test], w[test])
     bad = np.zeros(k, dtype=bool)
     bad[test] = proper > improper + p.mirror_margin_mm
-    return pick[~bad] if not np.all(bad) else pick
+    return pick[~bad] if not np.all(bad) or p.strict_upright else pick
 
 
 _GROUPS: dict[int, tuple[SubjectModel, FloatArray, IntArray]] = {}
@@ -1278,6 +1290,12 @@ def identify(
         return n_b >= (1 if has_known else min(p.min_bodies, int(consider[k].sum())))
 
     memo: dict[int, dict[tuple[int, int], _Hyp | None]] = {k: {} for k in range(n_models)}
+    scratch = [
+        k
+        for k in range(n_models)
+        if consider[k].any() and not np.all(np.isfinite(kpos[k]), axis=1).any()
+    ]
+    alone = len(scratch) == 1
     padded: dict[int, _Padded] = {}
 
     def hypotheses(k: int) -> list[_Hyp]:
@@ -1285,8 +1303,10 @@ def identify(
         # a subject with tracked markers grows from them; otherwise from its best body matches
         has_known = bool(np.all(np.isfinite(kpos[k]), axis=1).any())
         seeds: list[tuple[int, int] | None] = (
-            [None] if has_known else list(_seeds(all_matches[k], us, p.seeds))
+            [None] if has_known else list(_seeds(all_matches[k], us, max(p.seeds, p.retry_seeds)))
         )
+        more = seeds[p.seeds :]
+        seeds = seeds[: p.seeds]
         # a hypothesis that cannot beat the best acceptable one so far is not grown to the end
         # (only the best of a subject is ever chosen; ties go to the first)
         # settled: scores well and matched every body that has a usable match
@@ -1334,6 +1354,27 @@ def identify(
                 padded[k] = _padded(all_bodies[k], all_matches[k])
             grown = _grow_many(g, models[k], padded[k], us, consider[k], todo, p, beat)
             got.update(zip(todo, grown, strict=True))
+        # an accepted but poor best (a motion unlike the training one): more seeds, more chances;
+        # only for a subject looked for alone (among several people found from nothing, more
+        # seeds mostly give look-alike combinations more chances)
+        for h in got.values():
+            if h is not None and acceptable(k, h):
+                beat = max(beat, h.score)
+        if alone and np.isfinite(beat) and beat < p.retry_score and len(more) > 0:
+            todo = []
+            for s in more:
+                assert s is not None
+                h = memo[k].get(s)
+                if h is not None and not np.any(taken[h.points]):
+                    got[s] = h
+                else:
+                    todo.append(s)
+            if todo:
+                if k not in padded:
+                    padded[k] = _padded(all_bodies[k], all_matches[k])
+                grown = _grow_many(g, models[k], padded[k], us, consider[k], todo, p, beat)
+                got.update(zip(todo, grown, strict=True))
+            seeds = seeds + list(more)
         memo[k].update(got)
         for s in seeds:
             assert s is not None
