@@ -153,6 +153,10 @@ def test_bad_arguments() -> None:
         identify([model], np.zeros((4, 3)), known=[])
     with pytest.raises(InputError):
         IdentifyParams(tol_mm=0.0)
+    with pytest.raises(InputError, match="retry_seeds"):
+        IdentifyParams(retry_seeds=-1)
+    with pytest.raises(InputError, match="settled_score"):
+        IdentifyParams(settled_score=-0.5)
 
 
 def scene_models(scene: Scene) -> list[SubjectModel]:
@@ -253,3 +257,87 @@ def test_clouthier62_model_identifies_the_subject() -> None:
     second = fit_subject_model(pos[half:], markers, "C62", rate)
     right, _ = _frames_identified(second, pos, np.linspace(0, half - 1, 12).astype(np.intp))
     assert right >= 0.8
+
+
+def test_lockstep_growth_makes_the_same_choices() -> None:
+    """Hypotheses grown in lockstep (``_grow_many``) equal those grown one at a time."""
+    from mocaplabel.core import identify as ident
+    from mocaplabel.sim.presets import synthetic_scene
+
+    scene = synthetic_scene(3, n_frames=300, seed=4)
+    models = scene_models(scene)
+    p = IdentifyParams()
+    pts = scene.frame(150)
+    ex = np.zeros(pts.shape[0], dtype=bool)
+    checked = 0
+    for k, model in enumerate(models):
+        radius = float(ident._body_tables(model, p).radius.max())
+        g = ident._build_graph(
+            pts, np.zeros((0, 3)), np.zeros(0, np.intp), np.zeros(0, np.intp), radius, ex
+        )
+        which = np.arange(len(model.bodies))
+        found = ident._match_bodies(g, k, model, which, p)
+        matches = [found[b] for b in range(len(model.bodies))]
+        usable = [np.ones(mt.score.size, dtype=bool) for mt in matches]
+        consider = np.ones(len(model.bodies), dtype=bool)
+        seeds = ident._seeds(matches, usable, 8)
+        bodies = model.body_arrays()
+        pad = ident._padded(bodies, matches)
+        nowhere = np.full((model.n_markers, 3), np.nan)
+        many = ident._grow_many(g, model, pad, usable, consider, seeds, p)
+        for seed, h in zip(seeds, many, strict=True):
+            one = ident._grow(g, model, bodies, matches, usable, consider, seed, nowhere, p)
+            assert one is not None and h is not None
+            assert np.array_equal(one.assign, h.assign), (k, seed)
+            assert one.score == pytest.approx(h.score)
+            checked += 1
+    assert checked >= 3 * 8
+
+
+def test_settled_hypotheses_and_caches_do_not_change_results() -> None:
+    """Skipping seeds a settled hypothesis holds, and the per-model tables cached under each
+    parameter set, leave every answer as it would be without them."""
+    model = ada()
+    never = IdentifyParams(settled_score=np.inf)
+    wide = IdentifyParams(tol_mm=12.0, cross_margin_mm=60.0)
+    for k, t in enumerate([120, 450, 800]):
+        pts, where = shuffled(ada_recording()[t], 10 + k)
+        first = identify([model], pts).subjects[0]
+        identify([model], pts, params=wide)  # other tables for the same model
+        again = identify([model], pts).subjects[0]
+        fresh = identify([SubjectModel.from_dict(model.to_dict())], pts).subjects[0]
+        slow = identify([model], pts, params=never).subjects[0]
+        assert np.array_equal(first.assign, where)
+        for other in (again, fresh, slow):
+            assert np.array_equal(other.assign, first.assign)
+            assert other.score == pytest.approx(first.score)
+
+
+def test_weak_subject_alone_gets_more_seeds() -> None:
+    """A model of one motion on another (CMU 85: jump-twist model, breakdance frames): a subject
+    looked for alone with a poor best hypothesis is grown from more seeds, which gets more
+    points right and fewer wrong than the plain seeds."""
+    data = require_shared()
+    train, m_train, rate = _labeled(data / "cmu_85_02_jumptwist.c3d")
+    test, m_test, _ = _labeled(data / "cmu_85_12_breakdance.c3d")
+    names = [split_label(x)[1] for x in m_train]
+    test = test[:, [[split_label(x)[1] for x in m_test].index(n) for n in names]]
+    model = fit_subject_model(train, names, "S", rate)
+    frames = np.linspace(0, test.shape[0] - 1, 30).astype(np.intp)
+
+    def share(params: IdentifyParams) -> tuple[float, float]:
+        right = wrong = total = 0
+        for k, t in enumerate(frames):
+            seen = np.flatnonzero(np.all(np.isfinite(test[t]), axis=1))
+            pts, where = shuffled(test[t, seen], k)
+            a = identify([model], pts, params=params).subjects[0].assign[seen]
+            right += int(np.sum(a == where))
+            wrong += int(np.sum((a >= 0) & (a != where)))
+            total += seen.size
+        return right / total, wrong / total
+
+    right, wrong = share(IdentifyParams())
+    right0, wrong0 = share(IdentifyParams(retry_seeds=0))
+    assert right >= right0 + 0.03
+    assert wrong <= wrong0
+    assert right >= 0.8 and wrong <= 0.04

@@ -32,9 +32,15 @@ markers. It works in any pose and position, so it starts the labeler cold and re
    (the shortest chain of rigid links bounds every distance), anchored on the markers found:
    for motions unlike the training one.
 
-Cost: the body growth and the subject hypotheses are vectorised over candidates; Python loops
-run over bodies and seeds only. A cold start of 5 subjects x 41-45 markers takes 0.1-0.3 s;
-one lost body of a tracked subject about 2 ms (``bench/bench_identify.py``).
+Cost: all bodies of a model are grown at once (every partial match of every body is a row;
+each step is vectorised over all of them), and a subject's seeds after the first are grown in
+lockstep (each step vectorised over the hypotheses, with the same choices as one at a time).
+Per-model tables (padded bodies in growth order, cross-body ranges, attachment orders) are
+cached on the model's arrays. A hypothesis stops as soon as it cannot beat the best one; seeds
+a settled hypothesis already holds are not grown; hypotheses are regrown only when they lost a
+point to another subject; the relaxed pass runs only for bodies not matched. On a loaded
+2-core machine (``bench/bench_identify.py``): a cold start of 5 subjects x 41-45 markers
+45-130 ms, one whole subject lost 4-13 ms, one lost body of a tracked subject about 2 ms.
 
 ``known`` positions (markers the online labeler already tracks) anchor a subject: its lost bodies
 are then only accepted where they fit the tracked ones, and a body that shares markers with
@@ -93,7 +99,12 @@ class IdentifyParams:
     on motions unlike the training one, worse among look-alike people (off by default).
     ``relaxed_pass``: after the main pass, look again for the bodies still missing of each found
     subject with ``chain_ranges``, anchored on the markers found (tracked neighbours keep
-    look-alikes apart).
+    look-alikes apart). ``settled_score``: a hypothesis scoring at least this that matched
+    every body with a usable match is settled: the later seeds it already holds are not grown
+    (they would mostly grow it again). ``retry_score``, ``retry_seeds``: a subject looked for
+    alone from nothing (the others known or excluded) whose best accepted hypothesis scores
+    below ``retry_score`` is grown from up to ``retry_seeds`` seeds (a motion unlike the
+    training one makes the greedy growth err more; more seeds, more chances; 0 disables).
     """
 
     tol_sd: float = 3.0
@@ -119,7 +130,6 @@ class IdentifyParams:
     relaxed_pass: bool = True
     fill_min_mates: int = 2
     settled_score: float = 0.6
-    strict_upright: bool = False
     retry_score: float = 0.6
     retry_seeds: int = 24
 
@@ -141,6 +151,11 @@ class IdentifyParams:
             raise InputError("max_partials, keep_per_body and seeds must be at least 1")
         if self.min_bodies < 1:
             raise InputError("min_bodies must be at least 1")
+        if self.retry_seeds < 0:
+            raise InputError(f"retry_seeds must be >= 0, got {self.retry_seeds!r}")
+        for name in ("settled_score", "retry_score"):
+            if not getattr(self, name) >= 0:
+                raise InputError(f"{name} must be non-negative, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -779,10 +794,8 @@ def _grow(
         pick = np.flatnonzero(ok)
         if pick.size == 0:
             continue
-        if (pick.size > 1 or p.strict_upright) and placed.size:
+        if pick.size > 1 and placed.size:
             pick = _upright(ct, b, body, rows[pick], pick, others, pos, g.pts, p)
-            if pick.size == 0:
-                continue
         value = mt.score[pick] if bonus is None else mt.score[pick] + bonus[pick]
         r = int(pick[int(np.argmax(value))])
         body_score[b] = mt.score[r]
@@ -933,7 +946,7 @@ def _grow_many(
             gauss = np.where(use, np.exp(-(dev**2) / var2), 0.0).sum(axis=(1, 2))
             bonus[th, tk] = np.where(n_rigid > 0, gauss / np.maximum(n_rigid, 1), 0.0)
         # mirror images relative to the placed neighbours (see _upright)
-        multi = (np.count_nonzero(ok, axis=1) > (0 if p.strict_upright else 1)) & has_placed
+        multi = (np.count_nonzero(ok, axis=1) > 1) & has_placed
         if multi.any():
             att = att_pad[b]  # (H, L)
             av = (att >= 0) & np.take_along_axis(others, np.maximum(att, 0), axis=1)
@@ -962,8 +975,7 @@ def _grow_many(
                     proper, improper = _kabsch_rms(shape[th], xyz[th, tk], wgt[th, tk])
                     bad[th, tk] = proper > improper + p.mirror_margin_mm
                 all_bad = ~np.any(ok & ~bad, axis=1)
-                keep_all = all_bad & (not p.strict_upright)
-                ok &= ~(bad & (multi & ~keep_all)[:, None])
+                ok &= ~(bad & (multi & ~all_bad)[:, None])
         got = np.any(ok, axis=1)
         if not got.any():
             continue
@@ -1044,7 +1056,7 @@ def _upright(
     proper, improper = _kabsch_rms(shape, xyz[test], w[test])
     bad = np.zeros(k, dtype=bool)
     bad[test] = proper > improper + p.mirror_margin_mm
-    return pick[~bad] if not np.all(bad) or p.strict_upright else pick
+    return pick[~bad] if not np.all(bad) else pick
 
 
 _GROUPS: dict[int, tuple[SubjectModel, FloatArray, IntArray]] = {}
