@@ -11,8 +11,13 @@ each timed with :func:`time.perf_counter` over ``FRAMES`` frames spread over the
 - ``one body``: one rigid body lost, the rest of its subject tracked (``known``), every other
   point excluded — what the online labeler runs in the background per frame.
 
+When the shared recordings are found, a fourth case, ``cross motion``: one performer's model
+trained on one recording (CMU 85, jump-twist or breakdance) identifies single frames of the other
+(``CROSS_FRAMES`` frames, all points, one subject), both directions.
+
 The table gives median and p99 ms, the share of the 8.33 ms budget of 120 Hz the median takes,
-and accuracy (share of the points looked for that got their true label). One untimed call
+accuracy (share of the points looked for that got their true label) and wrong (share that got
+another marker's label). One untimed call
 first fills the per-model caches (body links, handedness groups), as a labeler started from
 models would. Run on one thread (BLAS variables set to 1 when run as a script).
 
@@ -39,6 +44,8 @@ from mocaplabel.io.recording import split_label
 from mocaplabel.sim.scene import Scene
 
 FRAMES = 40
+CROSS_FRAMES = 60
+CROSS = ("cmu_85_02_jumptwist.c3d", "cmu_85_12_breakdance.c3d")
 BUDGET_MS = 1e3 / 120.0
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "mocap"
 
@@ -70,6 +77,7 @@ def measure(scene: Scene, name: str) -> list[str]:
         "one subject": ([], []),
         "one body": ([], []),
     }
+    wrong = dict.fromkeys(cases, 0)
     identify(models, scene.frame(int(frames[0])))  # warm the per-model caches (body links)
     for t in frames:
         pts = scene.frame(int(t))
@@ -89,6 +97,14 @@ def measure(scene: Scene, name: str) -> list[str]:
             for k, s in enumerate(ident.subjects)
         )
         cases["cold start"][1].extend([right, int(np.sum(truth >= 0))])
+        wrong["cold start"] += sum(
+            int(
+                np.sum(
+                    s.assign[s.assign >= 0] != point_of[offset[k] + np.flatnonzero(s.assign >= 0)]
+                )
+            )
+            for k, s in enumerate(ident.subjects)
+        )
         # one subject lost: its points free, all others taken
         k = int(rng.integers(len(models)))
         mine = np.flatnonzero(subj == k)
@@ -104,6 +120,7 @@ def measure(scene: Scene, name: str) -> list[str]:
                 int(np.sum(point_of[mine] >= 0)),
             ]
         )
+        wrong["one subject"] += int(np.sum((s.assign >= 0) & (s.assign != point_of[mine])))
         # one body lost, the rest of its subject tracked
         body = np.array(models[k].bodies[int(rng.integers(len(models[k].bodies)))])
         wanted = np.zeros(mine.size, dtype=bool)
@@ -119,14 +136,55 @@ def measure(scene: Scene, name: str) -> list[str]:
         cases["one body"][0].append(time.perf_counter() - t0)
         got = int(np.sum((s.assign[body] >= 0) & (s.assign[body] == free)))
         cases["one body"][1].extend([got, int(np.sum(free >= 0))])
-    rows = []
-    for case, (times, counts) in cases.items():
-        med, p99 = _stats(times)
-        acc = sum(counts[0::2]) / max(sum(counts[1::2]), 1)
-        rows.append(
-            f"| {name} | {case} | {med:.2f} | {p99:.2f} | {med / BUDGET_MS:.2f} | {acc:.3f} |"
-        )
-    return rows
+        wrong["one body"] += int(np.sum((s.assign[body] >= 0) & (s.assign[body] != free)))
+    return [
+        _row(name, case, times, sum(counts[0::2]), wrong[case], sum(counts[1::2]))
+        for case, (times, counts) in cases.items()
+    ]
+
+
+def _row(name: str, case: str, times: list[float], right: int, wrong: int, total: int) -> str:
+    med, p99 = _stats(times)
+    acc, bad = right / max(total, 1), wrong / max(total, 1)
+    return (
+        f"| {name} | {case} | {med:.2f} | {p99:.2f} | {med / BUDGET_MS:.2f} | {acc:.3f} "
+        f"| {bad:.3f} |"
+    )
+
+
+def _labeled(path: Path) -> tuple[np.ndarray, list[str], float]:
+    """Labeled channels of a recording: positions (NaN where unseen), marker names, rate."""
+    from mocaplabel.io import read
+
+    rec = read(path)
+    rec = rec.select(np.flatnonzero(rec.labeled))
+    pos = rec.positions.copy()
+    pos[~(rec.residuals >= 0)] = np.nan
+    return pos, [split_label(x)[1] for x in rec.marker_names], rec.rate
+
+
+def measure_cross(train: Path, test: Path) -> str:
+    """Row of the report: the model of ``train`` identifying single frames of ``test``."""
+    pos_a, names, rate = _labeled(train)
+    pos_b, names_b, _ = _labeled(test)
+    pos_b = pos_b[:, [names_b.index(n) for n in names]]
+    model = fit_subject_model(pos_a, names, "S", rate)
+    frames = np.linspace(0, pos_b.shape[0] - 1, CROSS_FRAMES).astype(np.intp)
+    times: list[float] = []
+    right = wrong = total = 0
+    for k, t in enumerate(frames):
+        seen = np.flatnonzero(np.all(np.isfinite(pos_b[t]), axis=1))
+        perm = np.random.default_rng(k).permutation(seen.size)
+        where = np.argsort(perm)
+        t0 = time.perf_counter()
+        s = identify([model], pos_b[t, seen][perm]).subjects[0]
+        times.append(time.perf_counter() - t0)
+        a = s.assign[seen]
+        right += int(np.sum(a == where))
+        wrong += int(np.sum((a >= 0) & (a != where)))
+        total += seen.size
+    case = f"cross motion {train.stem[7:]} -> {test.stem[7:]}"
+    return _row("cmu 85 1x41", case, times, right, wrong, total)
 
 
 def main() -> str:
@@ -135,12 +193,14 @@ def main() -> str:
     lines = [
         f"identify(): {FRAMES} frames per scene, 5 subjects; ms per call",
         "",
-        "| scene | case | median ms | p99 ms | median / 8.33 ms | accuracy |",
-        "|---|---|---|---|---|---|",
+        "| scene | case | median ms | p99 ms | median / 8.33 ms | accuracy | wrong |",
+        "|---|---|---|---|---|---|---|",
     ]
     lines += measure(synthetic_scene(5, n_frames=600, seed=0), "synthetic 5x45")
     if DATA.is_dir():
         lines += measure(named_scene("cmu-hdm05", DATA, n_frames=600, seed=0), "cmu-hdm05 5x41")
+        a, b = (DATA / x for x in CROSS)
+        lines += [measure_cross(a, b), measure_cross(b, a)]
     else:
         lines.append(f"(cmu-hdm05 skipped: {DATA} not found)")
     return "\n".join(lines)
