@@ -100,8 +100,7 @@ class OnlineParams:
     its remaining labels are replaced when identification finds ``reidentify_min_markers``);
     ``identify``: its parameters. ``suspect_frames``: frames in a row a body may disagree with
     the trained structure (most of its measured pairs off ``D`` by more than
-    ``suspect_tol_sd·A + suspect_tol_mm``, or ``suspect_tol_mm_models`` when ``D``/``A`` come from
-    subject models trained on whole recordings) before its labels are dropped and re-identified (0
+    ``suspect_tol_sd·A + suspect_tol_mm``) before its labels are dropped and re-identified (0
     disables; in first-frame mode only after the first refit). ``refit_seconds``,
     ``refit_times``: after training, the rigid bodies and ``D``/``A`` are learned again from
     each of the first ``refit_times`` windows of this many seconds of tracked frames, at most
@@ -144,7 +143,6 @@ class OnlineParams:
     refit_times: int = 2
     suspect_tol_sd: float = 3.0
     suspect_tol_mm: float = 8.0
-    suspect_tol_mm_models: float = 5.0
     reidentify_min_markers: int = 6
     identify: IdentifyParams | None = None
     cluster: ClusterParams = field(default_factory=ClusterParams)
@@ -548,8 +546,7 @@ class OnlineLabeler:
             return
         pi = pts[np.maximum(assign, 0)]
         d = np.linalg.norm(pi[self._mi] - pi[self._mj], axis=2)  # D' of every body pair
-        margin = p.suspect_tol_mm_models if self._from_models else p.suspect_tol_mm
-        tol = p.suspect_tol_sd * np.nan_to_num(self._train_sd, nan=0.0) + margin
+        tol = p.suspect_tol_sd * np.nan_to_num(self._train_sd, nan=0.0) + p.suspect_tol_mm
         off = both & (np.abs(d - np.nan_to_num(self._train_mean, nan=0.0)) > tol)
         n_both = both.sum(axis=1)
         bad = (n_both >= 2) & (2 * off.sum(axis=1) > n_both)
