@@ -39,6 +39,8 @@ def test_starts_with_no_labeled_frame_and_labels_like_a_first_frame_start(scene:
     for t in range(1, scene.n_frames):
         pts, truth = scene.frame(t), scene.frame_truth(t)
         r = lab.label(pts)
+        taken = r.point_index[r.point_index >= 0]
+        assert np.unique(taken).size == taken.size  # one point, one marker
         real = np.flatnonzero(truth >= 0)
         ok = r.point_index[truth[real]] == real
         correct += int(ok.sum())
@@ -67,6 +69,8 @@ def test_a_subject_hidden_for_a_second_is_relabeled_when_it_returns(scene: Scene
             keep = ~((truth >= 0) & hidden[np.maximum(truth, 0)])
             pts, truth = pts[keep], truth[keep]
         r = lab.label(pts)
+        taken_all = r.point_index[r.point_index >= 0]
+        assert np.unique(taken_all).size == taken_all.size
         if 150 <= t < 270:
             # the hidden subject's labels on someone else's real points
             taken = r.point_index[hidden]

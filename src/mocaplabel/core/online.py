@@ -623,6 +623,7 @@ class OnlineLabeler:
             wanted=wanted,
             known=known,
         )
+        fresh = np.zeros(len(self._labels), dtype=bool)
         for k, want, found in zip(looked, wanted, ident.subjects, strict=True):
             block = slice(int(off[k]), int(off[k + 1]))
             if whole[k]:
@@ -632,12 +633,20 @@ class OnlineLabeler:
                 assign[block] = found.assign
                 changed = off[k] + np.flatnonzero((found.assign >= 0) & (found.assign != old))
                 kal.alive[changed] = False
+                fresh[changed] = True
                 continue
             got = (found.assign >= 0) & want
             idx = off[k] + np.flatnonzero(got)
             if idx.size:
                 assign[idx] = found.assign[got]
                 kal.alive[idx] = False  # restart at the new point (KalmanBank.update)
+                fresh[idx] = True
+        # a subject identified afresh without success kept its old points, which identification
+        # may just have given to someone else: one point, one marker (the new finding wins)
+        has = np.flatnonzero(assign >= 0)
+        order = has[np.lexsort((~fresh[has], assign[has]))]
+        dup = np.concatenate([[False], assign[order][1:] == assign[order][:-1]])
+        assign[order[dup]] = -1
 
     def _adapt_noise(self, kal: KalmanBank, measured: npt.NDArray[np.bool_], y: FloatArray) -> None:
         """Covariance matching: scale each marker's ``q`` until its innovations fit ``S``.
