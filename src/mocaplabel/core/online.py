@@ -305,6 +305,7 @@ class OnlineLabeler:
         self._last_identify = -1_000_000
         self._findable_: npt.NDArray[np.bool_] | None = None
         self._history: FloatArray | None = None
+        self._pending_models: tuple[FloatArray, int] | None = None
         self._hist_n = 0
         self._refits = 0
         self._from_models = False
@@ -501,10 +502,29 @@ class OnlineLabeler:
             if t >= tail:
                 self._stats.push(np.nan_to_num(window[t]), seen[t])
             self._update_template(window[t], seen[t])
-        if p.reacquire:
-            self._models = self._window_models(window)
-            self._findable_ = None
+        if p.reacquire and self._models is not None:
+            # the identification models follow one subject per frame: no single long frame
+            self._pending_models = (window, 0)
         log.info("refitted on %d tracked frames: %d rigid bodies", window.shape[0], len(bodies))
+
+    def _refit_next_model(self) -> None:
+        """Refit one subject's identification model from the pending refit window."""
+        from mocaplabel.core.model import fit_subject_model
+        from mocaplabel.errors import TrainingError
+
+        assert self._pending_models is not None and self._models is not None
+        window, k = self._pending_models
+        off = self._model_offsets
+        idx = np.arange(off[k], off[k + 1])
+        old = self._models[k]
+        try:
+            new = fit_subject_model(window[:, idx], list(old.markers), old.name, self._rate)
+        except (TrainingError, InputError) as exc:
+            log.warning("keeping the training-window model of %s: %s", old.name, exc)
+        else:
+            self._models = (*self._models[:k], new, *self._models[k + 1 :])
+            self._findable_ = None
+        self._pending_models = (window, k + 1) if k + 1 < len(self._models) else None
 
     def _window_models(self, window: FloatArray) -> tuple[SubjectModel, ...] | None:
         """Subject models fitted to the training window, so lost markers can be found again."""
@@ -789,6 +809,8 @@ class OnlineLabeler:
         self._update_template(
             positions, (measured | recovered) if p.template_from_recovered else measured
         )
+        if self._pending_models is not None:
+            self._refit_next_model()
         self._remember(positions, measured)
 
         confidence = np.where(measured, np.clip(fit.marker_score, 0.0, 1.0), rec_conf)
