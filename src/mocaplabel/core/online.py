@@ -306,6 +306,7 @@ class OnlineLabeler:
         self._findable_: npt.NDArray[np.bool_] | None = None
         self._history: FloatArray | None = None
         self._pending_models: tuple[FloatArray, int] | None = None
+        self._pending_refit: _Refit | None = None
         self._hist_n = 0
         self._refits = 0
         self._from_models = False
@@ -457,6 +458,8 @@ class OnlineLabeler:
 
     def _remember(self, positions: FloatArray, measured: npt.NDArray[np.bool_]) -> None:
         """Keep the labeled frames since training; refit the structure when enough have come."""
+        if self._pending_refit is not None:
+            self._refit_step()
         hist = self._history
         if hist is None:
             return
@@ -466,46 +469,56 @@ class OnlineLabeler:
         if self._hist_n % h == 0:
             # the statistics barely change with every frame; the cost does (Eq. 1-2 over M²)
             step = max(1, -(-h // self.params.refit_max_frames))
-            self._refit(hist[::step])
+            n = len(self._labels)
+            self._pending_refit = _Refit(
+                hist[::step].copy(), [], np.full((n, n), np.nan), np.full((n, n), np.nan)
+            )
             self._refits += 1
             if self._refits >= self.params.refit_times:
                 self._history = None
 
-    def _refit(self, window: FloatArray) -> None:
+    def _refit_step(self) -> None:
         """Re-learn the rigid bodies and ``D``/``A`` from a longer labeled window (Eq. 1-2).
 
         The bootstrap's 50 frames are calm: pairs across a joint look rigid in them. Seconds of
-        tracked motion tell the rigid bodies apart from the rest; the motion model is kept.
+        tracked motion tell the rigid bodies apart from the rest; the motion model is kept. One
+        subject is clustered per frame (no single long frame); the new structure replaces the
+        old one once every subject is done.
         """
         p = self.params
-        bodies, _ = train_bodies(
-            window, self._subject_of, p.cluster, min_frames=max(3, window.shape[0] // 5)
-        )
-        if not bodies:
+        job = self._pending_refit
+        assert job is not None
+        window = job.window
+        s = job.next_subject
+        idx = np.flatnonzero(self._subject_of == s)
+        seen = np.all(np.isfinite(window[:, idx]), axis=2)
+        known = idx[seen.sum(axis=0) >= max(3, window.shape[0] // 5)]
+        if known.size:
+            mean, sd, count = pair_distance_stats(window[:, known])
+            job.mean[np.ix_(known, known)] = mean
+            job.sd[np.ix_(known, known)] = sd
+            job.bodies.extend(known[b] for b in cluster_rigid_bodies(sd, count, p.cluster, mean))
+        job.next_subject += 1
+        if job.next_subject <= int(self._subject_of.max()):
             return
-        n = len(self._labels)
-        mean_all = np.full((n, n), np.nan)
-        sd_all = np.full((n, n), np.nan)
-        for s in np.unique(self._subject_of):
-            idx = np.flatnonzero(self._subject_of == s)
-            m_s, sd_s, _ = pair_distance_stats(window[:, idx])
-            mean_all[np.ix_(idx, idx)] = m_s
-            sd_all[np.ix_(idx, idx)] = sd_s
-        self._setup_bodies(bodies)
-        self._train_mean = np.where(self._pair_valid, mean_all[self._mi, self._mj], np.nan)
-        self._train_sd = np.where(self._pair_valid, sd_all[self._mi, self._mj], np.nan)
+        self._pending_refit = None
+        if not job.bodies:
+            return
+        self._setup_bodies(job.bodies)
+        self._train_mean = np.where(self._pair_valid, job.mean[self._mi, self._mj], np.nan)
+        self._train_sd = np.where(self._pair_valid, job.sd[self._mi, self._mj], np.nan)
         self._body_mean = self._train_mean.copy()
         self._body_sd = self._train_sd.copy()
-        seen = np.all(np.isfinite(window), axis=2)
+        seen_all = np.all(np.isfinite(window), axis=2)
         tail = max(0, window.shape[0] - (p.window or p.train_frames))
         for t in range(window.shape[0]):
             if t >= tail:
-                self._stats.push(np.nan_to_num(window[t]), seen[t])
-            self._update_template(window[t], seen[t])
+                self._stats.push(np.nan_to_num(window[t]), seen_all[t])
+            self._update_template(window[t], seen_all[t])
         if p.reacquire and self._models is not None:
-            # the identification models follow one subject per frame: no single long frame
+            # the identification models follow one subject per frame too
             self._pending_models = (window, 0)
-        log.info("refitted on %d tracked frames: %d rigid bodies", window.shape[0], len(bodies))
+        log.info("refitted on %d tracked frames: %d rigid bodies", window.shape[0], len(job.bodies))
 
     def _refit_next_model(self) -> None:
         """Refit one subject's identification model from the pending refit window."""
@@ -851,6 +864,17 @@ def train_bodies(
 def displacement_labeler() -> OnlineLabeler:
     """The online labeler with the paper's displacement-vector recovery (for side-by-side runs)."""
     return OnlineLabeler(OnlineParams(recovery="displacement"))
+
+
+@dataclass
+class _Refit:
+    """A structure refit in progress: its window and what the subjects done so far gave."""
+
+    window: FloatArray
+    bodies: list[IntArray]
+    mean: FloatArray
+    sd: FloatArray
+    next_subject: int = 0
 
 
 def _repair(assign: IntArray, cand: IntArray, cm2: FloatArray, far: float, near: float) -> None:
