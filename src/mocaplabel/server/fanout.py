@@ -70,14 +70,8 @@ class Subscriber:
 
     def push_final(self, payload: Payload) -> None:
         """Queue a last message (error, close notice) after everything queued; then stop."""
-        if self._closing:
-            return
-        if len(self._queue) >= self._size:
-            self._queue.popleft()
-            self.dropped += 1
-        self._queue.append(payload)
+        self.push(payload)
         self._closing = True
-        self._wake.set()
 
     async def _run(self) -> None:
         try:
