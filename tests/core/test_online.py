@@ -194,3 +194,98 @@ def test_take_near_gives_free_points_near_the_rigid_estimate() -> None:
     assert sorted(got.tolist()) == [1] or sorted(got.tolist()) == [2]
     assert sorted(assign[1:3].tolist()) == [-1, 2]  # point 2 once; point 0 was taken
     assert assign[3] == -1  # nothing within 10 mm of 80
+
+
+def _without(scene: Scene, hide: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frame ``t`` of ``scene`` with the points of the markers ``hide`` (a mask) removed."""
+    pts, truth = scene.frame(t), scene.frame_truth(t)
+    keep = ~((truth >= 0) & hide[np.maximum(truth, 0)])
+    return pts[keep], truth[keep]
+
+
+def _hits(truth: np.ndarray, point_index: np.ndarray, markers: np.ndarray) -> np.ndarray:
+    """Per marker of ``markers``: it holds its own point (False where it has none)."""
+    own = np.full(point_index.shape[0], -2)
+    real = np.flatnonzero(truth >= 0)
+    own[truth[real]] = real
+    return np.asarray(point_index[markers] == own[markers])
+
+
+def test_marker_absent_from_first_frame_and_training_is_acquired_from_a_sibling() -> None:
+    """A knee marker hidden in the labeled first frame and the whole training window has no
+    structure of its own; another subject with the same marker set says where it should be,
+    and the point that stays there rigidly is labeled (and is never labeled with this off)."""
+    scene = synthetic_scene(3, n_frames=400, seed=3)
+    knee = scene.labels.index("Ada:LKNE")
+    hide = np.zeros(scene.n_markers, dtype=bool)
+    hide[knee] = True
+    first = scene.first_frame()
+    first[knee] = np.nan
+    shown = np.flatnonzero(scene.visible[200:, knee]) + 200
+    for frames, want in ((5, 0.95), (0, 0.0)):
+        lab = OnlineLabeler(OnlineParams(orphan_frames=frames))
+        lab.start(scene.labels, first, scene.rate)
+        held = []
+        for t in range(1, scene.n_frames):
+            pts, truth = (
+                _without(scene, hide, t) if t < 150 else (scene.frame(t), scene.frame_truth(t))
+            )
+            r = lab.label(pts)
+            if t in shown:
+                held.append(bool(_hits(truth, r.point_index, np.array([knee]))[0]))
+        if want:
+            assert np.mean(held) >= want
+        else:
+            assert not any(held)
+
+
+def test_subject_that_outruns_its_filters_is_identified_again_at_once() -> None:
+    """A subject jumps 500 mm in one frame (as in a fast move at a low rate): its markers take no
+    point, or a few wrong ones, so none stays unseen long; it is identified afresh that frame
+    because most of its markers have no point (counting only unseen ones, it is not)."""
+    scene = synthetic_scene(2, n_frames=400, seed=1)
+    name = scene.labels[-1].split(":")[0]
+    second = np.array([i for i, x in enumerate(scene.labels) if x.startswith(name + ":")])
+    jump = 250
+    shares = {}
+    for free in (True, False):
+        lab = OnlineLabeler(OnlineParams(reidentify_free=free))
+        lab.start(scene.labels, scene.first_frame(), scene.rate)
+        share = []
+        for t in range(1, jump + 6):
+            pts, truth = scene.frame(t).copy(), scene.frame_truth(t)
+            if t >= jump:
+                pts[(truth >= 0) & np.isin(truth, second), 2] += 500.0
+            r = lab.label(pts)
+            if t >= jump:
+                visible = np.isin(second, truth)
+                share.append(float(_hits(truth, r.point_index, second)[visible].mean()))
+        shares[free] = share
+    assert min(shares[True]) >= 0.8
+    assert max(shares[False]) < 0.5
+
+
+def test_refit_keeps_the_structure_of_a_subject_away_during_its_window() -> None:
+    """A subject out of the volume for the whole refit window keeps the bodies it was trained
+    with (a refit from no data would leave it without any), and is labeled when it returns."""
+    scene = synthetic_scene(2, n_frames=700, seed=2)
+    name = scene.labels[-1].split(":")[0]
+    away = np.array([x.startswith(name + ":") for x in scene.labels])
+    lab = OnlineLabeler(OnlineParams(refit_times=1))
+    lab.start(scene.labels, scene.first_frame(), scene.rate)
+    before: list[list[int]] | None = None
+    share = []
+    for t in range(1, scene.n_frames):
+        if t == 60:
+            before = sorted(b.tolist() for b in lab.bodies_ or [] if away[b].all())
+        pts, truth = (
+            _without(scene, away, t) if 60 <= t < 560 else (scene.frame(t), scene.frame_truth(t))
+        )
+        r = lab.label(pts)
+        if t >= 600:
+            idx = np.flatnonzero(away)
+            share.append(_hits(truth, r.point_index, idx)[np.isin(idx, truth)].mean())
+    assert lab._refits == 1
+    after = sorted(b.tolist() for b in lab.bodies_ or [] if away[b].all())
+    assert before and after == before
+    assert np.mean(share) >= 0.8  # most of it (its right arm is often placed wrong on return)

@@ -32,7 +32,7 @@ from scipy.optimize import linear_sum_assignment
 from mocaplabel.core.baseline import ClosestPointLabeler
 from mocaplabel.core.fitting import BodySet, FitParams, cap_candidates, fit_rigid_bodies
 from mocaplabel.core.motion import KalmanBank, learn_process_noise
-from mocaplabel.core.recovery import recover_displacement, recover_rigid
+from mocaplabel.core.recovery import kabsch, recover_displacement, recover_rigid
 from mocaplabel.core.structure import (
     ClusterParams,
     SlidingPairStats,
@@ -73,7 +73,8 @@ class OnlineParams:
     ``"displacement"``. ``predict_frames``: frames a marker with no visible body-mate is
     still reported from its Kalman prediction. ``velocity_decay``: per-frame velocity factor of
     unseen markers. ``validate_z``: first-frame validation threshold (deviations).
-    ``max_training_windows``: windows tried before training accepts a flagged one.
+    ``max_training_windows``: windows tried before training accepts a flagged one (a flagged
+    window is extended by ``train_frames`` more frames, not replaced).
     ``bootstrap_gate_mm``: gate of the closest-point bootstrap; ``bootstrap_predict``: match
     to each marker's constant-velocity prediction instead of its last position.
     ``repair_far_chi2``, ``repair_near_chi2``: after Algorithm 1, a marker holding a point outside
@@ -97,14 +98,19 @@ class OnlineParams:
     its filter never started or it has been unseen for ``reacquire_frames`` frames.
     ``identify_every``: frames between identification runs while some subject is tracked (a
     subject that lost ``reidentify_fraction`` of its markers is looked for every frame, afresh:
-    its remaining labels are replaced when identification finds ``reidentify_min_markers``);
+    its remaining labels are replaced when identification finds ``reidentify_min_markers``;
+    lost counts the stale markers, or with ``reidentify_free`` the markers without a point this
+    frame if more: a subject that outran its filters in a fast move takes a few wrong points
+    and sees its markers come and go, so few stay unseen for ``reacquire_frames``);
     ``identify``: its parameters. ``suspect_frames``: frames in a row a body may disagree with
     the trained structure (most of its measured pairs off ``D`` by more than
     ``suspect_tol_sd·A + suspect_tol_mm``) before its labels are dropped and re-identified (0
     disables; in first-frame mode only after the first refit). ``refit_seconds``,
     ``refit_times``: after training, the rigid bodies and ``D``/``A`` are learned again from
     each of the first ``refit_times`` windows of this many seconds of tracked frames, at most
-    ``refit_max_frames`` of them, evenly spaced.
+    ``refit_max_frames`` of them, evenly spaced; a subject is refitted only from the frames where
+    at least ``refit_min_tracked`` of its markers were measured, and keeps its structure when
+    fewer than ``refit_min_share`` of the window's frames are such.
     """
 
     train_frames: int = 50
@@ -136,14 +142,21 @@ class OnlineParams:
     reacquire: bool = True
     reacquire_frames: int = 10
     identify_every: int = 2
-    reidentify_fraction: float = 0.5
+    reidentify_fraction: float = 0.35
     suspect_frames: int = 3
     refit_seconds: float = 4.0
     refit_max_frames: int = 120
     refit_times: int = 2
+    refit_min_tracked: float = 0.8
+    refit_min_share: float = 0.5
     suspect_tol_sd: float = 3.0
     suspect_tol_mm: float = 8.0
     reidentify_min_markers: int = 6
+    reidentify_free: bool = True
+    orphan_frames: int = 5
+    extend_window: bool = False
+    orphan_gate_mm: float = 250.0
+    orphan_tol_mm: float = 6.0
     identify: IdentifyParams | None = None
     cluster: ClusterParams = field(default_factory=ClusterParams)
     fit: FitParams = field(default_factory=FitParams)
@@ -238,6 +251,7 @@ class OnlineLabeler:
             sd_all[np.ix_(idx, idx)] = model.sd
             bodies.extend(b + off for b in model.body_arrays())
         self._setup_bodies(bodies)
+        self._pair_mean, self._pair_sd = mean_all, sd_all
         self._train_mean = np.where(self._pair_valid, mean_all[self._mi, self._mj], np.nan)
         self._train_sd = np.where(self._pair_valid, sd_all[self._mi, self._mj], np.nan)
         self._body_mean = self._train_mean.copy()
@@ -300,12 +314,13 @@ class OnlineLabeler:
         self._body_mean = None
         self._train_buf: list[FloatArray] = []
         self._windows_tried = 0
+        self._train_need = self.params.train_frames
         self._models = None
         self._model_offsets = np.zeros(1, dtype=np.intp)
         self._last_identify = -1_000_000
         self._findable_: npt.NDArray[np.bool_] | None = None
         self._history: FloatArray | None = None
-        self._pending_models: tuple[FloatArray, int] | None = None
+        self._pending_models: tuple[FloatArray, int, dict[int, npt.NDArray[np.bool_]]] | None = None
         self._pending_refit: _Refit | None = None
         self._hist_n = 0
         self._refits = 0
@@ -325,7 +340,7 @@ class OnlineLabeler:
         result = boot.label(pts)
         measured = np.where(result.measured[:, None], result.positions, np.nan)
         self._train_buf.append(measured)
-        if len(self._train_buf) >= self.params.train_frames:
+        if len(self._train_buf) >= self._train_need:
             self._train(np.stack(self._train_buf))
         return result
 
@@ -372,7 +387,12 @@ class OnlineLabeler:
         if not report.ok and self._windows_tried < p.max_training_windows:
             for msg in report.problems:
                 log.warning("training window %d rejected: %s", self._windows_tried, msg)
-            self._train_buf = [self._train_buf[-1]]
+            # the window is extended, not replaced: a longer stretch of motion tells rigid pairs
+            # from pairs that only held still, and the labeled first frame stays in it
+            if p.extend_window:
+                self._train_need = len(self._train_buf) + p.train_frames
+            else:
+                self._train_buf = [self._train_buf[-1]]
             return
         if not report.ok:
             for msg in report.problems:
@@ -382,6 +402,7 @@ class OnlineLabeler:
         if untracked:
             log.warning("markers not tracked in training (acquired later if seen): %s", untracked)
         self.training_report_ = report
+        self._pair_mean, self._pair_sd = mean_all, sd_all
         self._fit_models(window, bodies)
 
     def _reject(self, report: TrainingReport, window: FloatArray) -> None:
@@ -389,6 +410,7 @@ class OnlineLabeler:
         self._windows_tried += 1
         log.warning("training window rejected: %s", "; ".join(report.problems))
         self._train_buf = [window[-1]]
+        self._train_need = self.params.train_frames
 
     def _setup_bodies(self, bodies: list[IntArray]) -> None:
         """Index tables of the rigid bodies, the sliding window and the empty recent shapes."""
@@ -407,6 +429,7 @@ class OnlineLabeler:
         )
         self._template = np.full((*bs.markers.shape, 3), np.nan)
         self._bad_frames = np.zeros(bs.markers.shape[0], dtype=np.intp)
+        self._orphans = _orphan_table(bodies, self._labels, self._subject_of)
 
     def _start_motion(self, pos: FloatArray, vel: FloatArray, q: FloatArray) -> None:
         """One Kalman filter per marker (Eq. 3-4); NaN rows start when first measured."""
@@ -492,9 +515,21 @@ class OnlineLabeler:
         s = job.next_subject
         idx = np.flatnonzero(self._subject_of == s)
         seen = np.all(np.isfinite(window[:, idx]), axis=2)
-        known = idx[seen.sum(axis=0) >= max(3, window.shape[0] // 5)]
-        if known.size:
-            mean, sd, count = pair_distance_stats(window[:, known])
+        # only the frames where the subject was tracked: a subject lost in a fast move (its
+        # labels dropped or wrong) would teach the structure its own mistakes
+        good = seen.mean(axis=1) >= p.refit_min_tracked
+        known = idx[seen[good].sum(axis=0) >= max(3, window.shape[0] // 5)]
+        if good.sum() < p.refit_min_share * window.shape[0] or known.size < 3:
+            old = [b for b in self.bodies_ or [] if self._subject_of[b[0]] == s]
+            job.bodies.extend(old)
+            job.mean[np.ix_(idx, idx)] = self._pair_mean[np.ix_(idx, idx)]
+            job.sd[np.ix_(idx, idx)] = self._pair_sd[np.ix_(idx, idx)]
+            log.info(
+                "refit keeps the structure of subject %d (tracked in %d frames)", s, good.sum()
+            )
+        else:
+            job.frames[s] = good
+            mean, sd, count = pair_distance_stats(window[good][:, known])
             job.mean[np.ix_(known, known)] = mean
             job.sd[np.ix_(known, known)] = sd
             job.bodies.extend(known[b] for b in cluster_rigid_bodies(sd, count, p.cluster, mean))
@@ -505,6 +540,7 @@ class OnlineLabeler:
         if not job.bodies:
             return
         self._setup_bodies(job.bodies)
+        self._pair_mean, self._pair_sd = job.mean, job.sd
         self._train_mean = np.where(self._pair_valid, job.mean[self._mi, self._mj], np.nan)
         self._train_sd = np.where(self._pair_valid, job.sd[self._mi, self._mj], np.nan)
         self._body_mean = self._train_mean.copy()
@@ -517,7 +553,7 @@ class OnlineLabeler:
             self._update_template(window[t], seen_all[t])
         if p.reacquire and self._models is not None:
             # the identification models follow one subject per frame too
-            self._pending_models = (window, 0)
+            self._pending_models = (window, 0, job.frames)
         log.info("refitted on %d tracked frames: %d rigid bodies", window.shape[0], len(job.bodies))
 
     def _refit_next_model(self) -> None:
@@ -526,18 +562,22 @@ class OnlineLabeler:
         from mocaplabel.errors import TrainingError
 
         assert self._pending_models is not None and self._models is not None
-        window, k = self._pending_models
+        window, k, frames = self._pending_models
         off = self._model_offsets
         idx = np.arange(off[k], off[k + 1])
         old = self._models[k]
-        try:
-            new = fit_subject_model(window[:, idx], list(old.markers), old.name, self._rate)
-        except (TrainingError, InputError) as exc:
-            log.warning("keeping the training-window model of %s: %s", old.name, exc)
-        else:
-            self._models = (*self._models[:k], new, *self._models[k + 1 :])
-            self._findable_ = None
-        self._pending_models = (window, k + 1) if k + 1 < len(self._models) else None
+        good = frames.get(int(self._subject_of[idx[0]]))
+        if good is not None:  # a subject whose structure the refit kept keeps its model too
+            try:
+                new = fit_subject_model(
+                    window[good][:, idx], list(old.markers), old.name, self._rate
+                )
+            except (TrainingError, InputError) as exc:
+                log.warning("keeping the training-window model of %s: %s", old.name, exc)
+            else:
+                self._models = (*self._models[:k], new, *self._models[k + 1 :])
+                self._findable_ = None
+        self._pending_models = (window, k + 1, frames) if k + 1 < len(self._models) else None
 
     def _window_models(self, window: FloatArray) -> tuple[SubjectModel, ...] | None:
         """Subject models fitted to the training window, so lost markers can be found again."""
@@ -620,20 +660,22 @@ class OnlineLabeler:
         assert models is not None
         stale = (~kal.alive | (self._unseen + 1 >= p.reacquire_frames)) & self._findable()
         lost = (assign < 0) & stale
-        if not stale.any() or pts.shape[0] == 0:
+        free = self._findable() & (assign < 0)
+        if not (stale.any() or free.any()) or pts.shape[0] == 0:
             return
         off = self._model_offsets
         findable = self._findable()
         n_models = len(models)
         # a subject that lost most of its markers is identified afresh, its remaining labels
         # included (they may be wrong: points of a returning subject taken one by one)
-        whole = np.array(
-            [
-                stale[off[k] : off[k + 1]].sum()
-                >= p.reidentify_fraction * max(1, findable[off[k] : off[k + 1]].sum())
-                for k in range(n_models)
-            ]
-        )
+        # (stale markers, or markers without a point this frame: a subject that lost its
+        # markers in a fast move may take a few wrong points, so no marker stays unseen long)
+        n_find = np.add.reduceat(findable.astype(np.intp), off[:-1])
+        n_stale = np.add.reduceat(stale.astype(np.intp), off[:-1])
+        n_free = np.add.reduceat(free.astype(np.intp), off[:-1])
+        if not p.reidentify_free:
+            n_free = n_stale
+        whole = np.maximum(n_stale, n_free) >= p.reidentify_fraction * np.maximum(1, n_find)
         if not whole.any() and self._frame - self._last_identify < p.identify_every:
             return
         self._last_identify = self._frame
@@ -680,6 +722,69 @@ class OnlineLabeler:
         order = has[np.lexsort((~fresh[has], assign[has]))]
         dup = np.concatenate([[False], assign[order][1:] == assign[order][:-1]])
         assign[order[dup]] = -1
+
+    def _adopt_orphans(self, pts: FloatArray, assign: IntArray) -> None:
+        """Label markers in no rigid body (never tracked in training) from a sibling subject.
+
+        A marker absent from the labeled first frame and the training window has no ``D``/``A``
+        of its own. Another subject wearing the same marker set has it in a body: that subject's
+        pose of the marker and its body-mates this frame, scaled to this subject and fitted
+        (Kabsch) to the mates measured here, says roughly where the marker should be (people
+        and marker placements differ, so the gate is wide). The free point nearest that
+        estimate, within ``orphan_gate_mm``, whose distances to the mates hold (within
+        ``orphan_tol_mm``) for ``orphan_frames`` frames in a row, is the marker (in place on
+        ``assign``); a ghost does not stay put on a body. The refit then clusters it into the
+        subject's bodies.
+        """
+        p = self.params
+        o = self._orphans
+        assert o is not None
+        got = assign >= 0
+        todo = ~got[o.marker] & got[o.donor]
+        mates = o.mates  # (B, k) markers of this subject, -1 padding
+        has = (mates >= 0) & got[np.maximum(mates, 0)] & got[o.donor_mates]
+        src = pts[np.maximum(assign[o.donor_mates], 0)]  # the sibling's pose this frame
+        src_v = pts[np.maximum(assign[o.donor], 0)]
+        ok = todo & (has.sum(axis=1) >= 3)
+        free = np.ones(pts.shape[0], dtype=bool)
+        free[assign[assign >= 0]] = False
+        streak = np.where(ok, o.streak, 0)
+        if ok.any() and free.any():
+            r = np.flatnonzero(ok)
+            w = has[r].astype(np.float64)
+            dst = np.where(has[r][:, :, None], pts[assign[np.maximum(mates[r], 0)]], 0.0)
+            sv = np.where(has[r][:, :, None], src[r], 0.0)
+            cs = (w[:, :, None] * sv).sum(axis=1) / w.sum(axis=1)[:, None]
+            cd = (w[:, :, None] * dst).sum(axis=1) / w.sum(axis=1)[:, None]
+            spread_s = np.sqrt((w * ((sv - cs[:, None]) ** 2).sum(axis=2)).sum(axis=1))
+            spread_d = np.sqrt((w * ((dst - cd[:, None]) ** 2).sum(axis=2)).sum(axis=1))
+            scale = spread_d / np.maximum(spread_s, 1e-9)  # people differ in size
+            scaled = cs[:, None] + scale[:, None, None] * (sv - cs[:, None])
+            rot, t = kabsch(scaled, dst, w)
+            v = cs + scale[:, None] * (src_v[r] - cs)
+            est = np.einsum("bij,bj->bi", rot, v) + t
+            fidx = np.flatnonzero(free)
+            d2 = ((est[:, None, :] - pts[fidx][None]) ** 2).sum(axis=2)
+            near = np.argmin(d2, axis=1)
+            hit = d2[np.arange(r.size), near] <= p.orphan_gate_mm**2
+            cand = fidx[near]
+            dist = np.linalg.norm(pts[cand][:, None, :] - dst, axis=2)  # to each mate
+            last = o.dist[r]
+            both = has[r] & np.isfinite(last)
+            held = np.where(both, np.abs(dist - np.nan_to_num(last)) <= p.orphan_tol_mm, True)
+            held = held.all(axis=1) & (both.sum(axis=1) >= 3)
+            streak[r] = np.where(hit, np.where(held, o.streak[r] + 1, 1), 0)
+            o.dist[r] = np.where(hit[:, None] & has[r], dist, np.nan)
+            sure = hit & (streak[r] >= p.orphan_frames)
+            take, pick = o.marker[r[sure]], cand[sure]
+            order = np.argsort(-streak[r[sure]], kind="stable")  # the longest streak first
+            take, pick = take[order], pick[order]
+            _, first_m = np.unique(take, return_index=True)
+            take, pick = take[first_m], pick[first_m]
+            _, first_p = np.unique(pick, return_index=True)  # one point, one marker
+            assign[take[first_p]] = pick[first_p]
+        o.dist[~ok] = np.nan
+        o.streak[:] = streak
 
     def _adapt_noise(self, kal: KalmanBank, measured: npt.NDArray[np.bool_], y: FloatArray) -> None:
         """Covariance matching: scale each marker's ``q`` until its innovations fit ``S``.
@@ -755,6 +860,8 @@ class OnlineLabeler:
             if p.suspect_frames > 0 and (self._refits > 0 or self._from_models):
                 self._check_bodies(pts, assign)
             self._reacquire(pts, assign, kal)
+        if p.orphan_frames > 0 and self._orphans is not None:
+            self._adopt_orphans(pts, assign)
         measured = assign >= 0
 
         # 3. recovery of markers left without a point
@@ -875,6 +982,71 @@ class _Refit:
     mean: FloatArray
     sd: FloatArray
     next_subject: int = 0
+    frames: dict[int, npt.NDArray[np.bool_]] = field(default_factory=dict)
+
+
+@dataclass
+class _Orphans:
+    """Markers in no rigid body, each with a sibling subject that has the same marker.
+
+    ``marker``: the orphans ``(B,)`` (one row per sibling); ``donor``: the sibling's marker of
+    the same name; ``mates``: this subject's markers that share a body with the donor marker in
+    the sibling ``(B, k)`` (-1 padding), ``donor_mates``: the sibling's markers of those names;
+    ``streak``, ``dist``: frames in a row a candidate point kept its distances to the mates,
+    and those distances.
+    """
+
+    marker: IntArray
+    donor: IntArray
+    mates: IntArray
+    donor_mates: IntArray
+    streak: IntArray
+    dist: FloatArray
+
+
+def _orphan_table(
+    bodies: list[IntArray], labels: Sequence[str], subject_of: IntArray
+) -> _Orphans | None:
+    """The :class:`_Orphans` of a structure (None when no marker outside a body has a sibling)."""
+    n = len(labels)
+    in_body = np.zeros(n, dtype=bool)
+    for b in bodies:
+        in_body[b] = True
+    if in_body.all():
+        return None
+    names = [x.partition(":")[2] or x for x in labels]
+    where = {(int(subject_of[i]), names[i]): i for i in range(n)}
+    rows: list[tuple[int, int, list[int], list[int]]] = []
+    for u in np.flatnonzero(~in_body):
+        s = int(subject_of[u])
+        for d in np.unique(subject_of):
+            v = where.get((int(d), names[u]))
+            if d == s or v is None or not in_body[v]:
+                continue
+            near = np.unique(np.concatenate([b for b in bodies if v in b]))
+            pairs = [
+                (where[(s, names[m])], int(m))
+                for m in near
+                if m != v and (s, names[m]) in where and in_body[where[(s, names[m])]]
+            ]
+            if len(pairs) >= 3:
+                rows.append((int(u), v, [a for a, _ in pairs], [c for _, c in pairs]))
+    if not rows:
+        return None
+    k = max(len(r[2]) for r in rows)
+    mates = np.full((len(rows), k), -1, dtype=np.intp)
+    donor_mates = np.zeros((len(rows), k), dtype=np.intp)
+    for i, r in enumerate(rows):
+        mates[i, : len(r[2])] = r[2]
+        donor_mates[i, : len(r[3])] = r[3]
+    return _Orphans(
+        marker=np.array([r[0] for r in rows], dtype=np.intp),
+        donor=np.array([r[1] for r in rows], dtype=np.intp),
+        mates=mates,
+        donor_mates=donor_mates,
+        streak=np.zeros(len(rows), dtype=np.intp),
+        dist=np.full((len(rows), k), np.nan),
+    )
 
 
 def _repair(assign: IntArray, cand: IntArray, cm2: FloatArray, far: float, near: float) -> None:
