@@ -240,22 +240,23 @@ def test_marker_absent_from_first_frame_and_training_is_acquired_from_a_sibling(
 
 
 def test_subject_that_outruns_its_filters_is_identified_again_at_once() -> None:
-    """A subject jumps 500 mm in one frame (as in a fast move at a low rate): its markers take no
+    """A subject jumps 200 mm in one frame (as in a fast move at a low rate): its markers take no
     point, or a few wrong ones, so none stays unseen long; it is identified afresh that frame
-    because most of its markers have no point (counting only unseen ones, it is not)."""
+    because most of its markers have no point, or none of its bodies has (counting only the
+    markers unseen for ``reacquire_frames``, it is not)."""
     scene = synthetic_scene(2, n_frames=400, seed=1)
     name = scene.labels[-1].split(":")[0]
     second = np.array([i for i, x in enumerate(scene.labels) if x.startswith(name + ":")])
     jump = 250
     shares = {}
     for free in (True, False):
-        lab = OnlineLabeler(OnlineParams(reidentify_free=free))
+        lab = OnlineLabeler(OnlineParams(reidentify_free=free, reacquire_bodies=free))
         lab.start(scene.labels, scene.first_frame(), scene.rate)
         share = []
         for t in range(1, jump + 6):
             pts, truth = scene.frame(t).copy(), scene.frame_truth(t)
             if t >= jump:
-                pts[(truth >= 0) & np.isin(truth, second), 2] += 500.0
+                pts[(truth >= 0) & np.isin(truth, second), 2] += 200.0
             r = lab.label(pts)
             if t >= jump:
                 visible = np.isin(second, truth)
@@ -289,3 +290,61 @@ def test_refit_keeps_the_structure_of_a_subject_away_during_its_window() -> None
     after = sorted(b.tolist() for b in lab.bodies_ or [] if away[b].all())
     assert before and after == before
     assert np.mean(share) >= 0.8  # most of it (its right arm is often placed wrong on return)
+
+
+def test_a_body_that_outran_its_filters_is_looked_for_at_once() -> None:
+    """A hand jumps 60 mm while its forearm is hidden: none of its markers has a point, so it is
+    identified again the next frame instead of after ``reacquire_frames`` (off: still lost)."""
+    scene = synthetic_scene(2, n_frames=400, seed=1)
+    hand = np.array([scene.labels.index(f"Ada:{m}") for m in ("LWRA", "LWRB", "LFIN")])
+    arm = np.array([scene.labels.index(f"Ada:{m}") for m in ("LUPA", "LELB", "LFRM")])
+    found = {}
+    for on in (True, False):
+        lab = OnlineLabeler(OnlineParams(reacquire_bodies=on))
+        lab.start(scene.labels, scene.first_frame(), scene.rate)
+        held = []
+        for t in range(1, 262):
+            pts, truth = scene.frame(t).copy(), scene.frame_truth(t)
+            if t >= 250:
+                pts[np.isin(truth, hand), 0] += 60.0
+                keep = ~np.isin(truth, arm)
+                pts, truth = pts[keep], truth[keep]
+            r = lab.label(pts)
+            if t > 250:
+                visible = np.isin(hand, truth)
+                held.append(float(_hits(truth, r.point_index, hand)[visible].mean()))
+        assert lab.bodies_ is not None and any(set(hand) <= set(b.tolist()) for b in lab.bodies_)
+        found[on] = held
+    assert min(found[True]) >= 0.6
+    assert np.mean(found[False]) < 0.5
+
+
+def test_reidentification_does_not_take_a_look_alikes_points() -> None:
+    """Two instances of one person (same body, same motion, 600 mm apart) both lose 40 % of their
+    markers for 10 frames and are identified afresh: a finding far from where a subject's
+    markers were a moment ago is refused, so no label moves to the twin (without it, some do)."""
+    scene = synthetic_scene(1, n_frames=400, seed=4, ghost_rate=0.0, occlusion_fraction=0.0)
+    m = scene.n_markers
+    labels = list(scene.labels) + [x.replace("Ada:", "Twin:") for x in scene.labels]
+    off = np.array([600.0, 0.0, 0.0])
+    hidden = np.random.default_rng(0).choice(m, size=int(0.4 * m), replace=False)
+    swapped = {}
+    for near in (300.0, 0.0):
+        lab = OnlineLabeler(OnlineParams(reidentify_near_mm=near))
+        lab.start(labels, np.concatenate([scene.first_frame(), scene.first_frame() + off]), 120.0)
+        swapped[near] = 0
+        for t in range(1, scene.n_frames):
+            p, tr = scene.frame(t), scene.frame_truth(t)
+            pts = np.concatenate([p, p + off])
+            truth = np.concatenate([tr, np.where(tr >= 0, tr + m, tr)])
+            if 200 <= t < 210:
+                keep = ~np.isin(truth % m, hidden)
+                pts, truth = pts[keep], truth[keep]
+            r = lab.label(pts)
+            own = np.full(2 * m, -2)
+            real = np.flatnonzero(truth >= 0)
+            own[truth[real]] = real
+            twin = np.concatenate([own[m:], own[:m]])  # each marker's twin's point
+            swapped[near] += int(np.sum((r.point_index >= 0) & (r.point_index == twin)))
+    assert swapped[300.0] == 0
+    assert swapped[0.0] > 0

@@ -73,8 +73,7 @@ class OnlineParams:
     ``"displacement"``. ``predict_frames``: frames a marker with no visible body-mate is
     still reported from its Kalman prediction. ``velocity_decay``: per-frame velocity factor of
     unseen markers. ``validate_z``: first-frame validation threshold (deviations).
-    ``max_training_windows``: windows tried before training accepts a flagged one (a flagged
-    window is extended by ``train_frames`` more frames, not replaced).
+    ``max_training_windows``: windows tried before training accepts a flagged one.
     ``bootstrap_gate_mm``: gate of the closest-point bootstrap; ``bootstrap_predict``: match
     to each marker's constant-velocity prediction instead of its last position.
     ``repair_far_chi2``, ``repair_near_chi2``: after Algorithm 1, a marker holding a point outside
@@ -101,7 +100,16 @@ class OnlineParams:
     its remaining labels are replaced when identification finds ``reidentify_min_markers``;
     lost counts the stale markers, or with ``reidentify_free`` the markers without a point this
     frame if more: a subject that outran its filters in a fast move takes a few wrong points
-    and sees its markers come and go, so few stay unseen for ``reacquire_frames``);
+    and sees its markers come and go, so few stay unseen for ``reacquire_frames``;
+    when the subject still has at least half its markers labeled, a finding whose points lie a
+    median of more than ``reidentify_near_mm`` from the points those markers hold is refused:
+    it is a look-alike, another instance of the same person). ``reacquire_bodies``: a marker
+    none of whose bodies has a point this frame (a hand that outran its filters with all its
+    body-mates) is looked for at once, and taken only within ``reacquire_near_mm`` of its
+    prediction. ``orphan_frames``, ``orphan_gate_mm``, ``orphan_tol_mm``: a marker in no body
+    (never tracked in training) is acquired from a sibling subject with the same marker set
+    (see :meth:`OnlineLabeler._adopt_orphans`; 0 frames disables). ``extend_window``: a flagged
+    training window is extended by ``train_frames`` frames instead of replaced.
     ``identify``: its parameters. ``suspect_frames``: frames in a row a body may disagree with
     the trained structure (most of its measured pairs off ``D`` by more than
     ``suspect_tol_sd·A + suspect_tol_mm``) before its labels are dropped and re-identified (0
@@ -153,6 +161,9 @@ class OnlineParams:
     suspect_tol_mm: float = 8.0
     reidentify_min_markers: int = 6
     reidentify_free: bool = True
+    reacquire_bodies: bool = True
+    reacquire_near_mm: float = 150.0
+    reidentify_near_mm: float = 100.0
     orphan_frames: int = 5
     extend_window: bool = False
     orphan_gate_mm: float = 250.0
@@ -659,6 +670,20 @@ class OnlineLabeler:
         models = self._models
         assert models is not None
         stale = (~kal.alive | (self._unseen + 1 >= p.reacquire_frames)) & self._findable()
+        if p.reacquire_bodies:
+            # a marker none of whose bodies has a point this frame (a hand that outran its
+            # filters with all its body-mates) is looked for at once, not in 10 frames
+            table = self._bodyset.markers
+            held = assign[np.maximum(table, 0)] >= 0
+            alone = ~np.any((table >= 0) & held, axis=1)  # bodies with no point this frame
+            orphaned = np.zeros(len(self._labels), dtype=bool)
+            orphaned[table[alone][table[alone] >= 0]] = True
+            with_mate = np.zeros(len(self._labels), dtype=bool)
+            with_mate[table[~alone][table[~alone] >= 0]] = True
+            recent = orphaned & ~with_mate & (assign < 0) & self._findable() & ~stale
+            stale |= recent
+        else:
+            recent = np.zeros(len(self._labels), dtype=bool)
         lost = (assign < 0) & stale
         free = self._findable() & (assign < 0)
         if not (stale.any() or free.any()) or pts.shape[0] == 0:
@@ -704,13 +729,26 @@ class OnlineLabeler:
             if whole[k]:
                 if found.n_found < p.reidentify_min_markers:
                     continue
+                # a subject still mostly labeled says where it is: a finding away from its
+                # points is a look-alike (another instance of the same person)
                 old = assign[block].copy()
+                both = (old >= 0) & (found.assign >= 0)
+                mostly = 2 * (old >= 0).sum() >= findable[block].sum()
+                if p.reidentify_near_mm > 0 and mostly and both.sum() >= 3:
+                    d = np.linalg.norm(pts[found.assign[both]] - pts[old[both]], axis=1)
+                    if np.median(d) > p.reidentify_near_mm:
+                        continue
                 assign[block] = found.assign
                 changed = off[k] + np.flatnonzero((found.assign >= 0) & (found.assign != old))
                 kal.alive[changed] = False
                 fresh[changed] = True
                 continue
             got = (found.assign >= 0) & want
+            # a marker lost only this frame is still near its prediction (not a look-alike's)
+            near = recent[block] & got
+            if near.any():
+                d = np.linalg.norm(pts[found.assign[near]] - kal.pos[block][near], axis=1)
+                got[np.flatnonzero(near)[d > p.reacquire_near_mm]] = False
             idx = off[k] + np.flatnonzero(got)
             if idx.size:
                 assign[idx] = found.assign[got]
