@@ -59,6 +59,23 @@ def test_chain_ranges_option() -> None:
     assert np.array_equal(found.assign, where)
 
 
+def test_relaxed_pass_finds_a_marker_placed_again_off_the_model() -> None:
+    """A marker re-placed 15 mm off where the model learned it (another session) breaks its
+    3-marker body in the main pass; the relaxed pass, anchored on the markers found, allows
+    ``relaxed_tol_mm`` and finds it (with the main pass's 6 mm it stays unfound)."""
+    model = ada()
+    x = ada_recording()[300].copy()
+    m = model.markers.index("LELB")
+    out = x[m] - np.nanmean(x, axis=0)
+    x[m] += 15.0 * out / np.linalg.norm(out)
+    pts, where = shuffled(x, 5)
+    for tol, found in ((16.0, True), (6.0, False)):
+        got = identify([model], pts, params=IdentifyParams(relaxed_tol_mm=tol)).subjects[0]
+        others = np.arange(model.n_markers) != m
+        assert np.array_equal(got.assign[others], where[others])
+        assert (got.assign[m] == where[m]) == found
+
+
 def test_missing_markers_and_ghosts() -> None:
     """Hidden markers are left unassigned; ghosts near the body are not taken."""
     model = ada()

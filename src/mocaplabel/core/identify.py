@@ -98,13 +98,14 @@ class IdentifyParams:
     motion-independent upper bounds (the shortest chain of rigid links, no lower bound): better
     on motions unlike the training one, worse among look-alike people (off by default).
     ``relaxed_pass``: after the main pass, look again for the bodies still missing of each found
-    subject with ``chain_ranges``, anchored on the markers found (tracked neighbours keep
-    look-alikes apart). ``settled_score``: a hypothesis scoring at least this that matched
-    every body with a usable match is settled: the later seeds it already holds are not grown
-    (they would mostly grow it again). ``retry_score``, ``retry_seeds``: a subject looked for
-    alone from nothing (the others known or excluded) whose best accepted hypothesis scores
-    below ``retry_score`` is grown from up to ``retry_seeds`` seeds (a motion unlike the
-    training one makes the greedy growth err more; more seeds, more chances; 0 disables).
+    subject with ``chain_ranges`` and ``tol_mm`` raised to ``relaxed_tol_mm``, anchored on the
+    markers found (tracked neighbours keep look-alikes apart; markers placed again for another
+    session sit a few tens of millimetres off the model's ``D``). ``settled_score``: a hypothesis
+    scoring at least this that matched every body with a usable match is settled: the later seeds it
+    already holds are not grown (they would mostly grow it again). ``retry_score``, ``retry_seeds``:
+    a subject looked for alone from nothing (the others known or excluded) whose best accepted
+    hypothesis scores below ``retry_score`` is grown from up to ``retry_seeds`` seeds (a motion
+    unlike the training one makes the greedy growth err more; more seeds, more chances; 0 disables).
     """
 
     tol_sd: float = 3.0
@@ -128,6 +129,7 @@ class IdentifyParams:
     strong_score: float = 0.7
     chain_ranges: bool = False
     relaxed_pass: bool = True
+    relaxed_tol_mm: float = 16.0
     fill_min_mates: int = 2
     settled_score: float = 0.6
     retry_score: float = 0.6
@@ -1423,7 +1425,9 @@ def identify(
     # 5. bodies still missing: a relaxed pass (motion-independent ranges) anchored on the
     # markers found, for motions unlike the training one
     if p.relaxed_pass:
-        relaxed = dataclasses.replace(p, chain_ranges=True, relaxed_pass=False)
+        relaxed = dataclasses.replace(
+            p, chain_ranges=True, relaxed_pass=False, tol_mm=max(p.tol_mm, p.relaxed_tol_mm)
+        )
         for k, h in chosen.items():
             # markers of the bodies not matched (a matched body's absent marker was looked for
             # with the same body distances already, and by the fill)

@@ -110,6 +110,9 @@ class OnlineParams:
     (never tracked in training) is acquired from a sibling subject with the same marker set
     (see :meth:`OnlineLabeler._adopt_orphans`; 0 frames disables). ``extend_window``: a flagged
     training window is extended by ``train_frames`` frames instead of replaced.
+    ``placement_sd_mm``: started from models, added in quadrature to each model ``A`` until the
+    sliding window has measured the pair (markers are placed again for every session; off by
+    default: +0.1 points across takes, -0.4 at 60 Hz with models of the same take).
     ``identify``: its parameters. ``suspect_frames``: frames in a row a body may disagree with
     the trained structure (most of its measured pairs off ``D`` by more than
     ``suspect_tol_sd·A + suspect_tol_mm``) before its labels are dropped and re-identified (0
@@ -164,6 +167,7 @@ class OnlineParams:
     reacquire_bodies: bool = True
     reacquire_near_mm: float = 150.0
     reidentify_near_mm: float = 100.0
+    placement_sd_mm: float = 0.0
     orphan_frames: int = 5
     extend_window: bool = False
     orphan_gate_mm: float = 250.0
@@ -265,6 +269,10 @@ class OnlineLabeler:
         self._pair_mean, self._pair_sd = mean_all, sd_all
         self._train_mean = np.where(self._pair_valid, mean_all[self._mi, self._mj], np.nan)
         self._train_sd = np.where(self._pair_valid, sd_all[self._mi, self._mj], np.nan)
+        if self.params.placement_sd_mm > 0:
+            # markers are placed again for every session: a model's D is right only to within
+            # a few millimetres until the sliding window has measured this session's (Eq. 2)
+            self._train_sd = np.hypot(self._train_sd, self.params.placement_sd_mm)
         self._body_mean = self._train_mean.copy()
         self._body_sd = self._train_sd.copy()
         q = np.concatenate([m.process_noise for m in models]) * self.params.accel_inflation
