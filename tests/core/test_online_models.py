@@ -97,3 +97,34 @@ def test_model_start_errors() -> None:
         lab.start_models([model], 0.0)
     lab.start_models(model.instances(2), 120.0)
     assert len(lab.labels) == 2 * model.n_markers
+
+
+def test_a_hand_on_the_neighbours_hand_is_dropped_by_its_links(scene: Scene) -> None:
+    """A hand labeled on another person's hand is internally right (hands look alike) and, with
+    the elbow hidden, no body of its own arm has two measured pairs; but its rigid links to its
+    own forearm break: the consistency check drops it after ``suspect_frames`` frames (without
+    links it keeps the wrong points)."""
+    from mocaplabel.core.online import OnlineParams
+
+    names = list(dict.fromkeys(label.partition(":")[0] for label in scene.labels))
+    hand = ("LWRA", "LWRB", "LFIN")
+    mine = np.array([scene.labels.index(f"{names[0]}:{m}") for m in hand])
+    theirs = np.array([scene.labels.index(f"{names[1]}:{m}") for m in hand])
+    kept = {}
+    for link in (15.0, 0.0):
+        lab = OnlineLabeler(OnlineParams(link_sd_mm=link))
+        lab.start_models(scene_models(scene), scene.rate)
+        for t in range(1, 60):
+            lab.label(scene.frame(t))
+        for t in range(60, 60 + lab.params.suspect_frames):
+            pts, truth = scene.frame(t), scene.frame_truth(t)
+            own = np.full(scene.n_markers, -1)
+            real = np.flatnonzero(truth >= 0)
+            own[truth[real]] = real
+            assign = own.copy()
+            assign[mine] = own[theirs]  # the first subject's hand on the second's
+            assign[theirs] = -1
+            assign[scene.labels.index(f"{names[0]}:LELB")] = -1  # its forearm body keeps one pair
+            lab._check_bodies(pts, assign)
+        kept[link] = bool(np.all(assign[mine] == own[theirs]))
+    assert kept == {15.0: False, 0.0: True}

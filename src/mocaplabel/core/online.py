@@ -110,6 +110,9 @@ class OnlineParams:
     (never tracked in training) is acquired from a sibling subject with the same marker set
     (see :meth:`OnlineLabeler._adopt_orphans`; 0 frames disables). ``extend_window``: a flagged
     training window is extended by ``train_frames`` frames instead of replaced.
+    ``link_sd_mm``, ``link_margin_mm``: started from models, the consistency check also tests
+    each body's links, the pairs to the rest of its subject with model ``A`` at most
+    ``link_sd_mm``, against ``suspect_tol_sd·A + suspect_tol_mm + link_margin_mm`` (0 disables).
     ``placement_sd_mm``: started from models, added in quadrature to each model ``A`` until the
     sliding window has measured the pair (markers are placed again for every session; off by
     default: +0.1 points across takes, -0.4 at 60 Hz with models of the same take).
@@ -168,6 +171,8 @@ class OnlineParams:
     reacquire_near_mm: float = 150.0
     reidentify_near_mm: float = 100.0
     placement_sd_mm: float = 0.0
+    link_sd_mm: float = 15.0
+    link_margin_mm: float = 20.0
     orphan_frames: int = 5
     extend_window: bool = False
     orphan_gate_mm: float = 250.0
@@ -449,6 +454,7 @@ class OnlineLabeler:
         self._template = np.full((*bs.markers.shape, 3), np.nan)
         self._bad_frames = np.zeros(bs.markers.shape[0], dtype=np.intp)
         self._orphans = _orphan_table(bodies, self._labels, self._subject_of)
+        self._links: tuple[IntArray, IntArray, IntArray, FloatArray, FloatArray] | None = None
 
     def _start_motion(self, pos: FloatArray, vel: FloatArray, q: FloatArray) -> None:
         """One Kalman filter per marker (Eq. 3-4); NaN rows start when first measured."""
@@ -642,6 +648,19 @@ class OnlineLabeler:
         off = both & (np.abs(d - np.nan_to_num(self._train_mean, nan=0.0)) > tol)
         n_both = both.sum(axis=1)
         bad = (n_both >= 2) & (2 * off.sum(axis=1) > n_both)
+        if p.link_sd_mm > 0 and self._from_models:
+            # links: pairs from a body's markers to the rest of its subject that were rigid in
+            # the model's training; a body whose links mostly break sits on someone else (a hand
+            # that looks like the neighbour's hand it took). Not in first-frame mode: seconds of
+            # tracked motion make links look more rigid than they are (-2 points at 120 Hz)
+            lb, li, lj, ld, ltol = self._link_table()
+            ok = has[li] & has[lj]
+            dl = np.linalg.norm(
+                pts[np.maximum(assign[li], 0)] - pts[np.maximum(assign[lj], 0)], axis=1
+            )
+            n_link = np.bincount(lb[ok], minlength=len(bad))
+            n_off = np.bincount(lb[ok & (np.abs(dl - ld) > ltol)], minlength=len(bad))
+            bad |= (n_link >= 2) & (2 * n_off > n_link)
         self._bad_frames = np.where(bad, self._bad_frames + 1, 0)
         hit = self._bad_frames >= p.suspect_frames
         if not hit.any():
@@ -654,6 +673,25 @@ class OnlineLabeler:
         self._bad_frames[touching] = 0
         assign[drop] = -1
         self._unseen[drop] = np.maximum(self._unseen[drop], p.reacquire_frames)
+
+    def _link_table(self) -> tuple[IntArray, IntArray, IntArray, FloatArray, FloatArray]:
+        """Per body, its rigid links to the rest of its subject: ``(body, i, j, D, tol)``."""
+        if self._links is None:
+            p = self.params
+            rows: list[tuple[int, int, int]] = []
+            for b, body in enumerate(self.bodies_ or []):
+                s = self._subject_of[body[0]]
+                others = np.flatnonzero(self._subject_of == s)
+                others = others[~np.isin(others, body)]
+                sd = self._pair_sd[np.ix_(body, others)]
+                ii, jj = np.nonzero(np.isfinite(sd) & (sd <= p.link_sd_mm))
+                rows.extend((b, int(body[i]), int(others[j])) for i, j in zip(ii, jj, strict=True))
+            arr = np.array(rows, dtype=np.intp).reshape(-1, 3)
+            lb, li, lj = arr[:, 0], arr[:, 1], arr[:, 2]
+            ld = self._pair_mean[li, lj]
+            ltol = p.suspect_tol_sd * self._pair_sd[li, lj] + p.suspect_tol_mm + p.link_margin_mm
+            self._links = (lb, li, lj, ld, ltol)
+        return self._links
 
     def _findable(self) -> npt.NDArray[np.bool_]:
         """Markers in some body of their subject model (the only ones identification finds)."""
