@@ -411,8 +411,9 @@ class OnlineLabeler:
         if not report.ok and self._windows_tried < p.max_training_windows:
             for msg in report.problems:
                 log.warning("training window %d rejected: %s", self._windows_tried, msg)
-            # the window is extended, not replaced: a longer stretch of motion tells rigid pairs
-            # from pairs that only held still, and the labeled first frame stays in it
+            # the next window replaces this one (the paper's rule), or, with extend_window, is
+            # added to it: a longer stretch of motion tells rigid pairs from pairs that only held
+            # still (it helped CMU/HDM05 at 30 Hz and hurt clouthier62, so it is off)
             if p.extend_window:
                 self._train_need = len(self._train_buf) + p.train_frames
             else:
@@ -747,7 +748,9 @@ class OnlineLabeler:
         if not p.reidentify_free:
             n_free = n_stale
         whole = np.maximum(n_stale, n_free) >= p.reidentify_fraction * np.maximum(1, n_find)
-        if not whole.any() and self._frame - self._last_identify < p.identify_every:
+        if not whole.any() and (
+            self._frame - self._last_identify < p.identify_every or not lost.any()
+        ):
             return
         self._last_identify = self._frame
         have = assign >= 0
