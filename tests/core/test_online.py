@@ -348,3 +348,18 @@ def test_reidentification_does_not_take_a_look_alikes_points() -> None:
             swapped[near] += int(np.sum((r.point_index >= 0) & (r.point_index == twin)))
     assert swapped[300.0] == 0
     assert swapped[0.0] > 0
+
+
+def test_bootstrap_lasts_at_most_train_max_seconds() -> None:
+    """At 30 Hz closest point errs sooner: the 50-frame bootstrap is capped at 0.84 s (25 frames);
+    at 120 Hz it keeps the paper's 50, and a cap of 0 restores 50 at any rate."""
+    scene = synthetic_scene(1, n_frames=800, downsample=4, seed=1)
+    assert scene.rate == 30.0
+    for params, frames in ((OnlineParams(), 25), (OnlineParams(train_max_seconds=0.0), 50)):
+        lab = OnlineLabeler(params)
+        lab.start(scene.labels, scene.first_frame(), scene.rate)
+        for t in range(1, frames - 1):
+            lab.label(scene.frame(t))
+        assert not lab.trained
+        lab.label(scene.frame(frames - 1))
+        assert lab.trained

@@ -62,8 +62,11 @@ RECOVERY_METHODS = ("rigid", "displacement")
 class OnlineParams:
     """Hyperparameters of the online labeler (defaults are what `mocaplabel label` uses).
 
-    ``train_frames``: closest-point frames the models are trained on (the paper's 50).
-    ``window``: frames of the sliding window of Eq. 1-2 (default: ``train_frames``).
+    ``train_frames``: closest-point frames the models are trained on (the paper's 50), at most
+    ``train_max_seconds`` of them (0: no cap; 0.84 s keeps 50 at 60 and 120 Hz and makes 25 at
+    30 Hz, where closest point errs sooner: CMU/HDM05 89.3 → 93.0 %, vicon53 61.1 → 64.5 %,
+    clouthier62 82.3 → 82.6 %). ``window``: frames of the sliding window of Eq. 1-2 (default:
+    the training frames).
     ``candidates``: ``K``, the best candidates kept per marker. ``gate_chi2``: squared
     Mahalanobis gate (3 degrees of freedom). ``measurement_sd_mm``: ``R`` of Eq. 4.
     ``recovered_sd_mm``: ``R`` for recovered positions fed back to the filters.
@@ -128,6 +131,7 @@ class OnlineParams:
     """
 
     train_frames: int = 50
+    train_max_seconds: float = 0.84
     window: int | None = None
     candidates: int = 4
     gate_chi2: float = 25.0
@@ -231,6 +235,7 @@ class OnlineLabeler:
         index = {name: i for i, name in enumerate(dict.fromkeys(subject_names))}
         self._subject_of = np.array([index[n] for n in subject_names], dtype=np.intp)
         self._rate = float(rate)
+        self._set_train_frames()
         self._first = first.copy()
         self._first[~np.all(np.isfinite(first), axis=1)] = np.nan
         self._boot = ClosestPointLabeler(self.params.bootstrap_gate_mm)
@@ -260,6 +265,7 @@ class OnlineLabeler:
         self._model_offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
         self._subject_of = np.repeat(np.arange(len(models)), sizes).astype(np.intp)
         self._rate = float(rate)
+        self._set_train_frames()
         n = len(self._labels)
         mean_all = np.full((n, n), np.nan)
         sd_all = np.full((n, n), np.nan)
@@ -350,6 +356,15 @@ class OnlineLabeler:
         self._refits = 0
         self._from_models = False
 
+    def _set_train_frames(self) -> None:
+        """Frames of closest-point bootstrap: ``train_frames``, at most ``train_max_seconds``."""
+        p = self.params
+        n = p.train_frames
+        if p.train_max_seconds > 0:
+            n = min(n, max(3, round(p.train_max_seconds * self._rate)))
+        self._train_n = n
+        self._train_need = n
+
     def _bootstrap(self, pts: FloatArray) -> FrameResult:
         # Closest point to a constant-velocity prediction rather than to the last position: the
         # paper's rule, made usable at 30-60 Hz where a hand moves 50-100 mm between frames.
@@ -371,7 +386,7 @@ class OnlineLabeler:
     def _train(self, window: FloatArray) -> None:
         p = self.params
         bodies, untracked_idx = train_bodies(
-            window, self._subject_of, p.cluster, min_frames=max(3, p.train_frames // 5)
+            window, self._subject_of, p.cluster, min_frames=max(3, self._train_n // 5)
         )
         untracked = [self._labels[i] for i in untracked_idx]
         if not bodies:
@@ -415,7 +430,7 @@ class OnlineLabeler:
             # added to it: a longer stretch of motion tells rigid pairs from pairs that only held
             # still (it helped CMU/HDM05 at 30 Hz and hurt clouthier62, so it is off)
             if p.extend_window:
-                self._train_need = len(self._train_buf) + p.train_frames
+                self._train_need = len(self._train_buf) + self._train_n
             else:
                 self._train_buf = [self._train_buf[-1]]
             return
@@ -435,7 +450,7 @@ class OnlineLabeler:
         self._windows_tried += 1
         log.warning("training window rejected: %s", "; ".join(report.problems))
         self._train_buf = [window[-1]]
-        self._train_need = self.params.train_frames
+        self._train_need = self._train_n
 
     def _setup_bodies(self, bodies: list[IntArray]) -> None:
         """Index tables of the rigid bodies, the sliding window and the empty recent shapes."""
@@ -450,7 +465,7 @@ class OnlineLabeler:
         flat = np.flatnonzero(self._pair_valid.ravel())
         self._flat_pairs = flat
         self._stats = SlidingPairStats(
-            mi.ravel()[flat], mj.ravel()[flat], p.window or p.train_frames
+            mi.ravel()[flat], mj.ravel()[flat], p.window or self._train_n
         )
         self._template = np.full((*bs.markers.shape, 3), np.nan)
         self._bad_frames = np.zeros(bs.markers.shape[0], dtype=np.intp)
@@ -496,7 +511,7 @@ class OnlineLabeler:
         if p.reacquire:
             self._models = self._window_models(window)
         h = round(p.refit_seconds * self._rate)
-        if h >= 2 * p.train_frames and p.refit_times > 0:
+        if h >= 2 * self._train_n and p.refit_times > 0:
             self._history = np.full((h, len(self._labels), 3), np.nan)
         log.info(
             "trained on %d frames: %d rigid bodies for %d markers",
@@ -572,7 +587,7 @@ class OnlineLabeler:
         self._body_mean = self._train_mean.copy()
         self._body_sd = self._train_sd.copy()
         seen_all = np.all(np.isfinite(window), axis=2)
-        tail = max(0, window.shape[0] - (p.window or p.train_frames))
+        tail = max(0, window.shape[0] - (p.window or self._train_n))
         for t in range(window.shape[0]):
             if t >= tail:
                 self._stats.push(np.nan_to_num(window[t]), seen_all[t])
@@ -748,11 +763,11 @@ class OnlineLabeler:
         if not p.reidentify_free:
             n_free = n_stale
         whole = np.maximum(n_stale, n_free) >= p.reidentify_fraction * np.maximum(1, n_find)
-        if not whole.any() and (
-            self._frame - self._last_identify < p.identify_every or not lost.any()
-        ):
+        if not whole.any() and self._frame - self._last_identify < p.identify_every:
             return
-        self._last_identify = self._frame
+        self._last_identify = self._frame  # the schedule runs whether or not anything is lost
+        if not whole.any() and not lost.any():
+            return
         have = assign >= 0
         in_whole = np.repeat(whole, np.diff(off))
         exclude = np.zeros(pts.shape[0], dtype=bool)
