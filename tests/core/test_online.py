@@ -330,7 +330,8 @@ def test_reidentification_does_not_take_a_look_alikes_points() -> None:
     hidden = np.random.default_rng(0).choice(m, size=int(0.4 * m), replace=False)
     swapped = {}
     for near in (300.0, 0.0):
-        lab = OnlineLabeler(OnlineParams(reidentify_near_mm=near))
+        # (both twins identified together, as without the one-subject-per-frame limit)
+        lab = OnlineLabeler(OnlineParams(reidentify_near_mm=near, reidentify_per_frame=0))
         lab.start(labels, np.concatenate([scene.first_frame(), scene.first_frame() + off]), 120.0)
         swapped[near] = 0
         for t in range(1, scene.n_frames):
@@ -363,3 +364,49 @@ def test_bootstrap_lasts_at_most_train_max_seconds() -> None:
         assert not lab.trained
         lab.label(scene.frame(frames - 1))
         assert lab.trained
+
+
+def test_at_most_one_subject_is_identified_afresh_per_frame(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Two subjects hidden for a second come back together: identification from nothing (tens
+    of ms each) runs for one subject per frame, the one that waited longest first; both are
+    labeled again within a few frames (started from models)."""
+    import mocaplabel.core.identify as ident
+    from mocaplabel.core.model import fit_subject_model
+
+    scene = synthetic_scene(2, n_frames=500, seed=2)
+    names = list(dict.fromkeys(x.partition(":")[0] for x in scene.labels))
+    models = []
+    for name in names:
+        idx = [i for i, x in enumerate(scene.labels) if x.startswith(name + ":")]
+        markers = [scene.labels[i].partition(":")[2] for i in idx]
+        models.append(fit_subject_model(scene.truth[:, idx], markers, name, scene.rate))
+    calls: list[int] = []
+    real_identify = ident.identify
+
+    def counting(*args: object, **kwargs: object) -> ident.Identification:
+        known = kwargs.get("known")
+        assert isinstance(known, list)
+        calls[-1] += sum(k is None for k in known)
+        return real_identify(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ident, "identify", counting)
+    most = {}
+    for cap in (1, 0):
+        lab = OnlineLabeler(OnlineParams(reidentify_per_frame=cap))
+        lab.start_models(models, scene.rate)
+        share = []
+        calls.clear()
+        for t in range(1, 420):
+            calls.append(0)
+            pts, truth = scene.frame(t), scene.frame_truth(t)
+            if 280 <= t < 400:
+                pts, truth = pts[truth < 0], truth[truth < 0]  # only ghosts
+            r = lab.label(pts)
+            if t >= 400:
+                real = np.flatnonzero(truth >= 0)
+                share.append(float(np.mean(r.point_index[truth[real]] == real)))
+        most[cap] = max(calls)
+        assert min(share[5:]) >= 0.85  # (a few arm markers are often placed late on return)
+    assert most == {1: 1, 0: 2}

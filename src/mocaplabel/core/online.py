@@ -106,15 +106,16 @@ class OnlineParams:
     and sees its markers come and go, so few stay unseen for ``reacquire_frames``;
     when the subject still has at least half its markers labeled, a finding whose points lie a
     median of more than ``reidentify_near_mm`` from the points those markers hold is refused:
-    it is a look-alike, another instance of the same person). ``reacquire_bodies``: a marker
-    none of whose bodies has a point this frame (a hand that outran its filters with all its
-    body-mates) is looked for at once, and taken only within ``reacquire_near_mm`` of its
-    prediction. ``orphan_frames``, ``orphan_gate_mm``, ``orphan_tol_mm``: a marker in no body
-    (never tracked in training) is acquired from a sibling subject with the same marker set
-    (see :meth:`OnlineLabeler._adopt_orphans`; 0 frames disables). ``extend_window``: a flagged
-    training window is extended by ``train_frames`` frames instead of replaced.
-    ``link_sd_mm``, ``link_margin_mm``: started from models, the consistency check also tests
-    each body's links, the pairs to the rest of its subject with model ``A`` at most
+    it is a look-alike, another instance of the same person; at most ``reidentify_per_frame``
+    subjects are identified afresh in one frame, those waiting longest first, 0: no limit).
+    ``reacquire_bodies``: a marker none of whose bodies has a point this frame (a hand that outran
+    its filters with all its body-mates) is looked for at once, and taken only within
+    ``reacquire_near_mm`` of its prediction. ``orphan_frames``, ``orphan_gate_mm``,
+    ``orphan_tol_mm``: a marker in no body (never tracked in training) is acquired from a sibling
+    subject with the same marker set (see :meth:`OnlineLabeler._adopt_orphans`; 0 frames disables).
+    ``extend_window``: a flagged training window is extended by ``train_frames`` frames instead of
+    replaced. ``link_sd_mm``, ``link_margin_mm``: started from models, the consistency check also
+    tests each body's links, the pairs to the rest of its subject with model ``A`` at most
     ``link_sd_mm``, against ``suspect_tol_sd·A + suspect_tol_mm + link_margin_mm`` (0 disables).
     ``placement_sd_mm``: started from models, added in quadrature to each model ``A`` until the
     sliding window has measured the pair (markers are placed again for every session; off by
@@ -174,6 +175,7 @@ class OnlineParams:
     reacquire_bodies: bool = True
     reacquire_near_mm: float = 150.0
     reidentify_near_mm: float = 100.0
+    reidentify_per_frame: int = 1
     placement_sd_mm: float = 0.0
     link_sd_mm: float = 15.0
     link_margin_mm: float = 20.0
@@ -348,6 +350,7 @@ class OnlineLabeler:
         self._models = None
         self._model_offsets = np.zeros(1, dtype=np.intp)
         self._last_identify = -1_000_000
+        self._last_whole = np.zeros(0, dtype=np.intp)
         self._findable_: npt.NDArray[np.bool_] | None = None
         self._history: FloatArray | None = None
         self._pending_models: tuple[FloatArray, int, dict[int, npt.NDArray[np.bool_]]] | None = None
@@ -763,6 +766,17 @@ class OnlineLabeler:
         if not p.reidentify_free:
             n_free = n_stale
         whole = np.maximum(n_stale, n_free) >= p.reidentify_fraction * np.maximum(1, n_find)
+        if p.reidentify_per_frame > 0 and whole.sum() > p.reidentify_per_frame:
+            # identification from nothing costs tens of ms per subject: the subjects waited
+            # longest go first, the others next frame (the frame budget holds)
+            if self._last_whole.shape[0] != n_models:
+                self._last_whole = np.full(n_models, -1_000_000, dtype=np.intp)
+            order = np.flatnonzero(whole)[np.argsort(self._last_whole[whole], kind="stable")]
+            whole[order[p.reidentify_per_frame :]] = False
+        if whole.any():
+            if self._last_whole.shape[0] != n_models:
+                self._last_whole = np.full(n_models, -1_000_000, dtype=np.intp)
+            self._last_whole[whole] = self._frame
         if not whole.any() and self._frame - self._last_identify < p.identify_every:
             return
         self._last_identify = self._frame  # the schedule runs whether or not anything is lost
@@ -821,9 +835,10 @@ class OnlineLabeler:
         # a subject identified afresh without success kept its old points, which identification
         # may just have given to someone else: one point, one marker (the new finding wins)
         has = np.flatnonzero(assign >= 0)
-        order = has[np.lexsort((~fresh[has], assign[has]))]
-        dup = np.concatenate([[False], assign[order][1:] == assign[order][:-1]])
-        assign[order[dup]] = -1
+        if has.size > 1:  # (no marker holding a point: nothing to check, nor to index)
+            order = has[np.lexsort((~fresh[has], assign[has]))]
+            dup = np.concatenate([[False], assign[order][1:] == assign[order][:-1]])
+            assign[order[dup]] = -1
 
     def _adopt_orphans(self, pts: FloatArray, assign: IntArray) -> None:
         """Label markers in no rigid body (never tracked in training) from a sibling subject.
