@@ -373,15 +373,10 @@ def test_at_most_one_subject_is_identified_afresh_per_frame(
     of ms each) runs for one subject per frame, the one that waited longest first; both are
     labeled again within a few frames (started from models)."""
     import mocaplabel.core.identify as ident
-    from mocaplabel.core.model import fit_subject_model
+    from mocaplabel.eval.run import models_from_truth
 
     scene = synthetic_scene(2, n_frames=500, seed=2)
-    names = list(dict.fromkeys(x.partition(":")[0] for x in scene.labels))
-    models = []
-    for name in names:
-        idx = [i for i, x in enumerate(scene.labels) if x.startswith(name + ":")]
-        markers = [scene.labels[i].partition(":")[2] for i in idx]
-        models.append(fit_subject_model(scene.truth[:, idx], markers, name, scene.rate))
+    models = models_from_truth(scene)
     calls: list[int] = []
     real_identify = ident.identify
 

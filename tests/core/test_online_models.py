@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mocaplabel.core.model import SubjectModel, fit_subject_model
-from mocaplabel.core.online import OnlineLabeler
+from mocaplabel.core.online import OnlineLabeler, OnlineParams
 from mocaplabel.errors import InputError
 from mocaplabel.sim.presets import synthetic_scene
 from mocaplabel.sim.scene import Scene
@@ -104,8 +104,6 @@ def test_a_hand_on_the_neighbours_hand_is_dropped_by_its_links(scene: Scene) -> 
     the elbow hidden, no body of its own arm has two measured pairs; but its rigid links to its
     own forearm break: the consistency check drops it after ``suspect_frames`` frames (without
     links it keeps the wrong points)."""
-    from mocaplabel.core.online import OnlineParams
-
     names = list(dict.fromkeys(label.partition(":")[0] for label in scene.labels))
     hand = ("LWRA", "LWRB", "LFIN")
     mine = np.array([scene.labels.index(f"{names[0]}:{m}") for m in hand])

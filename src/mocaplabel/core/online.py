@@ -113,13 +113,9 @@ class OnlineParams:
     ``reacquire_near_mm`` of its prediction. ``orphan_frames``, ``orphan_gate_mm``,
     ``orphan_tol_mm``: a marker in no body (never tracked in training) is acquired from a sibling
     subject with the same marker set (see :meth:`OnlineLabeler._adopt_orphans`; 0 frames disables).
-    ``extend_window``: a flagged training window is extended by ``train_frames`` frames instead of
-    replaced. ``link_sd_mm``, ``link_margin_mm``: started from models, the consistency check also
-    tests each body's links, the pairs to the rest of its subject with model ``A`` at most
+    ``link_sd_mm``, ``link_margin_mm``: started from models, the consistency check also tests
+    each body's links, the pairs to the rest of its subject with model ``A`` at most
     ``link_sd_mm``, against ``suspect_tol_sd·A + suspect_tol_mm + link_margin_mm`` (0 disables).
-    ``placement_sd_mm``: started from models, added in quadrature to each model ``A`` until the
-    sliding window has measured the pair (markers are placed again for every session; off by
-    default: +0.1 points across takes, -0.4 at 60 Hz with models of the same take).
     ``identify``: its parameters. ``suspect_frames``: frames in a row a body may disagree with
     the trained structure (most of its measured pairs off ``D`` by more than
     ``suspect_tol_sd·A + suspect_tol_mm``) before its labels are dropped and re-identified (0
@@ -176,11 +172,9 @@ class OnlineParams:
     reacquire_near_mm: float = 150.0
     reidentify_near_mm: float = 100.0
     reidentify_per_frame: int = 1
-    placement_sd_mm: float = 0.0
     link_sd_mm: float = 15.0
     link_margin_mm: float = 20.0
     orphan_frames: int = 5
-    extend_window: bool = False
     orphan_gate_mm: float = 250.0
     orphan_tol_mm: float = 6.0
     identify: IdentifyParams | None = None
@@ -282,10 +276,6 @@ class OnlineLabeler:
         self._pair_mean, self._pair_sd = mean_all, sd_all
         self._train_mean = np.where(self._pair_valid, mean_all[self._mi, self._mj], np.nan)
         self._train_sd = np.where(self._pair_valid, sd_all[self._mi, self._mj], np.nan)
-        if self.params.placement_sd_mm > 0:
-            # markers are placed again for every session: a model's D is right only to within
-            # a few millimetres until the sliding window has measured this session's (Eq. 2)
-            self._train_sd = np.hypot(self._train_sd, self.params.placement_sd_mm)
         self._body_mean = self._train_mean.copy()
         self._body_sd = self._train_sd.copy()
         q = np.concatenate([m.process_noise for m in models]) * self.params.accel_inflation
@@ -346,7 +336,6 @@ class OnlineLabeler:
         self._body_mean = None
         self._train_buf: list[FloatArray] = []
         self._windows_tried = 0
-        self._train_need = self.params.train_frames
         self._models = None
         self._model_offsets = np.zeros(1, dtype=np.intp)
         self._last_identify = -1_000_000
@@ -368,7 +357,6 @@ class OnlineLabeler:
         if p.train_max_seconds > 0 and bootstrap:
             n = min(n, max(3, round(p.train_max_seconds * self._rate)))
         self._train_n = n
-        self._train_need = n
 
     def _bootstrap(self, pts: FloatArray) -> FrameResult:
         # Closest point to a constant-velocity prediction rather than to the last position: the
@@ -384,7 +372,7 @@ class OnlineLabeler:
         result = boot.label(pts)
         measured = np.where(result.measured[:, None], result.positions, np.nan)
         self._train_buf.append(measured)
-        if len(self._train_buf) >= self._train_need:
+        if len(self._train_buf) >= self._train_n:
             self._train(np.stack(self._train_buf))
         return result
 
@@ -431,13 +419,7 @@ class OnlineLabeler:
         if not report.ok and self._windows_tried < p.max_training_windows:
             for msg in report.problems:
                 log.warning("training window %d rejected: %s", self._windows_tried, msg)
-            # the next window replaces this one (the paper's rule), or, with extend_window, is
-            # added to it: a longer stretch of motion tells rigid pairs from pairs that only held
-            # still (it helped CMU/HDM05 at 30 Hz and hurt clouthier62, so it is off)
-            if p.extend_window:
-                self._train_need = len(self._train_buf) + self._train_n
-            else:
-                self._train_buf = [self._train_buf[-1]]
+            self._train_buf = [self._train_buf[-1]]  # the next window replaces it
             return
         if not report.ok:
             for msg in report.problems:
@@ -455,7 +437,6 @@ class OnlineLabeler:
         self._windows_tried += 1
         log.warning("training window rejected: %s", "; ".join(report.problems))
         self._train_buf = [window[-1]]
-        self._train_need = self._train_n
 
     def _setup_bodies(self, bodies: list[IntArray]) -> None:
         """Index tables of the rigid bodies, the sliding window and the empty recent shapes."""
@@ -768,17 +749,14 @@ class OnlineLabeler:
         if not p.reidentify_free:
             n_free = n_stale
         whole = np.maximum(n_stale, n_free) >= p.reidentify_fraction * np.maximum(1, n_find)
+        if self._last_whole.shape[0] != n_models:
+            self._last_whole = np.full(n_models, -1_000_000, dtype=np.intp)
         if p.reidentify_per_frame > 0 and whole.sum() > p.reidentify_per_frame:
             # identification from nothing costs tens of ms per subject: the subjects waited
             # longest go first, the others next frame (the frame budget holds)
-            if self._last_whole.shape[0] != n_models:
-                self._last_whole = np.full(n_models, -1_000_000, dtype=np.intp)
             order = np.flatnonzero(whole)[np.argsort(self._last_whole[whole], kind="stable")]
             whole[order[p.reidentify_per_frame :]] = False
-        if whole.any():
-            if self._last_whole.shape[0] != n_models:
-                self._last_whole = np.full(n_models, -1_000_000, dtype=np.intp)
-            self._last_whole[whole] = self._frame
+        self._last_whole[whole] = self._frame
         if not whole.any() and self._frame - self._last_identify < p.identify_every:
             return
         self._last_identify = self._frame  # the schedule runs whether or not anything is lost
