@@ -54,6 +54,30 @@ def test_known_assignment_wins_over_permutations() -> None:
     assert np.array_equal(pts[fit.assign], TRIANGLE + 500.0)
 
 
+def test_motion_decides_where_distances_cannot() -> None:
+    """One visible link of a near-equilateral triangle fits either label: the motion model picks.
+
+    The case of CMU/HDM05's wrist and finger markers (LWRA, LWRB, LFIN): LWRB is hidden and its
+    grown gate reaches LFIN's point. Eq. 5 alone gives that point to LWRB (its link fits 0.2 mm
+    better); with ``tie_z`` the marker the motion model is sure of keeps it.
+    """
+    bodies = BodySet.from_lists([np.array([0, 1, 2])])
+    mean = np.array([[133.4, 132.0, 135.9]])  # links 0-1, 0-2, 1-2
+    sd = np.array([[1.4, 2.2, 2.2]])
+    pts = np.array([[0.0, 0.0, 0.0], [133.2, 0.0, 0.0]])
+    cand = np.array([[0], [1], [1]])
+    m2 = np.array([[0.5], [16.5], [3.6]])  # LWRB far from its prediction, LFIN on it
+    paper = fit_rigid_bodies(bodies, mean, sd, pts, cand, m2, FitParams(tie_z=0.0))
+    assert paper.assign.tolist() == [0, 1, -1]
+    fit = fit_rigid_bodies(bodies, mean, sd, pts, cand, m2, FitParams())
+    assert fit.assign.tolist() == [0, -1, 1]
+    assert reference_fit(bodies, mean, sd, pts, cand, m2, FitParams()).tolist() == [0, -1, 1]
+    # a link off by more than tie_z deviations is not a tie: distances still decide
+    far = np.array([[133.4, 120.0, 135.9]])
+    fit = fit_rigid_bodies(bodies, far, sd, pts, cand, m2, FitParams())
+    assert fit.assign.tolist() == [0, 1, -1]
+
+
 def test_swapped_pair_scores_lower() -> None:
     """A body with two markers swapped scores lower than the right assignment."""
     shape = np.array([[0.0, 0, 0], [100, 0, 0], [0, 60, 0], [30, 30, 80]])

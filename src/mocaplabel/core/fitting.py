@@ -35,11 +35,21 @@ class FitParams:
     tie-breaker: each assigned marker adds ``motion_weight · exp(-m²/2)`` (``m`` its Mahalanobis
     distance) before the division by ``N``. ``max_combinations`` bounds one body's search: beyond
     it the worst candidates of its markers are dropped (the paper's "best K").
+
+    ``tie_z``: where distances cannot tell assignments apart, the motion model has its say.
+    Among a body's assignments with as many markers as its Eq. 5 best and every measured link
+    within ``tie_z`` deviations of ``D`` (the best one too), the one of largest joint Gaussian
+    log-likelihood ``-Σ z²/2 - Σ m²/2`` (links' deviations, markers' Mahalanobis distances) is
+    taken. Eq. 5's bounded sum barely moves between such rows: one visible link of a
+    near-equilateral triangle of wrist and finger markers fits either label (``z`` 0.14 against
+    0.55) while the motion model is sure (``m²`` 3.6 against 16.5). 0 turns the rule off (Eq. 5
+    alone, the paper).
     """
 
     unassigned_z: float = 3.0
     motion_weight: float = 0.02
     max_combinations: int = 4096
+    tie_z: float = 2.0
 
     @property
     def unassigned_value(self) -> float:
@@ -158,6 +168,8 @@ def fit_rigid_bodies(
     cpos[has] = points[cidx[has]]
     unary = np.zeros((n_markers, k + 1))
     unary[:, 1:] = np.where(cand >= 0, params.motion_weight * np.exp(-0.5 * cand_m2), 0.0)
+    loglik = np.zeros((n_markers, k + 1))  # motion log-likelihood of each choice, for ties
+    loglik[:, 1:] = np.where(cand >= 0, -0.5 * cand_m2, -np.inf)
 
     # --- link tables: value of each link for each pair of candidate choices (Eq. 5 terms) ----
     mi = slot_marker[:, bodies.pair_i]  # (B, pairs)
@@ -185,10 +197,22 @@ def fit_rigid_bodies(
     ci = choice[:, bodies.pair_i]
     cj = choice[:, bodies.pair_j]
     bo = body_of[:, None]
-    score = link[bo, pairs[None, :], ci, cj].sum(axis=1)
+    row_links = link[bo, pairs[None, :], ci, cj]
+    score = row_links.sum(axis=1)
     score += np.where(real[body_of], unary[slot_marker[body_of], choice], 0.0).sum(axis=1)
     score /= bodies.n_links[body_of]  # Eq. 5: divide by N
     valid = ~clash[bo, pairs[None, :], ci, cj].any(axis=1)
+    tie = params.tie_z > 0
+    if tie:
+        chosen_m = real[body_of] & (choice > 0)
+        n_chosen = chosen_m.sum(axis=1)
+        measured_link = pv[body_of] & (ci > 0) & (cj > 0)
+        # every measured link within tie_z deviations: exp(-z²/2) >= exp(-tie_z²/2)
+        fits = ~(measured_link & (row_links < np.exp(-0.5 * params.tie_z**2))).any(axis=1)
+        row_ll = np.where(chosen_m, loglik[slot_marker[body_of], choice], 0.0).sum(axis=1)
+        # joint Gaussian log-likelihood of the row: -Σ z²/2 over its measured links (the log of
+        # their Eq. 5 terms) and -Σ m²/2 over its markers (Eq. 4's innovation)
+        row_ll += np.where(measured_link, np.log(np.maximum(row_links, 1e-300)), 0.0).sum(axis=1)
 
     combo_m = np.where(real[body_of], table[body_of], -1)
     combo_p = np.where(real[body_of], cidx[slot_marker[body_of], choice], -1)
@@ -209,6 +233,9 @@ def fit_rigid_bodies(
         hit = np.flatnonzero((masked == segmax[body_of]) & np.isfinite(masked))
         best = np.full(b_count, -1, dtype=np.intp)
         best[body_of[hit[::-1]]] = hit[::-1]  # first (lowest) row of each body's maximum
+        eq5_best = best
+        if tie:
+            best = _motion_ties(masked, best, body_of, starts, n_chosen, fits, row_ll)
         todo = np.flatnonzero(~satisfied)
         todo = todo[np.lexsort((todo, -segmax[todo]))]  # argmax order, ties to the lower body
         first = True
@@ -220,16 +247,10 @@ def fit_rigid_bodies(
             ms = combo_m[row].tolist()
             ps = combo_p[row].tolist()
             if not first:
-                conflict = False
-                for m, p in zip(ms, ps, strict=True):
-                    if m < 0:
-                        continue
-                    if (p >= 0 and owner[p] >= 0 and owner[p] != m) or (
-                        assign[m] >= 0 and p != assign[m]
-                    ):
-                        conflict = True
-                        break
-                if conflict:
+                # the body's choice stands if neither it nor its Eq. 5 best (which sets the
+                # ties) lost a point to the bodies fixed before it in this pass
+                rows = {row, int(eq5_best[b])}
+                if any(_conflicts(combo_m[r], combo_p[r], owner, assign) for r in rows):
                     break
             first = False
             satisfied[b] = True
@@ -256,3 +277,39 @@ def fit_rigid_bodies(
         n_combinations=int(choice.shape[0]),
         n_passes=passes,
     )
+
+
+def _conflicts(ms: IntArray, ps: IntArray, owner: IntArray, assign: IntArray) -> bool:
+    """A row takes a point another marker owns, or moves a marker already assigned."""
+    for m, p in zip(ms.tolist(), ps.tolist(), strict=True):
+        if m < 0:
+            continue
+        if (p >= 0 and owner[p] >= 0 and owner[p] != m) or (assign[m] >= 0 and p != assign[m]):
+            return True
+    return False
+
+
+def _motion_ties(
+    masked: FloatArray,
+    best: IntArray,
+    body_of: IntArray,
+    starts: IntArray,
+    n_chosen: IntArray,
+    fits: BoolArray,
+    row_ll: FloatArray,
+) -> IntArray:
+    """Per body, the row the motion model prefers among those distances cannot tell apart.
+
+    Rows tie with the body's Eq. 5 best when they assign as many markers and every measured link
+    of both fits ``D`` within ``tie_z`` deviations (``fits``); of those the first with the largest
+    motion log-likelihood ``row_ll`` wins. Bodies without a valid row keep -1.
+    """
+    has = best >= 0
+    ref = np.maximum(best, 0)[body_of]
+    tied = np.isfinite(masked) & fits & (n_chosen == n_chosen[ref]) & fits[ref] & has[body_of]
+    key = np.where(tied, row_ll, -np.inf)
+    keymax = np.maximum.reduceat(key, starts)
+    hit = np.flatnonzero(tied & (key == keymax[body_of]))
+    out = best.copy()
+    out[body_of[hit[::-1]]] = hit[::-1]
+    return out
