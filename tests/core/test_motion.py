@@ -63,3 +63,21 @@ def test_process_noise_is_learned_per_marker() -> None:
     pos = np.stack([foot, chest], axis=1) + rng.normal(size=(60, 2, 3)) * 0.01
     q = learn_process_noise(pos, 1 / 120, floor=1.0)
     assert q[0] > 100 * q[1]
+
+
+def test_swap_exchanges_two_filters() -> None:
+    """``swap`` exchanges every part of two markers' filters and leaves the others alone."""
+    bank = KalmanBank.create(
+        np.array([[0.0, 0, 0], [10, 0, 0], [20, 0, 0]]),
+        np.array([[1.0, 0, 0], [2, 0, 0], [3, 0, 0]]),
+        np.array([1.0, 2.0, 3.0]),
+        1.0,
+    )
+    bank.p00[:] = [1.0, 2.0, 3.0]
+    bank.alive[1] = False
+    bank.swap(0, 1)
+    assert bank.pos[:, 0].tolist() == [10.0, 0.0, 20.0]
+    assert bank.vel[:, 0].tolist() == [2.0, 1.0, 3.0]
+    assert bank.q.tolist() == [2.0, 1.0, 3.0]
+    assert bank.p00.tolist() == [2.0, 1.0, 3.0]
+    assert bank.alive.tolist() == [False, True, True]

@@ -405,3 +405,46 @@ def test_at_most_one_subject_is_identified_afresh_per_frame(
         most[cap] = max(calls)
         assert min(share[5:]) >= 0.85  # (a few arm markers are often placed late on return)
     assert most == {1: 1, 0: 2}
+
+
+def test_two_markers_that_traded_points_get_them_back() -> None:
+    """The tracks of two far-apart markers of one subject are exchanged (as after a swap the
+    motion model then follows): judged on the pairs rigid in the first structure, the two
+    labels trade back within a frame, and stay right; with ``unswap`` off they stay swapped."""
+    scene = synthetic_scene(2, n_frames=300, seed=5, ghost_rate=0.0, occlusion_fraction=0.0)
+    a, b = scene.labels.index("Ada:LWRA"), scene.labels.index("Ada:RWRA")
+    right = {}
+    for on in (True, False):
+        lab = OnlineLabeler(OnlineParams(unswap=on))
+        lab.start(scene.labels, scene.first_frame(), scene.rate)
+        held = []
+        for t in range(1, scene.n_frames):
+            if t == 200:
+                assert lab.kalman_ is not None
+                lab.kalman_.swap(a, b)  # both filters now predict the other's point
+            r = lab.label(scene.frame(t))
+            if t >= 201:
+                hits = _hits(scene.frame_truth(t), r.point_index, np.array([a, b]))
+                held.append(bool(hits.all()))
+        right[on] = held
+    assert all(right[True])
+    assert not any(right[False][5:])
+
+
+def test_second_pass_finds_a_marker_just_outside_its_gate() -> None:
+    """A wrist marker jolts 25 mm in one frame while its body-mates stay put: outside the
+    motion gate, so Algorithm 1 leaves it without a point; the second pass over the free points
+    near its prediction, with Eq. 5 against its measured mates, labels it that frame."""
+    scene = synthetic_scene(1, n_frames=300, seed=6, ghost_rate=0.0, occlusion_fraction=0.0)
+    wrist = scene.labels.index("Ada:LWRA")
+    got = {}
+    for gate in (100.0, 0.0):
+        lab = OnlineLabeler(OnlineParams(second_gate_chi2=gate))
+        lab.start(scene.labels, scene.first_frame(), scene.rate)
+        for t in range(1, 200):
+            lab.label(scene.frame(t))
+        assert lab.kalman_ is not None
+        lab.kalman_.pos[wrist] += np.array([25.0, 0.0, 0.0])  # the prediction is off by 25 mm
+        r = lab.label(scene.frame(200))
+        got[gate] = bool(_hits(scene.frame_truth(200), r.point_index, np.array([wrist]))[0])
+    assert got == {100.0: True, 0.0: False}

@@ -101,3 +101,30 @@ def test_sliding_window_equals_batch_stats() -> None:
     assert np.allclose(mean, ref_mean[i, j])
     assert np.allclose(sd, ref_sd[i, j], atol=1e-6)
     assert count.tolist() == [30, 30, 30]
+
+
+def test_sliding_window_forgets_the_pairs_of_given_markers() -> None:
+    """After ``forget([5])`` the pairs with marker 5 start afresh (their later frames only);
+    the other pairs keep their whole window."""
+    pos = two_segment_motion(120)
+    i = np.array([0, 0, 4])
+    j = np.array([1, 5, 7])
+    window = SlidingPairStats(i, j, 30)
+    measured = np.ones(8, dtype=bool)
+    for t in range(100):
+        window.push(pos[t], measured)
+    window.forget(np.array([5]))
+    _, _, count = window.stats()
+    assert count.tolist() == [30, 0, 30]
+    for t in range(100, 110):
+        window.push(pos[t], measured)
+    mean, sd, count = window.stats()
+    assert count.tolist() == [30, 10, 30]
+    ref_mean, ref_sd, _ = pair_distance_stats(pos[100:110])
+    assert np.isclose(mean[1], ref_mean[0, 5])
+    assert np.isclose(sd[1], ref_sd[0, 5], atol=1e-6)
+    for t in range(110, 120):  # the window rolls over the forgotten frames cleanly
+        window.push(pos[t], measured)
+    mean, _, count = window.stats()
+    assert count.tolist() == [30, 20, 30]
+    assert np.isclose(mean[1], pair_distance_stats(pos[100:120])[0][0, 5])

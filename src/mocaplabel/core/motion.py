@@ -151,6 +151,12 @@ class KalmanBank:
             self.p11[fresh] = 1.0e6
             self.alive[fresh] = True
 
+    def swap(self, i: int, j: int) -> None:
+        """Exchange the filters of markers ``i`` and ``j`` (their labels were swapped)."""
+        for name in ("pos", "vel", "p00", "p01", "p11", "q", "alive"):
+            arr = getattr(self, name)
+            arr[[i, j]] = arr[[j, i]]
+
     def damp_velocity(self, which: BoolArray, factor: float) -> None:
         """Shrink the velocity of markers unseen this frame so a lost marker does not fly away."""
         self.vel[which] *= factor

@@ -21,6 +21,7 @@ validated against the labeled frame; a window that fails is reported (logged and
 from __future__ import annotations
 
 import logging
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -125,6 +126,12 @@ class OnlineParams:
     ``refit_max_frames`` of them, evenly spaced; a subject is refitted only from the frames where
     at least ``refit_min_tracked`` of its markers were measured, and keeps its structure when
     fewer than ``refit_min_share`` of the window's frames are such.
+    ``second_gate_chi2``, ``second_max_mm``: markers Algorithm 1 left without a point, in bodies
+    that hold one, get a second Algorithm 1 over the free points this far from their prediction
+    (squared Mahalanobis and mm; chi² 0 disables; see :meth:`OnlineLabeler._second_pass`).
+    ``unswap``: two markers of a subject that traded points get them back, judged on the pairs
+    rigid to ``unswap_rigid_mm`` in the first structure whose training distance agrees with the
+    labeled first frame within ``unswap_first_mm`` (see :meth:`OnlineLabeler._unswap`).
     """
 
     train_frames: int = 50
@@ -159,6 +166,14 @@ class OnlineParams:
     identify_every: int = 2
     reidentify_fraction: float = 0.35
     suspect_frames: int = 3
+    second_gate_chi2: float = 100.0
+    second_max_mm: float = 60.0
+    unswap: bool = True
+    unswap_rigid_mm: float = 5.0
+    unswap_first_mm: float = 5.0
+    unswap_bad_mm: float = 20.0
+    unswap_good_mm: float = 8.0
+    unswap_ratio: float = 4.0
     refit_seconds: float = 4.0
     refit_max_frames: int = 120
     refit_times: int = 2
@@ -274,6 +289,8 @@ class OnlineLabeler:
             bodies.extend(b + off for b in model.body_arrays())
         self._setup_bodies(bodies)
         self._pair_mean, self._pair_sd = mean_all, sd_all
+        self._base_mean, self._base_sd = mean_all.copy(), sd_all.copy()
+        self._ref_mean, self._ref_sd = self._base_mean, self._base_sd
         self._train_mean = np.where(self._pair_valid, mean_all[self._mi, self._mj], np.nan)
         self._train_sd = np.where(self._pair_valid, sd_all[self._mi, self._mj], np.nan)
         self._body_mean = self._train_mean.copy()
@@ -430,6 +447,17 @@ class OnlineLabeler:
             log.warning("markers not tracked in training (acquired later if seen): %s", untracked)
         self.training_report_ = report
         self._pair_mean, self._pair_sd = mean_all, sd_all
+        # the first structure: what a marker whose labels were wrong falls back to, and (where
+        # it agrees with the labeled first frame) the reference that tells a swap
+        self._base_mean, self._base_sd = mean_all.copy(), sd_all.copy()
+        self._ref_mean, self._ref_sd = self._base_mean, self._base_sd
+        if p.unswap_first_mm > 0:
+            # the labeled first frame is the truth, a closest-point bootstrap may not be: only
+            # pairs whose training distance agrees with the first frame are a reference
+            first = self._first
+            d0 = np.linalg.norm(first[:, None, :] - first[None, :, :], axis=2)
+            agree = np.abs(d0 - mean_all) <= p.unswap_first_mm
+            self._ref_mean = np.where(agree, mean_all, np.nan)
         self._fit_models(window, bodies)
 
     def _reject(self, report: TrainingReport, window: FloatArray) -> None:
@@ -457,6 +485,7 @@ class OnlineLabeler:
         self._bad_frames = np.zeros(bs.markers.shape[0], dtype=np.intp)
         self._orphans = _orphan_table(bodies, self._labels, self._subject_of)
         self._links: tuple[IntArray, IntArray, IntArray, FloatArray, FloatArray] | None = None
+        self._unswap_rigid: npt.NDArray[np.bool_] | None = None
 
     def _start_motion(self, pos: FloatArray, vel: FloatArray, q: FloatArray) -> None:
         """One Kalman filter per marker (Eq. 3-4); NaN rows start when first measured."""
@@ -627,6 +656,159 @@ class OnlineLabeler:
             offsets.append(int(idx[-1]) + 1)
         self._model_offsets = np.array(offsets, dtype=np.intp)
         return tuple(models)
+
+    def _second_pass(
+        self, pts: FloatArray, assign: IntArray, m2: FloatArray, sd: FloatArray, mean: FloatArray
+    ) -> None:
+        """Algorithm 1 again for markers left without a point, over the free points in a wide gate.
+
+        A fast arm outruns its filters: the true points fall just outside the gate, the markers
+        go unassigned and their predictions coast away. Here the markers that hold a point keep
+        it (their only candidate); the unassigned ones of bodies that still hold a point are
+        offered the free points within ``second_gate_chi2`` and ``second_max_mm`` of their
+        prediction, and Eq. 5 against the held points decides (in place on ``assign``).
+        """
+        p = self.params
+        kal = self.kalman_
+        assert kal is not None
+        taken = np.zeros(pts.shape[0], dtype=bool)
+        taken[assign[assign >= 0]] = True
+        table = self._bodyset.markers
+        held = assign[np.maximum(table, 0)] >= 0
+        anchored = np.any((table >= 0) & held, axis=1)  # a body with a point this frame
+        lost = np.zeros(len(self._labels), dtype=bool)
+        lost[table[anchored][table[anchored] >= 0]] = True
+        lost &= (assign < 0) & kal.alive
+        if not lost.any() or taken.all():
+            return
+        k = min(p.candidates, int((~taken).sum()))
+        rows = np.flatnonzero(lost)
+        mm = np.where(taken[None, :], np.inf, m2[rows])
+        part = np.argsort(mm, axis=1, kind="stable")[:, :k]
+        pm = np.take_along_axis(mm, part, axis=1)
+        dist = np.linalg.norm(pts[part] - kal.pos[rows][:, None, :], axis=2)
+        inside = (pm <= p.second_gate_chi2) & (dist <= p.second_max_mm)
+        cand = np.full((len(self._labels), k), -1, dtype=np.intp)
+        cm2 = np.full((len(self._labels), k), np.inf)
+        cand[rows] = np.where(inside, part, -1)
+        cm2[rows] = np.where(inside, pm, np.inf)
+        have = np.flatnonzero(assign >= 0)
+        cand[have, 0] = assign[have]
+        cm2[have, 0] = m2[have, assign[have]]
+        cand = cap_candidates(self._bodyset, cand, p.fit.max_combinations)
+        fit = fit_rigid_bodies(self._bodyset, mean, sd, pts, cand, cm2, p.fit)
+        got = lost & (fit.assign >= 0)
+        assign[got] = fit.assign[got]
+
+    def _unswap(self, pts: FloatArray, assign: IntArray) -> None:
+        """Give back points two markers of a subject traded (in place on ``assign``).
+
+        An occluded marker that took its neighbour's point, or two markers of a near-symmetric
+        body that traded points, stay wrong: both filters follow the wrong points, the sliding
+        ``D`` learns the swapped distances within a window and a refit makes them the model.
+        Distances to the rest of the subject still tell. Against the reference pairs (rigid to
+        ``unswap_rigid_mm`` in the first training, or the subject model, and to twice that in
+        the current structure), a marker whose median distance error exceeds ``unswap_bad_mm``
+        trades points with another such marker of its subject when that brings both under
+        ``unswap_good_mm`` and ``unswap_ratio`` times below where they were. The filters, the
+        sliding window, the recent shapes and the refit history of both follow.
+        """
+        p = self.params
+        ref_m = self._ref_mean
+        rigid = self._unswap_pairs()
+        has = assign >= 0
+        if has.sum() < 2:  # (an empty frame has no point to index)
+            return
+        x = np.where(has[:, None], pts[np.maximum(assign, 0)], np.nan)
+        d = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)  # NaN where unmeasured
+        err = np.where(rigid, np.abs(d - ref_m), np.nan)
+        n_ok = np.isfinite(err).sum(axis=1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # rows with no pair: NaN
+            bad = np.nanmedian(err, axis=1)
+        suspect = has & (n_ok >= 3) & (bad > p.unswap_bad_mm)
+        if suspect.sum() < 2:
+            return
+        kal = self.kalman_
+        assert kal is not None
+        done = np.zeros(len(self._labels), dtype=bool)
+        for i in np.flatnonzero(suspect).tolist():
+            if done[i]:
+                continue
+            mates = np.flatnonzero(suspect & ~done & (self._subject_of == self._subject_of[i]))
+            mates = mates[mates != i]
+            if mates.size == 0:
+                continue
+            # i's point as label j (d[i, k] against ref[j, k]), j's point as label i
+            ok_j = rigid[mates] & np.isfinite(d[i])[None, :]
+            ok_j[:, i] = False
+            ok_i = rigid[i][None, :] & np.isfinite(d[mates])
+            ok_i[np.arange(mates.size), mates] = False
+            e_j = np.where(ok_j, np.abs(d[i][None, :] - ref_m[mates]), np.nan)
+            e_i = np.where(ok_i, np.abs(d[mates] - ref_m[i][None, :]), np.nan)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                worst = np.fmax(np.nanmedian(e_j, axis=1), np.nanmedian(e_i, axis=1))
+            enough = (np.isfinite(e_j).sum(axis=1) >= 3) & (np.isfinite(e_i).sum(axis=1) >= 3)
+            # clearly better: a point between two neighbours half fits either label
+            good = enough & (worst <= p.unswap_good_mm)
+            good &= worst * p.unswap_ratio <= np.fmin(bad[i], bad[mates])
+            if not good.any():
+                continue
+            j = int(mates[np.argmin(np.where(good, worst, np.inf))])
+            assign[[i, j]] = assign[[j, i]]
+            kal.swap(i, j)
+            self._unseen[[i, j]] = self._unseen[[j, i]]
+            self._nis[[i, j]] = self._nis[[j, i]]
+            done[[i, j]] = True
+            log.info("%s and %s had traded points: given back", self._labels[i], self._labels[j])
+        if done.any():
+            self._forget(np.flatnonzero(done))
+
+    def _unswap_pairs(self) -> npt.NDArray[np.bool_]:
+        """The reference pairs of :meth:`_unswap` (cached until the structure changes)."""
+        if self._unswap_rigid is None:
+            p = self.params
+            same = self._subject_of[:, None] == self._subject_of[None, :]
+            rigid = same & np.isfinite(self._ref_mean)
+            rigid &= np.nan_to_num(self._ref_sd, nan=np.inf) <= p.unswap_rigid_mm
+            # a calm bootstrap makes a resting hand look rigid to the thigh; seconds of motion
+            # in the refits do not
+            rigid &= np.nan_to_num(self._pair_sd, nan=np.inf) <= 2.0 * p.unswap_rigid_mm
+            np.fill_diagonal(rigid, False)
+            self._unswap_rigid = rigid
+        return self._unswap_rigid
+
+    def _forget(self, markers: IntArray) -> None:
+        """Drop what was learned from the points of ``markers`` (after their labels were wrong).
+
+        Their pairs leave the sliding window and fall back to the reference structure, the
+        recent shapes of their bodies are refreshed when next fully measured, and the refit
+        history forgets them.
+        """
+        self._stats.forget(markers)
+        self._unswap_rigid = None
+        self._links = None
+        rows = np.isin(self._mi, markers) | np.isin(self._mj, markers)
+        base_m = np.where(self._pair_valid, self._base_mean[self._mi, self._mj], np.nan)
+        base_sd = np.where(self._pair_valid, self._base_sd[self._mi, self._mj], np.nan)
+        back = rows & np.isfinite(base_m)
+        assert self._body_mean is not None
+        self._train_mean = np.where(back, base_m, self._train_mean)
+        self._train_sd = np.where(back, base_sd, self._train_sd)
+        self._body_mean = np.where(back, base_m, self._body_mean)
+        self._body_sd = np.where(back, base_sd, self._body_sd)
+        for m in markers.tolist():
+            for arr, base in ((self._pair_mean, self._base_mean), (self._pair_sd, self._base_sd)):
+                ok = np.isfinite(base[m])
+                arr[m, ok] = base[m, ok]
+                arr[ok, m] = base[ok, m]
+        touched = np.any(np.isin(self._bodyset.markers, markers), axis=1)
+        self._template[touched] = np.nan
+        if self._history is not None:
+            self._history[:, markers] = np.nan
+        if self._pending_refit is not None:
+            self._pending_refit.window[:, markers] = np.nan
 
     def _check_bodies(self, pts: FloatArray, assign: IntArray) -> None:
         """Drop the labels of bodies that keep disagreeing with the fixed structure model.
@@ -953,12 +1135,16 @@ class OnlineLabeler:
             s_raw = kal.innovation_var()
             ratio = np.maximum(s_raw, p.min_innovation_sd_mm**2) / s_raw
             _rescue(assign, cand, cm2 * ratio[:, None], p.rescue_chi2)  # the filter's own gate
+        if p.second_gate_chi2 > 0 and k > 0:
+            self._second_pass(pts, assign, m2, sd, mean)
         if p.reacquire and self._models is not None:
             if p.suspect_frames > 0 and (self._refits > 0 or self._from_models):
                 self._check_bodies(pts, assign)
             self._reacquire(pts, assign, kal)
         if p.orphan_frames > 0 and self._orphans is not None:
             self._adopt_orphans(pts, assign)
+        if p.unswap:
+            self._unswap(pts, assign)
         measured = assign >= 0
 
         # 3. recovery of markers left without a point

@@ -233,6 +233,15 @@ class SlidingPairStats:
             self._sumsq = (vals**2).sum(axis=0)
             self._count = ok.sum(axis=0).astype(np.float64)
 
+    def forget(self, markers: IntArray) -> None:
+        """Drop every frame of the pairs that involve ``markers`` (their labels were wrong)."""
+        hit = np.isin(self.i, markers) | np.isin(self.j, markers)
+        self._buf[:, hit] = np.nan
+        self._sum[hit] = 0.0
+        self._sumsq[hit] = 0.0
+        self._count[hit] = 0.0
+        self._ref[hit] = np.nan
+
     def stats(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         """``(D, A, count)`` per pair over the window (Eq. 1, Eq. 2); NaN where unseen."""
         with np.errstate(invalid="ignore", divide="ignore"):
