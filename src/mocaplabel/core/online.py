@@ -485,7 +485,7 @@ class OnlineLabeler:
         self._bad_frames = np.zeros(bs.markers.shape[0], dtype=np.intp)
         self._orphans = _orphan_table(bodies, self._labels, self._subject_of)
         self._links: tuple[IntArray, IntArray, IntArray, FloatArray, FloatArray] | None = None
-        self._unswap_rigid: npt.NDArray[np.bool_] | None = None
+        self._unswap_rigid: tuple[npt.NDArray[np.bool_], IntArray, IntArray] | None = None
 
     def _start_motion(self, pos: FloatArray, vel: FloatArray, q: FloatArray) -> None:
         """One Kalman filter per marker (Eq. 3-4); NaN rows start when first measured."""
@@ -692,12 +692,22 @@ class OnlineLabeler:
         cm2 = np.full((len(self._labels), k), np.inf)
         cand[rows] = np.where(inside, part, -1)
         cm2[rows] = np.where(inside, pm, np.inf)
+        offered = np.zeros(len(self._labels), dtype=bool)
+        offered[rows] = inside.any(axis=1)
+        # only the bodies with a marker offered a point are searched again
+        sel = np.flatnonzero(
+            anchored & np.any((table >= 0) & offered[np.maximum(table, 0)], axis=1)
+        )
+        if sel.size == 0:
+            return
         have = np.flatnonzero(assign >= 0)
         cand[have, 0] = assign[have]
         cm2[have, 0] = m2[have, assign[have]]
-        cand = cap_candidates(self._bodyset, cand, p.fit.max_combinations)
-        fit = fit_rigid_bodies(self._bodyset, mean, sd, pts, cand, cm2, p.fit)
-        got = lost & (fit.assign >= 0)
+        bs = self._bodyset
+        sub = BodySet(bs.markers[sel], bs.pair_i, bs.pair_j)
+        cand = cap_candidates(sub, cand, p.fit.max_combinations)
+        fit = fit_rigid_bodies(sub, mean[sel], sd[sel], pts, cand, cm2, p.fit)
+        got = offered & (fit.assign >= 0)
         assign[got] = fit.assign[got]
 
     def _unswap(self, pts: FloatArray, assign: IntArray) -> None:
@@ -715,18 +725,29 @@ class OnlineLabeler:
         """
         p = self.params
         ref_m = self._ref_mean
-        rigid = self._unswap_pairs()
+        rigid, ri, rj = self._unswap_pairs()
         has = assign >= 0
         if has.sum() < 2:  # (an empty frame has no point to index)
             return
+        n = len(self._labels)
         x = np.where(has[:, None], pts[np.maximum(assign, 0)], np.nan)
+        # a median error above unswap_bad_mm puts half the pairs above it, so the mean above
+        # half of it: the mean over the reference pairs (both ways) screens, cheaply
+        e = np.abs(np.linalg.norm(x[ri] - x[rj], axis=1) - ref_m[ri, rj])
+        ok = np.isfinite(e)
+        n_ok = np.bincount(ri[ok], minlength=n)
+        mean_e = np.bincount(ri[ok], weights=e[ok], minlength=n) / np.maximum(n_ok, 1)
+        screen = np.flatnonzero(has & (n_ok >= 3) & (mean_e > 0.5 * p.unswap_bad_mm))
+        if screen.size < 2:
+            return
         d = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)  # NaN where unmeasured
-        err = np.where(rigid, np.abs(d - ref_m), np.nan)
-        n_ok = np.isfinite(err).sum(axis=1)
+        bad = np.full(n, np.nan)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # rows with no pair: NaN
-            bad = np.nanmedian(err, axis=1)
-        suspect = has & (n_ok >= 3) & (bad > p.unswap_bad_mm)
+            err = np.where(rigid[screen], np.abs(d[screen] - ref_m[screen]), np.nan)
+            bad[screen] = np.nanmedian(err, axis=1)
+        suspect = np.zeros(n, dtype=bool)
+        suspect[screen] = bad[screen] > p.unswap_bad_mm
         if suspect.sum() < 2:
             return
         kal = self.kalman_
@@ -765,8 +786,9 @@ class OnlineLabeler:
         if done.any():
             self._forget(np.flatnonzero(done))
 
-    def _unswap_pairs(self) -> npt.NDArray[np.bool_]:
-        """The reference pairs of :meth:`_unswap` (cached until the structure changes)."""
+    def _unswap_pairs(self) -> tuple[npt.NDArray[np.bool_], IntArray, IntArray]:
+        """The reference pairs of :meth:`_unswap`: mask and index lists (both ways), cached
+        until the structure changes."""
         if self._unswap_rigid is None:
             p = self.params
             same = self._subject_of[:, None] == self._subject_of[None, :]
@@ -776,7 +798,8 @@ class OnlineLabeler:
             # in the refits do not
             rigid &= np.nan_to_num(self._pair_sd, nan=np.inf) <= 2.0 * p.unswap_rigid_mm
             np.fill_diagonal(rigid, False)
-            self._unswap_rigid = rigid
+            ri, rj = np.nonzero(rigid)
+            self._unswap_rigid = (rigid, ri.astype(np.intp), rj.astype(np.intp))
         return self._unswap_rigid
 
     def _forget(self, markers: IntArray) -> None:
