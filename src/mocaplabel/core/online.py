@@ -21,7 +21,6 @@ validated against the labeled frame; a window that fails is reported (logged and
 from __future__ import annotations
 
 import logging
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -174,6 +173,7 @@ class OnlineParams:
     unswap_bad_mm: float = 20.0
     unswap_good_mm: float = 8.0
     unswap_ratio: float = 4.0
+    unswap_distance_weight: float = 0.01
     refit_seconds: float = 4.0
     refit_max_frames: int = 120
     refit_times: int = 2
@@ -716,12 +716,12 @@ class OnlineLabeler:
         An occluded marker that took its neighbour's point, or two markers of a near-symmetric
         body that traded points, stay wrong: both filters follow the wrong points, the sliding
         ``D`` learns the swapped distances within a window and a refit makes them the model.
-        Distances to the rest of the subject still tell. Against the reference pairs (rigid to
-        ``unswap_rigid_mm`` in the first training, or the subject model, and to twice that in
-        the current structure), a marker whose median distance error exceeds ``unswap_bad_mm``
+        Distances to the rest of the subject still tell. Against the reference pairs (see
+        :meth:`_unswap_pairs`), a marker whose median distance error exceeds ``unswap_bad_mm``
         trades points with another such marker of its subject when that brings both under
-        ``unswap_good_mm`` and ``unswap_ratio`` times below where they were. The filters, the
-        sliding window, the recent shapes and the refit history of both follow.
+        ``unswap_good_mm`` and ``unswap_ratio`` times below where they were (the best trades
+        first, each marker once). The filters, the sliding window, the recent shapes and the
+        refit history of both follow.
         """
         p = self.params
         ref_m = self._ref_mean
@@ -732,71 +732,69 @@ class OnlineLabeler:
         n = len(self._labels)
         x = np.where(has[:, None], pts[np.maximum(assign, 0)], np.nan)
         # a median error above unswap_bad_mm puts half the pairs above it, so the mean above
-        # half of it: the mean over the reference pairs (both ways) screens, cheaply
+        # half of it: the mean over the reference pairs screens, cheaply
         e = np.abs(np.linalg.norm(x[ri] - x[rj], axis=1) - ref_m[ri, rj])
         ok = np.isfinite(e)
         n_ok = np.bincount(ri[ok], minlength=n)
         mean_e = np.bincount(ri[ok], weights=e[ok], minlength=n) / np.maximum(n_ok, 1)
-        screen = np.flatnonzero(has & (n_ok >= 3) & (mean_e > 0.5 * p.unswap_bad_mm))
-        if screen.size < 2:
+        sc = np.flatnonzero(has & (n_ok >= 3) & (mean_e > 0.5 * p.unswap_bad_mm))
+        if sc.size < 2:
             return
-        d = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)  # NaN where unmeasured
-        bad = np.full(n, np.nan)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # rows with no pair: NaN
-            err = np.where(rigid[screen], np.abs(d[screen] - ref_m[screen]), np.nan)
-            bad[screen] = np.nanmedian(err, axis=1)
-        suspect = np.zeros(n, dtype=bool)
-        suspect[screen] = bad[screen] > p.unswap_bad_mm
-        if suspect.sum() < 2:
+        d = np.linalg.norm(x[sc][:, None, :] - x[None, :, :], axis=2)  # (S, M), NaN unmeasured
+        bad = _row_median(np.where(rigid[sc], np.abs(d - ref_m[sc]), np.nan))
+        keep = bad > p.unswap_bad_mm
+        sc, d, bad = sc[keep], d[keep], bad[keep]
+        if sc.size < 2:
+            return
+        # a's point as label b: d[a, k] against ref[b, k] over b's reference pairs (k ≠ a, b)
+        ok_ab = rigid[sc][None, :, :] & np.isfinite(d)[:, None, :]
+        cols = np.arange(sc.size)
+        ok_ab[cols, :, sc] = False  # k = a
+        ok_ab[:, cols, sc] = False  # k = b
+        e_ab = np.where(ok_ab, np.abs(d[:, None, :] - ref_m[sc][None, :, :]), np.nan)
+        n_ab = ok_ab.sum(axis=2)
+        med = _row_median(e_ab.reshape(-1, n)).reshape(sc.size, sc.size)
+        worst = np.fmax(med, med.T)  # both labels after the trade
+        same = self._subject_of[sc][:, None] == self._subject_of[sc][None, :]
+        good = same & ~np.eye(sc.size, dtype=bool) & (n_ab >= 3) & (n_ab.T >= 3)
+        # clearly better: a point between two neighbours half fits either label
+        good &= (worst <= p.unswap_good_mm) & (worst * p.unswap_ratio <= np.fmin.outer(bad, bad))
+        ai, bi = np.nonzero(np.triu(good))
+        if ai.size == 0:
             return
         kal = self.kalman_
         assert kal is not None
-        done = np.zeros(len(self._labels), dtype=bool)
-        for i in np.flatnonzero(suspect).tolist():
-            if done[i]:
+        done = np.zeros(n, dtype=bool)
+        for k in np.argsort(worst[ai, bi], kind="stable").tolist():
+            i, j = int(sc[ai[k]]), int(sc[bi[k]])
+            if done[i] or done[j]:
                 continue
-            mates = np.flatnonzero(suspect & ~done & (self._subject_of == self._subject_of[i]))
-            mates = mates[mates != i]
-            if mates.size == 0:
-                continue
-            # i's point as label j (d[i, k] against ref[j, k]), j's point as label i
-            ok_j = rigid[mates] & np.isfinite(d[i])[None, :]
-            ok_j[:, i] = False
-            ok_i = rigid[i][None, :] & np.isfinite(d[mates])
-            ok_i[np.arange(mates.size), mates] = False
-            e_j = np.where(ok_j, np.abs(d[i][None, :] - ref_m[mates]), np.nan)
-            e_i = np.where(ok_i, np.abs(d[mates] - ref_m[i][None, :]), np.nan)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                worst = np.fmax(np.nanmedian(e_j, axis=1), np.nanmedian(e_i, axis=1))
-            enough = (np.isfinite(e_j).sum(axis=1) >= 3) & (np.isfinite(e_i).sum(axis=1) >= 3)
-            # clearly better: a point between two neighbours half fits either label
-            good = enough & (worst <= p.unswap_good_mm)
-            good &= worst * p.unswap_ratio <= np.fmin(bad[i], bad[mates])
-            if not good.any():
-                continue
-            j = int(mates[np.argmin(np.where(good, worst, np.inf))])
             assign[[i, j]] = assign[[j, i]]
             kal.swap(i, j)
             self._unseen[[i, j]] = self._unseen[[j, i]]
             self._nis[[i, j]] = self._nis[[j, i]]
             done[[i, j]] = True
             log.info("%s and %s had traded points: given back", self._labels[i], self._labels[j])
-        if done.any():
-            self._forget(np.flatnonzero(done))
+        self._forget(np.flatnonzero(done))
 
     def _unswap_pairs(self) -> tuple[npt.NDArray[np.bool_], IntArray, IntArray]:
-        """The reference pairs of :meth:`_unswap`: mask and index lists (both ways), cached
-        until the structure changes."""
+        """The reference pairs of :meth:`_unswap`: mask and index lists, cached until the
+        structure changes.
+
+        Pairs of one subject rigid in the first structure (the first training, or the subject
+        model) and in the current one: ``sqrt(A² + (w·D)²)`` at most ``unswap_rigid_mm``, with
+        the clustering's ``distance_weight`` ``w`` (a calm bootstrap makes a forearm look rigid
+        to the head 745 mm away; seconds of motion in the refits do not, but before the first
+        refit the current structure is the bootstrap's).
+        """
         if self._unswap_rigid is None:
             p = self.params
+            w = p.unswap_distance_weight
             same = self._subject_of[:, None] == self._subject_of[None, :]
             rigid = same & np.isfinite(self._ref_mean)
-            rigid &= np.nan_to_num(self._ref_sd, nan=np.inf) <= p.unswap_rigid_mm
-            # a calm bootstrap makes a resting hand look rigid to the thigh; seconds of motion
-            # in the refits do not
-            rigid &= np.nan_to_num(self._pair_sd, nan=np.inf) <= 2.0 * p.unswap_rigid_mm
+            for mean, sd in ((self._base_mean, self._ref_sd), (self._pair_mean, self._pair_sd)):
+                eff = np.sqrt(np.nan_to_num(sd, nan=np.inf) ** 2 + (w * np.nan_to_num(mean)) ** 2)
+                rigid &= eff <= p.unswap_rigid_mm
             np.fill_diagonal(rigid, False)
             ri, rj = np.nonzero(rigid)
             self._unswap_rigid = (rigid, ri.astype(np.intp), rj.astype(np.intp))
@@ -809,6 +807,8 @@ class OnlineLabeler:
         recent shapes of their bodies are refreshed when next fully measured, and the refit
         history forgets them.
         """
+        if markers.size == 0:
+            return
         self._stats.forget(markers)
         self._unswap_rigid = None
         self._links = None
@@ -1353,6 +1353,16 @@ def _orphan_table(
         streak=np.zeros(len(rows), dtype=np.intp),
         dist=np.full((len(rows), k), np.nan),
     )
+
+
+def _row_median(values: FloatArray) -> FloatArray:
+    """Median of each row over its finite entries (NaN for a row with none); sorting puts NaN
+    last, so the middle of the first ``count`` entries is taken (no masked arrays: fast)."""
+    count = np.isfinite(values).sum(axis=1)
+    srt = np.sort(values, axis=1)
+    lo = np.take_along_axis(srt, np.maximum((count - 1) // 2, 0)[:, None], axis=1)[:, 0]
+    hi = np.take_along_axis(srt, np.maximum(count // 2, 0)[:, None], axis=1)[:, 0]
+    return np.where(count > 0, 0.5 * (lo + hi), np.nan)
 
 
 def _repair(assign: IntArray, cand: IntArray, cm2: FloatArray, far: float, near: float) -> None:
