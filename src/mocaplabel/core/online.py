@@ -129,8 +129,9 @@ class OnlineParams:
     that hold one, get a second Algorithm 1 over the free points this far from their prediction
     (squared Mahalanobis and mm; chi² 0 disables; see :meth:`OnlineLabeler._second_pass`).
     ``unswap``: two markers of a subject that traded points get them back, judged on the pairs
-    rigid to ``unswap_rigid_mm`` in the first structure whose training distance agrees with the
-    labeled first frame within ``unswap_first_mm`` (see :meth:`OnlineLabeler._unswap`).
+    rigid to ``unswap_rigid_mm`` (with ``unswap_distance_weight`` per mm of length) in the first
+    and the current structure, whose training distance agrees with the labeled first frame
+    within ``unswap_first_mm`` (see :meth:`OnlineLabeler._unswap`).
     """
 
     train_frames: int = 50
