@@ -448,3 +448,19 @@ def test_second_pass_finds_a_marker_just_outside_its_gate() -> None:
         r = lab.label(scene.frame(200))
         got[gate] = bool(_hits(scene.frame_truth(200), r.point_index, np.array([wrist]))[0])
     assert got == {100.0: True, 0.0: False}
+
+
+def test_row_median_equals_nanmedian() -> None:
+    """The sort-based row median of the traded-points check equals ``np.nanmedian`` (NaN rows
+    give NaN)."""
+    from mocaplabel.core.online import _row_median
+
+    rng = np.random.default_rng(0)
+    values = rng.normal(size=(50, 9))
+    values[rng.random(values.shape) < 0.4] = np.nan
+    values[0] = np.nan
+    got = _row_median(values)
+    assert np.isnan(got[0])
+    with np.errstate(all="ignore"), pytest.warns(RuntimeWarning):
+        want = np.nanmedian(values, axis=1)
+    assert np.allclose(got, want, equal_nan=True)

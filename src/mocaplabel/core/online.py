@@ -784,9 +784,9 @@ class OnlineLabeler:
 
         Pairs of one subject rigid in the first structure (the first training, or the subject
         model) and in the current one: ``sqrt(A² + (w·D)²)`` at most ``unswap_rigid_mm``, with
-        the clustering's ``distance_weight`` ``w`` (a calm bootstrap makes a forearm look rigid
-        to the head 745 mm away; seconds of motion in the refits do not, but before the first
-        refit the current structure is the bootstrap's).
+        ``w`` = ``unswap_distance_weight`` (a calm bootstrap makes a forearm look rigid to the
+        head 745 mm away; seconds of motion in the refits do not, but before the first refit
+        the current structure is the bootstrap's).
         """
         if self._unswap_rigid is None:
             p = self.params
