@@ -168,7 +168,7 @@ def fit_rigid_bodies(
     cpos[has] = points[cidx[has]]
     unary = np.zeros((n_markers, k + 1))
     unary[:, 1:] = np.where(cand >= 0, params.motion_weight * np.exp(-0.5 * cand_m2), 0.0)
-    loglik = np.zeros((n_markers, k + 1))  # motion log-likelihood of each choice, for ties
+    loglik = np.zeros((n_markers, k + 1))  # motion log-likelihood of each choice (ties)
     loglik[:, 1:] = np.where(cand >= 0, -0.5 * cand_m2, -np.inf)
 
     # --- link tables: value of each link for each pair of candidate choices (Eq. 5 terms) ----
@@ -302,7 +302,7 @@ def _motion_ties(
 
     Rows tie with the body's Eq. 5 best when they assign as many markers and every measured link
     of both fits ``D`` within ``tie_z`` deviations (``fits``); of those the first with the largest
-    motion log-likelihood ``row_ll`` wins. Bodies without a valid row keep -1.
+    joint (links and motion) log-likelihood ``row_ll`` wins. Bodies without a valid row keep -1.
     """
     has = best >= 0
     ref = np.maximum(best, 0)[body_of]
