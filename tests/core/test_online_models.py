@@ -6,10 +6,14 @@ import numpy as np
 import pytest
 
 from mocaplabel.core.model import SubjectModel, fit_subject_model
-from mocaplabel.core.online import OnlineLabeler, OnlineParams
+from mocaplabel.core.online import ModelStartLabeler, OnlineLabeler, OnlineParams
 from mocaplabel.errors import InputError
-from mocaplabel.sim.presets import synthetic_scene
+from mocaplabel.eval.metrics import score
+from mocaplabel.io import read
+from mocaplabel.io.recording import split_label
+from mocaplabel.sim.presets import real_scene, synthetic_scene
 from mocaplabel.sim.scene import Scene
+from tests.conftest import require_shared
 
 
 def scene_models(scene: Scene) -> list[SubjectModel]:
@@ -126,3 +130,26 @@ def test_a_hand_on_the_neighbours_hand_is_dropped_by_its_links(scene: Scene) -> 
             lab._check_bodies(pts, assign)
         kept[link] = bool(np.all(assign[mine] == own[theirs]))
     assert kept == {15.0: False, 0.0: True}
+
+
+def test_a_model_of_another_take_labels_a_new_motion() -> None:
+    """Cross-motion (issue 4): CMU 85's jump-twist model labels 10 s of its breakdance, degraded
+    as in the evaluation, above 99 %. Without the young-track rule (``tie_track_seconds``) the
+    returning toe keeps its neighbour's point for the rest of the take (97.5 %)."""
+    data = require_shared()
+    scene = real_scene([data / "cmu_85_12_breakdance.c3d"], n_frames=1200)
+    rec = read(data / "cmu_85_02_jumptwist.c3d")
+    names = [split_label(x)[1] for x in scene.labels]
+    own = [split_label(x)[1] for x in rec.labels]
+    cols = [own.index(x) for x in names]
+    pos = rec.positions[:, cols].copy()
+    pos[~(rec.residuals[:, cols] >= 0)] = np.nan
+    model = fit_subject_model(pos, names, scene.subjects[0], rec.rate)
+    accuracy = {}
+    for seconds in (0.1, 0.0):
+        lab = ModelStartLabeler([model], OnlineParams(tie_track_seconds=seconds))
+        lab.start(scene.labels, scene.first_frame(), scene.rate)
+        results = [lab.label(scene.frame(t)) for t in range(1, scene.n_frames)]
+        accuracy[seconds] = float(score(scene, results).accuracy)
+    assert accuracy[0.1] >= 0.99
+    assert accuracy[0.1] >= accuracy[0.0] + 0.01

@@ -132,6 +132,14 @@ class OnlineParams:
     rigid to ``unswap_rigid_mm`` (with ``unswap_distance_weight`` per mm of length) in the first
     and the current structure, whose training distance agrees with the labeled first frame
     within ``unswap_first_mm`` (see :meth:`OnlineLabeler._unswap`).
+    ``tie_track_seconds``, ``tie_surprise_chi2``: a marker whose last run of measured frames
+    began with a point outside ``m² > tie_surprise_chi2`` of its prediction, and is not yet this
+    many seconds long (or has ended), is young: its filter may be following a point it took
+    wrongly, so its motion model wins it no tie of Algorithm 1 (``FitParams.tie_z``; 0 seconds
+    disables). In the cross-motion scene a
+    hidden toe marker took its neighbour's point on coming back (``m²`` 23.7); the toe's filter
+    then followed that point and, with the ties, kept it against the neighbour for the rest of
+    the take (97.46 % against 99.38 % with this rule).
     """
 
     train_frames: int = 50
@@ -169,6 +177,8 @@ class OnlineParams:
     second_gate_chi2: float = 100.0
     second_max_mm: float = 60.0
     unswap: bool = True
+    tie_track_seconds: float = 0.1
+    tie_surprise_chi2: float = 9.0
     unswap_rigid_mm: float = 5.0
     unswap_first_mm: float = 5.0
     unswap_bad_mm: float = 20.0
@@ -494,6 +504,8 @@ class OnlineLabeler:
         self.kalman_ = KalmanBank.create(pos, vel, q, p.measurement_sd_mm**2, vel_var=1.0e4)
         alive = np.all(np.isfinite(pos), axis=1)
         self._unseen = np.where(alive, 0, 1_000_000).astype(np.intp)
+        self._streak = np.where(alive, 1_000_000, 0).astype(np.intp)
+        self._acq_m2 = np.zeros(len(self._labels))
         self._q_floor = q.copy()
         self._nis = np.ones(len(self._labels))
 
@@ -520,6 +532,7 @@ class OnlineLabeler:
         recent = np.any(seen[-p.predict_frames :], axis=0)
         self._start_motion(np.where(recent[:, None], last, np.nan), vel, q)
         self._unseen = np.where(seen[-1], 0, 1).astype(np.intp)
+        self._streak = np.where(seen[-1], 1_000_000, 0).astype(np.intp)
 
         # Recent shape of every body, for recovery (displacement vectors / Kabsch template).
         for t in range(window.shape[0]):
@@ -773,6 +786,8 @@ class OnlineLabeler:
             assign[[i, j]] = assign[[j, i]]
             kal.swap(i, j)
             self._unseen[[i, j]] = self._unseen[[j, i]]
+            self._streak[[i, j]] = self._streak[[j, i]]
+            self._acq_m2[[i, j]] = self._acq_m2[[j, i]]
             self._nis[[i, j]] = self._nis[[j, i]]
             done[[i, j]] = True
             log.info("%s and %s had traded points: given back", self._labels[i], self._labels[j])
@@ -1151,7 +1166,12 @@ class OnlineLabeler:
         sd = np.maximum(np.nan_to_num(self._body_sd, nan=p.sd_floor_mm), p.sd_floor_mm)
         assert self._body_mean is not None
         mean = np.nan_to_num(self._body_mean, nan=0.0)
-        fit = fit_rigid_bodies(self._bodyset, mean, sd, pts, cand, cm2, p.fit)
+        n_young = round(p.tie_track_seconds * self._rate)
+        # young: measured only a few frames in a row since taking a point far from its prediction
+        young = (self._streak < n_young) & (self._acq_m2 > p.tie_surprise_chi2)
+        fit = fit_rigid_bodies(
+            self._bodyset, mean, sd, pts, cand, cm2, p.fit, young if n_young > 0 else None
+        )
         assign = fit.assign.copy()
         if p.repair_far_chi2 > 0 and k > 0:
             _repair(assign, cand, cm2, p.repair_far_chi2, p.repair_near_chi2)
@@ -1225,6 +1245,10 @@ class OnlineLabeler:
             kal.update(~measured & by_model, np.where(by_model[:, None], rec, 0.0), r_rec)
         kal.damp_velocity(~measured, p.velocity_decay)
         self._unseen = unseen
+        if k > 0:
+            got = np.flatnonzero(measured & (self._streak == 0))
+            self._acq_m2[got] = m2[got, assign[got]]
+        self._streak = np.where(measured, self._streak + 1, 0)  # frames measured in a row
         self._stats.push(np.nan_to_num(positions), measured)
         mean_w, sd_w, cnt = self._stats.stats()
         mean_w = self._unflatten(mean_w)
