@@ -464,3 +464,16 @@ def test_row_median_equals_nanmedian() -> None:
     with np.errstate(all="ignore"), pytest.warns(RuntimeWarning):
         want = np.nanmedian(values, axis=1)
     assert np.allclose(got, want, equal_nan=True)
+
+
+def test_young_track_rule_is_off_below_its_minimum_frames() -> None:
+    """At 30 Hz 0.1 s is 3 frames, under ``tie_track_min_frames``: the young-track rule is off
+    and the labels are exactly those without it."""
+    scene = synthetic_scene(3, n_frames=400, downsample=4, seed=2)
+    out = []
+    for seconds in (0.1, 0.0):
+        lab = OnlineLabeler(OnlineParams(tie_track_seconds=seconds))
+        lab.start(scene.labels, scene.first_frame(), scene.rate)
+        out.append(np.stack([lab.label(scene.frame(t)).point_index for t in range(1, 100)]))
+    assert scene.rate == 30.0
+    assert np.array_equal(out[0], out[1])

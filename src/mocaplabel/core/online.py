@@ -136,10 +136,12 @@ class OnlineParams:
     began with a point outside ``m² > tie_surprise_chi2`` of its prediction, and is not yet this
     many seconds long (or has ended), is young: its filter may be following a point it took
     wrongly, so its motion model wins it no tie of Algorithm 1 (``FitParams.tie_z``; 0 seconds
-    disables). In the cross-motion scene a
-    hidden toe marker took its neighbour's point on coming back (``m²`` 23.7); the toe's filter
-    then followed that point and, with the ties, kept it against the neighbour for the rest of
-    the take (97.46 % against 99.38 % with this rule).
+    disables). In the cross-motion scene a hidden toe marker took its neighbour's point on coming
+    back (``m²`` 23.7); the toe's filter then followed that point and, with the ties, kept it
+    against the neighbour for the rest of the take (97.46 % against 99.38 % with this rule). The
+    rule is off where those seconds are fewer than ``tie_track_min_frames`` frames (30 Hz):
+    there a legitimate return is often far from its prediction, and every variant measured lost
+    (vicon53 at 30 Hz, mean of three seeds: 70.69 → 68.10 % and worse).
     """
 
     train_frames: int = 50
@@ -179,6 +181,7 @@ class OnlineParams:
     unswap: bool = True
     tie_track_seconds: float = 0.1
     tie_surprise_chi2: float = 9.0
+    tie_track_min_frames: int = 6
     unswap_rigid_mm: float = 5.0
     unswap_first_mm: float = 5.0
     unswap_bad_mm: float = 20.0
@@ -1167,6 +1170,7 @@ class OnlineLabeler:
         assert self._body_mean is not None
         mean = np.nan_to_num(self._body_mean, nan=0.0)
         n_young = round(p.tie_track_seconds * self._rate)
+        n_young = n_young if n_young >= p.tie_track_min_frames else 0
         # young: measured only a few frames in a row since taking a point far from its prediction
         young = (self._streak < n_young) & (self._acq_m2 > p.tie_surprise_chi2)
         fit = fit_rigid_bodies(
