@@ -91,12 +91,8 @@ def test_young_marker_wins_no_tie_by_motion() -> None:
     pts = np.array([[0.0, 0.0, 0.0], [133.2, 0.0, 0.0]])
     cand = np.array([[0], [1], [1]])
     m2 = np.array([[0.5], [16.5], [3.6]])
-    old = np.zeros(3, dtype=bool)
-    assert fit_rigid_bodies(bodies, mean, sd, pts, cand, m2, young=old).assign.tolist() == [
-        0,
-        -1,
-        1,
-    ]
+    fit = fit_rigid_bodies(bodies, mean, sd, pts, cand, m2, young=np.zeros(3, dtype=bool))
+    assert fit.assign.tolist() == [0, -1, 1]
     young = np.array([False, False, True])  # the marker the motion model favours is young
     fit = fit_rigid_bodies(bodies, mean, sd, pts, cand, m2, young=young)
     assert fit.assign.tolist() == [0, 1, -1]

@@ -466,14 +466,26 @@ def test_row_median_equals_nanmedian() -> None:
     assert np.allclose(got, want, equal_nan=True)
 
 
-def test_young_track_rule_is_off_below_its_minimum_frames() -> None:
-    """At 30 Hz 0.1 s is 3 frames, under ``tie_track_min_frames``: the young-track rule is off
-    and the labels are exactly those without it."""
-    scene = synthetic_scene(3, n_frames=400, downsample=4, seed=2)
-    out = []
-    for seconds in (0.1, 0.0):
-        lab = OnlineLabeler(OnlineParams(tie_track_seconds=seconds))
-        lab.start(scene.labels, scene.first_frame(), scene.rate)
-        out.append(np.stack([lab.label(scene.frame(t)).point_index for t in range(1, 100)]))
-    assert scene.rate == 30.0
-    assert np.array_equal(out[0], out[1])
+def test_young_markers_are_those_that_took_a_surprising_point_lately() -> None:
+    """Young (``tie_track_seconds`` = 0.1, ``tie_surprise_chi2`` = 9): a marker whose run of
+    measured frames began with a point outside m² > 9 of its prediction and is under 0.1 s long
+    (12 frames at 120 Hz), or has ended; a marker that came back where predicted is not. At
+    30 Hz 0.1 s is 3 frames, under ``tie_track_min_frames``: the rule is off."""
+    scene = synthetic_scene(1, n_frames=200, seed=2)
+    lab = OnlineLabeler()
+    lab.start(scene.labels, scene.first_frame(), scene.rate)
+    for t in range(1, 60):
+        lab.label(scene.frame(t))
+    young = lab._young()
+    assert young is not None and not young.any()  # everyone tracked for long
+    lab._streak[:3] = [0, 5, 5]
+    lab._acq_m2[:3] = [20.0, 20.0, 2.0]
+    young = lab._young()
+    assert young is not None and young[:3].tolist() == [True, True, False]
+    lab._streak[1] = 12
+    young = lab._young()
+    assert young is not None and not young[1]
+    for params, rate in ((OnlineParams(), 30.0), (OnlineParams(tie_track_seconds=0.0), 120.0)):
+        off = OnlineLabeler(params)
+        off.start(scene.labels, scene.first_frame(), rate)
+        assert off._young() is None

@@ -1138,6 +1138,18 @@ class OnlineLabeler:
                 (table[full] >= 0)[:, :, None], positions[slot[full]], np.nan
             )
 
+    def _young(self) -> npt.NDArray[np.bool_] | None:
+        """Markers whose motion model wins no tie (``tie_track_seconds``); None: rule off."""
+        p = self.params
+        n_young = round(p.tie_track_seconds * self._rate)
+        if n_young <= 0 or n_young < p.tie_track_min_frames:
+            return None
+        # measured only a few frames in a row since taking a point far from the prediction
+        young: npt.NDArray[np.bool_] = (self._streak < n_young) & (
+            self._acq_m2 > p.tie_surprise_chi2
+        )
+        return young
+
     def _track(self, pts: FloatArray, elapsed: int = 1) -> FrameResult:
         p = self.params
         kal = self.kalman_
@@ -1169,13 +1181,7 @@ class OnlineLabeler:
         sd = np.maximum(np.nan_to_num(self._body_sd, nan=p.sd_floor_mm), p.sd_floor_mm)
         assert self._body_mean is not None
         mean = np.nan_to_num(self._body_mean, nan=0.0)
-        n_young = round(p.tie_track_seconds * self._rate)
-        n_young = n_young if n_young >= p.tie_track_min_frames else 0
-        # young: measured only a few frames in a row since taking a point far from its prediction
-        young = (self._streak < n_young) & (self._acq_m2 > p.tie_surprise_chi2)
-        fit = fit_rigid_bodies(
-            self._bodyset, mean, sd, pts, cand, cm2, p.fit, young if n_young > 0 else None
-        )
+        fit = fit_rigid_bodies(self._bodyset, mean, sd, pts, cand, cm2, p.fit, self._young())
         assign = fit.assign.copy()
         if p.repair_far_chi2 > 0 and k > 0:
             _repair(assign, cand, cm2, p.repair_far_chi2, p.repair_near_chi2)
