@@ -43,9 +43,10 @@ class FitParams:
     taken. Eq. 5's bounded sum barely moves between such rows: one visible link of a
     near-equilateral triangle of wrist and finger markers fits either label (``z`` 0.14 against
     0.55) while the motion model is sure (``m²`` 3.6 against 16.5). 0 turns the rule off (Eq. 5
-    alone, the paper). Markers :func:`fit_rigid_bodies` is told are ``young`` (tracked only a few
-    frames: their filters may follow a point they took wrongly) win no point this way: a row that
-    gives one of them a point the Eq. 5 best does not give it is not taken.
+    alone, the paper). Markers :func:`fit_rigid_bodies` is told are ``young`` (the online labeler:
+    measured under ``tie_track_seconds`` since taking a point far from their prediction, so their
+    filters may follow a wrong point) win no point this way: a row that gives one of them a point
+    the Eq. 5 best does not give it is not taken.
     """
 
     unassigned_z: float = 3.0
