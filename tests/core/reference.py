@@ -7,8 +7,7 @@ body is fixed; its points leave the other bodies' candidate sets (markers shared
 to the point it gave them); only the bodies whose sets changed are searched again. Ties as in
 ``FitParams.tie_z``: of the rows with as many markers as the Eq. 5 best and every measured link
 within ``tie_z`` deviations (the best one too), the first with the largest joint log-likelihood
-(links and motion) is the body's choice, unless it gives a ``young`` marker a point the Eq. 5
-best does not give it (then the Eq. 5 best stands).
+(links and motion) is the body's choice.
 """
 
 from __future__ import annotations
@@ -29,7 +28,6 @@ def reference_fit(
     cand: np.ndarray,
     cand_m2: np.ndarray,
     params: FitParams,
-    young: np.ndarray | None = None,
 ) -> np.ndarray:
     lists = bodies.lists()
     n_markers = cand.shape[0]
@@ -111,11 +109,6 @@ def reference_fit(
                     if sum(x is not None for x in c.values()) == n_top and fits(b, c)
                 ]
                 pick = max(tied, key=lambda i: (loglik(b, rows[i]), -i))
-                if young is not None and any(
-                    young[m] and c is not None and c != rows[top_i][m]
-                    for m, c in rows[pick].items()
-                ):
-                    pick = top_i
             top = (scores[top_i], {m: (c[1] if c else -1) for m, c in rows[pick].items()})
             best[b] = top
             need[b] = False

@@ -78,30 +78,6 @@ def test_motion_decides_where_distances_cannot() -> None:
     assert fit.assign.tolist() == [0, 1, -1]
 
 
-def test_young_marker_wins_no_tie_by_motion() -> None:
-    """A marker tracked only a few frames keeps no point against Eq. 5 on its motion alone.
-
-    The cross-motion toe (LTOE) took its neighbour's point on coming back, and its filter then
-    followed that point: its motion model is sure of the wrong point. Marked young, it loses the
-    tie, and Eq. 5 gives the point back to the marker whose links fit it better.
-    """
-    bodies = BodySet.from_lists([np.array([0, 1, 2])])
-    mean = np.array([[133.4, 132.0, 135.9]])
-    sd = np.array([[1.4, 2.2, 2.2]])
-    pts = np.array([[0.0, 0.0, 0.0], [133.2, 0.0, 0.0]])
-    cand = np.array([[0], [1], [1]])
-    m2 = np.array([[0.5], [16.5], [3.6]])
-    fit = fit_rigid_bodies(bodies, mean, sd, pts, cand, m2, young=np.zeros(3, dtype=bool))
-    assert fit.assign.tolist() == [0, -1, 1]
-    young = np.array([False, False, True])  # the marker the motion model favours is young
-    fit = fit_rigid_bodies(bodies, mean, sd, pts, cand, m2, young=young)
-    assert fit.assign.tolist() == [0, 1, -1]
-    assert reference_fit(bodies, mean, sd, pts, cand, m2, FitParams(), young).tolist() == [0, 1, -1]
-    # the loser being young changes nothing: only winning by motion is vetoed
-    fit = fit_rigid_bodies(bodies, mean, sd, pts, cand, m2, young=np.array([False, True, False]))
-    assert fit.assign.tolist() == [0, -1, 1]
-
-
 def test_swapped_pair_scores_lower() -> None:
     """A body with two markers swapped scores lower than the right assignment."""
     shape = np.array([[0.0, 0, 0], [100, 0, 0], [0, 60, 0], [30, 30, 80]])
@@ -191,10 +167,6 @@ def test_vectorised_search_equals_plain_algorithm_1(seed: int, n_bodies: int, k:
         cand[m, :n] = pool[:n]
     m2 = np.where(cand >= 0, rng.random(cand.shape) * 9.0, np.inf)
     params = FitParams(unassigned_z=2.5, motion_weight=0.05)
-    young = rng.random(n_markers) < 0.3
-    fit = fit_rigid_bodies(bodies, mean, sd, pts, cand, m2, params, young)
-    ref = reference_fit(bodies, mean, sd, pts, cand, m2, params, young)
-    assert fit.assign.tolist() == ref.tolist()
     fit = fit_rigid_bodies(bodies, mean, sd, pts, cand, m2, params)
     ref = reference_fit(bodies, mean, sd, pts, cand, m2, params)
     assert fit.assign.tolist() == ref.tolist()

@@ -466,26 +466,43 @@ def test_row_median_equals_nanmedian() -> None:
     assert np.allclose(got, want, equal_nan=True)
 
 
-def test_young_markers_are_those_that_took_a_surprising_point_lately() -> None:
-    """Young (``tie_track_seconds`` = 0.1, ``tie_surprise_chi2`` = 9): a marker whose run of
-    measured frames began with a point outside m² > 9 of its prediction and is under 0.1 s long
-    (12 frames at 120 Hz), or has ended; a marker that came back where predicted is not. At
-    30 Hz 0.1 s is 3 frames, under ``tie_track_min_frames``: the rule is off."""
+def test_a_marker_back_from_hiding_takes_no_point_a_tracked_marker_predicts() -> None:
+    """Claimed points (``claim_chi2`` = 6, ``claim_mm`` = 15): a point that a marker measured last
+    frame predicts within m² ≤ 6 is no candidate of a marker unseen last frame whose prediction
+    is over 15 mm away, however small that marker's grown m²; a claimed point nearer its
+    prediction, a far point no tracked marker is sure of, and a marker measured last frame keep
+    their candidates."""
     scene = synthetic_scene(1, n_frames=200, seed=2)
     lab = OnlineLabeler()
     lab.start(scene.labels, scene.first_frame(), scene.rate)
     for t in range(1, 60):
         lab.label(scene.frame(t))
-    young = lab._young()
-    assert young is not None and not young.any()  # everyone tracked for long
-    lab._streak[:3] = [0, 5, 5]
-    lab._acq_m2[:3] = [20.0, 20.0, 2.0]
-    young = lab._young()
-    assert young is not None and young[:3].tolist() == [True, True, False]
-    lab._streak[1] = 12
-    young = lab._young()
-    assert young is not None and not young[1]
-    for params, rate in ((OnlineParams(), 30.0), (OnlineParams(tie_track_seconds=0.0), 120.0)):
-        off = OnlineLabeler(params)
-        off.start(scene.labels, scene.first_frame(), rate)
-        assert off._young() is None
+    kal = lab.kalman_
+    assert kal is not None and kal.alive[:2].all()
+    tracked, back = 0, 1
+    assert np.linalg.norm(kal.pos[tracked] - kal.pos[back]) > 15.0
+    pts = np.stack(
+        [
+            kal.pos[tracked],  # claimed, far from the returning marker's prediction
+            kal.pos[back] + [10.0, 0.0, 0.0],  # claimed too, but 10 mm from it
+            kal.pos[back] + [0.0, 30.0, 0.0],  # 30 mm away, claimed by nobody
+        ]
+    )
+    n = len(lab.labels)
+
+    def candidates_after(tracked_m2: float, unseen: int) -> list[int]:
+        lab._unseen[:] = 0
+        lab._unseen[back] = unseen
+        m2 = np.full((n, 3), np.inf)
+        m2[tracked, :2] = tracked_m2
+        m2[back] = [1.8, 2.0, 2.5]  # a grown covariance: every point looks near
+        cand = np.full((n, 3), -1, dtype=np.intp)
+        cand[back] = [0, 1, 2]
+        cm2 = np.where(cand >= 0, m2, np.inf)
+        lab._drop_claimed(pts, m2, cand, cm2)
+        assert np.all(np.isinf(cm2[cand < 0])) and np.all(np.isfinite(cm2[cand >= 0]))
+        return cand[back].tolist()
+
+    assert candidates_after(0.5, unseen=5) == [-1, 1, 2]
+    assert candidates_after(7.0, unseen=5) == [0, 1, 2]  # the tracked marker is not sure
+    assert candidates_after(0.5, unseen=0) == [0, 1, 2]  # tracked too: Algorithm 1 decides

@@ -132,13 +132,23 @@ def test_a_hand_on_the_neighbours_hand_is_dropped_by_its_links(scene: Scene) -> 
     assert kept == {15.0: False, 0.0: True}
 
 
-def test_a_model_of_another_take_labels_a_new_motion() -> None:
-    """Cross-motion (issue 4): CMU 85's jump-twist model labels 10 s of its breakdance, degraded
-    as in the evaluation, above 99 %. Without the young-track rule (``tie_track_seconds``) the
-    returning toe keeps its neighbour's point for the rest of the take (97.5 %)."""
+@pytest.mark.parametrize(
+    ("train", "test", "n_frames", "off"),
+    [
+        ("cmu_85_02_jumptwist.c3d", "cmu_85_12_breakdance.c3d", 1200, 0.9775),
+        ("cmu_85_12_breakdance.c3d", "cmu_85_02_jumptwist.c3d", 800, 0.985),
+    ],
+)
+def test_a_model_of_another_take_labels_a_new_motion(
+    train: str, test: str, n_frames: int, off: float
+) -> None:
+    """Cross-motion (issue 4): a model of one CMU 85 take labels the other, degraded as in the
+    evaluation, above 99 % in both directions. Without the claim rule (``claim_mm`` 0) a hidden
+    foot marker takes its neighbour's point on coming back and the two stay swapped for the
+    rest of the take (97.5 % and 98.0 %)."""
     data = require_shared()
-    scene = real_scene([data / "cmu_85_12_breakdance.c3d"], n_frames=1200)
-    rec = read(data / "cmu_85_02_jumptwist.c3d")
+    scene = real_scene([data / test], n_frames=n_frames)
+    rec = read(data / train)
     names = [split_label(x)[1] for x in scene.labels]
     own = [split_label(x)[1] for x in rec.labels]
     cols = [own.index(x) for x in names]
@@ -146,10 +156,10 @@ def test_a_model_of_another_take_labels_a_new_motion() -> None:
     pos[~(rec.residuals[:, cols] >= 0)] = np.nan
     model = fit_subject_model(pos, names, scene.subjects[0], rec.rate)
     accuracy = {}
-    for seconds in (0.1, 0.0):
-        lab = ModelStartLabeler([model], OnlineParams(tie_track_seconds=seconds))
+    for claim_mm in (15.0, 0.0):
+        lab = ModelStartLabeler([model], OnlineParams(claim_mm=claim_mm))
         lab.start(scene.labels, scene.first_frame(), scene.rate)
         results = [lab.label(scene.frame(t)) for t in range(1, scene.n_frames)]
-        accuracy[seconds] = float(score(scene, results).accuracy)
-    assert accuracy[0.1] >= 0.99
-    assert accuracy[0.1] >= accuracy[0.0] + 0.01
+        accuracy[claim_mm] = float(score(scene, results).accuracy)
+    assert accuracy[15.0] >= 0.99
+    assert accuracy[0.0] < off  # the swap the rule prevents

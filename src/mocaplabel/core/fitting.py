@@ -43,10 +43,7 @@ class FitParams:
     taken. Eq. 5's bounded sum barely moves between such rows: one visible link of a
     near-equilateral triangle of wrist and finger markers fits either label (``z`` 0.14 against
     0.55) while the motion model is sure (``m²`` 3.6 against 16.5). 0 turns the rule off (Eq. 5
-    alone, the paper). Markers :func:`fit_rigid_bodies` is told are ``young`` (the online labeler:
-    measured under ``tie_track_seconds`` since taking a point far from their prediction, so their
-    filters may follow a wrong point) win no point this way: a row that gives one of them a point
-    the Eq. 5 best does not give it is not taken.
+    alone, the paper).
     """
 
     unassigned_z: float = 3.0
@@ -151,14 +148,12 @@ def fit_rigid_bodies(
     cand: IntArray,
     cand_m2: FloatArray,
     params: FitParams = FitParams(),
-    young: BoolArray | None = None,
 ) -> FitResult:
     """Algorithm 1: label the frame's ``points`` by fitting all rigid bodies.
 
     ``mean``/``sd`` are ``(B, pairs)`` link distances ``D`` and deviations ``A`` (Eq. 1-2) in the
     order of ``bodies.pair_i/pair_j``; ``cand`` ``(M, K)`` each marker's candidate points (best
-    first, -1 = none) and ``cand_m2`` their squared Mahalanobis distances. ``young`` ``(M,)``:
-    markers whose motion model may not decide a tie in their favour (``FitParams.tie_z``).
+    first, -1 = none) and ``cand_m2`` their squared Mahalanobis distances.
     """
     n_markers, k = cand.shape
     b_count, n_max = bodies.markers.shape
@@ -241,8 +236,6 @@ def fit_rigid_bodies(
         eq5_best = best
         if tie:
             best = _motion_ties(masked, best, body_of, starts, n_chosen, fits, row_ll)
-            if young is not None:
-                best = _young_veto(best, eq5_best, choice, table, young)
         todo = np.flatnonzero(~satisfied)
         todo = todo[np.lexsort((todo, -segmax[todo]))]  # argmax order, ties to the lower body
         first = True
@@ -319,19 +312,4 @@ def _motion_ties(
     hit = np.flatnonzero(tied & (key == keymax[body_of]))
     out = best.copy()
     out[body_of[hit[::-1]]] = hit[::-1]
-    return out
-
-
-def _young_veto(
-    best: IntArray, eq5_best: IntArray, choice: IntArray, table: IntArray, young: BoolArray
-) -> IntArray:
-    """Bodies whose tie winner gives a young marker a point its Eq. 5 best does not: Eq. 5's."""
-    rb = np.flatnonzero((best >= 0) & (best != eq5_best))
-    if rb.size == 0:
-        return best
-    won, eq5 = choice[best[rb]], choice[eq5_best[rb]]  # candidate slots, 0 = unassigned
-    mk = table[rb]
-    veto = ((won != eq5) & (won > 0) & (mk >= 0) & young[np.maximum(mk, 0)]).any(axis=1)
-    out = best.copy()
-    out[rb[veto]] = eq5_best[rb[veto]]
     return out

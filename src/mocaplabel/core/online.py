@@ -132,16 +132,15 @@ class OnlineParams:
     rigid to ``unswap_rigid_mm`` (with ``unswap_distance_weight`` per mm of length) in the first
     and the current structure, whose training distance agrees with the labeled first frame
     within ``unswap_first_mm`` (see :meth:`OnlineLabeler._unswap`).
-    ``tie_track_seconds``, ``tie_surprise_chi2``: a marker whose last run of measured frames
-    began with a point outside ``m² > tie_surprise_chi2`` of its prediction, and is not yet this
-    many seconds long (or has ended), is young: its filter may be following a point it took
-    wrongly, so its motion model wins it no tie of Algorithm 1 (``FitParams.tie_z``; 0 seconds
-    disables). In the cross-motion scene a hidden toe marker took its neighbour's point on coming
-    back (``m²`` 23.7); the toe's filter then followed that point and, with the ties, kept it
-    against the neighbour for the rest of the take (97.46 % against 99.38 % with this rule). The
-    rule is off where those seconds are fewer than ``tie_track_min_frames`` frames (30 Hz):
-    there a legitimate return is often far from its prediction, and every variant measured lost
-    (vicon53 at 30 Hz, mean of three seeds: 70.69 → 68.10 % and worse).
+    ``claim_chi2``, ``claim_mm``: a point that a marker measured last frame predicts within
+    ``m² ≤ claim_chi2`` is claimed by it, and is no candidate of a marker unseen last frame whose
+    prediction lies more than ``claim_mm`` from it (0 disables; see
+    :meth:`OnlineLabeler._drop_claimed`). A hidden marker's gate grows while it is unseen until
+    it reaches its neighbour's point (``m²`` 1.8 for a point 20-odd mm from the prediction), and
+    the body fixed first in Algorithm 1 can give it that point; the neighbour's filter then
+    loses the point and the two stay swapped. This was the cross-motion toe (97.98 % → 99.49 %)
+    and the largest cause of lasting swaps on every scene (CMU/HDM05 at 120 Hz, mean of three
+    seeds: 98.30 → 99.48 %).
     """
 
     train_frames: int = 50
@@ -179,9 +178,8 @@ class OnlineParams:
     second_gate_chi2: float = 100.0
     second_max_mm: float = 60.0
     unswap: bool = True
-    tie_track_seconds: float = 0.1
-    tie_surprise_chi2: float = 9.0
-    tie_track_min_frames: int = 6
+    claim_chi2: float = 6.0
+    claim_mm: float = 15.0
     unswap_rigid_mm: float = 5.0
     unswap_first_mm: float = 5.0
     unswap_bad_mm: float = 20.0
@@ -507,8 +505,6 @@ class OnlineLabeler:
         self.kalman_ = KalmanBank.create(pos, vel, q, p.measurement_sd_mm**2, vel_var=1.0e4)
         alive = np.all(np.isfinite(pos), axis=1)
         self._unseen = np.where(alive, 0, 1_000_000).astype(np.intp)
-        self._streak = np.where(alive, 1_000_000, 0).astype(np.intp)
-        self._acq_m2 = np.zeros(len(self._labels))
         self._q_floor = q.copy()
         self._nis = np.ones(len(self._labels))
 
@@ -535,7 +531,6 @@ class OnlineLabeler:
         recent = np.any(seen[-p.predict_frames :], axis=0)
         self._start_motion(np.where(recent[:, None], last, np.nan), vel, q)
         self._unseen = np.where(seen[-1], 0, 1).astype(np.intp)
-        self._streak = np.where(seen[-1], 1_000_000, 0).astype(np.intp)
 
         # Recent shape of every body, for recovery (displacement vectors / Kabsch template).
         for t in range(window.shape[0]):
@@ -789,8 +784,6 @@ class OnlineLabeler:
             assign[[i, j]] = assign[[j, i]]
             kal.swap(i, j)
             self._unseen[[i, j]] = self._unseen[[j, i]]
-            self._streak[[i, j]] = self._streak[[j, i]]
-            self._acq_m2[[i, j]] = self._acq_m2[[j, i]]
             self._nis[[i, j]] = self._nis[[j, i]]
             done[[i, j]] = True
             log.info("%s and %s had traded points: given back", self._labels[i], self._labels[j])
@@ -1138,17 +1131,35 @@ class OnlineLabeler:
                 (table[full] >= 0)[:, :, None], positions[slot[full]], np.nan
             )
 
-    def _young(self) -> npt.NDArray[np.bool_] | None:
-        """Markers whose motion model wins no tie (``tie_track_seconds``); None: rule off."""
+    def _drop_claimed(
+        self, pts: FloatArray, m2: FloatArray, cand: IntArray, cm2: FloatArray
+    ) -> None:
+        """Markers unseen last frame lose the candidates that a tracked marker claims (in place).
+
+        A point is claimed by the marker measured last frame that predicts it best, when that
+        marker's ``m²`` (Eq. 3-4 gate) is at most ``claim_chi2``; it stays a candidate of a
+        marker unseen last frame only if that marker's predicted position lies within
+        ``claim_mm`` of it. The unseen marker's covariance has grown, so ``m²`` alone would let
+        it in from 20 or 30 mm away (see :class:`OnlineParams`).
+        """
         p = self.params
-        n_young = round(p.tie_track_seconds * self._rate)
-        if n_young <= 0 or n_young < p.tie_track_min_frames:
-            return None
-        # measured only a few frames in a row since taking a point far from the prediction
-        young: npt.NDArray[np.bool_] = (self._streak < n_young) & (
-            self._acq_m2 > p.tie_surprise_chi2
-        )
-        return young
+        kal = self.kalman_
+        assert kal is not None
+        tracked = (self._unseen == 0) & kal.alive
+        back = ~tracked & kal.alive
+        if not tracked.any() or not back.any() or pts.shape[0] == 0:
+            return
+        claim = np.where(tracked[:, None], m2, np.inf).min(axis=0) <= p.claim_chi2  # (P,)
+        rows = np.flatnonzero(back)
+        c = cand[rows]
+        has = c >= 0
+        safe = np.maximum(c, 0)
+        dist = np.linalg.norm(pts[safe] - kal.pos[rows][:, None, :], axis=2)
+        drop = has & claim[safe] & (dist > p.claim_mm)
+        if drop.any():
+            c[drop] = -1
+            cand[rows] = c
+            cm2[rows] = np.where(drop, np.inf, cm2[rows])
 
     def _track(self, pts: FloatArray, elapsed: int = 1) -> FrameResult:
         p = self.params
@@ -1172,6 +1183,8 @@ class OnlineLabeler:
             cm2 = np.take_along_axis(pm2, order, axis=1)
             cand[cm2 > p.gate_chi2] = -1
             cm2[cand < 0] = np.inf
+            if p.claim_mm > 0:
+                self._drop_claimed(pts, m2, cand, cm2)
             cand = cap_candidates(self._bodyset, cand, p.fit.max_combinations)
         else:
             cand = np.full((n_markers, 1), -1, dtype=np.intp)
@@ -1181,7 +1194,7 @@ class OnlineLabeler:
         sd = np.maximum(np.nan_to_num(self._body_sd, nan=p.sd_floor_mm), p.sd_floor_mm)
         assert self._body_mean is not None
         mean = np.nan_to_num(self._body_mean, nan=0.0)
-        fit = fit_rigid_bodies(self._bodyset, mean, sd, pts, cand, cm2, p.fit, self._young())
+        fit = fit_rigid_bodies(self._bodyset, mean, sd, pts, cand, cm2, p.fit)
         assign = fit.assign.copy()
         if p.repair_far_chi2 > 0 and k > 0:
             _repair(assign, cand, cm2, p.repair_far_chi2, p.repair_near_chi2)
@@ -1255,10 +1268,6 @@ class OnlineLabeler:
             kal.update(~measured & by_model, np.where(by_model[:, None], rec, 0.0), r_rec)
         kal.damp_velocity(~measured, p.velocity_decay)
         self._unseen = unseen
-        if k > 0:
-            got = np.flatnonzero(measured & (self._streak == 0))
-            self._acq_m2[got] = m2[got, assign[got]]
-        self._streak = np.where(measured, self._streak + 1, 0)  # frames measured in a row
         self._stats.push(np.nan_to_num(positions), measured)
         mean_w, sd_w, cnt = self._stats.stats()
         mean_w = self._unflatten(mean_w)
