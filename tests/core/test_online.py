@@ -471,7 +471,8 @@ def test_a_marker_back_from_hiding_takes_no_point_a_tracked_marker_predicts() ->
     frame predicts within m² ≤ 6 is no candidate of a marker unseen last frame whose prediction
     is over 15 mm away, however small that marker's grown m²; a claimed point nearer its
     prediction, a far point no tracked marker is sure of, and a marker measured last frame keep
-    their candidates."""
+    their candidates. Where the marker has an estimate from its rigid bodies (last frame's, moved
+    on by its filter's velocity), that estimate, not the coasting filter, says where it is."""
     scene = synthetic_scene(1, n_frames=200, seed=2)
     lab = OnlineLabeler()
     lab.start(scene.labels, scene.first_frame(), scene.rate)
@@ -488,21 +489,29 @@ def test_a_marker_back_from_hiding_takes_no_point_a_tracked_marker_predicts() ->
             kal.pos[back] + [0.0, 30.0, 0.0],  # 30 mm away, claimed by nobody
         ]
     )
+    assert np.linalg.norm(pts[1] - pts[0]) > 15.0
     n = len(lab.labels)
 
-    def candidates_after(tracked_m2: float, unseen: int) -> list[int]:
+    def candidates_after(
+        tracked_m2: float, unseen: int, body_estimate: np.ndarray | None = None
+    ) -> list[int]:
         lab._unseen[:] = 0
         lab._unseen[back] = unseen
+        lab._model_est[:] = np.nan
+        if body_estimate is not None:
+            lab._model_est[back] = body_estimate - kal.vel[back] / scene.rate
         m2 = np.full((n, 3), np.inf)
         m2[tracked, :2] = tracked_m2
         m2[back] = [1.8, 2.0, 2.5]  # a grown covariance: every point looks near
         cand = np.full((n, 3), -1, dtype=np.intp)
         cand[back] = [0, 1, 2]
         cm2 = np.where(cand >= 0, m2, np.inf)
-        lab._drop_claimed(pts, m2, cand, cm2)
+        lab._drop_claimed(pts, m2, cand, cm2, 1.0 / scene.rate)
         assert np.all(np.isinf(cm2[cand < 0])) and np.all(np.isfinite(cm2[cand >= 0]))
         return cand[back].tolist()
 
     assert candidates_after(0.5, unseen=5) == [-1, 1, 2]
     assert candidates_after(7.0, unseen=5) == [0, 1, 2]  # the tracked marker is not sure
     assert candidates_after(0.5, unseen=0) == [0, 1, 2]  # tracked too: Algorithm 1 decides
+    # its body puts it on point 0: point 0 stays, claimed point 1 (10 mm from the filter) goes
+    assert candidates_after(0.5, unseen=5, body_estimate=pts[0]) == [0, -1, 2]

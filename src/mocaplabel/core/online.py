@@ -133,14 +133,16 @@ class OnlineParams:
     and the current structure, whose training distance agrees with the labeled first frame
     within ``unswap_first_mm`` (see :meth:`OnlineLabeler._unswap`).
     ``claim_chi2``, ``claim_mm``: a point that a marker measured last frame predicts within
-    ``m² ≤ claim_chi2`` is claimed by it, and is no candidate of a marker unseen last frame whose
-    prediction lies more than ``claim_mm`` from it (0 disables; see
+    ``m² ≤ claim_chi2`` is claimed by it, and is no candidate of a marker unseen last frame that
+    is expected more than ``claim_mm`` from it: at its rigid-body estimate of last frame moved on
+    by its filter's velocity, or at its filter's prediction without one (0 disables; see
     :meth:`OnlineLabeler._drop_claimed`). A hidden marker's gate grows while it is unseen until
     it reaches its neighbour's point (``m²`` 1.8 for a point 20-odd mm from the prediction), and
     the body fixed first in Algorithm 1 can give it that point; the neighbour's filter then
-    loses the point and the two stay swapped. This was the cross-motion toe (97.98 % → 99.49 %)
-    and the largest cause of lasting swaps on every scene (CMU/HDM05 at 120 Hz, mean of three
-    seeds: 98.30 → 99.48 %).
+    loses the point and the two stay swapped. This was the cross-motion foot (97.46 / 97.99 % →
+    99.5 / 99.6 % in the two directions) and the largest cause of lasting swaps on every scene
+    (CMU/HDM05, mean of three seeds at 120 / 60 / 30 Hz: 98.30 / 98.47 / 95.59 → 99.48 / 98.92 /
+    96.21 %).
     """
 
     train_frames: int = 50
@@ -507,6 +509,7 @@ class OnlineLabeler:
         self._unseen = np.where(alive, 0, 1_000_000).astype(np.intp)
         self._q_floor = q.copy()
         self._nis = np.ones(len(self._labels))
+        self._model_est = np.full((len(self._labels), 3), np.nan)  # last frame's body estimates
 
     def _fit_models(self, window: FloatArray, bodies: list[IntArray]) -> None:
         p = self.params
@@ -785,6 +788,7 @@ class OnlineLabeler:
             kal.swap(i, j)
             self._unseen[[i, j]] = self._unseen[[j, i]]
             self._nis[[i, j]] = self._nis[[j, i]]
+            self._model_est[[i, j]] = self._model_est[[j, i]]
             done[[i, j]] = True
             log.info("%s and %s had traded points: given back", self._labels[i], self._labels[j])
         self._forget(np.flatnonzero(done))
@@ -1132,15 +1136,18 @@ class OnlineLabeler:
             )
 
     def _drop_claimed(
-        self, pts: FloatArray, m2: FloatArray, cand: IntArray, cm2: FloatArray
+        self, pts: FloatArray, m2: FloatArray, cand: IntArray, cm2: FloatArray, dt: float
     ) -> None:
         """Markers unseen last frame lose the candidates that a tracked marker claims (in place).
 
         A point is claimed by the marker measured last frame that predicts it best, when that
         marker's ``m²`` (Eq. 3-4 gate) is at most ``claim_chi2``; it stays a candidate of a
-        marker unseen last frame only if that marker's predicted position lies within
-        ``claim_mm`` of it. The unseen marker's covariance has grown, so ``m²`` alone would let
-        it in from 20 or 30 mm away (see :class:`OnlineParams`).
+        marker unseen last frame only if that marker is expected within ``claim_mm`` of it.
+        The unseen marker's covariance has grown, so ``m²`` alone would let it in from 20 or
+        30 mm away (see :class:`OnlineParams`). Where it is expected: last frame's estimate from
+        its rigid bodies moved on by its filter's velocity, or, without one, the filter's
+        prediction (which coasts: a hidden foot marker's filter drifted 58 mm in 11 frames
+        while its body estimate stayed within 5 mm).
         """
         p = self.params
         kal = self.kalman_
@@ -1151,10 +1158,12 @@ class OnlineLabeler:
             return
         claim = np.where(tracked[:, None], m2, np.inf).min(axis=0) <= p.claim_chi2  # (P,)
         rows = np.flatnonzero(back)
+        body = self._model_est[rows] + kal.vel[rows] * dt
+        at = np.where(np.isfinite(body), body, kal.pos[rows])
         c = cand[rows]
         has = c >= 0
         safe = np.maximum(c, 0)
-        dist = np.linalg.norm(pts[safe] - kal.pos[rows][:, None, :], axis=2)
+        dist = np.linalg.norm(pts[safe] - at[:, None, :], axis=2)
         drop = has & claim[safe] & (dist > p.claim_mm)
         if drop.any():
             c[drop] = -1
@@ -1184,7 +1193,7 @@ class OnlineLabeler:
             cand[cm2 > p.gate_chi2] = -1
             cm2[cand < 0] = np.inf
             if p.claim_mm > 0:
-                self._drop_claimed(pts, m2, cand, cm2)
+                self._drop_claimed(pts, m2, cand, cm2, dt)
             cand = cap_candidates(self._bodyset, cand, p.fit.max_combinations)
         else:
             cand = np.full((n_markers, 1), -1, dtype=np.intp)
@@ -1282,6 +1291,7 @@ class OnlineLabeler:
         if self._pending_models is not None:
             self._refit_next_model()
         self._remember(positions, measured)
+        self._model_est = np.where(by_model[:, None], rec, np.nan)
 
         confidence = np.where(measured, np.clip(fit.marker_score, 0.0, 1.0), rec_conf)
         estimates = np.where(recovered[:, None], positions, np.nan)
