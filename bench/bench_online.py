@@ -1,5 +1,10 @@
 """Per-frame time of the online labeler on scenes of 1, 5 and 10 subjects, beside the baseline.
 
+The labeler runs twice: from a labeled first frame (``online``) and from subject models trained
+on the scene's truth (``online-models``), where identification of whatever is missing runs
+inside each ``label()`` call; that labeler's first call (every subject from nothing) is
+reported apart.
+
 Scenes are sim's synthetic ones (``mocaplabel.sim.presets.synthetic_scene``: 45-marker subjects
 at 120 Hz, default degradation — 0.5 mm noise, 3 % occlusion, 1 ghost per frame — people
 interacting). Each ``label()`` call is timed with :func:`time.perf_counter`. For the online
@@ -52,7 +57,9 @@ N_FRAMES = 600
 REPEATS = 3  #: runs per labeler and scene; the best median (and best p99) is kept
 RATE = 120.0
 BUDGET_MS = 1e3 / RATE  #: real-time budget per frame at 120 Hz
-LABELERS = ("online", "closest-point")
+#: ``online-models``: the online labeler started from subject models (trained on the scene's
+#: truth) with no labeled frame, so identification runs in the loop (issue 4's frame budget)
+LABELERS = ("online", "online-models", "closest-point")
 CHILD_TIMEOUT_S = 900
 
 
@@ -83,9 +90,15 @@ def _os_threads() -> int | None:
 
 def _time_run(scene: Any, name: str) -> tuple[list[Any], list[float], list[bool], Any]:
     """One run of labeler ``name`` on ``scene``: results, times (ms), trained-before-call flags."""
+    from mocaplabel.core.online import ModelStartLabeler
     from mocaplabel.core.registry import make_labeler
+    from mocaplabel.eval.run import models_from_truth
 
-    labeler = make_labeler(name)
+    labeler: Any
+    if name == "online-models":
+        labeler = ModelStartLabeler(models_from_truth(scene))
+    else:
+        labeler = make_labeler(name)
     labeler.start(scene.labels, scene.first_frame(), scene.rate)
     clock = time.perf_counter
     results, times, trained = [], [], []
@@ -124,6 +137,8 @@ def measure(subjects: Sequence[int], n_frames: int, repeats: int) -> dict[str, A
                     is_tracking = np.asarray(trained)
                     if name == "closest-point":
                         is_tracking[: skip - 1] = False
+                    if name == "online-models":
+                        is_tracking[0] = False  # the cold start: every subject from nothing
                     tracking, boot = ms[is_tracking], ms[~is_tracking]
                     n_boot = int(boot.size)
                     if tracking.size:
@@ -234,7 +249,7 @@ def report(data: dict[str, Any]) -> str:
             )
         )
     lines = _table(header, body)
-    online = [r for r in rows if r["labeler"] != "closest-point"]
+    online = [r for r in rows if r["labeler"] == "online"]
     if online:
         lines.append("")
         lines.append("online bootstrap (closest-point tracking, then training), not in the above:")
@@ -250,12 +265,28 @@ def report(data: dict[str, Any]) -> str:
                 for r in online
             ],
         )
+    models = [r for r in rows if r["labeler"] == "online-models"]
+    if models:
+        lines.append("")
+        lines.append(
+            "online-models: started from subject models, no labeled frame; identification of "
+            "what is missing runs"
+        )
+        lines.append(
+            "inside label() (every 2nd frame, and every frame for a subject that lost 35 %); "
+            "the first call, not in the above,"
+        )
+        lines.append("identifies every subject from nothing:")
+        lines += _table(
+            ("subjects", "first call ms"),
+            [(str(r["subjects"]), f"{r['train_ms']:.1f}") for r in models],
+        )
     threads = data["os_threads"]
     limited = data["threads_limited_by"] + (f", {threads} OS thread(s)" if threads else "")
     lines += [
         "",
         f"{data['frames']} frames at {RATE:g} Hz per scene (sim synthetic, seed 0); timed: the "
-        "label() calls after training (online),",
+        "label() calls after training (online), after the first (online-models),",
         f"after frame {data['baseline_skip']} (baseline); best of {data['repeats']} runs for "
         "median and p99 each; accuracy over all frames (first run)",
         f"met: p99 within the {BUDGET_MS:.2f} ms budget of {RATE:g} Hz; x base: median / "
