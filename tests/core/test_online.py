@@ -294,7 +294,8 @@ def test_refit_keeps_the_structure_of_a_subject_away_during_its_window() -> None
 
 def test_a_body_that_outran_its_filters_is_looked_for_at_once() -> None:
     """A hand jumps 60 mm while its forearm is hidden: none of its markers has a point, so it is
-    identified again the next frame instead of after ``reacquire_frames`` (off: still lost)."""
+    identified again the next frame instead of after ``reacquire_frames`` (off: still lost in
+    the two frames after the jump; the growing gates find it later)."""
     scene = synthetic_scene(2, n_frames=400, seed=1)
     hand = np.array([scene.labels.index(f"Ada:{m}") for m in ("LWRA", "LWRB", "LFIN")])
     arm = np.array([scene.labels.index(f"Ada:{m}") for m in ("LUPA", "LELB", "LFRM")])
@@ -316,7 +317,7 @@ def test_a_body_that_outran_its_filters_is_looked_for_at_once() -> None:
         assert lab.bodies_ is not None and any(set(hand) <= set(b.tolist()) for b in lab.bodies_)
         found[on] = held
     assert min(found[True]) >= 0.6
-    assert np.mean(found[False]) < 0.5
+    assert max(found[False][:2]) < 0.5
 
 
 def test_reidentification_does_not_take_a_look_alikes_points() -> None:
@@ -508,10 +509,14 @@ def test_a_marker_back_from_hiding_takes_no_point_a_tracked_marker_predicts() ->
         cm2 = np.where(cand >= 0, m2, np.inf)
         lab._drop_claimed(pts, m2, cand, cm2, 1.0 / scene.rate)
         assert np.all(np.isinf(cm2[cand < 0])) and np.all(np.isfinite(cm2[cand >= 0]))
+        # the candidates left come first, best first: Algorithm 1 reads a row's first few
+        row = cm2[back]
+        n_left = int(np.isfinite(row).sum())
+        assert np.isfinite(row[:n_left]).all() and np.all(np.diff(row[:n_left]) >= 0)
         return cand[back].tolist()
 
-    assert candidates_after(0.5, unseen=5) == [-1, 1, 2]
+    assert candidates_after(0.5, unseen=5) == [1, 2, -1]
     assert candidates_after(7.0, unseen=5) == [0, 1, 2]  # the tracked marker is not sure
     assert candidates_after(0.5, unseen=0) == [0, 1, 2]  # tracked too: Algorithm 1 decides
     # its body puts it on point 0: point 0 stays, claimed point 1 (10 mm from the filter) goes
-    assert candidates_after(0.5, unseen=5, body_estimate=pts[0]) == [0, -1, 2]
+    assert candidates_after(0.5, unseen=5, body_estimate=pts[0]) == [0, 2, -1]

@@ -153,7 +153,8 @@ def fit_rigid_bodies(
 
     ``mean``/``sd`` are ``(B, pairs)`` link distances ``D`` and deviations ``A`` (Eq. 1-2) in the
     order of ``bodies.pair_i/pair_j``; ``cand`` ``(M, K)`` each marker's candidate points (best
-    first, -1 = none) and ``cand_m2`` their squared Mahalanobis distances.
+    first, then -1 = none: only a row's first ``(cand >= 0).sum()`` entries are read) and
+    ``cand_m2`` their squared Mahalanobis distances.
     """
     n_markers, k = cand.shape
     b_count, n_max = bodies.markers.shape

@@ -141,8 +141,8 @@ class OnlineParams:
     the body fixed first in Algorithm 1 can give it that point; the neighbour's filter then
     loses the point and the two stay swapped. This was the cross-motion foot (97.46 / 97.99 % →
     99.5 / 99.6 % in the two directions) and the largest cause of lasting swaps on every scene
-    (CMU/HDM05, mean of three seeds at 120 / 60 / 30 Hz: 98.30 / 98.47 / 95.59 → 99.48 / 98.92 /
-    96.21 %).
+    (CMU/HDM05, mean of three seeds at 120 / 60 / 30 Hz: 98.30 / 98.47 / 95.59 → 99.55 / 98.92 /
+    96.53 %).
     """
 
     train_frames: int = 50
@@ -1167,8 +1167,11 @@ class OnlineLabeler:
         drop = has & claim[safe] & (dist > p.claim_mm)
         if drop.any():
             c[drop] = -1
-            cand[rows] = c
-            cm2[rows] = np.where(drop, np.inf, cm2[rows])
+            left = np.where(drop, np.inf, cm2[rows])
+            # the candidates left first, best first (Algorithm 1 reads a row's first few)
+            order = np.argsort(left, axis=1, kind="stable")
+            cand[rows] = np.take_along_axis(c, order, axis=1)
+            cm2[rows] = np.take_along_axis(left, order, axis=1)
 
     def _track(self, pts: FloatArray, elapsed: int = 1) -> FrameResult:
         p = self.params
