@@ -520,3 +520,22 @@ def test_a_marker_back_from_hiding_takes_no_point_a_tracked_marker_predicts() ->
     assert candidates_after(0.5, unseen=0) == [0, 1, 2]  # tracked too: Algorithm 1 decides
     # its body puts it on point 0: point 0 stays, claimed point 1 (10 mm from the filter) goes
     assert candidates_after(0.5, unseen=5, body_estimate=pts[0]) == [0, 2, -1]
+
+
+def test_a_hidden_marker_is_expected_where_its_body_puts_it() -> None:
+    """The claimed-points rule judges a hidden marker at its rigid-body estimate: each frame the
+    labeler keeps that estimate for every hidden marker a body sees (near its true position),
+    and none for markers measured this frame."""
+    scene = synthetic_scene(1, n_frames=200, seed=2)
+    lab = OnlineLabeler()
+    lab.start(scene.labels, scene.first_frame(), scene.rate)
+    hidden = np.zeros(len(scene.labels), dtype=bool)
+    hidden[scene.labels.index(f"{scene.subjects[0]}:LFIN")] = True
+    for t in range(1, 90):
+        pts = _without(scene, hidden, t)[0] if t >= 80 else scene.frame(t)
+        r = lab.label(pts)
+    est = lab._model_est
+    m = int(np.flatnonzero(hidden)[0])
+    assert np.linalg.norm(est[m] - scene.truth[89, m]) < 10.0
+    measured = r.point_index >= 0
+    assert measured.sum() > 30 and np.isnan(est[measured]).all()
