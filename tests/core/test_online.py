@@ -121,6 +121,10 @@ def test_interface_errors() -> None:
         lab.label(np.array([[np.nan, 0, 0]]))
     with pytest.raises(InputError, match="recovery"):
         OnlineParams(recovery="magic")
+    with pytest.raises(InputError, match="reacquire_s"):
+        OnlineParams(reacquire_s=-1.0)
+    with pytest.raises(InputError, match="identify_every_s"):
+        OnlineParams(identify_every_s=float("nan"))
 
 
 def test_empty_frames_do_not_break_tracking() -> None:
@@ -243,7 +247,7 @@ def test_subject_that_outruns_its_filters_is_identified_again_at_once() -> None:
     """A subject jumps 200 mm in one frame (as in a fast move at a low rate): its markers take no
     point, or a few wrong ones, so none stays unseen long; it is identified afresh that frame
     because most of its markers have no point, or none of its bodies has (counting only the
-    markers unseen for ``reacquire_frames``, it is not)."""
+    markers unseen for ``reacquire_s``, it is not)."""
     scene = synthetic_scene(2, n_frames=400, seed=1)
     name = scene.labels[-1].split(":")[0]
     second = np.array([i for i, x in enumerate(scene.labels) if x.startswith(name + ":")])
@@ -294,7 +298,7 @@ def test_refit_keeps_the_structure_of_a_subject_away_during_its_window() -> None
 
 def test_a_body_that_outran_its_filters_is_looked_for_at_once() -> None:
     """A hand jumps 60 mm while its forearm is hidden: none of its markers has a point, so it is
-    identified again the next frame instead of after ``reacquire_frames`` (off: still lost in
+    identified again the next frame instead of after ``reacquire_s`` (off: still lost in
     the two frames after the jump; the growing gates find it later)."""
     scene = synthetic_scene(2, n_frames=400, seed=1)
     hand = np.array([scene.labels.index(f"Ada:{m}") for m in ("LWRA", "LWRB", "LFIN")])
@@ -406,6 +410,46 @@ def test_at_most_one_subject_is_identified_afresh_per_frame(
         most[cap] = max(calls)
         assert min(share[5:]) >= 0.85  # (a few arm markers are often placed late on return)
     assert most == {1: 1, 0: 2}
+
+
+def test_identification_keeps_its_schedule_in_seconds_at_any_frame_rate(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A marker hidden for a second is looked for after the same time (``reacquire_s``, 1/12 s)
+    and as often per second of capture (``identify_every_s``, 1/60 s) at 120 and at 60 Hz: 10
+    frames then every second frame at 120 Hz, 5 frames then every frame at 60 Hz."""
+    import mocaplabel.core.identify as ident
+
+    real_identify = ident.identify
+    calls: list[int] = []
+
+    def counting(*args: object, **kwargs: object) -> ident.Identification:
+        calls.append(frame[0])
+        return real_identify(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ident, "identify", counting)
+    frame = [0]
+    seen = {}
+    for down in (1, 2):
+        scene = synthetic_scene(1, n_frames=960, downsample=down, seed=3, ghost_rate=0.0,
+                                occlusion_fraction=0.0)  # fmt: skip
+        hidden = scene.labels.index("Ada:LFIN")
+        start, stop = round(3 * scene.rate), round(4 * scene.rate)  # after the refits
+        lab = OnlineLabeler()
+        lab.start(scene.labels, scene.first_frame(), scene.rate)
+        calls.clear()
+        for t in range(1, stop):
+            frame[0] = t
+            pts, truth = scene.frame(t), scene.frame_truth(t)
+            lab.label(pts[truth != hidden] if t >= start else pts)
+        looked = [t for t in calls if t >= start]
+        first = (looked[0] - start + 1) / scene.rate  # seconds unseen when first looked for
+        per_second = len(looked) / ((stop - looked[0]) / scene.rate)
+        seen[scene.rate] = (first, per_second)
+    for first, per_second in seen.values():
+        assert first == pytest.approx(1 / 12, abs=1 / 120)  # (within one frame)
+        assert per_second == pytest.approx(60, rel=0.05)
+    assert set(seen) == {120.0, 60.0}
 
 
 def test_two_markers_that_traded_points_get_them_back() -> None:

@@ -21,6 +21,7 @@ validated against the labeled frame; a window that fails is reported (logged and
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -97,13 +98,18 @@ class OnlineParams:
     caps the adapted acceleration variance.
     ``reacquire``: look for lost markers with :func:`~mocaplabel.core.identify.identify` (from
     the subject models, or from models fitted to the training window); a marker is lost when
-    its filter never started or it has been unseen for ``reacquire_frames`` frames.
-    ``identify_every``: frames between identification runs while some subject is tracked (a
+    its filter never started or it has been unseen for ``reacquire_s`` seconds of capture.
+    ``identify_every_s``: seconds of capture between identification runs while some subject is
+    tracked. Both are rounded to whole frames, at least one, so they mean the same time at any
+    frame rate: 1/12 s is 10 frames at 120 Hz, 5 at 60 Hz, 2 at 30 Hz; 1/60 s is every second
+    frame at 120 Hz and every frame at 60 Hz and below, so identification costs the same per
+    second of capture at any rate (CMU/HDM05, mean of three seeds, at 60 / 30 Hz: 10 frames and
+    every second frame 98.92 / 96.53 %, these 99.20 / 96.67 %) (a
     subject that lost ``reidentify_fraction`` of its markers is looked for every frame, afresh:
     its remaining labels are replaced when identification finds ``reidentify_min_markers``;
     lost counts the stale markers, or with ``reidentify_free`` the markers without a point this
     frame if more: a subject that outran its filters in a fast move takes a few wrong points
-    and sees its markers come and go, so few stay unseen for ``reacquire_frames``;
+    and sees its markers come and go, so few stay unseen for ``reacquire_s``;
     when the subject still has at least half its markers labeled, a finding whose points lie a
     median of more than ``reidentify_near_mm`` from the points those markers hold is refused:
     it is a look-alike, another instance of the same person; at most ``reidentify_per_frame``
@@ -173,8 +179,8 @@ class OnlineParams:
     nis_clip: float = 50.0
     q_max: float = 4.0e10
     reacquire: bool = True
-    reacquire_frames: int = 10
-    identify_every: int = 2
+    reacquire_s: float = 1.0 / 12.0
+    identify_every_s: float = 1.0 / 60.0
     reidentify_fraction: float = 0.35
     suspect_frames: int = 3
     second_gate_chi2: float = 100.0
@@ -219,6 +225,10 @@ class OnlineParams:
             raise InputError(f"recovery must be one of {RECOVERY_METHODS}, got {self.recovery!r}")
         if self.window is not None and self.window < 2:
             raise InputError(f"window must be at least 2 frames, got {self.window}")
+        for name in ("reacquire_s", "identify_every_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise InputError(f"{name} must be a finite number of seconds >= 0, got {value!r}")
 
 
 class OnlineLabeler:
@@ -895,7 +905,7 @@ class OnlineLabeler:
         drop[table[touching][table[touching] >= 0]] = True
         self._bad_frames[touching] = 0
         assign[drop] = -1
-        self._unseen[drop] = np.maximum(self._unseen[drop], p.reacquire_frames)
+        self._unseen[drop] = np.maximum(self._unseen[drop], self._frames(p.reacquire_s))
 
     def _link_table(self) -> tuple[IntArray, IntArray, IntArray, FloatArray, FloatArray]:
         """Per body, its rigid links to the rest of its subject: ``(body, i, j, D, tol)``."""
@@ -916,6 +926,10 @@ class OnlineLabeler:
             self._links = (lb, li, lj, ld, ltol)
         return self._links
 
+    def _frames(self, seconds: float) -> int:
+        """``seconds`` of capture in whole frames at this take's rate, at least one."""
+        return max(1, round(seconds * self._rate))
+
     def _findable(self) -> npt.NDArray[np.bool_]:
         """Markers in some body of their subject model (the only ones identification finds)."""
         if self._findable_ is None:
@@ -929,7 +943,7 @@ class OnlineLabeler:
     def _reacquire(self, pts: FloatArray, assign: IntArray, kal: KalmanBank) -> None:
         """Find lost markers again by identification against the subject models (in place).
 
-        Lost: never started, or unseen for ``reacquire_frames``. The markers measured this frame
+        Lost: never started, or unseen for ``reacquire_s``. The markers measured this frame
         anchor their subjects; the points they took are excluded. Found markers restart their
         filters at the new point.
         """
@@ -938,7 +952,7 @@ class OnlineLabeler:
         p = self.params
         models = self._models
         assert models is not None
-        stale = (~kal.alive | (self._unseen + 1 >= p.reacquire_frames)) & self._findable()
+        stale = (~kal.alive | (self._unseen + 1 >= self._frames(p.reacquire_s))) & self._findable()
         if p.reacquire_bodies:
             # a marker none of whose bodies has a point this frame (a hand that outran its
             # filters with all its body-mates) is looked for at once, not in 10 frames
@@ -978,7 +992,7 @@ class OnlineLabeler:
             order = np.flatnonzero(whole)[np.argsort(self._last_whole[whole], kind="stable")]
             whole[order[p.reidentify_per_frame :]] = False
         self._last_whole[whole] = self._frame
-        if not whole.any() and self._frame - self._last_identify < p.identify_every:
+        if not whole.any() and self._frame - self._last_identify < self._frames(p.identify_every_s):
             return
         self._last_identify = self._frame  # the schedule runs whether or not anything is lost
         if not whole.any() and not lost.any():
