@@ -452,6 +452,34 @@ def test_identification_keeps_its_schedule_in_seconds_at_any_frame_rate(
     assert set(seen) == {120.0, 60.0}
 
 
+def test_a_marker_that_slipped_on_the_suit_keeps_its_label() -> None:
+    """After the refit a finger marker slips 25 mm along the hand (its true point moves): the
+    hand's pairs disagree with the trained ``D`` for good, so the consistency check keeps
+    dropping its labels; identification places them nowhere else, so they are kept
+    (``suspect_keep``). Without that the hand is unlabeled every third frame."""
+    scene = synthetic_scene(2, n_frames=900, seed=1, ghost_rate=0.0, occlusion_fraction=0.0)
+    hand = [scene.labels.index(f"Ada:{m}") for m in ("LFIN", "LWRA", "LWRB")]
+    slip = 700  # (the refit is at about frame 530)
+    for t in range(slip, scene.n_frames):
+        tr = scene.truth[t]
+        away = tr[hand[0]] - 0.5 * (tr[hand[1]] + tr[hand[2]])
+        scene.points[t, scene.point_marker[t] == hand[0]] += 25.0 * away / np.linalg.norm(away)
+    right = {}
+    for keep in (True, False):
+        lab = OnlineLabeler(OnlineParams(suspect_keep=keep))
+        lab.start(scene.labels, scene.first_frame(), scene.rate)
+        ok = []
+        for t in range(1, scene.n_frames):
+            r = lab.label(scene.frame(t))
+            if t >= slip + 20:
+                truth = scene.frame_truth(t)
+                own = [int(np.flatnonzero(truth == m)[0]) for m in hand]
+                ok.append(float(np.mean(r.point_index[hand] == own)))
+        right[keep] = float(np.mean(ok))
+    assert right[True] == 1.0
+    assert right[False] < 0.95
+
+
 def test_two_markers_that_traded_points_get_them_back() -> None:
     """The tracks of two far-apart markers of one subject are exchanged (as after a swap the
     motion model then follows): judged on the pairs rigid in the first structure, the two

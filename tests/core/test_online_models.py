@@ -135,7 +135,7 @@ def test_a_hand_on_the_neighbours_hand_is_dropped_by_its_links(scene: Scene) -> 
 @pytest.mark.parametrize(
     ("train", "test", "n_frames", "off"),
     [
-        ("cmu_85_02_jumptwist.c3d", "cmu_85_12_breakdance.c3d", 1200, 0.9775),
+        ("cmu_85_02_jumptwist.c3d", "cmu_85_12_breakdance.c3d", 1200, 0.98),
         ("cmu_85_12_breakdance.c3d", "cmu_85_02_jumptwist.c3d", 800, 0.985),
     ],
 )
@@ -145,7 +145,7 @@ def test_a_model_of_another_take_labels_a_new_motion(
     """Cross-motion (issue 4): a model of one CMU 85 take labels the other, degraded as in the
     evaluation, above 99 % in both directions. Without the claim rule (``claim_mm`` 0) a hidden
     foot marker takes its neighbour's point on coming back and the two stay swapped for the
-    rest of the take (97.5 % and 98.0 %)."""
+    rest of the take (97.8 % and 98.2 %)."""
     data = require_shared()
     scene = real_scene([data / test], n_frames=n_frames)
     rec = read(data / train)

@@ -125,7 +125,13 @@ class OnlineParams:
     ``identify``: its parameters. ``suspect_frames``: frames in a row a body may disagree with
     the trained structure (most of its measured pairs off ``D`` by more than
     ``suspect_tol_sd·A + suspect_tol_mm``) before its labels are dropped and re-identified (0
-    disables; in first-frame mode only after the first refit). ``refit_seconds``,
+    disables; in first-frame mode only after the first refit); identification then runs that
+    frame whatever its schedule, and with ``suspect_keep`` a dropped marker that identification
+    placed nowhere else keeps its point (the labels were right and the body changed: a marker
+    that slipped, a refit window that saw the joint at one angle; the tracker would retake the
+    point next frame anyway, and the body would be dropped again every ``suspect_frames``;
+    CMU/HDM05, mean of three seeds, 120 / 60 / 30 Hz: 99.55 / 99.20 / 96.67 → 99.81 / 99.37 /
+    96.57 %). ``refit_seconds``,
     ``refit_times``: after training, the rigid bodies and ``D``/``A`` are learned again from
     each of the first ``refit_times`` windows of this many seconds of tracked frames, at most
     ``refit_max_frames`` of them, evenly spaced; a subject is refitted only from the frames where
@@ -183,6 +189,7 @@ class OnlineParams:
     identify_every_s: float = 1.0 / 60.0
     reidentify_fraction: float = 0.35
     suspect_frames: int = 3
+    suspect_keep: bool = True
     second_gate_chi2: float = 100.0
     second_max_mm: float = 60.0
     unswap: bool = True
@@ -859,22 +866,23 @@ class OnlineLabeler:
         if self._pending_refit is not None:
             self._pending_refit.window[:, markers] = np.nan
 
-    def _check_bodies(self, pts: FloatArray, assign: IntArray) -> None:
+    def _check_bodies(self, pts: FloatArray, assign: IntArray) -> npt.NDArray[np.bool_]:
         """Drop the labels of bodies that keep disagreeing with the fixed structure model.
 
         A pair of a body is off when its distance differs from the trained ``D`` (not the sliding
         window, which would learn a mistake) by more than ``suspect_tol_sd·A + suspect_tol_mm``;
         a body with most of its measured pairs off for ``suspect_frames`` frames in a row loses
         its labels and those of the bodies it shares markers with, which are then marked lost so
-        identification places them again (in place on ``assign``).
+        identification places them again (in place on ``assign``). Returns the markers dropped.
         """
         p = self.params
         bs = self._bodyset
         has = assign >= 0
         both = self._pair_valid & has[self._mi] & has[self._mj]
+        drop = np.zeros(len(self._labels), dtype=bool)
         if not both.any():
             self._bad_frames[:] = 0
-            return
+            return drop
         pi = pts[np.maximum(assign, 0)]
         d = np.linalg.norm(pi[self._mi] - pi[self._mj], axis=2)  # D' of every body pair
         tol = p.suspect_tol_sd * np.nan_to_num(self._train_sd, nan=0.0) + p.suspect_tol_mm
@@ -897,15 +905,15 @@ class OnlineLabeler:
         self._bad_frames = np.where(bad, self._bad_frames + 1, 0)
         hit = self._bad_frames >= p.suspect_frames
         if not hit.any():
-            return
+            return drop
         table = bs.markers
-        drop = np.zeros(len(self._labels), dtype=bool)
         drop[table[hit][table[hit] >= 0]] = True
         touching = np.any((table >= 0) & drop[np.maximum(table, 0)], axis=1)
         drop[table[touching][table[touching] >= 0]] = True
         self._bad_frames[touching] = 0
         assign[drop] = -1
         self._unseen[drop] = np.maximum(self._unseen[drop], self._frames(p.reacquire_s))
+        return drop
 
     def _link_table(self) -> tuple[IntArray, IntArray, IntArray, FloatArray, FloatArray]:
         """Per body, its rigid links to the rest of its subject: ``(body, i, j, D, tol)``."""
@@ -940,12 +948,14 @@ class OnlineLabeler:
             self._findable_ = out
         return self._findable_
 
-    def _reacquire(self, pts: FloatArray, assign: IntArray, kal: KalmanBank) -> None:
+    def _reacquire(
+        self, pts: FloatArray, assign: IntArray, kal: KalmanBank, *, now: bool = False
+    ) -> None:
         """Find lost markers again by identification against the subject models (in place).
 
         Lost: never started, or unseen for ``reacquire_s``. The markers measured this frame
         anchor their subjects; the points they took are excluded. Found markers restart their
-        filters at the new point.
+        filters at the new point. ``now``: run this frame whatever the schedule.
         """
         from mocaplabel.core.identify import identify
 
@@ -992,7 +1002,8 @@ class OnlineLabeler:
             order = np.flatnonzero(whole)[np.argsort(self._last_whole[whole], kind="stable")]
             whole[order[p.reidentify_per_frame :]] = False
         self._last_whole[whole] = self._frame
-        if not whole.any() and self._frame - self._last_identify < self._frames(p.identify_every_s):
+        due = self._frame - self._last_identify >= self._frames(p.identify_every_s)
+        if not (whole.any() or due or now):
             return
         self._last_identify = self._frame  # the schedule runs whether or not anything is lost
         if not whole.any() and not lost.any():
@@ -1231,9 +1242,19 @@ class OnlineLabeler:
         if p.second_gate_chi2 > 0 and k > 0:
             self._second_pass(pts, assign, m2, sd, mean)
         if p.reacquire and self._models is not None:
+            dropped = None
             if p.suspect_frames > 0 and (self._refits > 0 or self._from_models):
-                self._check_bodies(pts, assign)
-            self._reacquire(pts, assign, kal)
+                held = assign.copy()
+                dropped = self._check_bodies(pts, assign)
+            self._reacquire(pts, assign, kal, now=dropped is not None and bool(dropped.any()))
+            if dropped is not None and p.suspect_keep and dropped.any():
+                # identification placed none of them elsewhere: the labels were right and the
+                # structure is what changed (the tracker would retake them next frame anyway)
+                taken = np.zeros(pts.shape[0], dtype=bool)
+                taken[assign[assign >= 0]] = True
+                back = dropped & (assign < 0)
+                back[back] = ~taken[held[back]]
+                assign[back] = held[back]
         if p.orphan_frames > 0 and self._orphans is not None:
             self._adopt_orphans(pts, assign)
         if p.unswap:
