@@ -188,7 +188,7 @@ def fit_rigid_bodies(
     # --- enumerate every body's assignments (the exhaustive search, all bodies at once) ------
     counts = (cand >= 0).sum(axis=1)
     opts = np.where(real, counts[slot_marker] + 1, 1)
-    tables = [_combo_table(tuple(int(x) for x in row)) for row in opts]
+    tables = [_combo_table(tuple(row)) for row in opts.tolist()]
     sizes = np.array([t.shape[0] for t in tables], dtype=np.intp)
     choice = np.concatenate(tables, axis=0)  # (C, n_max)
     body_of = np.repeat(np.arange(b_count, dtype=np.intp), sizes)

@@ -117,7 +117,11 @@ class KalmanBank:
         ``min_var`` floors the innovation variance: a filter that has converged on a calm
         stretch must still admit the jolt of a heel strike.
         """
-        d2 = ((self.pos[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)
+        # |x - p|² = |x|² + |p|² - 2 x·p: one matrix product instead of an (M, P, 3) array
+        # (at 3 m from the origin the rounding is 1e-9 mm², far below any gate)
+        d2 = (self.pos**2).sum(axis=1)[:, None] + (points**2).sum(axis=1)[None, :]
+        d2 -= 2.0 * (self.pos @ points.T)
+        np.maximum(d2, 0.0, out=d2)
         return d2 / np.maximum(self.innovation_var(), min_var)[:, None]
 
     def update(self, which: BoolArray, y: FloatArray, r: FloatArray | float | None = None) -> None:
