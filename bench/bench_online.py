@@ -273,8 +273,8 @@ def report(data: dict[str, Any]) -> str:
             "what is missing runs"
         )
         lines.append(
-            "inside label() (every 2nd frame, and every frame for a subject that lost 35 %); "
-            "the first call, not in the above,"
+            "inside label() (every 1/60 s: every 2nd frame here, and every frame for a subject "
+            "that lost 35 %); the first call, not in the above,"
         )
         lines.append("identifies every subject from nothing:")
         lines += _table(
