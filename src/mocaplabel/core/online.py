@@ -143,7 +143,14 @@ class OnlineParams:
     ``unswap``: two markers of a subject that traded points get them back, judged on the pairs
     rigid to ``unswap_rigid_mm`` (with ``unswap_distance_weight`` per mm of length) in the first
     and the current structure, whose training distance agrees with the labeled first frame
-    within ``unswap_first_mm`` (see :meth:`OnlineLabeler._unswap`).
+    within ``unswap_first_mm`` (see :meth:`OnlineLabeler._unswap`). ``unswap_bad_mm``,
+    ``unswap_good_mm``, ``unswap_ratio``, ``unswap_min_pairs``: the trade's thresholds; started
+    from models, whose ``D`` comes from a whole training take, ``unswap_model_bad_mm``,
+    ``unswap_model_ratio`` and ``unswap_model_min_pairs`` replace the first, third and fourth (a
+    wrist marker has only two reference pairs besides its swapped mate, forearm and finger, and a
+    swap of the two wrist markers errs by 7-8 mm on each: synthetic scene at 60 Hz 99.09 →
+    99.96 %; vicon53 and clouthier62, seeds 0-1, 120 / 60 / 30 Hz: +0.8 / +0.6 / +1.8 and
+    +0.0 / +0.5 / -0.1 points; CMU/HDM05 unchanged).
     ``claim_chi2``, ``claim_mm``: a point that a marker measured last frame predicts within
     ``m² ≤ claim_chi2`` is claimed by it, and is no candidate of a marker unseen last frame that
     is expected more than ``claim_mm`` from it: at its rigid-body estimate of last frame moved on
@@ -200,6 +207,10 @@ class OnlineParams:
     unswap_bad_mm: float = 20.0
     unswap_good_mm: float = 8.0
     unswap_ratio: float = 4.0
+    unswap_min_pairs: int = 3
+    unswap_model_bad_mm: float = 5.0
+    unswap_model_ratio: float = 3.0
+    unswap_model_min_pairs: int = 2
     unswap_distance_weight: float = 0.01
     refit_seconds: float = 4.0
     refit_max_frames: int = 120
@@ -752,10 +763,16 @@ class OnlineLabeler:
         :meth:`_unswap_pairs`), a marker whose median distance error exceeds ``unswap_bad_mm``
         trades points with another such marker of its subject when that brings both under
         ``unswap_good_mm`` and ``unswap_ratio`` times below where they were (the best trades
-        first, each marker once). The filters, the sliding window, the recent shapes and the
-        refit history of both follow.
+        first, each marker once), each judged on at least ``unswap_min_pairs`` pairs (started
+        from models: ``unswap_model_bad_mm``, ``unswap_model_ratio``, ``unswap_model_min_pairs``).
+        The filters, the sliding window, the recent shapes and the refit history of both follow.
         """
         p = self.params
+        if self._from_models:
+            bad_mm, ratio = p.unswap_model_bad_mm, p.unswap_model_ratio
+            min_pairs = p.unswap_model_min_pairs
+        else:
+            bad_mm, ratio, min_pairs = p.unswap_bad_mm, p.unswap_ratio, p.unswap_min_pairs
         ref_m = self._ref_mean
         rigid, ri, rj = self._unswap_pairs()
         has = assign >= 0
@@ -763,18 +780,18 @@ class OnlineLabeler:
             return
         n = len(self._labels)
         x = np.where(has[:, None], pts[np.maximum(assign, 0)], np.nan)
-        # a median error above unswap_bad_mm puts half the pairs above it, so the mean above
-        # half of it: the mean over the reference pairs screens, cheaply
+        # a median error above bad_mm puts half the pairs above it, so the mean above half of
+        # it: the mean over the reference pairs screens, cheaply
         e = np.abs(np.linalg.norm(x[ri] - x[rj], axis=1) - ref_m[ri, rj])
         ok = np.isfinite(e)
         n_ok = np.bincount(ri[ok], minlength=n)
         mean_e = np.bincount(ri[ok], weights=e[ok], minlength=n) / np.maximum(n_ok, 1)
-        sc = np.flatnonzero(has & (n_ok >= 3) & (mean_e > 0.5 * p.unswap_bad_mm))
+        sc = np.flatnonzero(has & (n_ok >= min_pairs) & (mean_e > 0.5 * bad_mm))
         if sc.size < 2:
             return
         d = np.linalg.norm(x[sc][:, None, :] - x[None, :, :], axis=2)  # (S, M), NaN unmeasured
         bad = _row_median(np.where(rigid[sc], np.abs(d - ref_m[sc]), np.nan))
-        keep = bad > p.unswap_bad_mm
+        keep = bad > bad_mm
         sc, d, bad = sc[keep], d[keep], bad[keep]
         if sc.size < 2:
             return
@@ -788,9 +805,10 @@ class OnlineLabeler:
         med = _row_median(e_ab.reshape(-1, n)).reshape(sc.size, sc.size)
         worst = np.fmax(med, med.T)  # both labels after the trade
         same = self._subject_of[sc][:, None] == self._subject_of[sc][None, :]
-        good = same & ~np.eye(sc.size, dtype=bool) & (n_ab >= 3) & (n_ab.T >= 3)
+        enough = n_ab >= min_pairs
+        good = same & ~np.eye(sc.size, dtype=bool) & enough & enough.T
         # clearly better: a point between two neighbours half fits either label
-        good &= (worst <= p.unswap_good_mm) & (worst * p.unswap_ratio <= np.fmin.outer(bad, bad))
+        good &= (worst <= p.unswap_good_mm) & (worst * ratio <= np.fmin.outer(bad, bad))
         ai, bi = np.nonzero(np.triu(good))
         if ai.size == 0:
             return
