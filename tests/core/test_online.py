@@ -452,6 +452,30 @@ def test_identification_keeps_its_schedule_in_seconds_at_any_frame_rate(
     assert set(seen) == {120.0, 60.0}
 
 
+def test_a_wrist_pair_that_traded_points_is_judged_on_both_markers() -> None:
+    """One synthetic subject from a labeled first frame: at frame 464 its two wrist markers, a
+    near-symmetric pair, trade points. Each one's median error over its few reference pairs
+    stays under ``unswap_bad_mm``, but together their squared deviations are far off and fit
+    once traded back: given back within 10 frames (``unswap_joint``); without it they stay
+    swapped to the end of the take."""
+    scene = synthetic_scene(1, n_frames=600, seed=0)
+    wrist = [scene.labels.index(f"Ada:{m}") for m in ("LWRA", "LWRB")]
+    wrong = {}
+    for joint in (True, False):
+        lab = OnlineLabeler(OnlineParams(unswap_joint=joint))
+        lab.start(scene.labels, scene.first_frame(), scene.rate)
+        frames = []
+        for t in range(1, scene.n_frames):
+            r = lab.label(scene.frame(t))
+            truth = scene.frame_truth(t)
+            own = [np.flatnonzero(truth == m) for m in wrist]
+            if any(r.point_index[m] != o[0] for m, o in zip(wrist, own, strict=True) if o.size):
+                frames.append(t)
+        wrong[joint] = frames
+    assert wrong[True] and wrong[True][-1] - wrong[True][0] < 10
+    assert wrong[False][-1] == scene.n_frames - 1 and len(wrong[False]) > 100
+
+
 def test_a_marker_that_slipped_on_the_suit_keeps_its_label() -> None:
     """After the refit a finger marker slips 25 mm along the hand (its true point moves): the
     hand's pairs disagree with the trained ``D`` for good, so the consistency check keeps

@@ -135,15 +135,19 @@ def test_a_hand_on_the_neighbours_hand_is_dropped_by_its_links(scene: Scene) -> 
 def test_a_wrist_pair_swapped_at_a_cold_start_is_given_back() -> None:
     """Started from models at 60 Hz (the synthetic evaluation scene), identification places
     Ben's two wrist markers swapped. Each has only two reference pairs besides its mate
-    (forearm, finger) and errs by 7-8 mm on each: with the models' thresholds (two pairs, 5 mm)
-    the traded points are given back within a few frames; with the first-frame ones (three
-    pairs) the swap stays."""
+    (forearm, finger) and errs by 7-8 mm on each: the models' thresholds (two pairs, 5 mm) give
+    the points back within a few frames, and so does the joint test alone; with neither (the
+    first-frame thresholds, three pairs) the swap stays."""
     scene = synthetic_scene(n_frames=1200, downsample=2, seed=0)
     models = scene_models(synthetic_scene(n_frames=1200, seed=0))
     wrist = [scene.labels.index(f"Ben:{m}") for m in ("LWRA", "LWRB")]
     right = {}
-    for min_pairs in (2, 3):
-        lab = ModelStartLabeler(models, OnlineParams(unswap_model_min_pairs=min_pairs))
+    for name, params in (
+        ("default", OnlineParams()),
+        ("joint only", OnlineParams(unswap_model_min_pairs=3)),
+        ("neither", OnlineParams(unswap_model_min_pairs=3, unswap_joint=False)),
+    ):
+        lab = ModelStartLabeler(models, params)
         lab.start(scene.labels, scene.first_frame(), scene.rate)
         ok = []
         for t in range(1, 120):
@@ -153,9 +157,8 @@ def test_a_wrist_pair_swapped_at_a_cold_start_is_given_back() -> None:
                 own = np.flatnonzero(truth == m)
                 if t >= 60 and own.size:
                     ok.append(r.point_index[lab.labels.index(scene.labels[m])] == own[0])
-        right[min_pairs] = float(np.mean(ok))
-    assert right[2] == 1.0
-    assert right[3] == 0.0
+        right[name] = float(np.mean(ok))
+    assert right == {"default": 1.0, "joint only": 1.0, "neither": 0.0}
 
 
 @pytest.mark.parametrize(

@@ -150,7 +150,10 @@ class OnlineParams:
     wrist marker has only two reference pairs besides its swapped mate, forearm and finger, and a
     swap of the two wrist markers errs by 7-8 mm on each: synthetic scene at 60 Hz 99.09 →
     99.96 %; vicon53 and clouthier62, seeds 0-1, 120 / 60 / 30 Hz: +0.8 / +0.6 / +1.8 and
-    +0.0 / +0.5 / -0.1 points; CMU/HDM05 unchanged).
+    +0.0 / +0.5 / -0.1 points; CMU/HDM05 unchanged). ``unswap_joint``: two neighbouring
+    markers are also judged together, on the mean squared deviation of both (see
+    :meth:`OnlineLabeler._unswap_joint`; ``unswap_joint_floor_mm``, ``unswap_joint_bad``,
+    ``unswap_joint_good``, ``unswap_joint_ratio``).
     ``claim_chi2``, ``claim_mm``: a point that a marker measured last frame predicts within
     ``m² ≤ claim_chi2`` is claimed by it, and is no candidate of a marker unseen last frame that
     is expected more than ``claim_mm`` from it: at its rigid-body estimate of last frame moved on
@@ -211,6 +214,11 @@ class OnlineParams:
     unswap_model_bad_mm: float = 5.0
     unswap_model_ratio: float = 3.0
     unswap_model_min_pairs: int = 2
+    unswap_joint: bool = True
+    unswap_joint_floor_mm: float = 2.0
+    unswap_joint_bad: float = 4.0
+    unswap_joint_good: float = 1.0
+    unswap_joint_ratio: float = 4.0
     unswap_distance_weight: float = 0.01
     refit_seconds: float = 4.0
     refit_max_frames: int = 120
@@ -812,11 +820,63 @@ class OnlineLabeler:
         ai, bi = np.nonzero(np.triu(good))
         if ai.size == 0:
             return
+        order = np.argsort(worst[ai, bi], kind="stable")
+        self._give_back(assign, sc[ai[order]], sc[bi[order]])
+
+    def _unswap_joint(self, pts: FloatArray, assign: IntArray) -> None:
+        """Give back points two neighbouring markers traded, judged on both at once (in place).
+
+        :meth:`_unswap` wants each marker's median error over its reference pairs above
+        ``unswap_bad_mm``; two wrist markers that traded points have few reference pairs
+        (forearm, finger, elbow), one of them equally far from both, so the median can stay low
+        while one pair is many deviations off. Here, for every two measured markers that are a
+        reference pair of each other (neighbours on one rigid piece), the squared deviations
+        ``z² = ((d - D) / sqrt(A² + f²))²`` of both markers to their other reference pairs
+        (``f`` = ``unswap_joint_floor_mm``; ``D``, ``A`` of the first structure) are averaged as
+        they are and with the two points traded; they trade when the mean is above
+        ``unswap_joint_bad`` now, under ``unswap_joint_good`` traded and ``unswap_joint_ratio``
+        times lower, with at least two pairs for each (the clearest first, each marker once).
+        """
+        p = self.params
+        rigid, ri, rj = self._unswap_pairs()
+        has = assign >= 0
+        sel = (ri < rj) & has[ri] & has[rj]
+        a, b = ri[sel], rj[sel]
+        if a.size == 0:
+            return
+        n = len(self._labels)
+        x = np.where(has[:, None], pts[np.maximum(assign, 0)], np.nan)
+        dist = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)  # (M, M), NaN unmeasured
+        f = p.unswap_joint_floor_mm
+        scale = np.sqrt(np.nan_to_num(self._ref_sd, nan=np.inf) ** 2 + f * f)
+        others = np.arange(n)[None, :]
+        others_ok = (others != a[:, None]) & (others != b[:, None])  # k ≠ a, b
+
+        def z2(label: IntArray, point: IntArray) -> tuple[FloatArray, IntArray]:
+            # marker `label` at the point of marker `point`, against label's reference pairs
+            use = rigid[label] & np.isfinite(dist[point]) & others_ok
+            e = ((dist[point] - self._ref_mean[label]) / scale[label]) ** 2
+            return np.where(use, e, 0.0).sum(axis=1), use.sum(axis=1)
+
+        now_a, n_a = z2(a, a)
+        now_b, n_b = z2(b, b)
+        traded = z2(a, b)[0] + z2(b, a)[0]
+        count = np.maximum(n_a + n_b, 1)
+        now, after = (now_a + now_b) / count, traded / count
+        go = (n_a >= 2) & (n_b >= 2) & (now > p.unswap_joint_bad)
+        go &= (after < p.unswap_joint_good) & (after * p.unswap_joint_ratio < now)
+        if go.any():
+            k = np.flatnonzero(go)
+            k = k[np.argsort(after[k] - now[k], kind="stable")]  # the clearest first
+            self._give_back(assign, a[k], b[k])
+
+    def _give_back(self, assign: IntArray, first: IntArray, second: IntArray) -> None:
+        """Trade the points of ``first[k]`` and ``second[k]`` in order, each marker once; their
+        filters, sliding window, recent shapes and refit history follow (in place)."""
         kal = self.kalman_
         assert kal is not None
-        done = np.zeros(n, dtype=bool)
-        for k in np.argsort(worst[ai, bi], kind="stable").tolist():
-            i, j = int(sc[ai[k]]), int(sc[bi[k]])
+        done = np.zeros(len(self._labels), dtype=bool)
+        for i, j in zip(first.tolist(), second.tolist(), strict=True):
             if done[i] or done[j]:
                 continue
             assign[[i, j]] = assign[[j, i]]
@@ -983,7 +1043,7 @@ class OnlineLabeler:
         stale = (~kal.alive | (self._unseen + 1 >= self._frames(p.reacquire_s))) & self._findable()
         if p.reacquire_bodies:
             # a marker none of whose bodies has a point this frame (a hand that outran its
-            # filters with all its body-mates) is looked for at once, not in 10 frames
+            # filters with all its body-mates) is looked for at once, not after reacquire_s
             table = self._bodyset.markers
             held = assign[np.maximum(table, 0)] >= 0
             alone = ~np.any((table >= 0) & held, axis=1)  # bodies with no point this frame
@@ -1277,6 +1337,8 @@ class OnlineLabeler:
             self._adopt_orphans(pts, assign)
         if p.unswap:
             self._unswap(pts, assign)
+            if p.unswap_joint:
+                self._unswap_joint(pts, assign)
         measured = assign >= 0
 
         # 3. recovery of markers left without a point
