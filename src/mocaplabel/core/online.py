@@ -844,27 +844,33 @@ class OnlineLabeler:
         a, b = ri[sel], rj[sel]
         if a.size == 0:
             return
-        n = len(self._labels)
         x = np.where(has[:, None], pts[np.maximum(assign, 0)], np.nan)
         dist = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)  # (M, M), NaN unmeasured
         f = p.unswap_joint_floor_mm
         scale = np.sqrt(np.nan_to_num(self._ref_sd, nan=np.inf) ** 2 + f * f)
+        use = rigid & np.isfinite(dist)
+        z2 = np.where(use, ((dist - self._ref_mean) / scale) ** 2, 0.0)  # each marker as it is
+        total, count = z2.sum(axis=1), use.sum(axis=1)
+        # a's and b's terms without their own pair (k ≠ a, b): the screen needs no trade yet
+        now_a, n_a = total[a] - z2[a, b], count[a] - use[a, b]
+        now_b, n_b = total[b] - z2[b, a], count[b] - use[b, a]
+        now = (now_a + now_b) / np.maximum(n_a + n_b, 1)
+        keep = (n_a >= 2) & (n_b >= 2) & (now > p.unswap_joint_bad)
+        if not keep.any():
+            return
+        a, b, now, n_a, n_b = a[keep], b[keep], now[keep], n_a[keep], n_b[keep]
+        n = len(self._labels)
         others = np.arange(n)[None, :]
-        others_ok = (others != a[:, None]) & (others != b[:, None])  # k ≠ a, b
+        others_ok = (others != a[:, None]) & (others != b[:, None])
 
-        def z2(label: IntArray, point: IntArray) -> tuple[FloatArray, IntArray]:
-            # marker `label` at the point of marker `point`, against label's reference pairs
-            use = rigid[label] & np.isfinite(dist[point]) & others_ok
+        def z2_traded(label: IntArray, point: IntArray) -> FloatArray:
+            # marker `label` at the point of marker `point`, over label's reference pairs
+            ok = use[label] & np.isfinite(dist[point]) & others_ok
             e = ((dist[point] - self._ref_mean[label]) / scale[label]) ** 2
-            return np.where(use, e, 0.0).sum(axis=1), use.sum(axis=1)
+            return np.where(ok, e, 0.0).sum(axis=1)
 
-        now_a, n_a = z2(a, a)
-        now_b, n_b = z2(b, b)
-        traded = z2(a, b)[0] + z2(b, a)[0]
-        count = np.maximum(n_a + n_b, 1)
-        now, after = (now_a + now_b) / count, traded / count
-        go = (n_a >= 2) & (n_b >= 2) & (now > p.unswap_joint_bad)
-        go &= (after < p.unswap_joint_good) & (after * p.unswap_joint_ratio < now)
+        after = (z2_traded(a, b) + z2_traded(b, a)) / np.maximum(n_a + n_b, 1)
+        go = (after < p.unswap_joint_good) & (after * p.unswap_joint_ratio < now)
         if go.any():
             k = np.flatnonzero(go)
             k = k[np.argsort(after[k] - now[k], kind="stable")]  # the clearest first
