@@ -838,38 +838,48 @@ class OnlineLabeler:
         times lower, with at least two pairs for each (the clearest first, each marker once).
         """
         p = self.params
-        rigid, ri, rj = self._unswap_pairs()
+        _, ri, rj = self._unswap_pairs()
         has = assign >= 0
         sel = (ri < rj) & has[ri] & has[rj]
         a, b = ri[sel], rj[sel]
         if a.size == 0:
             return
+        n = len(self._labels)
         x = np.where(has[:, None], pts[np.maximum(assign, 0)], np.nan)
-        dist = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)  # (M, M), NaN unmeasured
         f = p.unswap_joint_floor_mm
-        scale = np.sqrt(np.nan_to_num(self._ref_sd, nan=np.inf) ** 2 + f * f)
-        use = rigid & np.isfinite(dist)
-        z2 = np.where(use, ((dist - self._ref_mean) / scale) ** 2, 0.0)  # each marker as it is
-        total, count = z2.sum(axis=1), use.sum(axis=1)
+        ref_m, ref_sd = self._ref_mean, self._ref_sd
+
+        def z2(label: IntArray, other: IntArray, point: IntArray) -> FloatArray:
+            # ((d - D) / sqrt(A² + f²))² of `label` to `other`, `label` at `point`'s point
+            d = np.linalg.norm(x[point] - x[other], axis=-1)
+            scale = np.sqrt(np.nan_to_num(ref_sd[label, other], nan=np.inf) ** 2 + f * f)
+            return np.where(np.isfinite(d), ((d - ref_m[label, other]) / scale) ** 2, 0.0)
+
+        e = z2(ri, rj, ri)  # every reference pair as it is (the pair list is symmetric)
+        total = np.bincount(ri, weights=e, minlength=n)
+        count = np.bincount(ri, weights=has[ri] & has[rj], minlength=n)
         # a's and b's terms without their own pair (k ≠ a, b): the screen needs no trade yet
-        now_a, n_a = total[a] - z2[a, b], count[a] - use[a, b]
-        now_b, n_b = total[b] - z2[b, a], count[b] - use[b, a]
-        now = (now_a + now_b) / np.maximum(n_a + n_b, 1)
+        e_ab = e[sel]
+        n_a, n_b = count[a] - 1, count[b] - 1
+        now = (total[a] - e_ab + total[b] - e_ab) / np.maximum(n_a + n_b, 1)
         keep = (n_a >= 2) & (n_b >= 2) & (now > p.unswap_joint_bad)
         if not keep.any():
             return
         a, b, now, n_a, n_b = a[keep], b[keep], now[keep], n_a[keep], n_b[keep]
-        n = len(self._labels)
-        others = np.arange(n)[None, :]
-        others_ok = (others != a[:, None]) & (others != b[:, None])
+        # each marker's reference partners, padded (ri from np.nonzero is sorted)
+        first = np.searchsorted(ri, np.arange(n))
+        partners = np.full((n, int(np.bincount(ri, minlength=n).max())), -1, dtype=np.intp)
+        partners[ri, np.arange(ri.size) - first[ri]] = rj
 
-        def z2_traded(label: IntArray, point: IntArray) -> FloatArray:
+        def traded(label: IntArray, point: IntArray) -> FloatArray:
             # marker `label` at the point of marker `point`, over label's reference pairs
-            ok = use[label] & np.isfinite(dist[point]) & others_ok
-            e = ((dist[point] - self._ref_mean[label]) / scale[label]) ** 2
-            return np.where(ok, e, 0.0).sum(axis=1)
+            k = partners[label]  # (P, K)
+            ok = (k >= 0) & (k != a[:, None]) & (k != b[:, None])
+            kk = np.maximum(k, 0)
+            val = z2(label[:, None], kk, point[:, None])
+            return np.where(ok, val, 0.0).sum(axis=1)
 
-        after = (z2_traded(a, b) + z2_traded(b, a)) / np.maximum(n_a + n_b, 1)
+        after = (traded(a, b) + traded(b, a)) / np.maximum(n_a + n_b, 1)
         go = (after < p.unswap_joint_good) & (after * p.unswap_joint_ratio < now)
         if go.any():
             k = np.flatnonzero(go)
