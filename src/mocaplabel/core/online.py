@@ -153,7 +153,8 @@ class OnlineParams:
     +0.0 / +0.5 / -0.1 points; CMU/HDM05 unchanged). ``unswap_joint``: two neighbouring
     markers are also judged together, on the mean squared deviation of both (see
     :meth:`OnlineLabeler._unswap_joint`; ``unswap_joint_floor_mm``, ``unswap_joint_bad``,
-    ``unswap_joint_good``, ``unswap_joint_ratio``).
+    ``unswap_joint_good``, ``unswap_joint_ratio``). Off by default: it costs about 1.6 ms a
+    frame on five synthetic subjects (median 7.7 → 9.3 ms, over the 8.3 ms of 120 Hz).
     ``claim_chi2``, ``claim_mm``: a point that a marker measured last frame predicts within
     ``m² ≤ claim_chi2`` is claimed by it, and is no candidate of a marker unseen last frame that
     is expected more than ``claim_mm`` from it: at its rigid-body estimate of last frame moved on
@@ -214,7 +215,7 @@ class OnlineParams:
     unswap_model_bad_mm: float = 5.0
     unswap_model_ratio: float = 3.0
     unswap_model_min_pairs: int = 2
-    unswap_joint: bool = True
+    unswap_joint: bool = False
     unswap_joint_floor_mm: float = 2.0
     unswap_joint_bad: float = 4.0
     unswap_joint_good: float = 1.0
