@@ -150,6 +150,54 @@ def test_known_markers_pick_the_right_person() -> None:
     assert np.array_equal(found.assign[body], 45 + np.array(body))
 
 
+def _hidden_knee(t: int) -> tuple[FloatArray, FloatArray, npt.NDArray[np.intp], list[int]]:
+    """Ada at frame ``t`` with LKNE hidden and LSHN, LTIB unknown (the rest tracked): points,
+    known positions, each marker's point, and the two shank markers."""
+    model = ada()
+    x = ada_recording()[t].copy()
+    x[model.markers.index("LKNE")] = np.nan  # NaN rows are no points
+    pts, where = shuffled(x, t)
+    where[model.markers.index("LKNE")] = -1
+    shank = [model.markers.index(n) for n in ("LSHN", "LTIB")]
+    known = x.copy()
+    known[shank] = np.nan
+    return pts, known, where, shank
+
+
+def test_a_tracked_subject_gets_markers_of_no_matchable_body() -> None:
+    """LSHN and LTIB are only in the body LKNE-LSHN-LTIB: with the knee hidden no body can be
+    matched, yet the tracked markers say where the subject is, and each shank marker fits the
+    distances to its placed mates rigid within ``fill_pair_sd_mm`` (the ankle, the heel): both
+    are found."""
+    model = ada()
+    for t in (40, 300, 610):
+        pts, known, where, shank = _hidden_knee(t)
+        wanted = np.zeros(45, dtype=bool)
+        wanted[shank] = True
+        found = identify([model], pts, wanted=[wanted], known=[known]).subjects[0]
+        assert np.array_equal(found.assign[shank], where[shank]), f"frame {t}"
+        assert np.all(found.assign[~wanted] == -1)
+
+
+def test_two_markers_with_one_placed_mate_each_are_placed_together() -> None:
+    """With ``fill_pair_sd_mm`` 1 the shank markers' only placed rigid mate is the ankle (the knee
+    is hidden): alone, neither is placed; together (their own distance the third pair) both are,
+    and ``fill_pairs=False`` leaves them unfound."""
+    model = ada()
+    for t in (40, 300, 610):
+        pts, known, where, shank = _hidden_knee(t)
+        wanted = np.zeros(45, dtype=bool)
+        wanted[shank] = True
+        for pairs in (True, False):
+            par = IdentifyParams(fill_pair_sd_mm=1.0, fill_pairs=pairs)
+            found = identify([model], pts, params=par, wanted=[wanted], known=[known])
+            got = found.subjects[0].assign[shank]
+            if pairs:
+                assert np.array_equal(got, where[shank]), f"frame {t}"
+            else:
+                assert np.all(got == -1), f"frame {t}"
+
+
 def test_nothing_to_find() -> None:
     model = ada()
     empty = identify([model], np.zeros((0, 3)))

@@ -88,7 +88,13 @@ class IdentifyParams:
     RMS exceeds the improper one's by this much. ``fill_sd_mm``, ``fill_min_mates``: a marker
     of a found subject left without a point (its bodies could not be matched, e.g. a body-mate
     was occluded) takes the free point that fits its distances to at least ``fill_min_mates``
-    placed markers whose ``A`` to it is at most ``fill_sd_mm`` (0 mates disables).
+    placed markers whose ``A`` to it is at most ``fill_sd_mm`` (0 mates disables). A subject
+    anchored by ``known`` markers is filled even when none of its bodies matched (a hidden ankle
+    leaves every 3-marker foot body two markers), from mates of ``A`` at most
+    ``fill_pair_sd_mm`` only (a model trained on another session's placement, filling from
+    loose mates, put wrong points on the raw S09 take). With ``fill_pairs``, two markers rigid
+    to each other and to one placed mate each (``A`` at most ``fill_pair_sd_mm``) are placed
+    together (see :func:`_fill_pairs`).
     ``link_sd_mm``, ``link_mm``, ``link_min_share``: pairs across bodies with ``A`` at most
     ``link_sd_mm`` are rigid links; a body match is kept when at least ``link_min_share`` of its
     links to placed markers lie within ``tol_sd·A + tol_mm + link_mm`` of ``D`` (links are as
@@ -131,6 +137,8 @@ class IdentifyParams:
     relaxed_pass: bool = True
     relaxed_tol_mm: float = 16.0
     fill_min_mates: int = 2
+    fill_pairs: bool = True
+    fill_pair_sd_mm: float = 5.0
     settled_score: float = 0.6
     retry_score: float = 0.6
     retry_seeds: int = 24
@@ -1138,9 +1146,11 @@ def _fill(
     known_pos: FloatArray,
     taken: BoolArray,
     p: IdentifyParams,
+    sd_max: float,
 ) -> bool:
     """Give wanted, unplaced markers of a found subject the free point their rigid mates imply.
 
+    Mates are the placed markers whose ``A`` to the marker is at most ``sd_max``.
     Updates ``h.assign`` and ``taken`` in place; returns whether a marker was placed. Candidates
     lie in the ring around one mate; every mate's distance must match ``D`` within
     ``tol_sd·A + tol_mm``; markers take points best-first (Eq. 5 over their mates), one point
@@ -1154,7 +1164,7 @@ def _fill(
     free = g.free & ~taken
     offers: list[tuple[float, int, int]] = []
     for m in np.flatnonzero(want & ~have):
-        mates = np.flatnonzero(have & (sd[m] <= p.fill_sd_mm))
+        mates = np.flatnonzero(have & (sd[m] <= sd_max))
         mates = mates[mates != m]
         if mates.size < p.fill_min_mates:
             continue
@@ -1182,6 +1192,81 @@ def _fill(
             continue
         h.assign[mk] = pt
         taken[pt] = True
+        changed = True
+    return changed
+
+
+def _fill_pairs(
+    g: _Graph,
+    model: SubjectModel,
+    h: _Hyp,
+    want: BoolArray,
+    known_pos: FloatArray,
+    taken: BoolArray,
+    p: IdentifyParams,
+) -> bool:
+    """Place two wanted markers together where each has too few placed rigid mates alone.
+
+    A hidden hub marker (an ankle in every 3-marker foot body) leaves each of its bodies two
+    markers, and a shank marker next to it one placed mate (the knee): neither a body match nor
+    :func:`_fill` can place them. Two unplaced markers rigid to each other (``A`` at most
+    ``fill_pair_sd_mm``, as to their mates) with at least one placed mate each are a body of
+    three or more: each marker's candidates fit all its placed mates' ``D`` within
+    ``tol_sd·A + tol_mm``, the pair's distance fits theirs, and Eq. 5 over all those pairs
+    ranks the offers (best first, one point per marker). Updates ``h.assign`` and ``taken``;
+    returns whether it placed any.
+    """
+    pos = known_pos.copy()
+    placed = h.assign >= 0
+    pos[placed] = g.pts[h.assign[placed]]
+    have = np.all(np.isfinite(pos), axis=1)
+    sd = np.where(np.isfinite(model.sd), model.sd, np.inf)
+    free = g.free[: g.n_real] & ~taken[: g.n_real]
+    real = g.pts[: g.n_real]
+    # per marker: candidate points fitting every placed mate, and their summed Eq. 5 terms
+    cands: dict[int, tuple[IntArray, FloatArray, int]] = {}
+    for m in np.flatnonzero(want & ~have):
+        mates = np.flatnonzero(have & (sd[m] <= p.fill_pair_sd_mm))
+        mates = mates[mates != m]
+        if mates.size == 0 or mates.size >= max(p.fill_min_mates, 1):
+            continue  # no anchor, or enough for _fill alone
+        d_m = model.mean[m, mates]
+        a_m = sd[m, mates]
+        tol = p.tol_sd * a_m + p.tol_mm
+        diff = np.linalg.norm(real - pos[mates[0]], axis=1)
+        c = np.flatnonzero(free & (np.abs(diff - d_m[0]) <= tol[0]))
+        if c.size == 0:
+            continue
+        dev = np.linalg.norm(real[c][:, None, :] - pos[mates][None], axis=2) - d_m[None]
+        ok = np.all(np.abs(dev) <= tol[None], axis=1)
+        if ok.any():
+            terms = np.exp(-(dev[ok] ** 2) / (2.0 * (a_m**2 + p.score_sd_floor_mm**2)))
+            cands[int(m)] = (c[ok], terms.sum(axis=1), int(mates.size))
+    offers: list[tuple[float, int, int, int, int]] = []
+    keys = sorted(cands)
+    for i, u in enumerate(keys):
+        for v in keys[i + 1 :]:
+            if sd[u, v] > p.fill_pair_sd_mm:
+                continue
+            cu, su, ku = cands[u]
+            cv, sv, kv = cands[v]
+            dev = np.linalg.norm(real[cu][:, None, :] - real[cv][None], axis=2) - model.mean[u, v]
+            ok = (np.abs(dev) <= p.tol_sd * sd[u, v] + p.tol_mm) & (cu[:, None] != cv[None])
+            if not ok.any():
+                continue
+            link = np.exp(-(dev**2) / (2.0 * (sd[u, v] ** 2 + p.score_sd_floor_mm**2)))
+            sc = np.where(ok, (su[:, None] + sv[None] + link) / (ku + kv + 1), -1.0)
+            a, b = np.unravel_index(int(np.argmax(sc)), sc.shape)
+            offers.append((float(sc[a, b]), u, int(cu[a]), v, int(cv[b])))
+    offers.sort(key=lambda x: -x[0])
+    changed = False
+    for score, u, pu, v, pv in offers:
+        if score < p.min_body_score or taken[pu] or taken[pv]:
+            continue
+        if h.assign[u] >= 0 or h.assign[v] >= 0:
+            continue
+        h.assign[u], h.assign[v] = pu, pv
+        taken[pu] = taken[pv] = True
         changed = True
     return changed
 
@@ -1415,12 +1500,33 @@ def identify(
             if any(np.any(taken[h.points]) for h in hs):
                 pending[k] = hypotheses(k)
 
-    # 4. markers of found subjects whose bodies could not be matched (a mate was hidden)
+    # 4. markers of found subjects whose bodies could not be matched (a mate was hidden);
+    # a subject anchored by known markers is found even when none of its bodies matched
+    anchored_only: set[int] = set()  # found by the fill alone: no relaxed pass (step 5)
     if p.fill_min_mates > 0:
-        for k, h in chosen.items():
-            for _ in range(3):  # a filled marker can be the mate another one needs
-                if not _fill(g, models[k], h, want[k], kpos[k], taken, p):
+        for k in range(n_models):
+            if k in chosen or not np.all(np.isfinite(kpos[k]), axis=1).any():
+                continue
+            anchored_only.add(k)
+            mk = models[k].n_markers
+            empty = _Hyp(
+                np.full(mk, -1, dtype=np.intp),
+                np.zeros(len(models[k].bodies)),
+                0.0,
+                np.zeros(0, dtype=np.intp),
+            )
+            chosen[k] = empty
+        for k, h in list(chosen.items()):
+            # found by no body: only the rigid mates (a model off this session's placement
+            # would otherwise fill from loose ones)
+            sd_max = p.fill_pair_sd_mm if k in anchored_only else p.fill_sd_mm
+            for _ in range(6):  # a filled marker can be the mate another one needs
+                if _fill(g, models[k], h, want[k], kpos[k], taken, p, sd_max):
+                    continue
+                if not (p.fill_pairs and _fill_pairs(g, models[k], h, want[k], kpos[k], taken, p)):
                     break
+            if k in anchored_only and not np.any(h.assign >= 0):
+                del chosen[k]  # anchored, but nothing placed
 
     # 5. bodies still missing: a relaxed pass (motion-independent ranges) anchored on the
     # markers found, for motions unlike the training one
@@ -1429,6 +1535,8 @@ def identify(
             p, chain_ranges=True, relaxed_pass=False, tol_mm=max(p.tol_mm, p.relaxed_tol_mm)
         )
         for k, h in chosen.items():
+            if k in anchored_only:
+                continue  # no body of it matched: too little to anchor looser bodies on
             # markers of the bodies not matched (a matched body's absent marker was looked for
             # with the same body distances already, and by the fill)
             lost = np.zeros(models[k].n_markers, dtype=bool)
