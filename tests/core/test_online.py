@@ -125,6 +125,8 @@ def test_interface_errors() -> None:
         OnlineParams(reacquire_s=-1.0)
     with pytest.raises(InputError, match="identify_every_s"):
         OnlineParams(identify_every_s=float("nan"))
+    with pytest.raises(InputError, match="unswap_joint_every_s"):
+        OnlineParams(unswap_joint_every_s=-1.0)
 
 
 def test_empty_frames_do_not_break_tracking() -> None:
@@ -456,13 +458,18 @@ def test_a_wrist_pair_that_traded_points_is_judged_on_both_markers() -> None:
     """One synthetic subject from a labeled first frame: at frame 464 its two wrist markers, a
     near-symmetric pair, trade points. Each one's median error over its few reference pairs
     stays under ``unswap_bad_mm``, but together their squared deviations are far off and fit
-    once traded back: given back within 10 frames (``unswap_joint``); without it they stay
-    swapped to the end of the take."""
+    once traded back: given back within 10 frames (``unswap_joint``), whether the test runs every
+    frame or every 1/30 s (the default: every fourth frame); without it they stay swapped to the
+    end of the take."""
     scene = synthetic_scene(1, n_frames=600, seed=0)
     wrist = [scene.labels.index(f"Ada:{m}") for m in ("LWRA", "LWRB")]
-    wrong = {}
-    for joint in (True, False):
-        lab = OnlineLabeler(OnlineParams(unswap_joint=joint))
+    wrong: dict[str, list[int]] = {}
+    for name, params in (
+        ("every frame", OnlineParams(unswap_joint_every_s=0.0)),
+        ("default", OnlineParams()),
+        ("off", OnlineParams(unswap_joint=False)),
+    ):
+        lab = OnlineLabeler(params)
         lab.start(scene.labels, scene.first_frame(), scene.rate)
         frames = []
         for t in range(1, scene.n_frames):
@@ -471,9 +478,10 @@ def test_a_wrist_pair_that_traded_points_is_judged_on_both_markers() -> None:
             own = [np.flatnonzero(truth == m) for m in wrist]
             if any(r.point_index[m] != o[0] for m, o in zip(wrist, own, strict=True) if o.size):
                 frames.append(t)
-        wrong[joint] = frames
-    assert wrong[True] and wrong[True][-1] - wrong[True][0] < 10
-    assert wrong[False][-1] == scene.n_frames - 1 and len(wrong[False]) > 100
+        wrong[name] = frames
+    for name in ("every frame", "default"):
+        assert wrong[name] and wrong[name][-1] - wrong[name][0] < 10, name
+    assert wrong["off"][-1] == scene.n_frames - 1 and len(wrong["off"]) > 100
 
 
 def test_a_marker_that_slipped_on_the_suit_keeps_its_label() -> None:

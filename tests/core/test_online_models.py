@@ -136,15 +136,15 @@ def test_a_wrist_pair_swapped_at_a_cold_start_is_given_back() -> None:
     """Started from models at 60 Hz (the synthetic evaluation scene), identification places
     Ben's two wrist markers swapped. Each has only two reference pairs besides its mate
     (forearm, finger) and errs by 7-8 mm on each: the models' thresholds (two pairs, 5 mm) give
-    the points back within a few frames, and so does the joint test alone (``unswap_joint``,
-    off by default); with neither (the first-frame thresholds, three pairs) the swap stays."""
+    the points back within a few frames, and so does the joint test alone (``unswap_joint``);
+    with neither (the first-frame thresholds, three pairs) the swap stays."""
     scene = synthetic_scene(n_frames=1200, downsample=2, seed=0)
     models = scene_models(synthetic_scene(n_frames=1200, seed=0))
     wrist = [scene.labels.index(f"Ben:{m}") for m in ("LWRA", "LWRB")]
     right = {}
     for name, params in (
         ("default", OnlineParams()),
-        ("joint only", OnlineParams(unswap_model_min_pairs=3, unswap_joint=True)),
+        ("joint only", OnlineParams(unswap_model_min_pairs=3)),
         ("neither", OnlineParams(unswap_model_min_pairs=3, unswap_joint=False)),
     ):
         lab = ModelStartLabeler(models, params)

@@ -153,8 +153,12 @@ class OnlineParams:
     +0.0 / +0.5 / -0.1 points; CMU/HDM05 unchanged). ``unswap_joint``: two neighbouring
     markers are also judged together, on the mean squared deviation of both (see
     :meth:`OnlineLabeler._unswap_joint`; ``unswap_joint_floor_mm``, ``unswap_joint_bad``,
-    ``unswap_joint_good``, ``unswap_joint_ratio``). Off by default: it costs about 1.6 ms a
-    frame on five synthetic subjects (median 7.7 → 9.3 ms, over the 8.3 ms of 120 Hz).
+    ``unswap_joint_good``, ``unswap_joint_ratio``), every ``unswap_joint_every_s`` of capture
+    (rounded to whole frames, at least one; 0: every frame). Run every frame it costs about
+    1.6 ms a frame on five synthetic subjects (median 7.7 → 9.3 ms, over the 8.3 ms of 120 Hz);
+    a traded pair stays traded until given back, so every 1/30 s (every fourth frame at
+    120 Hz) finds it as well (CMU/HDM05, seeds 0-2: 99.78 / 99.05 / 97.04 → 99.78 / 99.05 /
+    97.18 %; synthetic, model start, 30 Hz: 99.72 → 99.98 %) for a median of 7.3 → 7.6 ms.
     ``claim_chi2``, ``claim_mm``: a point that a marker measured last frame predicts within
     ``m² ≤ claim_chi2`` is claimed by it, and is no candidate of a marker unseen last frame that
     is expected more than ``claim_mm`` from it: at its rigid-body estimate of last frame moved on
@@ -215,11 +219,12 @@ class OnlineParams:
     unswap_model_bad_mm: float = 5.0
     unswap_model_ratio: float = 3.0
     unswap_model_min_pairs: int = 2
-    unswap_joint: bool = False
+    unswap_joint: bool = True
     unswap_joint_floor_mm: float = 2.0
     unswap_joint_bad: float = 4.0
     unswap_joint_good: float = 1.0
     unswap_joint_ratio: float = 4.0
+    unswap_joint_every_s: float = 1.0 / 30.0
     unswap_distance_weight: float = 0.01
     refit_seconds: float = 4.0
     refit_max_frames: int = 120
@@ -252,7 +257,7 @@ class OnlineParams:
             raise InputError(f"recovery must be one of {RECOVERY_METHODS}, got {self.recovery!r}")
         if self.window is not None and self.window < 2:
             raise InputError(f"window must be at least 2 frames, got {self.window}")
-        for name in ("reacquire_s", "identify_every_s"):
+        for name in ("reacquire_s", "identify_every_s", "unswap_joint_every_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise InputError(f"{name} must be a finite number of seconds >= 0, got {value!r}")
@@ -1354,7 +1359,7 @@ class OnlineLabeler:
             self._adopt_orphans(pts, assign)
         if p.unswap:
             self._unswap(pts, assign)
-            if p.unswap_joint:
+            if p.unswap_joint and self._frame % self._frames(p.unswap_joint_every_s) == 0:
                 self._unswap_joint(pts, assign)
         measured = assign >= 0
 
