@@ -1138,6 +1138,45 @@ def _seeds(matches: list[_BodyMatches], usable: list[BoolArray], n: int) -> list
     return [(int(body[i]), int(row[i])) for i in best]
 
 
+def _fill_state(
+    g: _Graph, model: SubjectModel, h: _Hyp, known_pos: FloatArray, taken: BoolArray
+) -> tuple[FloatArray, BoolArray, FloatArray, BoolArray]:
+    """Positions of the placed and known markers, which are placed, ``A`` (``inf`` unknown),
+    and the free real points: what :func:`_fill` and :func:`_fill_pairs` start from."""
+    pos = known_pos.copy()
+    placed = h.assign >= 0
+    pos[placed] = g.pts[h.assign[placed]]
+    have = np.all(np.isfinite(pos), axis=1)
+    sd = np.where(np.isfinite(model.sd), model.sd, np.inf)
+    free = g.free[: g.n_real] & ~taken[: g.n_real]
+    return pos, have, sd, free
+
+
+def _mate_fit(
+    g: _Graph,
+    model: SubjectModel,
+    sd: FloatArray,
+    pos: FloatArray,
+    free: BoolArray,
+    m: int,
+    mates: IntArray,
+    p: IdentifyParams,
+) -> tuple[IntArray, FloatArray]:
+    """Free real points whose distance to every one of ``mates`` matches marker ``m``'s ``D``
+    within ``tol_sd·A + tol_mm`` (candidates from the ring around the first mate), and their
+    Eq. 5 terms, one column per mate."""
+    d_m = model.mean[m, mates]
+    a_m = sd[m, mates]
+    tol = p.tol_sd * a_m + p.tol_mm
+    real = g.pts[: g.n_real]
+    diff = np.linalg.norm(real - pos[mates[0]], axis=1)
+    cand = np.flatnonzero(free & (np.abs(diff - d_m[0]) <= tol[0]))
+    dev = np.linalg.norm(real[cand][:, None, :] - pos[mates][None], axis=2) - d_m[None]
+    ok = np.all(np.abs(dev) <= tol[None], axis=1)
+    terms = np.exp(-(dev[ok] ** 2) / (2.0 * (a_m**2 + p.score_sd_floor_mm**2)))
+    return cand[ok], terms
+
+
 def _fill(
     g: _Graph,
     model: SubjectModel,
@@ -1156,33 +1195,17 @@ def _fill(
     ``tol_sd·A + tol_mm``; markers take points best-first (Eq. 5 over their mates), one point
     per marker.
     """
-    pos = known_pos.copy()
-    placed = h.assign >= 0
-    pos[placed] = g.pts[h.assign[placed]]
-    have = np.all(np.isfinite(pos), axis=1)
-    sd = np.where(np.isfinite(model.sd), model.sd, np.inf)
-    free = g.free & ~taken
+    pos, have, sd, free = _fill_state(g, model, h, known_pos, taken)
     offers: list[tuple[float, int, int]] = []
     for m in np.flatnonzero(want & ~have):
         mates = np.flatnonzero(have & (sd[m] <= sd_max))
         mates = mates[mates != m]
         if mates.size < p.fill_min_mates:
             continue
-        d_m = model.mean[m, mates]
-        a_m = sd[m, mates]
-        tol = p.tol_sd * a_m + p.tol_mm
-        # candidates: free real points within the ring around the first mate
-        diff = np.linalg.norm(g.pts[: g.n_real] - pos[mates[0]], axis=1)
-        cand = np.flatnonzero(free[: g.n_real] & (np.abs(diff - d_m[0]) <= tol[0]))
+        cand, terms = _mate_fit(g, model, sd, pos, free, int(m), mates, p)
         if cand.size == 0:
             continue
-        d = np.linalg.norm(g.pts[cand][:, None, :] - pos[mates][None], axis=2)
-        dev = d - d_m[None]
-        ok = np.all(np.abs(dev) <= tol[None], axis=1)
-        if not ok.any():
-            continue
-        sc = np.exp(-(dev**2) / (2.0 * (a_m**2 + p.score_sd_floor_mm**2))).mean(axis=1)
-        sc[~ok] = -1.0
+        sc = terms.mean(axis=1)
         best = int(np.argmax(sc))
         offers.append((float(sc[best]), int(m), int(cand[best])))
     offers.sort(key=lambda x: -x[0])
@@ -1216,12 +1239,7 @@ def _fill_pairs(
     ranks the offers (best first, one point per marker). Updates ``h.assign`` and ``taken``;
     returns whether it placed any.
     """
-    pos = known_pos.copy()
-    placed = h.assign >= 0
-    pos[placed] = g.pts[h.assign[placed]]
-    have = np.all(np.isfinite(pos), axis=1)
-    sd = np.where(np.isfinite(model.sd), model.sd, np.inf)
-    free = g.free[: g.n_real] & ~taken[: g.n_real]
+    pos, have, sd, free = _fill_state(g, model, h, known_pos, taken)
     real = g.pts[: g.n_real]
     # per marker: candidate points fitting every placed mate, and their summed Eq. 5 terms
     cands: dict[int, tuple[IntArray, FloatArray, int]] = {}
@@ -1230,18 +1248,9 @@ def _fill_pairs(
         mates = mates[mates != m]
         if mates.size == 0 or mates.size >= max(p.fill_min_mates, 1):
             continue  # no anchor, or enough for _fill alone
-        d_m = model.mean[m, mates]
-        a_m = sd[m, mates]
-        tol = p.tol_sd * a_m + p.tol_mm
-        diff = np.linalg.norm(real - pos[mates[0]], axis=1)
-        c = np.flatnonzero(free & (np.abs(diff - d_m[0]) <= tol[0]))
-        if c.size == 0:
-            continue
-        dev = np.linalg.norm(real[c][:, None, :] - pos[mates][None], axis=2) - d_m[None]
-        ok = np.all(np.abs(dev) <= tol[None], axis=1)
-        if ok.any():
-            terms = np.exp(-(dev[ok] ** 2) / (2.0 * (a_m**2 + p.score_sd_floor_mm**2)))
-            cands[int(m)] = (c[ok], terms.sum(axis=1), int(mates.size))
+        c, terms = _mate_fit(g, model, sd, pos, free, int(m), mates, p)
+        if c.size:
+            cands[int(m)] = (c, terms.sum(axis=1), int(mates.size))
     offers: list[tuple[float, int, int, int, int]] = []
     keys = sorted(cands)
     for i, u in enumerate(keys):
