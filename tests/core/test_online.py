@@ -484,6 +484,33 @@ def test_a_wrist_pair_that_traded_points_is_judged_on_both_markers() -> None:
     assert wrong["off"][-1] == scene.n_frames - 1 and len(wrong["off"]) > 100
 
 
+class _CountingJoint(OnlineLabeler):
+    """The online labeler, counting the runs of its joint traded-points test."""
+
+    joint_runs = 0
+
+    def _unswap_joint(self, pts: np.ndarray, assign: np.ndarray) -> None:
+        self.joint_runs += 1
+        super()._unswap_joint(pts, assign)
+
+
+def test_the_joint_test_runs_every_thirtieth_of_a_second_at_any_rate() -> None:
+    """``unswap_joint_every_s`` = 1/30 s: the joint test runs in every fourth tracked frame at
+    120 Hz and in every frame at 30 Hz; 0 runs it every frame."""
+    runs: dict[tuple[int, float], int] = {}
+    for k in (1, 4):
+        scene = synthetic_scene(1, n_frames=480, seed=0, downsample=k)
+        for every in (1 / 30, 0.0):
+            lab = _CountingJoint(OnlineParams(unswap_joint_every_s=every))
+            lab.start(scene.labels, scene.first_frame(), scene.rate)
+            for t in range(1, scene.n_frames):
+                lab.label(scene.frame(t))
+            runs[(k, every)] = lab.joint_runs
+    assert runs[(1, 0.0)] > 300
+    assert abs(runs[(1, 1 / 30)] - runs[(1, 0.0)] / 4) <= 1
+    assert runs[(4, 1 / 30)] == runs[(4, 0.0)] > 50
+
+
 def test_a_marker_that_slipped_on_the_suit_keeps_its_label() -> None:
     """After the refit a finger marker slips 25 mm along the hand (its true point moves): the
     hand's pairs disagree with the trained ``D`` for good, so the consistency check keeps
