@@ -59,6 +59,36 @@ def test_chain_ranges_option() -> None:
     assert np.array_equal(found.assign, where)
 
 
+def test_chain_ranges_raise_the_upper_bounds_and_keep_the_lower_ones() -> None:
+    """Cross-body pairs: with ``chain_ranges`` the upper end of the allowed range is the chain
+    of rigid links (never below the training's), the lower end stays the training's."""
+    from mocaplabel.core.identify import _cross_tables
+
+    model = ada()
+    plain = _cross_tables(model, IdentifyParams()).stack
+    chain = _cross_tables(model, IdentifyParams(chain_ranges=True)).stack
+    known = np.isfinite(plain[0])
+    assert np.array_equal(chain[0][known], plain[0][known])
+    assert np.all(chain[1][known] >= plain[1][known])
+    assert np.any(chain[1][known] > plain[1][known] + 50.0)
+
+
+def test_chain_ranges_find_a_pose_the_training_window_never_saw() -> None:
+    """A model fitted to the first 50 frames (the labeler's own training window) knows only
+    their poses. At frame 620 the training ranges lose 7 markers and take one wrong point; the
+    chain of rigid links finds all but one, wrong none (main pass only)."""
+    rec = synthetic_subject("Ada", "mix", n_frames=900, seed=1)
+    model = fit_subject_model(rec.positions[:50], rec.marker_names, "Ada", rec.rate)
+    pts, where = shuffled(rec.positions[620], 3)
+    got = {}
+    for chain in (False, True):
+        params = IdentifyParams(chain_ranges=chain, relaxed_pass=False)
+        a = identify([model], pts, params=params).subjects[0].assign
+        got[chain] = (int(np.sum(a == where)), int(np.sum((a >= 0) & (a != where))))
+    assert got[True][0] >= 44 and got[True][1] == 0
+    assert got[False][0] <= 38
+
+
 def test_relaxed_pass_finds_a_marker_placed_again_off_the_model() -> None:
     """A marker re-placed 15 mm off where the model learned it (another session) breaks its
     3-marker body in the main pass; the relaxed pass, anchored on the markers found, allows

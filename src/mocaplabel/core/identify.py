@@ -28,9 +28,9 @@ markers. It works in any pose and position, so it starts the labeler cold and re
 
 4. **Fill.** A marker of a found subject whose bodies could not be matched (a body-mate was
    hidden) takes the free point that fits its distances to its rigid mates.
-5. **Relaxed pass.** Bodies still missing are looked for again with motion-independent ranges
-   (the shortest chain of rigid links bounds every distance), anchored on the markers found:
-   for motions unlike the training one.
+5. **Relaxed pass.** Bodies still missing are looked for again with motion-independent upper
+   bounds (the shortest chain of rigid links bounds every distance), anchored on the markers
+   found: for motions unlike the training one.
 
 Cost: all bodies of a model are grown at once (every partial match of every body is a row;
 each step is vectorised over all of them), and a subject's seeds after the first are grown in
@@ -100,9 +100,11 @@ class IdentifyParams:
     links to placed markers lie within ``tol_sd·A + tol_mm + link_mm`` of ``D`` (links are as
     rigid as the training motion made them, so a new motion may break a few). A match of 4+
     markers scoring at least ``strong_score`` is distinctive enough to skip the link test
-    (``> 1`` disables). ``chain_ranges``: replace the training ranges of cross-body pairs by
-    motion-independent upper bounds (the shortest chain of rigid links, no lower bound): better
-    on motions unlike the training one, worse among look-alike people (off by default).
+    (``> 1`` disables). ``chain_ranges``: replace the upper ends of the training ranges of
+    cross-body pairs by motion-independent bounds (the shortest chain of rigid links); the lower
+    ends stay the training's (without them, wrist and waist markers found again took wrong
+    points: CMU/HDM05 at 120 Hz, the labeler's window models, 99.81 → 99.67 %): better on
+    motions unlike the training one, worse among look-alike people (off by default).
     ``relaxed_pass``: after the main pass, look again for the bodies still missing of each found
     subject with ``chain_ranges`` and ``tol_mm`` raised to ``relaxed_tol_mm``, anchored on the
     markers found (tracked neighbours keep look-alikes apart; markers placed again for another
@@ -636,17 +638,10 @@ class _CrossTables:
 def _cross_tables(model: SubjectModel, p: IdentifyParams) -> _CrossTables:
     def make() -> _CrossTables:
         margin = p.cross_margin_mm + p.cross_margin_frac * model.dist_max
+        lo = model.dist_min - margin
         if p.chain_ranges:
-            lo = np.where(np.isfinite(model.dist_min), -np.inf, np.nan)
             hi = _chain_bound(model, p.link_sd_mm) + margin
         else:
-            lo = model.dist_min - margin
-            import os
-
-            if os.environ.get("XLO") == "none":
-                lo = np.where(np.isfinite(model.dist_min), -np.inf, np.nan)
-            elif os.environ.get("XLO") == "scale":
-                lo = model.dist_min * float(os.environ["XS"]) - margin
             hi = model.dist_max + margin
         sd_all = np.where(np.isfinite(model.sd), model.sd, np.inf)
         fit = p.tol_sd * sd_all + p.tol_mm + p.link_mm
