@@ -95,7 +95,9 @@ def test_process_noise_adapts_to_motion_faster_than_training() -> None:
     labels = ["A:a", "A:b", "A:c", "A:d"]
     qs = {}
     for beta in (0.0, 0.2):
-        lab = OnlineLabeler(OnlineParams(train_frames=40, noise_adaptation=beta))
+        # (the training's q sits at the floor: a low one leaves room to see it grow)
+        params = OnlineParams(train_frames=40, noise_adaptation=beta, accel_floor=2000.0)
+        lab = OnlineLabeler(params)
         lab.start(labels, frames[0], rate)
         hits = 0
         for k in range(1, 200):
@@ -670,3 +672,26 @@ def test_a_hidden_marker_is_expected_where_its_body_puts_it() -> None:
     assert np.linalg.norm(est[m] - scene.truth[89, m]) < 10.0
     measured = r.point_index >= 0
     assert measured.sum() > 30 and np.isnan(est[measured]).all()
+
+
+def test_a_subject_back_in_a_pose_its_training_window_never_saw_is_found_whole() -> None:
+    """One synthetic subject, hidden for half a second, returns at frame 340 (2.8 s, before the
+    first refit): its identification models come from the bootstrap's 50 frames. With
+    ``window_chain_ranges`` (the chain of rigid links bounds the cross-body distances) every
+    marker is found at once; with the window's own ranges some stay unfound."""
+    scene = synthetic_scene(1, n_frames=480, seed=0, ghost_rate=0.0, occlusion_fraction=0.0)
+    back = 340
+    share = {}
+    for on in (True, False):
+        lab = OnlineLabeler(OnlineParams(window_chain_ranges=on))
+        lab.start(scene.labels, scene.first_frame(), scene.rate)
+        got = []
+        for t in range(1, back + 4):
+            pts, truth = scene.frame(t), scene.frame_truth(t)
+            r = lab.label(pts[:0] if back - 60 <= t < back else pts)
+            if t >= back:
+                real = np.flatnonzero(truth >= 0)
+                got.append(float(np.mean(r.point_index[truth[real]] == real)))
+        share[on] = got
+    assert min(share[True]) == 1.0
+    assert max(share[False]) < 0.99

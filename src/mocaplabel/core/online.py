@@ -23,7 +23,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -72,11 +72,16 @@ class OnlineParams:
     Mahalanobis gate (3 degrees of freedom). ``measurement_sd_mm``: ``R`` of Eq. 4.
     ``recovered_sd_mm``: ``R`` for recovered positions fed back to the filters.
     ``sd_floor_mm``: smallest ``A`` used in Eq. 5 (a perfectly rigid pair still has noise).
-    ``accel_floor``: smallest learned acceleration deviation (mm/s²); ``accel_inflation``:
-    factor on the learned acceleration variance. ``recovery``: ``"rigid"`` or
-    ``"displacement"``. ``predict_frames``: frames a marker with no visible body-mate is
-    still reported from its Kalman prediction. ``velocity_decay``: per-frame velocity factor of
-    unseen markers. ``validate_z``: first-frame validation threshold (deviations).
+    ``accel_floor``: smallest learned acceleration deviation (mm/s²; also for filters started
+    from models); ``accel_inflation``: factor on the learned acceleration variance. A calm
+    training second teaches a kicking leg almost no acceleration; at 30 Hz its filters then lost
+    it at every kick (CMU/HDM05, first-frame start, six seeds at 30 Hz: floor 2000 / 4000 /
+    6000 / 8000 mm/s² 97.27 / 97.63 / 98.24 / 98.02 %, ghosts labeled 2.14 / 2.40 / 2.83 /
+    3.46 %; at 60 and 120 Hz ``min_innovation_sd_mm`` is the larger gate and nothing changes).
+    ``recovery``: ``"rigid"`` or ``"displacement"``. ``predict_frames``: frames a marker with no
+    visible body-mate is still reported from its Kalman prediction. ``velocity_decay``:
+    per-frame velocity factor of unseen markers. ``validate_z``: first-frame validation
+    threshold (deviations).
     ``max_training_windows``: windows tried before training accepts a flagged one.
     ``bootstrap_gate_mm``: gate of the closest-point bootstrap; ``bootstrap_predict``: match
     to each marker's constant-velocity prediction instead of its last position.
@@ -122,7 +127,16 @@ class OnlineParams:
     ``link_sd_mm``, ``link_margin_mm``: started from models, the consistency check also tests
     each body's links, the pairs to the rest of its subject with model ``A`` at most
     ``link_sd_mm``, against ``suspect_tol_sd·A + suspect_tol_mm + link_margin_mm`` (0 disables).
-    ``identify``: its parameters. ``suspect_frames``: frames in a row a body may disagree with
+    ``identify``: its parameters. ``window_chain_ranges``: started from a labeled frame, the
+    identification models are fitted to the labeler's own training windows, a second or a few
+    of calm motion, and the distances between a subject's bodies in a kick or a reach lie
+    outside every range they saw; identification then bounds those distances from above by
+    the chain of rigid links between them (``IdentifyParams.chain_ranges``; the lower ends stay
+    the window's) (CMU/HDM05, first-frame start, three seeds at 120 / 60 / 30 Hz, with the
+    6000 mm/s² floor: 99.78 / 99.05 / 98.22 → 99.81 / 99.31 / 98.38 %; with the floor too,
+    from 2000 mm/s² and no chain: vicon53 90.11 / 92.76 / 76.30 → 90.77 / 92.14 / 76.56 %,
+    clouthier62 99.17 / 97.45 / 89.25 → 99.49 / 97.12 / 93.49 %; models trained on whole takes
+    are left as they are). ``suspect_frames``: frames in a row a body may disagree with
     the trained structure (most of its measured pairs off ``D`` by more than
     ``suspect_tol_sd·A + suspect_tol_mm``) before its labels are dropped and re-identified (0
     disables; in first-frame mode only after the first refit); identification then runs that
@@ -180,7 +194,7 @@ class OnlineParams:
     measurement_sd_mm: float = 1.0
     recovered_sd_mm: float = 3.0
     sd_floor_mm: float = 1.0
-    accel_floor: float = 2000.0
+    accel_floor: float = 6000.0
     accel_inflation: float = 4.0
     recovery: str = "rigid"
     predict_frames: int = 5
@@ -245,6 +259,7 @@ class OnlineParams:
     orphan_gate_mm: float = 250.0
     orphan_tol_mm: float = 6.0
     identify: IdentifyParams | None = None
+    window_chain_ranges: bool = True
     cluster: ClusterParams = field(default_factory=ClusterParams)
     fit: FitParams = field(default_factory=FitParams)
 
@@ -1057,11 +1072,16 @@ class OnlineLabeler:
         anchor their subjects; the points they took are excluded. Found markers restart their
         filters at the new point. ``now``: run this frame whatever the schedule.
         """
-        from mocaplabel.core.identify import identify
+        from mocaplabel.core.identify import IdentifyParams, identify
 
         p = self.params
         models = self._models
         assert models is not None
+        id_params = p.identify
+        if p.window_chain_ranges and not self._from_models:
+            # models fitted to a second of calm training know only its poses: a kick's leg is
+            # farther from the hip than any of them; the chain of rigid links bounds it instead
+            id_params = replace(p.identify or IdentifyParams(), chain_ranges=True)
         stale = (~kal.alive | (self._unseen + 1 >= self._frames(p.reacquire_s))) & self._findable()
         if p.reacquire_bodies:
             # a marker none of whose bodies has a point this frame (a hand that outran its
@@ -1122,7 +1142,7 @@ class OnlineLabeler:
         ident = identify(
             [models[k] for k in looked],
             pts,
-            params=p.identify,
+            params=id_params,
             exclude=exclude,
             wanted=wanted,
             known=known,
