@@ -61,16 +61,20 @@ def test_chain_ranges_option() -> None:
 
 def test_chain_ranges_raise_the_upper_bounds_and_keep_the_lower_ones() -> None:
     """Cross-body pairs: with ``chain_ranges`` the upper end of the allowed range is the chain
-    of rigid links (never below the training's), the lower end stays the training's."""
+    of rigid links (never below the training's), the lower end stays the training's, or with
+    ``chain_keep_min`` off is gone."""
     from mocaplabel.core.identify import _cross_tables
 
     model = ada()
     plain = _cross_tables(model, IdentifyParams()).stack
     chain = _cross_tables(model, IdentifyParams(chain_ranges=True)).stack
+    open_lo = _cross_tables(model, IdentifyParams(chain_ranges=True, chain_keep_min=False)).stack
     known = np.isfinite(plain[0])
     assert np.array_equal(chain[0][known], plain[0][known])
     assert np.all(chain[1][known] >= plain[1][known])
     assert np.any(chain[1][known] > plain[1][known] + 50.0)
+    assert np.all(open_lo[0][known] == -np.inf)
+    assert np.array_equal(open_lo[1][known], chain[1][known])
 
 
 def test_chain_ranges_find_a_pose_the_training_window_never_saw() -> None:

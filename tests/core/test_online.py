@@ -129,6 +129,10 @@ def test_interface_errors() -> None:
         OnlineParams(identify_every_s=float("nan"))
     with pytest.raises(InputError, match="unswap_joint_every_s"):
         OnlineParams(unswap_joint_every_s=-1.0)
+    with pytest.raises(InputError, match="model_accel_floor"):
+        OnlineParams(model_accel_floor=0.0)
+    with pytest.raises(InputError, match="accel_floor"):
+        OnlineParams(accel_floor=float("inf"))
 
 
 def test_empty_frames_do_not_break_tracking() -> None:

@@ -101,12 +101,14 @@ class IdentifyParams:
     rigid as the training motion made them, so a new motion may break a few). A match of 4+
     markers scoring at least ``strong_score`` is distinctive enough to skip the link test
     (``> 1`` disables). ``chain_ranges``: replace the upper ends of the training ranges of
-    cross-body pairs by motion-independent bounds (the shortest chain of rigid links); the lower
-    ends stay the training's (without them, wrist and waist markers found again took wrong
-    points: CMU/HDM05 at 120 Hz, the labeler's window models, 99.81 → 99.67 %): better on
-    motions unlike the training one, worse among look-alike people (off by default).
+    cross-body pairs by motion-independent bounds (the shortest chain of rigid links), and with
+    ``chain_keep_min`` off their lower ends by none: better on motions unlike the training one,
+    worse among look-alike people (off by default). The lower ends matter for the labeler's
+    models of its own training window: without them, wrist and waist markers found again took
+    wrong points (CMU/HDM05 at 120 Hz, 99.81 → 99.67 %).
     ``relaxed_pass``: after the main pass, look again for the bodies still missing of each found
-    subject with ``chain_ranges`` and ``tol_mm`` raised to ``relaxed_tol_mm``, anchored on the
+    subject with ``chain_ranges`` (no lower ends: with them, 61.2 % of the raw S09 take's points
+    got labels instead of 67.2 %) and ``tol_mm`` raised to ``relaxed_tol_mm``, anchored on the
     markers found (tracked neighbours keep look-alikes apart; markers placed again for another
     session sit a few tens of millimetres off the model's ``D``). ``settled_score``: a hypothesis
     scoring at least this that matched every body with a usable match is settled: the later seeds it
@@ -136,6 +138,7 @@ class IdentifyParams:
     link_min_share: float = 0.5
     strong_score: float = 0.7
     chain_ranges: bool = False
+    chain_keep_min: bool = True
     relaxed_pass: bool = True
     relaxed_tol_mm: float = 16.0
     fill_min_mates: int = 2
@@ -640,6 +643,8 @@ def _cross_tables(model: SubjectModel, p: IdentifyParams) -> _CrossTables:
         margin = p.cross_margin_mm + p.cross_margin_frac * model.dist_max
         lo = model.dist_min - margin
         if p.chain_ranges:
+            if not p.chain_keep_min:
+                lo = np.where(np.isfinite(model.dist_min), -np.inf, np.nan)
             hi = _chain_bound(model, p.link_sd_mm) + margin
         else:
             hi = model.dist_max + margin
@@ -666,6 +671,7 @@ def _cross_tables(model: SubjectModel, p: IdentifyParams) -> _CrossTables:
     key = (
         "cross",
         p.chain_ranges,
+        p.chain_keep_min,
         p.cross_margin_mm,
         p.cross_margin_frac,
         p.link_sd_mm,
@@ -1536,7 +1542,11 @@ def identify(
     # markers found, for motions unlike the training one
     if p.relaxed_pass:
         relaxed = dataclasses.replace(
-            p, chain_ranges=True, relaxed_pass=False, tol_mm=max(p.tol_mm, p.relaxed_tol_mm)
+            p,
+            chain_ranges=True,
+            chain_keep_min=False,
+            relaxed_pass=False,
+            tol_mm=max(p.tol_mm, p.relaxed_tol_mm),
         )
         for k, h in chosen.items():
             if k in anchored_only:

@@ -72,12 +72,15 @@ class OnlineParams:
     Mahalanobis gate (3 degrees of freedom). ``measurement_sd_mm``: ``R`` of Eq. 4.
     ``recovered_sd_mm``: ``R`` for recovered positions fed back to the filters.
     ``sd_floor_mm``: smallest ``A`` used in Eq. 5 (a perfectly rigid pair still has noise).
-    ``accel_floor``: smallest learned acceleration deviation (mm/s²; also for filters started
-    from models); ``accel_inflation``: factor on the learned acceleration variance. A calm
-    training second teaches a kicking leg almost no acceleration; at 30 Hz its filters then lost
-    it at every kick (CMU/HDM05, first-frame start, six seeds at 30 Hz: floor 2000 / 4000 /
-    6000 / 8000 mm/s² 97.27 / 97.63 / 98.24 / 98.02 %, ghosts labeled 2.14 / 2.40 / 2.83 /
-    3.46 %; at 60 and 120 Hz ``min_innovation_sd_mm`` is the larger gate and nothing changes).
+    ``accel_floor``: smallest acceleration deviation (mm/s²) learned from the training window;
+    ``accel_inflation``: factor on the learned acceleration variance (and on a model's).
+    A calm training second teaches a kicking leg almost no acceleration; at 30 Hz its filters
+    then lost it at every kick (CMU/HDM05, first-frame start, six seeds at 30 Hz: floor 2000 /
+    4000 / 6000 / 8000 mm/s² 97.27 / 97.63 / 98.24 / 98.02 %, ghosts labeled 2.14 / 2.40 /
+    2.83 / 3.46 %; at 60 and 120 Hz ``min_innovation_sd_mm`` is the larger gate and nothing
+    changes). ``model_accel_floor``: the same for filters started from subject models, whose
+    noise comes from whole takes (6000 there made a synthetic model start at 30 Hz swap a pair
+    for good, seed 1: 99.99 → 99.15 %; CMU/HDM05 99.21 → 99.28 %).
     ``recovery``: ``"rigid"`` or ``"displacement"``. ``predict_frames``: frames a marker with no
     visible body-mate is still reported from its Kalman prediction. ``velocity_decay``:
     per-frame velocity factor of unseen markers. ``validate_z``: first-frame validation
@@ -195,6 +198,7 @@ class OnlineParams:
     recovered_sd_mm: float = 3.0
     sd_floor_mm: float = 1.0
     accel_floor: float = 6000.0
+    model_accel_floor: float = 2000.0
     accel_inflation: float = 4.0
     recovery: str = "rigid"
     predict_frames: int = 5
@@ -276,6 +280,10 @@ class OnlineParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise InputError(f"{name} must be a finite number of seconds >= 0, got {value!r}")
+        for name in ("accel_floor", "model_accel_floor"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise InputError(f"{name} must be a finite number of mm/s² > 0, got {value!r}")
 
 
 class OnlineLabeler:
@@ -367,7 +375,7 @@ class OnlineLabeler:
         self._body_mean = self._train_mean.copy()
         self._body_sd = self._train_sd.copy()
         q = np.concatenate([m.process_noise for m in models]) * self.params.accel_inflation
-        q = np.maximum(q, self.params.accel_floor**2)
+        q = np.maximum(q, self.params.model_accel_floor**2)
         self._start_motion(np.full((n, 3), np.nan), np.zeros((n, 3)), q)
         # each body's recent shape starts as its model shape (refreshed once it is measured)
         table = self._bodyset.markers
