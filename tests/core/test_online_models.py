@@ -192,3 +192,27 @@ def test_a_model_of_another_take_labels_a_new_motion(
         accuracy[claim_mm] = float(score(scene, results).accuracy)
     assert accuracy[15.0] >= 0.99
     assert accuracy[0.0] < off  # the swap the rule prevents
+
+
+def test_filters_from_models_keep_their_own_acceleration_floor(scene: Scene) -> None:
+    """Filters trained on a window have at least ``accel_floor`` (6000 mm/s²); filters started
+    from models, whose noise comes from whole takes, have at least ``model_accel_floor``
+    (2000 mm/s²) and are untouched by ``accel_floor``."""
+    models = scene_models(scene)
+    inflation = OnlineParams().accel_inflation
+    learned = np.concatenate([m.process_noise for m in models]) * inflation
+    assert learned.min() < 6000.0**2  # (some marker of the synthetic people moves calmly)
+    qs = {}
+    for floor in (6000.0, 12000.0):
+        lab = OnlineLabeler(OnlineParams(accel_floor=floor))
+        lab.start_models(models, scene.rate)
+        assert lab.kalman_ is not None
+        qs[floor] = lab.kalman_.q.copy()
+    assert np.array_equal(qs[6000.0], qs[12000.0])
+    assert np.allclose(qs[6000.0], np.maximum(learned, 2000.0**2))
+    window = OnlineLabeler()
+    window.start(scene.labels, scene.first_frame(), scene.rate)
+    for t in range(1, 60):
+        window.label(scene.frame(t))
+    assert window.kalman_ is not None and window.trained
+    assert window.kalman_.q.min() >= 6000.0**2 * (1 - 1e-9)

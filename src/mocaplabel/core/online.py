@@ -135,10 +135,10 @@ class OnlineParams:
     of calm motion, and the distances between a subject's bodies in a kick or a reach lie
     outside every range they saw; identification then bounds those distances from above by
     the chain of rigid links between them (``IdentifyParams.chain_ranges``; the lower ends stay
-    the window's) (CMU/HDM05, first-frame start, three seeds at 120 / 60 / 30 Hz, with the
-    6000 mm/s² floor: 99.78 / 99.05 / 98.22 → 99.81 / 99.31 / 98.38 %; with the floor too,
-    from 2000 mm/s² and no chain: vicon53 90.11 / 92.76 / 76.30 → 90.77 / 92.14 / 76.56 %,
-    clouthier62 99.17 / 97.45 / 89.25 → 99.49 / 97.12 / 93.49 %; models trained on whole takes
+    the window's) (CMU/HDM05, first-frame start, seeds 0-2 at 120 / 60 / 30 Hz, with the
+    6000 mm/s² floor: 99.78 / 99.05 / 98.22 → 99.79 / 99.31 / 98.50 %; with the floor too,
+    from 2000 mm/s² and no chain: vicon53 90.11 / 92.76 / 76.30 → 90.54 / 92.15 / 75.92 %,
+    clouthier62 99.17 / 97.45 / 89.25 → 99.54 / 97.44 / 93.61 %; models trained on whole takes
     are left as they are). ``suspect_frames``: frames in a row a body may disagree with
     the trained structure (most of its measured pairs off ``D`` by more than
     ``suspect_tol_sd·A + suspect_tol_mm``) before its labels are dropped and re-identified (0
@@ -1085,11 +1085,6 @@ class OnlineLabeler:
         p = self.params
         models = self._models
         assert models is not None
-        id_params = p.identify
-        if p.window_chain_ranges and not self._from_models:
-            # models fitted to a second of calm training know only its poses: a kick's leg is
-            # farther from the hip than any of them; the chain of rigid links bounds it instead
-            id_params = replace(p.identify or IdentifyParams(), chain_ranges=True)
         stale = (~kal.alive | (self._unseen + 1 >= self._frames(p.reacquire_s))) & self._findable()
         if p.reacquire_bodies:
             # a marker none of whose bodies has a point this frame (a hand that outran its
@@ -1147,6 +1142,11 @@ class OnlineLabeler:
             findable[off[k] : off[k + 1]] if whole[k] else lost[off[k] : off[k + 1]] for k in looked
         ]
         known = [None if whole[k] else pos[off[k] : off[k + 1]] for k in looked]
+        id_params = p.identify
+        if p.window_chain_ranges and not self._from_models:
+            # models fitted to a second of calm training know only its poses: a kick's leg is
+            # farther from the hip than any of them; the chain of rigid links bounds it instead
+            id_params = replace(p.identify or IdentifyParams(), chain_ranges=True)
         ident = identify(
             [models[k] for k in looked],
             pts,
