@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from functools import cache
 from pathlib import Path
 
@@ -230,6 +231,51 @@ def test_two_markers_with_one_placed_mate_each_are_placed_together() -> None:
                 assert np.array_equal(got, where[shank]), f"frame {t}"
             else:
                 assert np.all(got == -1), f"frame {t}"
+
+
+def _ankle_hub() -> SubjectModel:
+    """Ada with her left foot body split into three 3-marker bodies that all hold LANK (the
+    clustering of a real foot often ends so: the ankle is the hub of the foot)."""
+    model = ada()
+    foot = tuple(model.markers.index(n) for n in ("LANK", "LHEE", "LTOE", "LMT5"))
+    k = model.bodies.index(foot)
+    ank, hee, toe, mt5 = foot
+    split: list[tuple[int, ...]] = [(ank, hee, toe), (ank, toe, mt5), (ank, hee, mt5)]
+    bodies = [b for i, b in enumerate(model.bodies) if i != k]
+    shapes = [s for i, s in enumerate(model.body_shapes) if i != k]
+    for b in split:
+        rows = model.template[list(b)]
+        shapes.append(rows - rows.mean(axis=0))
+    return dataclasses.replace(
+        model, bodies=tuple(bodies + split), body_shapes=tuple(shapes), mean=np.array(model.mean)
+    )
+
+
+def test_a_hidden_hub_does_not_strand_its_mates() -> None:
+    """With LANK, the hub of all three foot bodies, hidden, each body has two markers and none
+    can match; the foot's four markers are rigid to each other, so with ``hubless_bodies`` they
+    form an extra body that matches without its ankle, and the heel, toe and MT5 are found (the
+    rest of Ada tracked). Without it they are not (the fill, which places a marker from its rigid
+    mates, is off: Ada's synthetic ankle joint barely moves)."""
+    model = _ankle_hub()
+    foot = [model.markers.index(n) for n in ("LHEE", "LTOE", "LMT5")]
+    for t in (40, 300, 610):
+        x = ada_recording()[t].copy()
+        x[model.markers.index("LANK")] = np.nan
+        pts, where = shuffled(x, t)
+        known = x.copy()
+        known[foot] = np.nan
+        wanted = np.zeros(45, dtype=bool)
+        wanted[foot] = True
+        for on in (True, False):
+            par = IdentifyParams(hubless_bodies=on, fill_min_mates=0)
+            found = identify([model], pts, params=par, wanted=[wanted], known=[known])
+            got = found.subjects[0]
+            assert got.body_found.shape == (len(model.bodies),)  # the given bodies only
+            if on:
+                assert np.array_equal(got.assign[foot], where[foot]), f"frame {t}"
+            else:
+                assert np.all(got.assign[foot] == -1), f"frame {t}"
 
 
 def test_nothing_to_find() -> None:

@@ -216,3 +216,42 @@ def test_filters_from_models_keep_their_own_acceleration_floor(scene: Scene) -> 
         window.label(scene.frame(t))
     assert window.kalman_ is not None and window.trained
     assert window.kalman_.q.min() >= 6000.0**2 * (1 - 1e-9)
+
+
+def test_hubless_bodies_are_used_with_subject_models_and_not_with_window_models(
+    scene: Scene, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Identification against subject models runs with ``IdentifyParams.hubless_bodies`` as
+    given (on by default); against the labeler's own window models only with
+    ``window_hubless`` (off by default: a calm second makes every ``A`` small)."""
+    import mocaplabel.core.identify as ident
+
+    real_identify = ident.identify
+    used: list[bool] = []
+
+    def spy(*args: object, **kwargs: object) -> ident.Identification:
+        par = kwargs.get("params") or ident.IdentifyParams()
+        assert isinstance(par, ident.IdentifyParams)
+        used.append(par.hubless_bodies)
+        return real_identify(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ident, "identify", spy)
+    seen = {}
+    for mode, params in (
+        ("models", OnlineParams()),
+        ("window", OnlineParams()),
+        ("window+", OnlineParams(window_hubless=True)),
+    ):
+        used.clear()
+        lab = OnlineLabeler(params)
+        if mode == "models":
+            lab.start_models(scene_models(scene), scene.rate)
+        else:
+            lab.start(scene.labels, scene.first_frame(), scene.rate)
+        hidden = scene.labels.index(f"{scene.subjects[0]}:LFIN")
+        for t in range(1, 200):
+            pts, truth = scene.frame(t), scene.frame_truth(t)
+            lab.label(pts[truth != hidden] if t >= 150 else pts)
+        assert used, mode
+        seen[mode] = set(used)
+    assert seen == {"models": {True}, "window": {False}, "window+": {True}}

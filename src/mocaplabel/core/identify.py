@@ -13,7 +13,9 @@ markers. It works in any pose and position, so it starts the labeler cold and re
    Eq. 5, ``C = Σ exp(-(D_ij - D'_ij)² / (2 A_ij²)) / N`` over the body's ``N`` pairs (absent
    markers score 0). Distances cannot tell a body from its mirror image: matches of 4+ markers
    whose proper (rotation-only) Kabsch fit to the model's body shape is clearly worse than an
-   improper one are rejected as mirrored.
+   improper one are rejected as mirrored. Besides the model's bodies, the mates a hidden hub
+   marker would strand (an ankle in every 3-marker foot body) are matched as bodies of their
+   own where they are rigid to each other (:func:`_hubless`).
 2. **Subjects.** Per subject, hypotheses grown from the best body matches (seeds): bodies are
    added best-first when consistent with those already chosen (shared markers on the same
    point, no point for two markers, cross-body distances within their training range,
@@ -50,6 +52,7 @@ tracked ones is matched with those markers fixed.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -116,6 +119,10 @@ class IdentifyParams:
     a subject looked for alone from nothing (the others known or excluded) whose best accepted
     hypothesis scores below ``retry_score`` is grown from up to ``retry_seeds`` seeds (a motion
     unlike the training one makes the greedy growth err more; more seeds, more chances; 0 disables).
+    ``hubless_bodies``: a hub marker whose every body has at most ``min_present`` markers
+    strands its body-mates when it is hidden (an ankle in every 3-marker foot body leaves each
+    of them two markers, too few to match); the largest sets of 3-8 stranded mates as rigid to
+    each other as the hub's bodies are matched as extra bodies (see :func:`_hubless`).
     """
 
     tol_sd: float = 3.0
@@ -147,6 +154,7 @@ class IdentifyParams:
     settled_score: float = 0.6
     retry_score: float = 0.6
     retry_seeds: int = 24
+    hubless_bodies: bool = True
 
     def __post_init__(self) -> None:
         for name in (
@@ -417,6 +425,69 @@ def _body_tables(model: SubjectModel, p: IdentifyParams) -> _BodyTables:
 
     key = ("bodies", p.tol_sd, p.tol_mm, p.score_sd_floor_mm, p.min_present, p.max_missing)
     return _per_model(model, key, make)
+
+
+def _hubless(model: SubjectModel, min_present: int) -> list[tuple[int, ...]]:
+    """Extra bodies for the mates of a hub marker whose bodies are all too small to lose it.
+
+    A marker ``x`` is stranded by a hub ``h`` when every body holding ``x`` holds ``h`` too and
+    has at most ``min_present`` markers: with ``h`` hidden none of them can match (an ankle in
+    every 3-marker foot body). Among the markers ``h`` strands, the largest sets of 3-8 whose
+    pairs are all as rigid as the hub's bodies (``A`` at most the largest ``A`` inside them)
+    become bodies of their own, unless an existing body already holds them.
+    """
+    bodies = [frozenset(b) for b in model.bodies]
+    sd = np.asarray(model.sd)
+    extra: list[tuple[int, ...]] = []
+    for h in range(model.n_markers):
+        mine = [b for b in bodies if h in b]
+        if len(mine) < 2:
+            continue  # one body: its mates have no other body to lose
+        holders = {x: [b for b in bodies if x in b] for x in set().union(*mine) - {h}}
+        stranded = sorted(
+            x for x, bs in holders.items() if all(h in b and len(b) <= min_present for b in bs)
+        )
+        if len(stranded) < 3:
+            continue
+        a_max = max(float(np.nanmax(sd[np.ix_(sorted(b), sorted(b))])) for b in mine)
+        sub = sd[np.ix_(stranded, stranded)]
+        rigid = np.isfinite(sub) & (sub <= a_max)
+        for size in range(min(len(stranded), 8), 2, -1):
+            sets = [
+                tuple(stranded[i] for i in c)
+                for c in itertools.combinations(range(len(stranded)), size)
+                if rigid[np.ix_(c, c)].all()
+            ]
+            sets = [b for b in sets if not any(frozenset(b) <= o for o in bodies)]
+            if sets:
+                extra.extend(b for b in sets if b not in extra)
+                break
+    return extra
+
+
+def _matching_model(model: SubjectModel, p: IdentifyParams) -> SubjectModel:
+    """``model`` with its hubless bodies (:func:`_hubless`) added at the end, for matching only."""
+    if not p.hubless_bodies:
+        return model
+
+    def make() -> SubjectModel:
+        extra = _hubless(model, p.min_present)
+        if not extra:
+            return model
+        shapes = []
+        for body in extra:
+            rows = np.asarray(model.template)[list(body)]
+            seen = np.all(np.isfinite(rows), axis=1)
+            centre = rows[seen].mean(axis=0) if seen.any() else np.zeros(3)
+            shapes.append(rows - centre)  # the template pose (NaN rows where unseen)
+        return dataclasses.replace(
+            model,
+            bodies=model.bodies + tuple(extra),
+            body_shapes=model.body_shapes + tuple(shapes),
+            mean=np.array(model.mean),  # its own arrays: the per-model caches key on them
+        )
+
+    return _per_model(model, ("hubless", p.min_present), make)
 
 
 def _ranks(group: IntArray, value: FloatArray) -> tuple[IntArray, IntArray]:
@@ -1300,6 +1371,8 @@ def identify(
     :class:`SubjectIdentification` per model, in order; no point is given to two markers.
     """
     p = params or IdentifyParams()
+    given = models
+    models = [_matching_model(m, p) for m in given]
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InputError(f"points must be (P, 3), got {pts.shape}")
@@ -1375,6 +1448,11 @@ def identify(
                 mlist.append(_BodyMatches(np.zeros((0, body.size), dtype=np.intp), np.zeros(0)))
                 continue
             mt = fresh[b] if b in fresh else cache[(id(model.mean), b)]
+            if b >= len(given[k].bodies):
+                # a hubless body is for points not found yet: a match of known markers alone
+                # says nothing new (and would count the subject as found by a body)
+                new = np.any((mt.rows >= 0) & (mt.rows < g.n_real), axis=1)
+                mt = _BodyMatches(mt.rows[new], mt.score[new])
             if shared:
                 cache[(id(model.mean), b)] = mt
             mlist.append(mt)
@@ -1554,7 +1632,8 @@ def identify(
             # markers of the bodies not matched (a matched body's absent marker was looked for
             # with the same body distances already, and by the fill)
             lost = np.zeros(models[k].n_markers, dtype=bool)
-            for bl in np.flatnonzero(consider[k] & (h.body_score <= 0)):
+            nb = len(given[k].bodies)  # (a hubless body unmatched: its hub was not hidden)
+            for bl in np.flatnonzero(consider[k][:nb] & (h.body_score[:nb] <= 0)):
                 lost[list(models[k].bodies[int(bl)])] = True
             missing = want[k] & (h.assign < 0) & lost
             if not missing.any():
@@ -1578,8 +1657,8 @@ def identify(
                 h.score = float(h.body_score[consider[k]].sum() / max(int(consider[k].sum()), 1))
 
     subjects = []
-    for k, model in enumerate(models):
-        nb = len(model.bodies)
+    for k, model in enumerate(given):
+        nb = len(model.bodies)  # the given bodies (the hubless ones come after them)
         hyp = chosen.get(k)
         if hyp is None:
             subjects.append(
@@ -1593,7 +1672,6 @@ def identify(
             )
             continue
         a = np.where(hyp.assign < g.n_real, hyp.assign, -1)
-        subjects.append(
-            SubjectIdentification(model.name, a, hyp.body_score > 0, hyp.body_score, hyp.score)
-        )
+        bs = hyp.body_score[:nb]
+        subjects.append(SubjectIdentification(model.name, a, bs > 0, bs, hyp.score))
     return Identification(tuple(subjects), n_pts)

@@ -139,7 +139,11 @@ class OnlineParams:
     6000 mm/s² floor: 99.78 / 99.05 / 98.22 → 99.79 / 99.31 / 98.50 %; with the floor too,
     from 2000 mm/s² and no chain: vicon53 90.11 / 92.76 / 76.30 → 90.54 / 92.15 / 75.92 %,
     clouthier62 99.17 / 97.45 / 89.25 → 99.54 / 97.44 / 93.61 %; models trained on whole takes
-    are left as they are). ``suspect_frames``: frames in a row a body may disagree with
+    are left as they are). ``window_hubless``: the same models use
+    ``IdentifyParams.hubless_bodies`` (off: their ``A``, from a second of calm motion, is small
+    everywhere, so loose mates pass for rigid; seeds 0-2 at 120 / 60 / 30 Hz, on: vicon53
+    90.54 / 92.15 / 75.92 → 90.46 / 91.67 / 75.78 %, clouthier62 30 Hz 93.61 → 93.20 %, CMU/HDM05
+    unchanged). ``suspect_frames``: frames in a row a body may disagree with
     the trained structure (most of its measured pairs off ``D`` by more than
     ``suspect_tol_sd·A + suspect_tol_mm``) before its labels are dropped and re-identified (0
     disables; in first-frame mode only after the first refit); identification then runs that
@@ -264,6 +268,7 @@ class OnlineParams:
     orphan_tol_mm: float = 6.0
     identify: IdentifyParams | None = None
     window_chain_ranges: bool = True
+    window_hubless: bool = False
     cluster: ClusterParams = field(default_factory=ClusterParams)
     fit: FitParams = field(default_factory=FitParams)
 
@@ -1143,10 +1148,16 @@ class OnlineLabeler:
         ]
         known = [None if whole[k] else pos[off[k] : off[k + 1]] for k in looked]
         id_params = p.identify
-        if p.window_chain_ranges and not self._from_models:
+        if not self._from_models:
             # models fitted to a second of calm training know only its poses: a kick's leg is
             # farther from the hip than any of them; the chain of rigid links bounds it instead
-            id_params = replace(p.identify or IdentifyParams(), chain_ranges=True)
+            # (and their A, small everywhere, would take loose mates for rigid hubless bodies)
+            base = p.identify or IdentifyParams()
+            id_params = replace(
+                base,
+                chain_ranges=p.window_chain_ranges or base.chain_ranges,
+                hubless_bodies=p.window_hubless,
+            )
         ident = identify(
             [models[k] for k in looked],
             pts,
