@@ -118,7 +118,8 @@ class IdentifyParams:
     already holds are not grown (they would mostly grow it again). ``retry_score``, ``retry_seeds``:
     a subject looked for alone from nothing (the others known or excluded) whose best accepted
     hypothesis scores below ``retry_score`` is grown from up to ``retry_seeds`` seeds (a motion
-    unlike the training one makes the greedy growth err more; more seeds, more chances; 0 disables).
+    unlike the training one makes the greedy growth err more; more seeds, more chances; 0 disables);
+    with ``retry_crowd`` also a subject looked for from nothing among others (a cold start).
     ``hubless_bodies``: a hub marker whose every body has at most ``min_present`` markers
     strands its body-mates when it is hidden (an ankle in every 3-marker foot body leaves each
     of them two markers, too few to match); the largest sets of 3-8 stranded mates as rigid to
@@ -154,6 +155,7 @@ class IdentifyParams:
     settled_score: float = 0.6
     retry_score: float = 0.6
     retry_seeds: int = 24
+    retry_crowd: bool = True
     hubless_bodies: bool = True
 
     def __post_init__(self) -> None:
@@ -1541,13 +1543,13 @@ def identify(
                 padded[k] = _padded(all_bodies[k], all_matches[k])
             grown = _grow_many(g, models[k], padded[k], us, consider[k], todo, p, beat)
             got.update(zip(todo, grown, strict=True))
-        # an accepted but poor best (a motion unlike the training one): more seeds, more chances;
-        # only for a subject looked for alone (among several people found from nothing, more
-        # seeds mostly give look-alike combinations more chances)
+        # an accepted but poor best (a motion unlike the training one, or a pose where the
+        # best body matches lead the growth astray: male's feet swapped left for right at a
+        # cold start): more seeds, more chances
         for h in got.values():
             if h is not None and acceptable(k, h):
                 beat = max(beat, h.score)
-        if alone and np.isfinite(beat) and beat < p.retry_score and len(more) > 0:
+        if (alone or p.retry_crowd) and np.isfinite(beat) and beat < p.retry_score and more:
             todo = []
             for s in more:
                 assert s is not None
