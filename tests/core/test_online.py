@@ -195,6 +195,39 @@ def test_repair_gives_a_marker_its_own_point_back_from_a_ghost() -> None:
     assert assign.tolist() == [0, 3, 2]
 
 
+def test_a_marker_on_a_ghost_next_to_its_own_free_point_takes_its_point() -> None:
+    """One synthetic subject tracked for 2 s at 30 Hz, then a ghost 7 mm from one marker. Holding
+    the ghost while its own point is free, a marker with three or more body-mates measured in
+    both frames takes its point back (their last-frame shape fitted to this frame says where it
+    is: within 1-4 mm here); holding its own point, it keeps it. LSHO is only in 3-marker bodies:
+    two mates cannot place it, and it is left alone."""
+    scene = synthetic_scene(1, n_frames=480, downsample=4, seed=2, ghost_rate=0.0,
+                            occlusion_fraction=0.0)  # fmt: skip
+    t = 70
+    lab = OnlineLabeler()
+    lab.start(scene.labels, scene.first_frame(), scene.rate)
+    for k in range(1, t):
+        lab.label(scene.frame(k))
+    pts, truth = scene.frame(t), scene.frame_truth(t)
+    right = np.full(len(scene.labels), -1)
+    right[truth[truth >= 0]] = np.flatnonzero(truth >= 0)
+    for name in ("LHEE", "RWRA", "T10", "LSHO"):
+        m = scene.labels.index(f"{scene.subjects[0]}:{name}")
+        own = int(right[m])
+        with_ghost = np.vstack([pts, pts[own] + np.array([4.0, -4.0, 4.0])])  # 6.9 mm away
+        ghost = with_ghost.shape[0] - 1
+        wrong = right.copy()
+        wrong[m] = ghost
+        lab._twins(with_ghost, wrong)
+        if name == "LSHO":
+            assert wrong[m] == ghost and np.array_equal(np.delete(wrong, m), np.delete(right, m))
+        else:
+            assert np.array_equal(wrong, right), name
+        kept = right.copy()
+        lab._twins(with_ghost, kept)
+        assert np.array_equal(kept, right), name
+
+
 def test_take_near_gives_free_points_near_the_rigid_estimate() -> None:
     """Free points within the radius of an estimate are taken one-to-one; taken or far ones not."""
     from mocaplabel.core.online import _take_near

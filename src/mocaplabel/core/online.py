@@ -191,6 +191,10 @@ class OnlineParams:
     99.5 / 99.6 % in the two directions) and the largest cause of lasting swaps on every scene
     (CMU/HDM05, mean of three seeds at 120 / 60 / 30 Hz: 98.30 / 98.47 / 95.59 → 99.55 / 98.92 /
     96.53 %).
+    ``twin_mm``, ``twin_margin_mm``, ``twin_fit_mm``: a measured marker with a free point within
+    ``twin_mm`` of its own takes that point when it lies at least ``twin_margin_mm`` closer to
+    where the marker's body-mates put it (their last-frame shape fitted to this frame, Kabsch)
+    and within ``twin_fit_mm`` of it (0 disables; see :meth:`OnlineLabeler._twins`).
     """
 
     train_frames: int = 50
@@ -269,6 +273,9 @@ class OnlineParams:
     identify: IdentifyParams | None = None
     window_chain_ranges: bool = True
     window_hubless: bool = False
+    twin_mm: float = 20.0
+    twin_margin_mm: float = 2.0
+    twin_fit_mm: float = 12.0
     cluster: ClusterParams = field(default_factory=ClusterParams)
     fit: FitParams = field(default_factory=FitParams)
 
@@ -570,6 +577,13 @@ class OnlineLabeler:
         self._orphans = _orphan_table(bodies, self._labels, self._subject_of)
         self._links: tuple[IntArray, IntArray, IntArray, FloatArray, FloatArray] | None = None
         self._unswap_rigid: tuple[npt.NDArray[np.bool_], IntArray, IntArray] | None = None
+        # per marker, the markers sharing a body with it (-1 padding)
+        table = bs.markers
+        mates = [np.unique(table[np.any(table == m, axis=1)]) for m in range(len(self._labels))]
+        mates = [x[(x >= 0) & (x != m)] for m, x in enumerate(mates)]
+        self._mates = np.full((len(mates), max((x.size for x in mates), default=1) or 1), -1)
+        for m, x in enumerate(mates):
+            self._mates[m, : x.size] = x
 
     def _start_motion(self, pos: FloatArray, vel: FloatArray, q: FloatArray) -> None:
         """One Kalman filter per marker (Eq. 3-4); NaN rows start when first measured."""
@@ -580,6 +594,7 @@ class OnlineLabeler:
         self._q_floor = q.copy()
         self._nis = np.ones(len(self._labels))
         self._model_est = np.full((len(self._labels), 3), np.nan)  # last frame's body estimates
+        self._prev_pos = np.full((len(self._labels), 3), np.nan)  # last frame's measured markers
 
     def _fit_models(self, window: FloatArray, bodies: list[IntArray]) -> None:
         p = self.params
@@ -619,6 +634,57 @@ class OnlineLabeler:
             len(bodies),
             len(self._labels),
         )
+
+    def _twins(self, pts: FloatArray, assign: IntArray) -> None:
+        """A marker that took a point next to a free one keeps the one its body-mates predict.
+
+        The sim (and a real camera system) puts ghosts a few millimetres from a marker; at 30 Hz
+        neither the motion model nor Eq. 5 with a sliding ``D`` tells the two apart reliably (see
+        ``docs/labeler.md``). The marker's body-mates measured in this frame and the last one
+        say where it is now: their last-frame shape with the marker, fitted to this frame
+        (Kabsch), moved only by 1/30 s of non-rigid motion. A marker with a free point within
+        ``twin_mm`` of its own, three or more such mates, and a free point at least
+        ``twin_margin_mm`` closer to that estimate than its own and within ``twin_fit_mm``,
+        takes it (in place on ``assign``; one point per marker, the largest gain first).
+        """
+        p = self.params
+        prev = self._prev_pos
+        has = assign >= 0
+        free = np.ones(pts.shape[0], dtype=bool)
+        free[assign[has]] = False
+        cols = np.flatnonzero(free)
+        rows = np.flatnonzero(has & np.all(np.isfinite(prev), axis=1))
+        if cols.size == 0 or rows.size == 0:
+            return
+        d = np.linalg.norm(pts[assign[rows]][:, None, :] - pts[cols][None], axis=2)
+        near = d <= p.twin_mm
+        keep = near.any(axis=1)
+        rows, d, near = rows[keep], d[keep], near[keep]
+        if rows.size == 0:
+            return
+        mates = self._mates[rows]  # (R, W)
+        slot = np.maximum(mates, 0)
+        w = (mates >= 0) & has[slot] & np.all(np.isfinite(prev[slot]), axis=2)
+        ok = w.sum(axis=1) >= 3
+        if not ok.any():
+            return
+        rows, d, near, slot, w = rows[ok], d[ok], near[ok], slot[ok], w[ok]
+        src = np.where(w[:, :, None], prev[slot], 0.0)
+        dst = np.where(w[:, :, None], pts[np.maximum(assign[slot], 0)], 0.0)
+        rot, t = kabsch(src, dst, w.astype(np.float64))
+        est = np.einsum("rij,rj->ri", rot, prev[rows]) + t  # where the body-mates put it
+        e_own = np.linalg.norm(pts[assign[rows]] - est, axis=1)
+        e_free = np.where(near, np.linalg.norm(pts[cols][None] - est[:, None], axis=2), np.inf)
+        best = np.argmin(e_free, axis=1)
+        e_best = e_free[np.arange(rows.size), best]
+        take = (e_best + p.twin_margin_mm < e_own) & (e_best <= p.twin_fit_mm)
+        if not take.any():
+            return
+        r, c, gain = rows[take], cols[best[take]], (e_own - e_best)[take]
+        order = np.argsort(-gain, kind="stable")
+        r, c = r[order], c[order]
+        _, first = np.unique(c, return_index=True)  # a free point goes to one marker
+        assign[r[first]] = c[first]
 
     def _remember(self, positions: FloatArray, measured: npt.NDArray[np.bool_]) -> None:
         """Keep the labeled frames since training; refit the structure when enough have come."""
@@ -934,6 +1000,7 @@ class OnlineLabeler:
             self._unseen[[i, j]] = self._unseen[[j, i]]
             self._nis[[i, j]] = self._nis[[j, i]]
             self._model_est[[i, j]] = self._model_est[[j, i]]
+            self._prev_pos[[i, j]] = self._prev_pos[[j, i]]
             done[[i, j]] = True
             log.info("%s and %s had traded points: given back", self._labels[i], self._labels[j])
         self._forget(np.flatnonzero(done))
@@ -1400,6 +1467,8 @@ class OnlineLabeler:
             self._unswap(pts, assign)
             if p.unswap_joint and self._frame % self._frames(p.unswap_joint_every_s) == 0:
                 self._unswap_joint(pts, assign)
+        if p.twin_mm > 0:
+            self._twins(pts, assign)
         measured = assign >= 0
 
         # 3. recovery of markers left without a point
@@ -1471,6 +1540,7 @@ class OnlineLabeler:
             self._refit_next_model()
         self._remember(positions, measured)
         self._model_est = np.where(by_model[:, None], rec, np.nan)
+        self._prev_pos = np.where(measured[:, None], positions, np.nan)
 
         confidence = np.where(measured, np.clip(fit.marker_score, 0.0, 1.0), rec_conf)
         estimates = np.where(recovered[:, None], positions, np.nan)
