@@ -133,6 +133,10 @@ def test_interface_errors() -> None:
         OnlineParams(model_accel_floor=0.0)
     with pytest.raises(InputError, match="accel_floor"):
         OnlineParams(accel_floor=float("inf"))
+    with pytest.raises(InputError, match="twin_mm"):
+        OnlineParams(twin_mm=-1.0)
+    with pytest.raises(InputError, match="twin_fit_mm"):
+        OnlineParams(twin_fit_mm=float("nan"))
 
 
 def test_empty_frames_do_not_break_tracking() -> None:

@@ -296,6 +296,10 @@ class OnlineParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise InputError(f"{name} must be a finite number of mm/s² > 0, got {value!r}")
+        for name in ("twin_mm", "twin_margin_mm", "twin_fit_mm"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise InputError(f"{name} must be a finite number of mm >= 0, got {value!r}")
 
 
 class OnlineLabeler:
