@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from functools import cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -148,6 +149,34 @@ def test_two_instances_of_one_model() -> None:
     labels = label_points(twins, ident)
     assert sum(x is not None for x in labels) == 90
     assert {split_label(x)[0] for x in labels if x} == {"Ada", "Ada_2"}
+
+
+def test_retry_crowd_grows_more_seeds_at_a_cold_start(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two people from nothing (a cold start): with ``retry_score`` above any score every
+    accepted best is poor, so with ``retry_crowd`` each is grown again from up to
+    ``retry_seeds`` seeds, as one looked for alone is; without it only ``seeds`` are grown.
+    Both find the same two people."""
+    import mocaplabel.core.identify as ident
+
+    real = ident._grow_many
+    grown: list[int] = []
+
+    def counting(*args: Any, **kwargs: Any) -> Any:
+        grown.append(len(args[5]))  # (todo: the seeds grown)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ident, "_grow_many", counting)
+    a = ada_recording()[200]
+    b = ada_recording()[700] + np.array([1500.0, 300.0, 0.0])
+    pts, where = shuffled(np.concatenate([a, b]), 7)
+    count = {}
+    for crowd in (True, False):
+        grown.clear()
+        par = IdentifyParams(retry_score=1.01, retry_crowd=crowd, settled_score=1.01)
+        found = identify(ada().instances(2), pts, params=par)
+        assert {tuple(s.assign) for s in found.subjects} == {tuple(where[:45]), tuple(where[45:])}
+        count[crowd] = sum(grown)
+    assert count[True] > count[False] + 10
 
 
 def test_exclude_wanted_and_known_reacquire_one_body() -> None:

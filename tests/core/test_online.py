@@ -232,6 +232,33 @@ def test_a_marker_on_a_ghost_next_to_its_own_free_point_takes_its_point() -> Non
         assert np.array_equal(kept, right), name
 
 
+def test_the_twins_step_runs_in_every_frame_unless_turned_off(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``label()`` runs the twins step once per tracked frame; ``twin_mm=0`` turns it off."""
+    calls: list[int] = []
+    real = OnlineLabeler._twins
+
+    def counting(self: OnlineLabeler, pts: np.ndarray, assign: np.ndarray) -> None:
+        calls.append(1)
+        real(self, pts, assign)
+
+    monkeypatch.setattr(OnlineLabeler, "_twins", counting)
+    scene = synthetic_scene(1, n_frames=480, downsample=4, seed=2)
+    seen = {}
+    for twin_mm in (20.0, 0.0):
+        calls.clear()
+        lab = OnlineLabeler(OnlineParams(twin_mm=twin_mm))
+        lab.start(scene.labels, scene.first_frame(), scene.rate)
+        tracked = 0
+        for k in range(1, 60):
+            tracked += lab.trained  # (frames after the bootstrap are tracked)
+            lab.label(scene.frame(k))
+        seen[twin_mm] = (len(calls), tracked)
+    assert seen[20.0][0] == seen[20.0][1] > 30
+    assert seen[0.0][0] == 0
+
+
 def test_take_near_gives_free_points_near_the_rigid_estimate() -> None:
     """Free points within the radius of an estimate are taken one-to-one; taken or far ones not."""
     from mocaplabel.core.online import _take_near
