@@ -120,10 +120,11 @@ class IdentifyParams:
     hypothesis scores below ``retry_score`` is grown from up to ``retry_seeds`` seeds (a motion
     unlike the training one makes the greedy growth err more; more seeds, more chances; 0 disables);
     with ``retry_crowd`` also a subject looked for from nothing among others (a cold start).
-    ``hubless_bodies``: a hub marker whose every body has at most ``min_present`` markers
-    strands its body-mates when it is hidden (an ankle in every 3-marker foot body leaves each
-    of them two markers, too few to match); the largest sets of 3-8 stranded mates as rigid to
-    each other as the hub's bodies are matched as extra bodies (see :func:`_hubless`).
+    ``hubless_bodies``: a marker whose every body holds one hub marker and has at most
+    ``min_present`` markers is stranded when the hub is hidden (an ankle in every 3-marker foot
+    body leaves each of them two markers, too few to match); the largest sets of 3-8 mates a hub
+    strands, as rigid to each other as the hub's bodies, are matched as extra bodies (see
+    :func:`_hubless`).
     """
 
     tol_sd: float = 3.0

@@ -581,13 +581,16 @@ class OnlineLabeler:
         self._orphans = _orphan_table(bodies, self._labels, self._subject_of)
         self._links: tuple[IntArray, IntArray, IntArray, FloatArray, FloatArray] | None = None
         self._unswap_rigid: tuple[npt.NDArray[np.bool_], IntArray, IntArray] | None = None
-        # per marker, the markers sharing a body with it (-1 padding)
-        table = bs.markers
-        mates = [np.unique(table[np.any(table == m, axis=1)]) for m in range(len(self._labels))]
-        mates = [x[(x >= 0) & (x != m)] for m, x in enumerate(mates)]
-        self._mates = np.full((len(mates), max((x.size for x in mates), default=1) or 1), -1)
-        for m, x in enumerate(mates):
-            self._mates[m, : x.size] = x
+        # per marker, the markers sharing a body with it, in index order (-1 padding)
+        n = len(self._labels)
+        inc = np.zeros((n, bs.markers.shape[0]))  # marker in body (float: BLAS does the product)
+        b_idx, s_idx = np.nonzero(bs.markers >= 0)
+        inc[bs.markers[b_idx, s_idx], b_idx] = 1
+        share = (inc @ inc.T) > 0
+        np.fill_diagonal(share, False)
+        width = max(int(share.sum(axis=1).max(initial=0)), 1)
+        order = np.argsort(~share, axis=1, kind="stable")[:, :width]
+        self._mates = np.where(np.take_along_axis(share, order, axis=1), order, -1)
 
     def _start_motion(self, pos: FloatArray, vel: FloatArray, q: FloatArray) -> None:
         """One Kalman filter per marker (Eq. 3-4); NaN rows start when first measured."""
@@ -649,7 +652,8 @@ class OnlineLabeler:
         (Kabsch), moved only by 1/30 s of non-rigid motion. A marker with a free point within
         ``twin_mm`` of its own, three or more such mates, and a free point at least
         ``twin_margin_mm`` closer to that estimate than its own and within ``twin_fit_mm``,
-        takes it (in place on ``assign``; one point per marker, the largest gain first).
+        takes it (in place on ``assign``; each free point goes to one marker, the largest gain
+        first).
         """
         p = self.params
         prev = self._prev_pos
