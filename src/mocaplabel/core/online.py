@@ -583,14 +583,14 @@ class OnlineLabeler:
         self._unswap_rigid: tuple[npt.NDArray[np.bool_], IntArray, IntArray] | None = None
         # per marker, the markers sharing a body with it, in index order (-1 padding)
         n = len(self._labels)
-        inc = np.zeros((n, bs.markers.shape[0]))  # marker in body (float: BLAS does the product)
-        b_idx, s_idx = np.nonzero(bs.markers >= 0)
-        inc[bs.markers[b_idx, s_idx], b_idx] = 1
-        share = (inc @ inc.T) > 0
-        np.fill_diagonal(share, False)
-        width = max(int(share.sum(axis=1).max(initial=0)), 1)
-        order = np.argsort(~share, axis=1, kind="stable")[:, :width]
-        self._mates = np.where(np.take_along_axis(share, order, axis=1), order, -1)
+        mi = np.broadcast_to(bs.markers[:, :, None], (*bs.markers.shape, bs.markers.shape[1]))
+        mj = np.swapaxes(mi, 1, 2)
+        key = np.unique((mi * n + mj)[(mi >= 0) & (mj >= 0) & (mi != mj)])  # by marker, mate
+        owner, mate = key // n, key % n
+        count = np.bincount(owner, minlength=n)
+        rank = np.arange(key.size) - (np.cumsum(count) - count)[owner]
+        self._mates = np.full((n, max(int(count.max(initial=0)), 1)), -1, dtype=np.intp)
+        self._mates[owner, rank] = mate
 
     def _start_motion(self, pos: FloatArray, vel: FloatArray, q: FloatArray) -> None:
         """One Kalman filter per marker (Eq. 3-4); NaN rows start when first measured."""
