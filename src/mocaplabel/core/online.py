@@ -30,6 +30,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import linear_sum_assignment
 
+from mocaplabel.core.background import Identifier, IdentifyJob, follow_points
 from mocaplabel.core.baseline import ClosestPointLabeler
 from mocaplabel.core.fitting import BodySet, FitParams, cap_candidates, fit_rigid_bodies
 from mocaplabel.core.motion import KalmanBank, learn_process_noise
@@ -48,7 +49,7 @@ from mocaplabel.core.types import (
     IntArray,
     check_points,
 )
-from mocaplabel.errors import InputError, LabelingError
+from mocaplabel.errors import InputError, LabelingError, MocapLabelError
 
 if TYPE_CHECKING:  # model.py builds on train_bodies below: imported where used, not here
     from mocaplabel.core.identify import IdentifyParams
@@ -195,6 +196,11 @@ class OnlineParams:
     ``twin_mm`` of its own takes that point when it lies at least ``twin_margin_mm`` closer to
     where the marker's body-mates put it (their last-frame shape fitted to this frame, Kabsch)
     and within ``twin_fit_mm`` of it (0 disables; see :meth:`OnlineLabeler._twins`).
+    ``background_max_lag_s``, ``background_speed_mm_s``, ``background_gate_mm``,
+    ``background_accel_mm_s2``: used only with an identifier
+    (:class:`~mocaplabel.core.background.Identifier`), which runs identification off the
+    labeling path: a result is taken at most ``background_max_lag_s`` of capture after its
+    frame, its points followed to the current frame (see :meth:`OnlineLabeler._collect`).
     """
 
     train_frames: int = 50
@@ -276,6 +282,10 @@ class OnlineParams:
     twin_mm: float = 20.0
     twin_margin_mm: float = 2.0
     twin_fit_mm: float = 12.0
+    background_max_lag_s: float = 1.0
+    background_speed_mm_s: float = 4000.0
+    background_gate_mm: float = 10.0
+    background_accel_mm_s2: float = 30000.0
     cluster: ClusterParams = field(default_factory=ClusterParams)
     fit: FitParams = field(default_factory=FitParams)
 
@@ -300,6 +310,15 @@ class OnlineParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise InputError(f"{name} must be a finite number of mm >= 0, got {value!r}")
+        if not (math.isfinite(self.background_max_lag_s) and self.background_max_lag_s > 0):
+            raise InputError(
+                "background_max_lag_s must be a finite number of seconds > 0, "
+                f"got {self.background_max_lag_s!r}"
+            )
+        for name in ("background_speed_mm_s", "background_gate_mm", "background_accel_mm_s2"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise InputError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
 class OnlineLabeler:
@@ -311,12 +330,22 @@ class OnlineLabeler:
 
     _models: tuple[SubjectModel, ...] | None
     _body_mean: FloatArray | None
+    _job: _Pending | None
 
-    def __init__(self, params: OnlineParams | None = None, *, name: str | None = None) -> None:
+    def __init__(
+        self,
+        params: OnlineParams | None = None,
+        *,
+        name: str | None = None,
+        identifier: Identifier | None = None,
+    ) -> None:
         self.params = params or OnlineParams()
         self.name = name or ("online" if self.params.recovery == "rigid" else "online-displacement")
         self._labels: tuple[str, ...] = ()
         self._started = False
+        #: where identification jobs go (None: run inside label(), see _reacquire)
+        self._identifier = identifier
+        self._job_tag = 0  # not reset by start(): a job sent before it may still come back
         self._reset_state()
 
     # ------------------------------------------------------------------ interface -------------
@@ -418,6 +447,18 @@ class OnlineLabeler:
         return self._track(pts, int(elapsed))
 
     # ------------------------------------------------------------------ extras ----------------
+    def use_identifier(self, identifier: Identifier | None) -> None:
+        """Send identification jobs to ``identifier`` from now on (``None``: run them inside
+        :meth:`label`); a job still out with the previous one is forgotten."""
+        self._identifier = identifier
+        self._job = None
+
+    @property
+    def identifier(self) -> Identifier | None:
+        """Where identification jobs go; ``None`` when they run inside :meth:`label` (also after
+        an identifier failed: the labeler then falls back to that)."""
+        return self._identifier
+
     @property
     def trained(self) -> bool:
         return self.bodies_ is not None
@@ -452,6 +493,7 @@ class OnlineLabeler:
         self._model_offsets = np.zeros(1, dtype=np.intp)
         self._last_identify = -1_000_000
         self._last_whole = np.zeros(0, dtype=np.intp)
+        self._job = None
         self._findable_: npt.NDArray[np.bool_] | None = None
         self._history: FloatArray | None = None
         self._pending_models: tuple[FloatArray, int, dict[int, npt.NDArray[np.bool_]]] | None = None
@@ -1159,8 +1201,93 @@ class OnlineLabeler:
         Lost: never started, or unseen for ``reacquire_s``. The markers measured this frame
         anchor their subjects; the points they took are excluded. Found markers restart their
         filters at the new point. ``now``: run this frame whatever the schedule.
+
+        With an :class:`~mocaplabel.core.background.Identifier` the job is handed to it and
+        labeling goes on; its result is taken in the frame it comes back
+        (:meth:`_collect`), and no other job is sent while one is out.
         """
-        from mocaplabel.core.identify import IdentifyParams, identify
+        if self._job is not None:
+            # a result taken this frame restarted its markers' filters: they would look lost
+            self._collect(pts, assign, kal)
+            return
+        job = self._identify_request(pts, assign, kal, now=now)
+        if job is None:
+            return
+        if self._identifier is None:
+            ident = job.job.run()
+            found = [s.assign for s in ident.subjects]
+            self._take_found(job, found, [s.n_found for s in ident.subjects], pts, assign, kal)
+            return
+        self._identifier.submit(job.job)
+        self._job = job
+
+    def _collect(self, pts: FloatArray, assign: IntArray, kal: KalmanBank) -> None:
+        """Take the result of the job out, if it is back (in place on ``assign``).
+
+        The points it found, in the job's frame, are followed through the frames since
+        (:func:`~mocaplabel.core.background.follow_points`: nearest free point, within
+        ``background_speed_mm_s`` of capture time per frame before a point's step is known and
+        ``background_gate_mm`` plus ``background_accel_mm_s2``·dt² after); a result older than
+        ``background_max_lag_s`` is dropped (the next job looks afresh). Until the result is
+        back, each frame's points and which of them are free are kept, at most
+        ``background_max_lag_s`` of them.
+        """
+        p = self.params
+        job = self._job
+        assert job is not None and self._identifier is not None
+        try:
+            back = self._identifier.poll()
+        except MocapLabelError as exc:
+            log.error(
+                "%s: background identification failed (%s); identifying in the labeling "
+                "thread from now on",
+                self.name,
+                exc,
+            )
+            self._identifier = None
+            self._job = None
+            return
+        max_lag = max(1, round(p.background_max_lag_s * self._rate))
+        if back is None or back[0] != job.job.tag:
+            if len(job.frames) < max_lag:
+                job.frames.append((pts.copy(), self._free_for(job, pts, assign)))
+            return
+        self._job = None
+        if self._frame - job.frame > max_lag:
+            age = self._frame - job.frame
+            log.debug("%s: identification result %d frames old dropped", self.name, age)
+            return
+        ident = back[1]
+        frames = [*job.frames, (pts, self._free_for(job, pts, assign))]
+        starts = [
+            np.where((s.assign >= 0)[:, None], job.job.points[np.maximum(s.assign, 0)], np.nan)
+            for s in ident.subjects
+        ]
+        if not starts:
+            return
+        dt = 1.0 / self._rate
+        followed = follow_points(
+            np.concatenate(starts),
+            frames,
+            p.background_speed_mm_s * dt + p.background_gate_mm,
+            p.background_gate_mm + p.background_accel_mm_s2 * dt * dt,
+        )
+        found = np.split(followed, np.cumsum([s.shape[0] for s in starts])[:-1])
+        n_found = [int(np.count_nonzero(f >= 0)) for f in found]
+        self._take_found(job, found, n_found, pts, assign, kal)
+
+    def _free_for(self, job: _Pending, pts: FloatArray, assign: IntArray) -> npt.NDArray[np.bool_]:
+        """``(P,)`` points a result of ``job`` may take: not held by markers it does not replace."""
+        free = np.ones(pts.shape[0], dtype=bool)
+        held = (assign >= 0) & ~job.in_whole
+        free[assign[held]] = False
+        return free
+
+    def _identify_request(
+        self, pts: FloatArray, assign: IntArray, kal: KalmanBank, *, now: bool = False
+    ) -> _Pending | None:
+        """What to look for this frame, as a job (``None``: nothing, or not due)."""
+        from mocaplabel.core.identify import IdentifyParams
 
         p = self.params
         models = self._models
@@ -1183,7 +1310,7 @@ class OnlineLabeler:
         lost = (assign < 0) & stale
         free = self._findable() & (assign < 0)
         if not (stale.any() or free.any()) or pts.shape[0] == 0:
-            return
+            return None
         off = self._model_offsets
         findable = self._findable()
         n_models = len(models)
@@ -1199,18 +1326,20 @@ class OnlineLabeler:
         whole = np.maximum(n_stale, n_free) >= p.reidentify_fraction * np.maximum(1, n_find)
         if self._last_whole.shape[0] != n_models:
             self._last_whole = np.full(n_models, -1_000_000, dtype=np.intp)
-        if p.reidentify_per_frame > 0 and whole.sum() > p.reidentify_per_frame:
+        limit = p.reidentify_per_frame if self._identifier is None else 0
+        if limit > 0 and whole.sum() > limit:
             # identification from nothing costs tens of ms per subject: the subjects waited
-            # longest go first, the others next frame (the frame budget holds)
+            # longest go first, the others next frame (the frame budget holds; off the
+            # labeling path all go in one job: one job is out at a time)
             order = np.flatnonzero(whole)[np.argsort(self._last_whole[whole], kind="stable")]
-            whole[order[p.reidentify_per_frame :]] = False
+            whole[order[limit:]] = False
         self._last_whole[whole] = self._frame
         due = self._frame - self._last_identify >= self._frames(p.identify_every_s)
         if not (whole.any() or due or now):
-            return
+            return None
         self._last_identify = self._frame  # the schedule runs whether or not anything is lost
         if not whole.any() and not lost.any():
-            return
+            return None
         have = assign >= 0
         in_whole = np.repeat(whole, np.diff(off))
         exclude = np.zeros(pts.shape[0], dtype=bool)
@@ -1233,43 +1362,64 @@ class OnlineLabeler:
                 chain_ranges=p.window_chain_ranges or base.chain_ranges,
                 hubless_bodies=p.window_hubless,
             )
-        ident = identify(
-            [models[k] for k in looked],
-            pts,
+        self._job_tag += 1
+        job = IdentifyJob(
+            tag=self._job_tag,
+            models=models,
+            looked=tuple(looked),
+            points=pts.copy() if self._identifier is not None else pts,
             params=id_params,
             exclude=exclude,
-            wanted=wanted,
-            known=known,
+            wanted=tuple(wanted),
+            known=tuple(known),
         )
+        return _Pending(job, self._frame, whole.copy(), recent.copy(), in_whole, [])
+
+    def _take_found(
+        self,
+        job: _Pending,
+        found_assign: Sequence[IntArray],
+        n_found: Sequence[int],
+        pts: FloatArray,
+        assign: IntArray,
+        kal: KalmanBank,
+    ) -> None:
+        """Take what identification found (per looked-for subject, its markers' points in this
+        frame, -1 where none) into ``assign`` (in place); found markers restart their filters."""
+        p = self.params
+        off = self._model_offsets
+        findable = self._findable()
+        whole, recent = job.whole, job.recent
+        looked, wanted = job.job.looked, job.job.wanted
         fresh = np.zeros(len(self._labels), dtype=bool)
-        for k, want, found in zip(looked, wanted, ident.subjects, strict=True):
+        for k, want, found, n in zip(looked, wanted, found_assign, n_found, strict=True):
             block = slice(int(off[k]), int(off[k + 1]))
             if whole[k]:
-                if found.n_found < p.reidentify_min_markers:
+                if n < p.reidentify_min_markers:
                     continue
                 # a subject still mostly labeled says where it is: a finding away from its
                 # points is a look-alike (another instance of the same person)
                 old = assign[block].copy()
-                both = (old >= 0) & (found.assign >= 0)
+                both = (old >= 0) & (found >= 0)
                 mostly = 2 * (old >= 0).sum() >= findable[block].sum()
                 if p.reidentify_near_mm > 0 and mostly and both.sum() >= 3:
-                    d = np.linalg.norm(pts[found.assign[both]] - pts[old[both]], axis=1)
+                    d = np.linalg.norm(pts[found[both]] - pts[old[both]], axis=1)
                     if np.median(d) > p.reidentify_near_mm:
                         continue
-                assign[block] = found.assign
-                changed = off[k] + np.flatnonzero((found.assign >= 0) & (found.assign != old))
+                assign[block] = found
+                changed = off[k] + np.flatnonzero((found >= 0) & (found != old))
                 kal.alive[changed] = False
                 fresh[changed] = True
                 continue
-            got = (found.assign >= 0) & want
+            got = (found >= 0) & want
             # a marker lost only this frame is still near its prediction (not a look-alike's)
             near = recent[block] & got
             if near.any():
-                d = np.linalg.norm(pts[found.assign[near]] - kal.pos[block][near], axis=1)
+                d = np.linalg.norm(pts[found[near]] - kal.pos[block][near], axis=1)
                 got[np.flatnonzero(near)[d > p.reacquire_near_mm]] = False
             idx = off[k] + np.flatnonzero(got)
             if idx.size:
-                assign[idx] = found.assign[got]
+                assign[idx] = found[got]
                 kal.alive[idx] = False  # restart at the new point (KalmanBank.update)
                 fresh[idx] = True
         # a subject identified afresh without success kept its old points, which identification
@@ -1591,6 +1741,19 @@ def displacement_labeler() -> OnlineLabeler:
 
 
 @dataclass
+class _Pending:
+    """An identification job out (or about to run): what it was for, and the frames since."""
+
+    job: IdentifyJob
+    frame: int  #: the labeler's frame count when it was made
+    whole: npt.NDArray[np.bool_]  #: (S,) subjects identified afresh
+    recent: npt.NDArray[np.bool_]  #: (M,) markers lost only this frame
+    in_whole: npt.NDArray[np.bool_]  #: (M,) markers of those subjects
+    #: per frame since: its points and which of them the result may take
+    frames: list[tuple[FloatArray, npt.NDArray[np.bool_]]]
+
+
+@dataclass
 class _Refit:
     """A structure refit in progress: its window and what the subjects done so far gave."""
 
@@ -1780,10 +1943,11 @@ class ModelStartLabeler:
         params: OnlineParams | None = None,
         *,
         name: str = "online-models",
+        identifier: Identifier | None = None,
     ) -> None:
         self.name = name
         self.models = tuple(models)
-        self.online = OnlineLabeler(params, name=name)
+        self.online = OnlineLabeler(params, name=name, identifier=identifier)
 
     @property
     def labels(self) -> tuple[str, ...]:

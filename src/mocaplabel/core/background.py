@@ -1,0 +1,164 @@
+"""Identification off the labeling path: jobs, the identifier interface, and catching up.
+
+Identification from nothing costs tens of milliseconds per subject, several frames of a
+120 Hz budget. :class:`~mocaplabel.core.online.OnlineLabeler` given an :class:`Identifier`
+does not wait for it: it hands an :class:`IdentifyJob` (the frame's points, what to look for)
+to the identifier and goes on labeling; when the result comes back, frames later, the points it
+found are followed through the frames since (:func:`follow_points`) and taken in the current
+frame. One job is in flight at a time, so the work never piles up.
+
+This module has no processes or threads of its own: :class:`LaggedIdentifier` runs each job at
+once and returns it a fixed number of frames later (a deterministic stand-in for a background
+worker, to measure what the delay costs); ``mocaplabel.server.identifier.ProcessIdentifier``
+runs jobs in a worker process, on another core.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+from mocaplabel.core.types import FloatArray, IntArray
+from mocaplabel.errors import InputError
+
+if TYPE_CHECKING:
+    from mocaplabel.core.identify import Identification, IdentifyParams
+    from mocaplabel.core.model import SubjectModel
+
+BoolArray = npt.NDArray[np.bool_]
+
+
+@dataclass(frozen=True, eq=False)
+class IdentifyJob:
+    """One identification request: :meth:`run` is
+    ``identify([models[k] for k in looked], points, params=..., exclude=..., wanted=...,
+    known=...)``.
+
+    ``tag`` names the job (a result is matched to its job by it); ``models`` are all the
+    labeler's subject models (the same tuple object until they change, so a worker in another
+    process is sent them only then).
+    """
+
+    tag: int
+    models: tuple[SubjectModel, ...]
+    looked: tuple[int, ...]
+    points: FloatArray
+    params: IdentifyParams | None
+    exclude: BoolArray
+    wanted: tuple[BoolArray, ...]
+    known: tuple[FloatArray | None, ...]
+
+    def run(self) -> Identification:
+        return run_job(self.models, self)
+
+
+def run_job(models: Sequence[SubjectModel], job: IdentifyJob) -> Identification:
+    """Run ``job`` against ``models`` (a worker passes the models it was sent)."""
+    from mocaplabel.core.identify import identify
+
+    return identify(
+        [models[k] for k in job.looked],
+        job.points,
+        params=job.params,
+        exclude=job.exclude,
+        wanted=list(job.wanted),
+        known=list(job.known),
+    )
+
+
+class Identifier(Protocol):
+    """Where an :class:`~mocaplabel.core.online.OnlineLabeler` sends its identification jobs.
+
+    :meth:`submit` must not wait for the job; :meth:`poll` returns ``(tag, result)`` of a
+    finished job, or ``None``; it is called once per labeled frame. A job that failed, or an
+    identifier that can no longer run jobs, raises :class:`~mocaplabel.errors.MocapLabelError`
+    from :meth:`poll` (the labeler then identifies in its own thread).
+    """
+
+    def submit(self, job: IdentifyJob) -> None: ...
+
+    def poll(self) -> tuple[int, Identification] | None: ...
+
+
+class LaggedIdentifier:
+    """Runs each job at once and hands its result back ``lag`` polls (labeled frames) later.
+
+    Deterministic: what a background worker that takes ``lag`` frames would give, for tests
+    and for measuring the cost of the delay. ``lag`` 0 returns the result at the next poll.
+    """
+
+    def __init__(self, lag: int) -> None:
+        if int(lag) != lag or lag < 0:
+            raise InputError(f"lag must be a whole number of frames >= 0, got {lag!r}")
+        self.lag = int(lag)
+        self._queue: deque[tuple[int, int, Identification]] = deque()
+        self._polls = 0
+        self.jobs = 0  #: jobs run so far
+
+    def submit(self, job: IdentifyJob) -> None:
+        self._queue.append((self._polls + self.lag, job.tag, job.run()))
+        self.jobs += 1
+
+    def poll(self) -> tuple[int, Identification] | None:
+        self._polls += 1
+        if self._queue and self._queue[0][0] < self._polls:
+            _, tag, result = self._queue.popleft()
+            return tag, result
+        return None
+
+
+def follow_points(
+    start: FloatArray,
+    frames: Sequence[tuple[FloatArray, BoolArray]],
+    first_gate_mm: float,
+    gate_mm: float,
+) -> IntArray:
+    """Follow points found in an earlier frame through later ones; their last frame's indices.
+
+    ``start`` ``(F, 3)``: where each was (NaN: nothing to follow). ``frames``: per later frame,
+    its points ``(P, 3)`` and which of them are free ``(P,)``. In each frame a followed point
+    takes the nearest free point to where it is expected (its last position, plus its last
+    step once it has one), within ``first_gate_mm`` while it has no step yet and ``gate_mm``
+    after; two that want one point: the nearer gets it. One that finds none coasts on.
+    Returns ``(F,)`` the index of its point in the last frame, -1 where it has none there.
+    """
+    n = start.shape[0]
+    pos = np.array(start, dtype=np.float64)
+    vel = np.zeros((n, 3))
+    stepped = np.zeros(n, dtype=bool)
+    alive = np.all(np.isfinite(pos), axis=1)
+    last = np.full(n, -1, dtype=np.intp)
+    for pts, free in frames:
+        last = np.full(n, -1, dtype=np.intp)
+        ok_pts = np.asarray(free, dtype=bool) & np.all(np.isfinite(pts), axis=1)
+        fidx = np.flatnonzero(ok_pts)
+        rows = np.flatnonzero(alive)
+        expect = pos + vel
+        if fidx.size == 0 or rows.size == 0:
+            pos = np.where(alive[:, None], expect, pos)
+            continue
+        # the nearest free point of each (a k-d tree: hundreds of followers over dozens of
+        # frames when a slow result comes back)
+        dn, near = cKDTree(pts[fidx]).query(expect[rows], k=1)
+        ok = dn <= np.where(stepped[rows], gate_mm, first_gate_mm)
+        # one point, one follower: the nearest of those that want it
+        order = np.lexsort((dn, near))
+        order = order[ok[order]]
+        first = np.ones(order.size, dtype=bool)
+        first[1:] = near[order][1:] != near[order][:-1]
+        win = rows[order[first]]
+        got = fidx[near[order[first]]]
+        new = pts[got]
+        vel[win] = new - pos[win]
+        stepped[win] = True
+        coast = np.setdiff1d(rows, win)
+        pos[coast] = expect[coast]
+        pos[win] = new
+        last[win] = got
+    return last
