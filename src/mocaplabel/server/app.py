@@ -488,6 +488,7 @@ class Server:
             msg,
             queue_size=cfg.lossless_queue,
             latency_window=cfg.latency_window,
+            background_identify=cfg.background_identify,
             publish=self._on_labeled,
             failed=self._on_failed,
         )

@@ -51,6 +51,10 @@ class ServerConfig:
     ``error_log_interval``: at most one log line per this period for bad UDP input.
     ``record_dir``: when not empty, each session's ingest (its open message and every frame it
     accepted) is written to a stream file there (:mod:`mocaplabel.server.recorder`).
+    ``background_identify``: in ``realtime`` sessions, identification of what is missing runs
+    in a process of its own beside each labeling worker, off the frame path
+    (:mod:`mocaplabel.server.identifier`); ``lossless`` sessions identify inside each frame, so
+    they label a recording as ``mocaplabel label`` does.
     """
 
     host: str = "127.0.0.1"
@@ -73,6 +77,7 @@ class ServerConfig:
     shutdown_timeout: float = 5.0
     error_log_interval: float = 5.0
     record_dir: str = ""
+    background_identify: bool = True
 
     def __post_init__(self) -> None:
         try:
@@ -186,6 +191,10 @@ _HELP: dict[str, tuple[str, str]] = {
     "shutdown_timeout": ("seconds shutdown waits for in-flight work (default 5)", "S"),
     "error_log_interval": ("seconds between log lines about bad UDP input (default 5)", "S"),
     "record_dir": ("record each session's ingest to a stream file in DIR (default: off)", "DIR"),
+    "background_identify": (
+        "realtime sessions identify in a process of their own: true/false (default true)",
+        "BOOL",
+    ),
 }
 
 

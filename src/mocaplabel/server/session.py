@@ -80,6 +80,7 @@ class Session:
         latency_window: int,
         publish: Callable[[Session, LabeledFrame], None],
         failed: Callable[[Session, str], None],
+        background_identify: bool = False,
     ) -> None:
         self.open_msg = open_msg
         self.name = open_msg.session
@@ -109,6 +110,7 @@ class Session:
                 log_level=log.getEffectiveLevel(),
                 models=open_msg.models,
                 count=open_msg.count,
+                background_identify=background_identify and open_msg.mode == "realtime",
             ),
             self._on_worker,
             self._on_worker_exit,

@@ -41,6 +41,8 @@ log = logging.getLogger("mocaplabel.server.worker")
 
 #: The start method, stated explicitly (design: no fork of an asyncio process).
 START_METHOD = "spawn"
+#: How long a labeling worker waits for its identification process to start.
+IDENTIFY_START_TIMEOUT_S = 60.0
 #: Millimetres per session unit.
 UNIT_SCALE = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
@@ -68,6 +70,8 @@ class WorkerSpec:
     #: unused and each model is used ``count`` times
     models: tuple[str, ...] = ()
     count: int = 1
+    #: an online labeler identifies in a process of its own (:mod:`mocaplabel.server.identifier`)
+    background_identify: bool = False
 
 
 # ------------------------------------------------------------------ the worker process ----------
@@ -109,10 +113,15 @@ def _start_from_models(labeler: Any, spec: WorkerSpec) -> Any:
     return labeler
 
 
-def worker_main(conn: multiprocessing.connection.Connection, spec: WorkerSpec) -> None:
+def worker_main(
+    conn: multiprocessing.connection.Connection, spec: WorkerSpec, identify: Any = None
+) -> None:
     """Entry point of the worker process: start the labeler, then label frames until told to stop.
 
-    Errors are replied, never raised: the process ends only on ``stop`` or when the pipe closes.
+    ``identify``: the labeler's end of an identification process
+    (:class:`~mocaplabel.server.identifier.IdentifierHandles`) the server started beside this
+    one, with ``background_identify``. Errors are replied, never raised: the process ends only
+    on ``stop`` or when the pipe closes.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server stops its workers itself
     root = logging.getLogger("mocaplabel")
@@ -122,20 +131,62 @@ def worker_main(conn: multiprocessing.connection.Connection, spec: WorkerSpec) -
         root.addHandler(handler)
         root.setLevel(spec.log_level)
 
+    identifier = None
     try:
         labeler = build_labeler(spec)
+        identifier = _identifier_for(labeler, identify)
     except Exception as exc:  # anything the labeler raises is a bad Open for the client
         conn.send(("start_failed", f"{type(exc).__name__}: {exc}"))
         conn.close()
         return
     try:
-        _serve(conn, spec, labeler)
+        _serve(conn, spec, labeler, identifier)
     except (EOFError, OSError):  # BrokenPipeError included: the server closed the pipe
         return
+    finally:
+        if identifier is not None:
+            identifier.close()
 
 
-def _serve(conn: multiprocessing.connection.Connection, spec: WorkerSpec, labeler: Any) -> None:
-    """Label frames from the pipe until ``stop`` or the pipe closes."""
+def _identifier_for(labeler: Any, identify: Any) -> Any:
+    """The labeler's end of its identification process (``identify``: its handles, or None),
+    ready and given to an online ``labeler``; ``None`` without one (a labeler that does not
+    identify lets the process go: it stops when its end closes)."""
+    from mocaplabel.server.identifier import ProcessIdentifier
+
+    if identify is None:
+        return None
+    identifier = ProcessIdentifier(identify)
+    online = _online_of(labeler)
+    if online is None:
+        identifier.close()
+        return None
+    try:
+        identifier.wait_ready(IDENTIFY_START_TIMEOUT_S)
+    except BaseException:
+        identifier.close()
+        raise
+    online.use_identifier(identifier)
+    return identifier
+
+
+def _online_of(labeler: Any) -> Any:
+    """The :class:`OnlineLabeler` inside ``labeler`` (itself, or a model-start wrapper's)."""
+    from mocaplabel.core.online import ModelStartLabeler, OnlineLabeler
+
+    if isinstance(labeler, ModelStartLabeler):
+        return labeler.online
+    return labeler if isinstance(labeler, OnlineLabeler) else None
+
+
+def _serve(
+    conn: multiprocessing.connection.Connection,
+    spec: WorkerSpec,
+    labeler: Any,
+    identifier: Any = None,
+) -> None:
+    """Label frames from the pipe until ``stop`` or the pipe closes (``identifier``: the
+    labeler's identification process, given to the labeler built again on ``reset``)."""
     from mocaplabel.core.online import OnlineLabeler
     from mocaplabel.core.tracks import UnlabeledTracker
 
@@ -154,6 +205,9 @@ def _serve(conn: multiprocessing.connection.Connection, spec: WorkerSpec, labele
         if kind == "reset":
             try:
                 labeler = build_labeler(spec)
+                online = _online_of(labeler)
+                if identifier is not None and online is not None:
+                    online.use_identifier(identifier)
                 tracker.reset()
             except Exception as exc:
                 conn.send(("reset_failed", f"{type(exc).__name__}: {exc}"))
@@ -208,10 +262,16 @@ class WorkerHandle:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stopping = False
         self._exited = False
+        self._identify: Any = None  # the identification process beside it, if any
 
     @property
     def pid(self) -> int | None:
         return None if self._process is None else self._process.pid
+
+    @property
+    def identify_pid(self) -> int | None:
+        """The identification process started beside the worker (``background_identify``)."""
+        return None if self._identify is None else self._identify.pid
 
     @property
     def alive(self) -> bool:
@@ -227,14 +287,23 @@ class WorkerHandle:
         parent, child = self._ctx.Pipe(duplex=True)
         self._conn = parent
         self._ready = loop.create_future()
+        handles = None
+        if self.spec.background_identify:
+            from mocaplabel.server.identifier import IdentifyProcess
+
+            # started here: a daemonic worker may not start processes of its own
+            self._identify = await loop.run_in_executor(None, IdentifyProcess)
+            handles = self._identify.handles()
         self._process = self._ctx.Process(
             target=worker_main,
-            args=(child, self.spec),
+            args=(child, self.spec, handles),
             name=f"mocaplabel-worker-{self.spec.session}",
             daemon=True,
         )
         await loop.run_in_executor(None, self._process.start)
         child.close()
+        if self._identify is not None:
+            self._identify.release()  # the worker has its end: its exit is the process's too
         loop.add_reader(parent.fileno(), self._readable)
         try:
             return await asyncio.wait_for(asyncio.shield(self._ready), timeout)
@@ -316,9 +385,12 @@ class WorkerHandle:
         self._exited = True
         self._detach()
         proc, self._process = self._process, None
+        identify, self._identify = self._identify, None
+        loop = asyncio.get_running_loop()
+        if identify is not None:
+            await loop.run_in_executor(None, identify.close, timeout)
         if proc is None:
             return
-        loop = asyncio.get_running_loop()
         await loop.run_in_executor(None, proc.join, timeout)
         if proc.exitcode is None:
             log.warning("session %s: worker did not stop in time; terminating", self.spec.session)

@@ -1,0 +1,238 @@
+"""Identification in a process of its own: a :class:`~mocaplabel.core.background.Identifier`.
+
+Identification from nothing costs tens of milliseconds per subject. A thread would not help: it
+holds the interpreter lock most of that time (measured: five synthetic subjects at 120 Hz,
+``label()`` median 12.1 → 28.6 ms with identification looping in a thread beside it). So
+:class:`ProcessIdentifier` runs the jobs in a worker process, on another core, started with the
+``spawn`` method like the labeling workers.
+
+:class:`IdentifyProcess` owns the process; :class:`ProcessIdentifier` is the labeler's end
+(:meth:`ProcessIdentifier.start` makes both, in one process). The server starts the process
+beside each realtime session's labeling worker (a daemonic worker may not start processes) and
+hands the worker its end (:meth:`IdentifyProcess.handles`).
+
+The labeler sends one job at a time (:class:`~mocaplabel.core.background.IdentifyJob`); the
+subject models go to the worker only when they change (a new tuple), not with every job. Both
+queues are :class:`multiprocessing.Queue`: ``put`` hands the message to a feeder thread and
+returns, so the labeling thread never waits on the pipe. A pipe nobody writes on links the
+labeler's end and the process: when either one is gone, the other reads end-of-file, so the
+labeler learns that the process died and a process whose labeler died stops.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import multiprocessing
+import queue
+import signal
+import time
+from dataclasses import dataclass
+from types import TracebackType
+from typing import TYPE_CHECKING, Any
+
+from mocaplabel.server.worker import START_METHOD, WorkerError
+
+if TYPE_CHECKING:
+    from mocaplabel.core.background import IdentifyJob
+    from mocaplabel.core.identify import Identification
+    from mocaplabel.core.model import SubjectModel
+
+log = logging.getLogger("mocaplabel.server.identifier")
+
+
+#: How often an idle identification process checks that its labeler is still there.
+LINK_CHECK_S = 0.5
+
+
+def _identify_main(jobs: Any, results: Any, link: Any) -> None:
+    """The worker process: ``("models", models)`` replaces the models, ``("job", job)`` runs one
+    job against them and replies ``("result", tag, identification)`` or ``("failed", tag,
+    message)``; ``None``, or the end of ``link`` (its labeler is gone), ends it."""
+    from mocaplabel.core import identify  # noqa: F401  (imported before ready: ~0.5 s)
+    from mocaplabel.core.background import run_job
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # its owner stops it
+    models: tuple[SubjectModel, ...] = ()
+    results.put(("ready",))
+    while True:
+        try:
+            msg = jobs.get(timeout=LINK_CHECK_S)
+        except queue.Empty:
+            if link.poll():  # nobody writes on it: readable means end-of-file
+                return
+            continue
+        if msg is None:
+            return
+        if msg[0] == "models":
+            models = msg[1]
+            continue
+        job = msg[1]
+        try:
+            ident = run_job(models, job)
+        except Exception as exc:  # a bad job must not end the worker
+            results.put(("failed", job.tag, f"{type(exc).__name__}: {exc}"))
+        else:
+            results.put(("result", job.tag, ident))
+
+
+@dataclass(frozen=True)
+class IdentifierHandles:
+    """The labeler's end of an identification process: picklable to a spawned process (as a
+    :class:`multiprocessing.Process` argument)."""
+
+    jobs: Any
+    results: Any
+    link: Any
+
+
+class IdentifyProcess:
+    """An identification worker process, started at once (its owner's side)."""
+
+    def __init__(self) -> None:
+        ctx: Any = multiprocessing.get_context(START_METHOD)
+        self._jobs = ctx.Queue()
+        self._results = ctx.Queue()
+        mine, theirs = ctx.Pipe(duplex=True)
+        self._process = ctx.Process(
+            target=_identify_main,
+            args=(self._jobs, self._results, theirs),
+            name="mocaplabel-identify",
+            daemon=True,
+        )
+        self._process.start()
+        theirs.close()
+        self._link: Any = mine
+        self._closed = False
+
+    @property
+    def pid(self) -> int | None:
+        return self._process.pid
+
+    def handles(self) -> IdentifierHandles:
+        """The labeler's end; after handing it to another process, :meth:`release` it here."""
+        if self._link is None:
+            raise WorkerError("the identification process's handles were released")
+        return IdentifierHandles(self._jobs, self._results, self._link)
+
+    def release(self) -> None:
+        """Close this process's copy of the link (the labeler's process has its own)."""
+        link, self._link = self._link, None
+        if link is not None:
+            link.close()
+
+    def identifier(self, start_timeout_s: float = 60.0) -> ProcessIdentifier:
+        """A :class:`ProcessIdentifier` in this process, once the worker is ready."""
+        ident = ProcessIdentifier(self.handles(), owner=self)
+        ident.wait_ready(start_timeout_s)
+        return ident
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Stop the process (it finishes the job it is on, if any, within ``timeout_s``)."""
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(Exception):
+            self._jobs.put(None)
+        self._process.join(timeout_s)
+        if self._process.is_alive():
+            log.warning("identification process %s did not stop; terminating it", self.pid)
+            self._process.terminate()
+            self._process.join(1.0)
+        self.release()
+        for q in (self._jobs, self._results):
+            q.close()
+            q.cancel_join_thread()
+
+
+class ProcessIdentifier:
+    """The labeler's end of an identification process: an
+    :class:`~mocaplabel.core.background.Identifier` (use as a context manager, or
+    :meth:`close`). :meth:`poll` raises :class:`~mocaplabel.server.worker.WorkerError` when a
+    job failed or the process is gone."""
+
+    def __init__(self, handles: IdentifierHandles, *, owner: IdentifyProcess | None = None) -> None:
+        self._jobs = handles.jobs
+        self._results = handles.results
+        self._link = handles.link
+        self._owner = owner
+        self._sent: tuple[SubjectModel, ...] | None = None
+        self._closed = False
+
+    @classmethod
+    def start(cls, start_timeout_s: float = 60.0) -> ProcessIdentifier:
+        """Start an identification process owned by this one and wait until it is ready (it
+        imports numpy and scipy: about a second), so the first job is not late."""
+        proc = IdentifyProcess()
+        try:
+            return proc.identifier(start_timeout_s)
+        except BaseException:
+            proc.close()
+            raise
+
+    @property
+    def pid(self) -> int | None:
+        """The process's id when this end owns it, else ``None``."""
+        return None if self._owner is None else self._owner.pid
+
+    def wait_ready(self, timeout_s: float) -> None:
+        """Wait (at most ``timeout_s``) for the process to say it started."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                msg = self._results.get(timeout=0.1)
+                break
+            except queue.Empty:
+                if self._link.poll():
+                    raise WorkerError("the identification process exited at start") from None
+                if time.monotonic() > deadline:
+                    raise WorkerError(
+                        f"the identification process did not start within {timeout_s:g} s"
+                    ) from None
+        if msg != ("ready",):
+            raise WorkerError(f"the identification process sent {msg[0]!r} instead of ready")
+
+    def submit(self, job: IdentifyJob) -> None:
+        if self._closed:
+            raise WorkerError("the identification process was closed")
+        if job.models is not self._sent:
+            self._jobs.put(("models", job.models))
+            self._sent = job.models
+        self._jobs.put(("job", dataclasses.replace(job, models=())))
+
+    def poll(self) -> tuple[int, Identification] | None:
+        if self._closed:
+            raise WorkerError("the identification process was closed")
+        try:
+            msg = self._results.get_nowait()
+        except queue.Empty:
+            if self._link.poll():  # nobody writes on it: readable means end-of-file
+                raise WorkerError("the identification process exited") from None
+            return None
+        if msg[0] == "failed":
+            raise WorkerError(f"identification job {msg[1]} failed: {msg[2]}")
+        return msg[1], msg[2]
+
+    def close(self) -> None:
+        """Stop using the process; its owner's end stops it, a labeler's end lets it go (the
+        process stops when it reads end-of-file on the link)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._owner is not None:
+            self._owner.close()
+        else:
+            with contextlib.suppress(OSError):
+                self._link.close()
+
+    def __enter__(self) -> ProcessIdentifier:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
