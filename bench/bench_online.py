@@ -1,9 +1,13 @@
 """Per-frame time of the online labeler on scenes of 1, 5 and 10 subjects, beside the baseline.
 
-The labeler runs twice: from a labeled first frame (``online``) and from subject models trained
-on the scene's truth (``online-models``), where identification of whatever is missing runs
-inside each ``label()`` call; that labeler's first call (every subject from nothing) is
-reported apart.
+The labeler runs from a labeled first frame (``online``) and from subject models trained on the
+scene's truth (``online-models``), where identification of whatever is missing runs inside each
+``label()`` call; that labeler's first call (every subject from nothing) is reported apart.
+Identification off the labeling path is measured with frames fed at the capture rate, as a live
+system sends them (``@120Hz``: each call waits for its frame's time, unless it is behind):
+``online-models@120Hz`` identifies inside ``label()`` as above, ``online-models-bg@120Hz`` in a
+process of its own (:class:`mocaplabel.server.identifier.ProcessIdentifier`, on another core;
+the realtime server's default), so its results come back frames later.
 
 Scenes are sim's synthetic ones (``mocaplabel.sim.presets.synthetic_scene``: 45-marker subjects
 at 120 Hz, default degradation — 0.5 mm noise, 3 % occlusion, 1 ghost per frame — people
@@ -59,7 +63,13 @@ RATE = 120.0
 BUDGET_MS = 1e3 / RATE  #: real-time budget per frame at 120 Hz
 #: ``online-models``: the online labeler started from subject models (trained on the scene's
 #: truth) with no labeled frame, so identification runs in the loop (issue 4's frame budget)
-LABELERS = ("online", "online-models", "closest-point")
+LABELERS = (
+    "online",
+    "online-models",
+    "online-models@120Hz",
+    "online-models-bg@120Hz",
+    "closest-point",
+)
 CHILD_TIMEOUT_S = 900
 
 
@@ -93,23 +103,36 @@ def _time_run(scene: Any, name: str) -> tuple[list[Any], list[float], list[bool]
     from mocaplabel.core.online import ModelStartLabeler
     from mocaplabel.core.registry import make_labeler
     from mocaplabel.eval.run import models_from_truth
+    from mocaplabel.server.identifier import ProcessIdentifier
 
+    base, _, rate = name.partition("@")
+    paced = bool(rate)
+    identifier = ProcessIdentifier.start() if base == "online-models-bg" else None
     labeler: Any
-    if name == "online-models":
-        labeler = ModelStartLabeler(models_from_truth(scene))
+    if base.startswith("online-models"):
+        labeler = ModelStartLabeler(models_from_truth(scene), identifier=identifier)
     else:
         labeler = make_labeler(name)
     labeler.start(scene.labels, scene.first_frame(), scene.rate)
     clock = time.perf_counter
     results, times, trained = [], [], []
-    for t in range(1, scene.n_frames):
-        points = scene.frame(t).copy()
-        was_trained = bool(getattr(labeler, "trained", True))
-        t0 = clock()
-        result = labeler.label(points)
-        times.append((clock() - t0) * 1e3)
-        results.append(result)
-        trained.append(was_trained)
+    try:
+        start = clock()
+        for t in range(1, scene.n_frames):
+            if paced:  # the frame arrives at its capture time
+                wait = start + (t - 1) / scene.rate - clock()
+                if wait > 0:
+                    time.sleep(wait)
+            points = scene.frame(t).copy()
+            was_trained = bool(getattr(labeler, "trained", True))
+            t0 = clock()
+            result = labeler.label(points)
+            times.append((clock() - t0) * 1e3)
+            results.append(result)
+            trained.append(was_trained)
+    finally:
+        if identifier is not None:
+            identifier.close()
     return results, times, trained, labeler
 
 
@@ -131,13 +154,15 @@ def measure(subjects: Sequence[int], n_frames: int, repeats: int) -> dict[str, A
             for name in LABELERS:
                 medians, p99s, boot_medians, train_ms, n_boot = [], [], [], [], 0
                 accuracy = float("nan")
+                cold_frames = -1
+                accuracy_after = float("nan")
                 for rep in range(repeats):
                     results, times, trained, labeler = _time_run(scene, name)
                     ms = np.asarray(times)
                     is_tracking = np.asarray(trained)
                     if name == "closest-point":
                         is_tracking[: skip - 1] = False
-                    if name == "online-models":
+                    if name.startswith("online-models"):
                         is_tracking[0] = False  # the cold start: every subject from nothing
                     tracking, boot = ms[is_tracking], ms[~is_tracking]
                     n_boot = int(boot.size)
@@ -149,13 +174,26 @@ def measure(subjects: Sequence[int], n_frames: int, repeats: int) -> dict[str, A
                         # the last bootstrap call is the one that trains the models
                         train_ms.append(float(boot[-1]))
                     if rep == 0:
-                        accuracy = score(
+                        metrics = score(
                             scene,
                             results,
                             start=1,
                             body_scale=labeler_body_scale(labeler, scene.n_markers),
                             labels=labeler.labels,
-                        ).accuracy
+                        )
+                        accuracy = metrics.accuracy
+                        # the first frame with 90 % of its points labeled right
+                        right = np.asarray(metrics.frame_correct) >= 0.9 * np.maximum(
+                            np.asarray(metrics.frame_real), 1
+                        )
+                        cold_frames = int(np.argmax(right)) + 1 if right.any() else -1
+                        after = max(cold_frames - 1, 0) if right.any() else right.size
+                        real_after = int(np.sum(metrics.frame_real[after:]))
+                        accuracy_after = (
+                            float(np.sum(metrics.frame_correct[after:])) / real_after
+                            if real_after
+                            else float("nan")
+                        )
                 rows.append(
                     {
                         "subjects": n,
@@ -169,6 +207,8 @@ def measure(subjects: Sequence[int], n_frames: int, repeats: int) -> dict[str, A
                         "boot_median_ms": min(boot_medians, default=float("nan")),
                         "train_ms": min(train_ms, default=float("nan")),
                         "accuracy": float(accuracy),
+                        "cold_frames": cold_frames,
+                        "accuracy_after": accuracy_after,
                         "build_s": build_s,
                     }
                 )
@@ -265,7 +305,7 @@ def report(data: dict[str, Any]) -> str:
                 for r in online
             ],
         )
-    models = [r for r in rows if r["labeler"] == "online-models"]
+    models = [r for r in rows if r["labeler"].startswith("online-models")]
     if models:
         lines.append("")
         lines.append(
@@ -276,10 +316,26 @@ def report(data: dict[str, Any]) -> str:
             "inside label() (every 1/60 s: every 2nd frame here, and every frame for a subject "
             "that lost 35 %); the first call, not in the above,"
         )
-        lines.append("identifies every subject from nothing:")
+        lines.append(
+            "identifies every subject from nothing (-bg: it only sends the job; the result comes "
+            "back frames later, followed to the"
+        )
+        lines.append(
+            "current frame). @120Hz: frames fed at 120 Hz. Right from frame: the first frame "
+            "with 90 % of its points labeled right."
+        )
         lines += _table(
-            ("subjects", "first call ms"),
-            [(str(r["subjects"]), f"{r['train_ms']:.1f}") for r in models],
+            ("subjects", "labeler", "first call ms", "right from frame", "accuracy % from it"),
+            [
+                (
+                    str(r["subjects"]),
+                    r["labeler"],
+                    f"{r['train_ms']:.1f}",
+                    str(r["cold_frames"]),
+                    f"{100 * r['accuracy_after']:.2f}",
+                )
+                for r in models
+            ],
         )
     threads = data["os_threads"]
     limited = data["threads_limited_by"] + (f", {threads} OS thread(s)" if threads else "")
