@@ -172,19 +172,6 @@ def fit_rigid_bodies(
     loglik = np.zeros((n_markers, k + 1))  # motion log-likelihood of each choice (ties)
     loglik[:, 1:] = np.where(cand >= 0, -0.5 * cand_m2, -np.inf)
 
-    # --- link tables: value of each link for each pair of candidate choices (Eq. 5 terms) ----
-    mi = slot_marker[:, bodies.pair_i]  # (B, pairs)
-    mj = slot_marker[:, bodies.pair_j]
-    diff = cpos[mi][:, :, :, None, :] - cpos[mj][:, :, None, :, :]  # (B, pairs, K+1, K+1, 3)
-    dprime = np.sqrt((diff**2).sum(axis=4))  # D'_r(i, j)
-    a = sd[:, :, None, None]
-    link = np.exp(-((mean[:, :, None, None] - dprime) ** 2) / (2.0 * a * a))  # Eq. 5 term
-    link = np.where(np.isnan(dprime), params.unassigned_value, link)
-    pv = bodies.pair_valid
-    link = np.where(pv[:, :, None, None], link, 0.0)
-    same = (cidx[mi][:, :, :, None] == cidx[mj][:, :, None, :]) & (cidx[mi][:, :, :, None] >= 0)
-    clash = same & pv[:, :, None, None]  # one point for two markers of a body: not allowed
-
     # --- enumerate every body's assignments (the exhaustive search, all bodies at once) ------
     counts = (cand >= 0).sum(axis=1)
     opts = np.where(real, counts[slot_marker] + 1, 1)
@@ -194,29 +181,48 @@ def fit_rigid_bodies(
     body_of = np.repeat(np.arange(b_count, dtype=np.intp), sizes)
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.intp)
 
-    pairs = np.arange(bodies.pair_i.shape[0])
-    ci = choice[:, bodies.pair_i]
+    # --- each row's links: the Eq. 5 term of every pair of its choices ------------------------
+    # (gathers by flat index: (marker, choice) -> marker·(K+1) + choice)
+    width = k + 1
+    ci = choice[:, bodies.pair_i]  # (C, pairs) choice of each link's ends
     cj = choice[:, bodies.pair_j]
-    bo = body_of[:, None]
-    row_links = link[bo, pairs[None, :], ci, cj]
+    fi = slot_marker[:, bodies.pair_i][body_of] * width + ci
+    fj = slot_marker[:, bodies.pair_j][body_of] * width + cj
+    flat_pos = cpos.reshape(-1, 3)
+    diff = np.take(flat_pos, fi, axis=0) - np.take(flat_pos, fj, axis=0)  # (C, pairs, 3)
+    dprime = np.sqrt((diff**2).sum(axis=2))  # D'_r(i, j)
+    open_end = np.isnan(dprime)
+    m_row = mean[body_of]
+    a = sd[body_of]
+    # (NaN kept out of exp: it takes a slow path there)
+    off = np.where(open_end, 0.0, m_row - dprime)
+    row_links = np.exp(-(off**2) / (2.0 * a * a))  # Eq. 5 term
+    row_links[open_end] = params.unassigned_value
+    pv_row = bodies.pair_valid[body_of]
+    row_links[~pv_row] = 0.0
+    flat_idx = cidx.ravel()
+    pi_, pj_ = flat_idx[fi], flat_idx[fj]
+    clash = (pi_ == pj_) & (pi_ >= 0) & pv_row  # one point for two markers of a body: no
+    row_slot = slot_marker[body_of] * width + choice  # (C, n_max) flat (marker, choice)
+    real_row = real[body_of]
     score = row_links.sum(axis=1)
-    score += np.where(real[body_of], unary[slot_marker[body_of], choice], 0.0).sum(axis=1)
+    score += np.where(real_row, unary.ravel()[row_slot], 0.0).sum(axis=1)
     score /= bodies.n_links[body_of]  # Eq. 5: divide by N
-    valid = ~clash[bo, pairs[None, :], ci, cj].any(axis=1)
+    valid = ~clash.any(axis=1)
     tie = params.tie_z > 0
     if tie:
-        chosen_m = real[body_of] & (choice > 0)
+        chosen_m = real_row & (choice > 0)
         n_chosen = chosen_m.sum(axis=1)
-        measured_link = pv[body_of] & (ci > 0) & (cj > 0)
+        measured_link = pv_row & (ci > 0) & (cj > 0)
         # every measured link within tie_z deviations: exp(-z²/2) >= exp(-tie_z²/2)
         fits = ~(measured_link & (row_links < np.exp(-0.5 * params.tie_z**2))).any(axis=1)
-        row_ll = np.where(chosen_m, loglik[slot_marker[body_of], choice], 0.0).sum(axis=1)
+        row_ll = np.where(chosen_m, loglik.ravel()[row_slot], 0.0).sum(axis=1)
         # joint Gaussian log-likelihood of the row: -Σ z²/2 over its measured links (the log of
         # their Eq. 5 terms) and -Σ m²/2 over its markers (Eq. 4's innovation)
         row_ll += np.where(measured_link, np.log(np.maximum(row_links, 1e-300)), 0.0).sum(axis=1)
 
-    combo_m = np.where(real[body_of], table[body_of], -1)
-    combo_p = np.where(real[body_of], cidx[slot_marker[body_of], choice], -1)
+    combo_m = np.where(real_row, table[body_of], -1)
+    combo_p = np.where(real_row, flat_idx[row_slot], -1)
 
     # --- Algorithm 1 loop ----------------------------------------------------------------------
     assign = np.full(n_markers, -1, dtype=np.intp)
@@ -239,29 +245,51 @@ def fit_rigid_bodies(
             best = _motion_ties(masked, best, body_of, starts, n_chosen, fits, row_ll)
         todo = np.flatnonzero(~satisfied)
         todo = todo[np.lexsort((todo, -segmax[todo]))]  # argmax order, ties to the lower body
-        first = True
-        for b in todo.tolist():
-            row = int(best[b])
-            if row < 0:  # no valid assignment left (cannot happen with an all-unassigned row)
-                satisfied[b] = True
-                continue
-            ms = combo_m[row].tolist()
-            ps = combo_p[row].tolist()
-            if not first:
-                # the body's choice stands if neither it nor its Eq. 5 best (which sets the
-                # ties) lost a point to the bodies fixed before it in this pass
-                rows = {row, int(eq5_best[b])}
-                if any(_conflicts(combo_m[r], combo_p[r], owner, assign) for r in rows):
-                    break
-            first = False
-            satisfied[b] = True
-            body_score[b] = score[row]
-            body_points[b] = combo_p[row]
-            for m, p in zip(ms, ps, strict=True):
-                if m >= 0 and p >= 0:
-                    assign[m] = p
-                    owner[p] = m
-                    marker_score[m] = max(marker_score[m], score[row])
+        # Fix the bodies in that order until one whose choice (or its Eq. 5 best, which sets
+        # the ties) lost a point to the bodies fixed before it in this pass: all at once. A
+        # choice loses a point when one of its points went to another marker before it, or
+        # one of its markers (shared with an earlier body) got another point or none.
+        n_todo = todo.size
+        pos = np.arange(n_todo)
+        rows_t = best[todo]
+        has_row = rows_t >= 0
+        rows_0 = np.maximum(rows_t, 0)
+        t_m, t_p = combo_m[rows_0], combo_p[rows_0]  # (T, n_max)
+        gives = has_row[:, None] & (t_m >= 0) & (t_p >= 0)  # the assignments fixing makes
+        g_pos = np.broadcast_to(pos[:, None], t_m.shape)[gives]
+        g_m, g_p = t_m[gives], t_p[gives]
+        # the first body (in order) to give each point, and each marker, and what it gave
+        first_p = np.full(owner.size, n_todo, dtype=np.intp)
+        np.minimum.at(first_p, g_p, g_pos)
+        first_m = np.full(n_markers, n_todo, dtype=np.intp)
+        np.minimum.at(first_m, g_m, g_pos)
+        p_marker = np.full(owner.size, -1, dtype=np.intp)
+        at = g_pos == first_p[g_p]
+        p_marker[g_p[at]] = g_m[at]
+        m_point = np.full(n_markers, -1, dtype=np.intp)
+        at = g_pos == first_m[g_m]
+        m_point[g_m[at]] = g_p[at]
+        stop = n_todo
+        for rows_c in (rows_t, eq5_best[todo]):
+            check = has_row & (rows_c >= 0)
+            c_m, c_p = combo_m[np.maximum(rows_c, 0)], combo_p[np.maximum(rows_c, 0)]
+            slots = check[:, None] & (c_m >= 0)
+            c_pos = np.broadcast_to(pos[:, None], c_m.shape)[slots]
+            c_m, c_p = c_m[slots], c_p[slots]
+            c_pt = np.maximum(c_p, 0)
+            lost = (c_p >= 0) & (first_p[c_pt] < c_pos) & (p_marker[c_pt] != c_m)
+            lost |= (first_m[c_m] < c_pos) & (m_point[c_m] != c_p)
+            if lost.any():
+                stop = min(stop, int(c_pos[lost].min()))
+        done = todo[:stop]
+        satisfied[done] = True
+        fixed = has_row[:stop]
+        body_score[done[fixed]] = score[rows_t[:stop][fixed]]
+        body_points[done[fixed]] = combo_p[rows_t[:stop][fixed]]
+        now = g_pos < stop
+        assign[g_m[now]] = g_p[now]
+        owner[g_p[now]] = g_m[now]
+        np.maximum.at(marker_score, g_m[now], score[rows_t[g_pos[now]]])
         if satisfied.all():
             break
         # Lines 14-17: remove the fixed points from the other bodies' candidate sets, and tie
@@ -278,16 +306,6 @@ def fit_rigid_bodies(
         n_combinations=int(choice.shape[0]),
         n_passes=passes,
     )
-
-
-def _conflicts(ms: IntArray, ps: IntArray, owner: IntArray, assign: IntArray) -> bool:
-    """A row takes a point another marker owns, or moves a marker already assigned."""
-    for m, p in zip(ms.tolist(), ps.tolist(), strict=True):
-        if m < 0:
-            continue
-        if (p >= 0 and owner[p] >= 0 and owner[p] != m) or (assign[m] >= 0 and p != assign[m]):
-            return True
-    return False
 
 
 def _motion_ties(
