@@ -1575,15 +1575,18 @@ class OnlineLabeler:
         if k > 0:
             m2 = kal.mahalanobis_sq(pts, min_var=p.min_innovation_sd_mm**2)
             m2[~kal.alive] = np.inf
-            part = np.argpartition(m2, k - 1, axis=1)[:, :k] if k < pts.shape[0] else None
-            if part is None:
-                part = np.broadcast_to(np.arange(pts.shape[0]), (n_markers, k)).copy()
-            pm2 = np.take_along_axis(m2, part, axis=1)
-            order = np.argsort(pm2, axis=1, kind="stable")
-            cand = np.take_along_axis(part, order, axis=1).astype(np.intp)
-            cm2 = np.take_along_axis(pm2, order, axis=1)
-            cand[cm2 > p.gate_chi2] = -1
-            cm2[cand < 0] = np.inf
+            # the best K within the gate, best first: the few (marker, point) pairs inside it,
+            # sorted by marker then m², ranked within each marker (no sort of whole rows)
+            rows, cols = np.nonzero(m2 <= p.gate_chi2)
+            vals = m2[rows, cols]
+            order = np.lexsort((cols, vals, rows))
+            rows, cols, vals = rows[order], cols[order], vals[order]
+            rank = np.arange(rows.size) - np.searchsorted(rows, rows, side="left")
+            top = rank < k
+            cand = np.full((n_markers, k), -1, dtype=np.intp)
+            cm2 = np.full((n_markers, k), np.inf)
+            cand[rows[top], rank[top]] = cols[top]
+            cm2[rows[top], rank[top]] = vals[top]
             if p.claim_mm > 0:
                 self._drop_claimed(pts, m2, cand, cm2, dt)
             cand = cap_candidates(self._bodyset, cand, p.fit.max_combinations)
@@ -1636,12 +1639,17 @@ class OnlineLabeler:
         slot = np.maximum(table, 0)
         current = np.where((table >= 0)[:, :, None], positions[slot], np.nan)
         seen_slots = (table >= 0) & measured[slot]
-        disp = recover_displacement(self._template, current, seen_slots)
-        if p.recovery == "rigid":
-            est = recover_rigid(self._template, current, seen_slots)
-            est = np.where(np.isnan(est), disp, est)
-        else:
-            est = disp
+        # only bodies missing a marker need an estimate (each body's is computed alone)
+        gaps = np.flatnonzero(((table >= 0) & ~seen_slots).any(axis=1))
+        est = np.full(current.shape, np.nan)
+        if gaps.size:
+            tmpl, cur, seen_g = self._template[gaps], current[gaps], seen_slots[gaps]
+            disp = recover_displacement(tmpl, cur, seen_g)
+            if p.recovery == "rigid":
+                rigid_est = recover_rigid(tmpl, cur, seen_g)
+                est[gaps] = np.where(np.isnan(rigid_est), disp, rigid_est)
+            else:
+                est[gaps] = disp
         n_seen = seen_slots.sum(axis=1)
         want = (table >= 0) & ~seen_slots & np.all(np.isfinite(est), axis=2)
         b_idx, s_idx = np.nonzero(want)
