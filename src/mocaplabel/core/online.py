@@ -326,6 +326,8 @@ class OnlineLabeler:
 
     Implements the :class:`~mocaplabel.core.types.Labeler` interface. Learned state carries a
     trailing underscore: ``bodies_`` (marker-index arrays), ``training_report_``, ``kalman_``.
+    ``identifier``: where identification jobs go (:mod:`mocaplabel.core.background`; ``None``:
+    they run inside :meth:`label`).
     """
 
     _models: tuple[SubjectModel, ...] | None
