@@ -763,3 +763,36 @@ def test_a_subject_back_in_a_pose_its_training_window_never_saw_is_found_whole()
         share[on] = got
     assert min(share[True]) == 1.0
     assert max(share[False]) < 0.99
+
+
+def labeled_every(params: OnlineParams, step: int) -> tuple[float, int]:
+    """Share right and largest candidate count of a labeler fed every ``step``-th frame after
+    training (as a realtime server that fell behind feeds it), 4 synthetic subjects."""
+    scene = synthetic_scene(4, n_frames=900, seed=2)
+    lab = OnlineLabeler(params)
+    lab.start(scene.labels, scene.first_frame(), scene.rate)
+    ok = []
+    t = 1
+    while t < scene.n_frames:
+        elapsed = 1 if t <= 60 else step
+        r = lab.label(scene.frame(t), elapsed=elapsed)
+        if t > 60:
+            truth = scene.frame_truth(t)
+            real = np.flatnonzero(truth >= 0)
+            ok.append(float(np.mean(r.point_index[truth[real]] == real)))
+        t += elapsed
+    return float(np.mean(ok)), len(ok)
+
+
+def test_a_labeler_fed_every_eighth_frame_keeps_fewer_candidates_and_its_labels() -> None:
+    """Fed every eighth frame (wide gates), two candidates per marker keep it accurate; with
+    the four of an ordinary frame it loses its subjects (the search grows as 5^n per body)."""
+    fewer, n = labeled_every(OnlineParams(), 8)
+    assert n > 80
+    assert fewer > 0.88
+    four, _ = labeled_every(OnlineParams(candidates_skipped=4), 8)
+    assert four < fewer - 0.05
+    with pytest.raises(InputError, match="candidates_skipped"):
+        OnlineParams(candidates_skipped=0)
+    with pytest.raises(InputError, match="skipped_from"):
+        OnlineParams(skipped_from=1)

@@ -196,6 +196,15 @@ class OnlineParams:
     ``twin_mm`` of its own takes that point when it lies at least ``twin_margin_mm`` closer to
     where the marker's body-mates put it (their last-frame shape fitted to this frame, Kabsch)
     and within ``twin_fit_mm`` of it (0 disables; see :meth:`OnlineLabeler._twins`).
+    ``candidates_skipped``, ``skipped_from``: a frame that comes ``skipped_from`` or more
+    frames after the last one labeled (a realtime server skipped the frames in between: the
+    labeler fell behind) keeps ``candidates_skipped`` candidates per marker, not
+    ``candidates``. Its gates are wide, so with 4 candidates nearly every marker has 4 and the
+    exhaustive search grows as 5^n per body: slower still, so more frames are skipped, until
+    it labels every eighth frame, badly (five synthetic subjects, every eighth frame: 82.9 ms
+    per frame and 79.8 % right with 4 candidates, 14.1 ms and 93.5 % with 2; `make demo` on a
+    2-vCPU machine went from 15 frames/s and 30 % right after 20 s to 106 frames/s and
+    99.93 %).
     ``background_max_lag_s``, ``background_speed_mm_s``, ``background_gate_mm``,
     ``background_accel_mm_s2``: used only with an identifier
     (:class:`~mocaplabel.core.background.Identifier`), which runs identification off the
@@ -282,6 +291,8 @@ class OnlineParams:
     twin_mm: float = 20.0
     twin_margin_mm: float = 2.0
     twin_fit_mm: float = 12.0
+    candidates_skipped: int = 2
+    skipped_from: int = 3
     background_max_lag_s: float = 1.0
     background_speed_mm_s: float = 4000.0
     background_gate_mm: float = 10.0
@@ -310,6 +321,11 @@ class OnlineParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise InputError(f"{name} must be a finite number of mm >= 0, got {value!r}")
+        if self.candidates_skipped < 1 or self.skipped_from < 2:
+            raise InputError(
+                "candidates_skipped must be at least 1 and skipped_from at least 2, got "
+                f"{self.candidates_skipped} and {self.skipped_from}"
+            )
         if not (math.isfinite(self.background_max_lag_s) and self.background_max_lag_s > 0):
             raise InputError(
                 "background_max_lag_s must be a finite number of seconds > 0, "
@@ -1209,7 +1225,8 @@ class OnlineLabeler:
         (:meth:`_collect`), and no other job is sent while one is out.
         """
         if self._job is not None:
-            # a result taken this frame restarted its markers' filters: they would look lost
+            # one job out at a time; and in the frame its result is taken, the markers it found
+            # have restarted filters, so they would look lost to a new request
             self._collect(pts, assign, kal)
             return
         job = self._identify_request(pts, assign, kal, now=now)
@@ -1573,7 +1590,7 @@ class OnlineLabeler:
         kal.predict(dt)
 
         # 1. candidates from the motion model: Mahalanobis gate, best K (Eq. 3-4)
-        k = min(p.candidates, pts.shape[0])
+        k = min(p.candidates if elapsed < p.skipped_from else p.candidates_skipped, pts.shape[0])
         if k > 0:
             m2 = kal.mahalanobis_sq(pts, min_var=p.min_innovation_sd_mm**2)
             m2[~kal.alive] = np.inf
