@@ -126,6 +126,7 @@ def test_a_labeler_identifies_in_the_worker_and_falls_back_when_it_dies(three: S
         found_at = None
         for t in range(1, three.n_frames):
             if t == 150 and ident.pid is not None:
+                assert lab.identifier is ident  # still the worker's, up to here
                 os.kill(ident.pid, 9)
             time.sleep(1.0 / three.rate)  # the capture rate, roughly
             pts, truth = three.frame(t), three.frame_truth(t)
@@ -136,8 +137,11 @@ def test_a_labeler_identifies_in_the_worker_and_falls_back_when_it_dies(three: S
                 found_at = t
             if t == 150 + 60:
                 assert lab.identifier is None  # the labeler saw the worker die
+        # frame 1 only sent the job: nothing was identified inside label()
+        assert acc[0] == 0.0
         assert found_at is not None
         assert np.mean(acc[found_at:]) > 0.98
+        assert np.mean(acc[150:]) > 0.98  # after the fall-back too
 
 
 def running_pid(pid: int | None) -> bool:
@@ -182,7 +186,9 @@ async def test_realtime_sessions_identify_in_a_process_of_their_own(three: Scene
             real = np.flatnonzero(truth >= 0)
             acc.append(float(np.mean(index[truth[real]] == real)))
             await asyncio.sleep(1.0 / three.rate)
+        assert acc[0] == 0.0  # frame 1 only sent the job to the process
         assert np.mean(acc[-40:]) > 0.98
+        assert running_pid(rt.identify_pid)  # the worker still holds its end (it uses it)
         # the labeling worker killed: its identification process sees the link end and stops
         pid = rt.identify_pid
         assert rt.pid is not None
