@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -137,6 +139,10 @@ def test_interface_errors() -> None:
         OnlineParams(twin_mm=-1.0)
     with pytest.raises(InputError, match="twin_fit_mm"):
         OnlineParams(twin_fit_mm=float("nan"))
+    with pytest.raises(InputError, match="twin_near_sd_mm"):
+        OnlineParams(twin_near_sd_mm=-1.0)
+    with pytest.raises(InputError, match="twin_near_max"):
+        OnlineParams(twin_near_max=-1)
 
 
 def test_empty_frames_do_not_break_tracking() -> None:
@@ -199,19 +205,35 @@ def test_repair_gives_a_marker_its_own_point_back_from_a_ghost() -> None:
     assert assign.tolist() == [0, 3, 2]
 
 
+def _tracked_until(t: int) -> tuple[Scene, OnlineLabeler]:
+    """One synthetic subject at 30 Hz, no ghosts or gaps, labeled up to frame ``t`` - 1."""
+    scene = synthetic_scene(1, n_frames=480, downsample=4, seed=2, ghost_rate=0.0,
+                            occlusion_fraction=0.0)  # fmt: skip
+    lab = OnlineLabeler()
+    lab.start(scene.labels, scene.first_frame(), scene.rate)
+    for k in range(1, t):
+        lab.label(scene.frame(k))
+    return scene, lab
+
+
+def _predicted_m2(lab: OnlineLabeler, pts: np.ndarray, rate: float) -> np.ndarray:
+    """The step-1 ``m²`` of ``label()`` for the next frame, without moving the labeler's filters."""
+    kal = copy.deepcopy(lab.kalman_)
+    assert kal is not None
+    kal.predict(1.0 / rate)
+    return kal.mahalanobis_sq(pts, min_var=lab.params.min_innovation_sd_mm**2)
+
+
 def test_a_marker_on_a_ghost_next_to_its_own_free_point_takes_its_point() -> None:
     """One synthetic subject tracked for 2 s at 30 Hz, then a ghost 7 mm from one marker. Holding
     the ghost while its own point is free, a marker with three or more body-mates measured in
     both frames takes its point back (their last-frame shape fitted to this frame says where it
     is: within 1-4 mm here); holding its own point, it keeps it. LSHO is only in 3-marker bodies:
-    two mates cannot place it, and it is left alone."""
-    scene = synthetic_scene(1, n_frames=480, downsample=4, seed=2, ghost_rate=0.0,
-                            occlusion_fraction=0.0)  # fmt: skip
+    two mates cannot place it, and without the filter's ``m²`` it is left alone. With it, its
+    filter prefers its own point and its near-rigid neighbours (the body-mates and the markers
+    of low training ``A`` to it) place it closer to its own point: it takes it back too."""
     t = 70
-    lab = OnlineLabeler()
-    lab.start(scene.labels, scene.first_frame(), scene.rate)
-    for k in range(1, t):
-        lab.label(scene.frame(k))
+    scene, lab = _tracked_until(t)
     pts, truth = scene.frame(t), scene.frame_truth(t)
     right = np.full(len(scene.labels), -1)
     right[truth[truth >= 0]] = np.flatnonzero(truth >= 0)
@@ -220,16 +242,49 @@ def test_a_marker_on_a_ghost_next_to_its_own_free_point_takes_its_point() -> Non
         own = int(right[m])
         with_ghost = np.vstack([pts, pts[own] + np.array([4.0, -4.0, 4.0])])  # 6.9 mm away
         ghost = with_ghost.shape[0] - 1
+        m2 = _predicted_m2(lab, with_ghost, scene.rate)
+        assert m2[m, own] < m2[m, ghost], name  # (the filter alone would get it right here)
         wrong = right.copy()
         wrong[m] = ghost
-        lab._twins(with_ghost, wrong)
+        lab._twins(with_ghost, wrong, None)
         if name == "LSHO":
             assert wrong[m] == ghost and np.array_equal(np.delete(wrong, m), np.delete(right, m))
         else:
             assert np.array_equal(wrong, right), name
-        kept = right.copy()
-        lab._twins(with_ghost, kept)
-        assert np.array_equal(kept, right), name
+        wrong = right.copy()
+        wrong[m] = ghost
+        lab._twins(with_ghost, wrong, m2)
+        assert np.array_equal(wrong, right), name
+        for with_m2 in (None, m2):
+            kept = right.copy()
+            lab._twins(with_ghost, kept, with_m2)
+            assert np.array_equal(kept, right), name
+
+
+def test_the_filter_alone_does_not_move_a_marker_to_a_free_point() -> None:
+    """The second twins test needs both the filter and the neighbours: a marker holding its own
+    point keeps it when only its filter prefers a free point 7 mm away (``m²`` made up here),
+    and takes the free point when the neighbours agree."""
+    t = 70
+    scene, lab = _tracked_until(t)
+    pts, truth = scene.frame(t), scene.frame_truth(t)
+    right = np.full(len(scene.labels), -1)
+    right[truth[truth >= 0]] = np.flatnonzero(truth >= 0)
+    m = scene.labels.index(f"{scene.subjects[0]}:LSHO")
+    own = int(right[m])
+    with_ghost = np.vstack([pts, pts[own] + np.array([4.0, -4.0, 4.0])])
+    ghost = with_ghost.shape[0] - 1
+    m2 = _predicted_m2(lab, with_ghost, scene.rate)
+    m2[m, ghost] = 0.5 * m2[m, own]  # the filter prefers the ghost
+    kept = right.copy()
+    lab._twins(with_ghost, kept, m2)
+    assert np.array_equal(kept, right)
+    # the neighbours prefer the free point when the marker holds the ghost instead
+    wrong = right.copy()
+    wrong[m] = ghost
+    m2[m, ghost], m2[m, own] = m2[m, own], m2[m, ghost]
+    lab._twins(with_ghost, wrong, m2)
+    assert np.array_equal(wrong, right)
 
 
 def test_the_twins_step_runs_in_every_frame_unless_turned_off(
@@ -239,9 +294,11 @@ def test_the_twins_step_runs_in_every_frame_unless_turned_off(
     calls: list[int] = []
     real = OnlineLabeler._twins
 
-    def counting(self: OnlineLabeler, pts: np.ndarray, assign: np.ndarray) -> None:
+    def counting(
+        self: OnlineLabeler, pts: np.ndarray, assign: np.ndarray, m2: np.ndarray | None
+    ) -> None:
         calls.append(1)
-        real(self, pts, assign)
+        real(self, pts, assign, m2)
 
     monkeypatch.setattr(OnlineLabeler, "_twins", counting)
     scene = synthetic_scene(1, n_frames=480, downsample=4, seed=2)

@@ -195,7 +195,12 @@ class OnlineParams:
     ``twin_mm``, ``twin_margin_mm``, ``twin_fit_mm``: a measured marker with a free point within
     ``twin_mm`` of its own takes that point when it lies at least ``twin_margin_mm`` closer to
     where the marker's body-mates put it (their last-frame shape fitted to this frame, Kabsch)
-    and within ``twin_fit_mm`` of it (0 disables; see :meth:`OnlineLabeler._twins`).
+    and within ``twin_fit_mm`` of it (0 disables; see :meth:`OnlineLabeler._twins`); or when
+    its filter predicts the free point better and its near-rigid neighbours (the body-mates and
+    up to ``twin_near_max`` markers of its subject whose training ``A`` to it is at most
+    ``twin_near_sd_mm``) put it closer (``twin_near_max`` = 0 disables this second test). Ghosts
+    labeled, CMU/HDM05 at 30 Hz, first-frame start, seeds 0-2: 1.93 → 1.40 %; see
+    ``docs/labeler.md``.
     ``candidates_skipped``, ``skipped_from``: a frame that comes ``skipped_from`` or more
     frames after the last one labeled (a realtime server skipped the frames in between: the
     labeler fell behind) keeps ``candidates_skipped`` candidates per marker, not
@@ -291,6 +296,8 @@ class OnlineParams:
     twin_mm: float = 20.0
     twin_margin_mm: float = 2.0
     twin_fit_mm: float = 12.0
+    twin_near_max: int = 8
+    twin_near_sd_mm: float = 6.0
     candidates_skipped: int = 2
     skipped_from: int = 3
     background_max_lag_s: float = 1.0
@@ -317,10 +324,12 @@ class OnlineParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise InputError(f"{name} must be a finite number of mm/s² > 0, got {value!r}")
-        for name in ("twin_mm", "twin_margin_mm", "twin_fit_mm"):
+        for name in ("twin_mm", "twin_margin_mm", "twin_fit_mm", "twin_near_sd_mm"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise InputError(f"{name} must be a finite number of mm >= 0, got {value!r}")
+        if self.twin_near_max < 0:
+            raise InputError(f"twin_near_max must be >= 0, got {self.twin_near_max}")
         if self.candidates_skipped < 1 or self.skipped_from < 2:
             raise InputError(
                 "candidates_skipped must be at least 1 and skipped_from at least 2, got "
@@ -702,18 +711,24 @@ class OnlineLabeler:
             len(self._labels),
         )
 
-    def _twins(self, pts: FloatArray, assign: IntArray) -> None:
-        """A marker that took a point next to a free one keeps the one its body-mates predict.
+    def _twins(self, pts: FloatArray, assign: IntArray, m2: FloatArray | None) -> None:
+        """A marker that took a point next to a free one keeps the one its neighbours predict.
 
         The sim (and a real camera system) puts ghosts a few millimetres from a marker; at 30 Hz
         neither the motion model nor Eq. 5 with a sliding ``D`` tells the two apart reliably (see
-        ``docs/labeler.md``). The marker's body-mates measured in this frame and the last one
+        ``docs/labeler.md``). The marker's neighbours measured in this frame and the last one
         say where it is now: their last-frame shape with the marker, fitted to this frame
         (Kabsch), moved only by 1/30 s of non-rigid motion. A marker with a free point within
-        ``twin_mm`` of its own, three or more such mates, and a free point at least
-        ``twin_margin_mm`` closer to that estimate than its own and within ``twin_fit_mm``,
-        takes it (in place on ``assign``; each free point goes to one marker, the largest gain
-        first).
+        ``twin_mm`` of its own takes it (in place on ``assign``; each free point goes to one
+        marker, the largest gain first) when either
+
+        - three or more of its body-mates put the free point at least ``twin_margin_mm`` closer
+          than its own, and within ``twin_fit_mm``; or
+        - its filter predicts the free point better (``m²``), and its near-rigid neighbours put
+          it closer: three or more of the body-mates and the ``twin_near_max`` markers of its
+          subject whose training deviation ``A`` to it is lowest, up to ``twin_near_sd_mm``.
+          The two tests fail in different cases (a body of three markers, a heel that flexes),
+          and a ghost rarely fools both.
         """
         p = self.params
         prev = self._prev_pos
@@ -727,28 +742,57 @@ class OnlineLabeler:
         d = np.linalg.norm(pts[assign[rows]][:, None, :] - pts[cols][None], axis=2)
         near = d <= p.twin_mm
         keep = near.any(axis=1)
-        rows, d, near = rows[keep], d[keep], near[keep]
+        rows, near = rows[keep], near[keep]
         if rows.size == 0:
             return
-        mates = self._mates[rows]  # (R, W)
-        slot = np.maximum(mates, 0)
-        w = (mates >= 0) & has[slot] & np.all(np.isfinite(prev[slot]), axis=2)
-        ok = w.sum(axis=1) >= 3
-        if not ok.any():
-            return
-        rows, d, near, slot, w = rows[ok], d[ok], near[ok], slot[ok], w[ok]
-        src = np.where(w[:, :, None], prev[slot], 0.0)
-        dst = np.where(w[:, :, None], pts[np.maximum(assign[slot], 0)], 0.0)
-        rot, t = kabsch(src, dst, w.astype(np.float64))
-        est = np.einsum("rij,rj->ri", rot, prev[rows]) + t  # where the body-mates put it
-        e_own = np.linalg.norm(pts[assign[rows]] - est, axis=1)
-        e_free = np.where(near, np.linalg.norm(pts[cols][None] - est[:, None], axis=2), np.inf)
+        own = assign[rows]
+
+        def estimate(mates: IntArray) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+            """Where ``mates`` ``(R, W)`` (-1 padding) put each row's marker, and where they can."""
+            slot = np.maximum(mates, 0)
+            w = (mates >= 0) & has[slot] & np.all(np.isfinite(prev[slot]), axis=2)
+            src = np.where(w[:, :, None], prev[slot], 0.0)
+            dst = np.where(w[:, :, None], pts[np.maximum(assign[slot], 0)], 0.0)
+            rot, t = kabsch(src, dst, w.astype(np.float64))
+            return np.einsum("rij,rj->ri", rot, prev[rows]) + t, w.sum(axis=1) >= 3
+
+        def errors(est: FloatArray) -> tuple[FloatArray, FloatArray]:
+            e_own = np.linalg.norm(pts[own] - est, axis=1)
+            e_free = np.where(near, np.linalg.norm(pts[cols][None] - est[:, None], axis=2), np.inf)
+            return e_own, e_free
+
+        # 1. the body-mates alone, by a margin
+        body = self._mates[rows]
+        est, ok = estimate(body)
+        e_own, e_free = errors(est)
+        e_free[~ok] = np.inf
         best = np.argmin(e_free, axis=1)
         e_best = e_free[np.arange(rows.size), best]
         take = (e_best + p.twin_margin_mm < e_own) & (e_best <= p.twin_fit_mm)
+        gain = np.where(take, e_own - e_best, 0.0)
+        if m2 is not None and p.twin_near_max > 0:
+            # 2. the filter and the near-rigid neighbours agree (body-mates included)
+            sd = np.where(np.isfinite(self._pair_sd[rows]), self._pair_sd[rows], np.inf)
+            sd[np.arange(rows.size), rows] = np.inf
+            w_near = min(p.twin_near_max, sd.shape[1])
+            nearest = np.argsort(sd, axis=1, kind="stable")[:, :w_near]
+            close = np.take_along_axis(sd, nearest, axis=1) <= p.twin_near_sd_mm
+            mates = np.sort(np.concatenate([body, np.where(close, nearest, -1)], axis=1), axis=1)
+            mates[:, 1:][mates[:, 1:] == mates[:, :-1]] = -1  # each neighbour once
+            est_x, ok_x = estimate(mates)
+            x_own, x_free = errors(est_x)
+            m_own = m2[rows, own]
+            m_free = np.where(near, m2[rows][:, cols], np.inf)
+            agree = near & (m_free < m_own[:, None]) & (x_free < x_own[:, None]) & ok_x[:, None]
+            x_free = np.where(agree, x_free, np.inf)
+            x_best = np.argmin(x_free, axis=1)
+            also = ~take & agree.any(axis=1)
+            best = np.where(also, x_best, best)
+            gain = np.where(also, x_own - x_free[np.arange(rows.size), x_best], gain)
+            take |= also
         if not take.any():
             return
-        r, c, gain = rows[take], cols[best[take]], (e_own - e_best)[take]
+        r, c, gain = rows[take], cols[best[take]], gain[take]
         order = np.argsort(-gain, kind="stable")
         r, c = r[order], c[order]
         _, first = np.unique(c, return_index=True)  # a free point goes to one marker
@@ -1648,7 +1692,7 @@ class OnlineLabeler:
             if p.unswap_joint and self._frame % self._frames(p.unswap_joint_every_s) == 0:
                 self._unswap_joint(pts, assign)
         if p.twin_mm > 0:
-            self._twins(pts, assign)
+            self._twins(pts, assign, m2 if k > 0 else None)
         measured = assign >= 0
 
         # 3. recovery of markers left without a point
