@@ -18,7 +18,7 @@ from mocaplabel.core.model import (
     instance_name,
 )
 from mocaplabel.core.online import train_bodies
-from mocaplabel.core.structure import ClusterParams, pair_distance_stats
+from mocaplabel.core.structure import ClusterParams, pair_distance_stats, pair_distances
 from mocaplabel.errors import InputError, ModelError, TrainingError
 from mocaplabel.sim.synthetic import synthetic_subject
 
@@ -44,6 +44,25 @@ def test_fit_matches_the_online_labelers_clustering() -> None:
     assert model.markers == rec.marker_names
     assert model.labels[0] == f"Ada:{rec.marker_names[0]}"
     assert model.source == "ada.c3d" and model.frames == (0, 900) and model.rate == 120.0
+
+
+def test_training_from_distances_computed_once_gives_the_same_result() -> None:
+    """The bodies from precomputed pair distances are those from the positions, and the model's
+    distance ranges are each pair's smallest and largest distance over the frames (gaps left
+    out), computed from the same distances."""
+    rec = synthetic_subject("Ada", "mix", n_frames=900, seed=1)
+    pos = rec.positions.copy()
+    pos[100:300, 3] = np.nan  # a gap
+    dist = pair_distances(pos)
+    subject = np.zeros(45, dtype=np.intp)
+    direct, _ = train_bodies(pos, subject, ClusterParams(), min_frames=10)
+    shared, _ = train_bodies(pos, subject, ClusterParams(), min_frames=10, distances=dist)
+    assert [b.tolist() for b in direct] == [b.tolist() for b in shared]
+    model = fit_subject_model(pos, rec.marker_names, "Ada", rec.rate)
+    d = np.linalg.norm(pos[:, :, None] - pos[:, None], axis=3)
+    np.testing.assert_allclose(model.dist_min, np.nan_to_num(np.nanmin(d, axis=0)), atol=1e-9)
+    np.testing.assert_allclose(model.dist_max, np.nan_to_num(np.nanmax(d, axis=0)), atol=1e-9)
+    assert np.all(np.isfinite(model.dist_min)) and model.dist_min[3, 4] > 0
 
 
 def test_fit_records_ranges_noise_template_and_shapes() -> None:

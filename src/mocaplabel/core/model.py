@@ -25,7 +25,7 @@ import numpy.typing as npt
 
 from mocaplabel.core.motion import learn_process_noise
 from mocaplabel.core.online import train_bodies
-from mocaplabel.core.structure import ClusterParams, pair_distance_stats
+from mocaplabel.core.structure import ClusterParams, pair_distances, pair_stats_from_distances
 from mocaplabel.errors import InputError, ModelError
 
 FloatArray = npt.NDArray[np.float64]
@@ -451,8 +451,11 @@ def _int_array(value: Any, what: str) -> IntArray:
 # ---------------------------------------------------------------------- training -------------
 def _pair_cost(frames: FloatArray, mean: FloatArray, sd: FloatArray) -> FloatArray:
     """Per frame, mean squared normalised deviation of visible pairs from ``D`` (low = typical)."""
-    diff = frames[:, :, None, :] - frames[:, None, :, :]
-    dist = np.sqrt((diff**2).sum(axis=3))
+    return _pair_cost_of(pair_distances(frames), mean, sd)
+
+
+def _pair_cost_of(dist: FloatArray, mean: FloatArray, sd: FloatArray) -> FloatArray:
+    """:func:`_pair_cost` from the frames' ``(T, M, M)`` pair distances."""
     z = (dist - mean[None]) / np.maximum(np.nan_to_num(sd, nan=1.0), 1.0)[None]
     ok = np.isfinite(z)
     n = ok.sum(axis=(1, 2))
@@ -460,16 +463,12 @@ def _pair_cost(frames: FloatArray, mean: FloatArray, sd: FloatArray) -> FloatArr
     return np.where(n > 0, tot / np.maximum(n, 1), np.inf)
 
 
-def _pair_range(frames: FloatArray, chunk: int = 256) -> tuple[FloatArray, FloatArray]:
-    """Smallest and largest distance of every pair over ``(T, M, 3)`` (NaN where never seen)."""
-    m = frames.shape[1]
-    lo = np.full((m, m), np.inf)
-    hi = np.full((m, m), -np.inf)
-    for start in range(0, frames.shape[0], chunk):
-        f = frames[start : start + chunk]
-        dist = np.sqrt(((f[:, :, None, :] - f[:, None, :, :]) ** 2).sum(axis=3))
-        lo = np.fmin(lo, np.nanmin(np.where(np.isfinite(dist), dist, np.inf), axis=0))
-        hi = np.fmax(hi, np.nanmax(np.where(np.isfinite(dist), dist, -np.inf), axis=0))
+def _pair_range(dist: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Smallest and largest distance of every pair over ``(T, M, M)`` pair distances (NaN where
+    never seen)."""
+    seen = np.isfinite(dist)
+    lo = np.where(seen, dist, np.inf).min(axis=0)
+    hi = np.where(seen, dist, -np.inf).max(axis=0)
     lo[~np.isfinite(lo)] = np.nan
     hi[~np.isfinite(hi)] = np.nan
     np.fill_diagonal(lo, 0.0)
@@ -515,16 +514,17 @@ def fit_subject_model(
     sample = pos[::step]
     seen = np.all(np.isfinite(sample), axis=2)
     min_frames = min(params.min_frames, max(3, sample.shape[0] // 5))
+    dist = pair_distances(sample)  # once: the stats, the bodies, the ranges and the template
     bodies, _ = train_bodies(
-        sample, np.zeros(m, dtype=np.intp), params.cluster, min_frames=min_frames
+        sample, np.zeros(m, dtype=np.intp), params.cluster, min_frames=min_frames, distances=dist
     )
     if not bodies:
         raise TrainingError(f"no marker of {name!r} was seen in {min_frames} or more frames")
-    mean, sd, count = pair_distance_stats(sample)
+    mean, sd, count = pair_stats_from_distances(dist)
     count = count * step if step > 1 else count
     np.fill_diagonal(mean, 0.0)
     np.fill_diagonal(sd, 0.0)
-    dmin, dmax = _pair_range(sample)
+    dmin, dmax = _pair_range(dist)
     mean = 0.5 * (mean + mean.T)
     sd = 0.5 * (sd + sd.T)
     q = learn_process_noise(
@@ -534,7 +534,7 @@ def fit_subject_model(
     # Template pose: among the frames that see most markers, the one closest to D.
     n_seen = seen.sum(axis=1)
     top = np.argsort(-n_seen, kind="stable")[: params.template_candidates]
-    cost = _pair_cost(sample[top], mean, sd)
+    cost = _pair_cost_of(dist[top], mean, sd)
     best = int(top[int(np.argmin(cost))])
     template = sample[best].copy()
     template -= np.nanmean(template, axis=0)

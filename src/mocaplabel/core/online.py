@@ -41,6 +41,7 @@ from mocaplabel.core.structure import (
     TrainingReport,
     cluster_rigid_bodies,
     pair_distance_stats,
+    pair_stats_from_distances,
     validate_bodies,
 )
 from mocaplabel.core.types import (
@@ -1782,12 +1783,15 @@ def train_bodies(
     params: ClusterParams | None = None,
     *,
     min_frames: int = 3,
+    distances: FloatArray | None = None,
 ) -> tuple[list[IntArray], IntArray]:
     """Rigid bodies of every subject from labeled frames that may have gaps (Eq. 1-2, clustering).
 
     ``window`` is ``(T, M, 3)``, ``subject_of`` ``(M,)`` the subject index of each marker.
     Markers seen in fewer than ``min_frames`` frames are left out and returned as untracked.
-    Returns the bodies (global marker indices) and the untracked marker indices.
+    ``distances``: the window's ``(T, M, M)`` pair distances if the caller has them already
+    (:func:`~mocaplabel.core.structure.pair_distances`). Returns the bodies (global marker
+    indices) and the untracked marker indices.
     """
     params = params or ClusterParams()
     bodies: list[IntArray] = []
@@ -1799,7 +1803,10 @@ def train_bodies(
         untracked.append(np.setdiff1d(idx, known))
         if known.size == 0:
             continue
-        mean, sd, count = pair_distance_stats(window[:, known])
+        if distances is None:
+            mean, sd, count = pair_distance_stats(window[:, known])
+        else:
+            mean, sd, count = pair_stats_from_distances(distances[:, known][:, :, known])
         for body in cluster_rigid_bodies(sd, count, params, mean):
             bodies.append(known[body])
     missing = np.concatenate(untracked) if untracked else np.zeros(0, dtype=np.intp)

@@ -27,10 +27,25 @@ def pair_distance_stats(positions: FloatArray) -> tuple[FloatArray, FloatArray, 
     ``positions`` is ``(T, M, 3)`` with NaN gaps; a pair counts in the frames where both markers
     are present. Pairs never seen together get NaN.
     """
+    return pair_stats_from_distances(pair_distances(positions))
+
+
+def pair_distances(positions: FloatArray) -> FloatArray:
+    """``(T, M, M)`` distance of every marker pair in every frame (NaN where either is missing).
+
+    Computed once, it serves :func:`pair_stats_from_distances` and the other per-pair reductions
+    of a training (ranges, the template's cost) without building the ``(T, M, M, 3)``
+    differences again.
+    """
     if positions.ndim != 3 or positions.shape[2] != 3:
         raise InputError(f"positions must be (T, M, 3), got {positions.shape}")
     diff = positions[:, :, None, :] - positions[:, None, :, :]
-    dist = np.sqrt((diff**2).sum(axis=3))  # ||M_i^τ - M_j^τ||, NaN where either is missing
+    dist: FloatArray = np.sqrt((diff**2).sum(axis=3))  # ||M_i^τ - M_j^τ||
+    return dist
+
+
+def pair_stats_from_distances(dist: FloatArray) -> tuple[FloatArray, FloatArray, IntArray]:
+    """:func:`pair_distance_stats` from the ``(T, M, M)`` distances of :func:`pair_distances`."""
     seen = np.isfinite(dist)
     count = seen.sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
