@@ -47,16 +47,20 @@ def test_fit_matches_the_online_labelers_clustering() -> None:
 
 
 def test_training_from_distances_computed_once_gives_the_same_result() -> None:
-    """The bodies from precomputed pair distances are those from the positions, and the model's
-    distance ranges are each pair's smallest and largest distance over the frames (gaps left
-    out), computed from the same distances."""
+    """The bodies from precomputed pair distances are those from the positions (with a marker
+    seen too rarely to train, so the distances are taken for a subset of the markers), and the
+    model's distance ranges are each pair's smallest and largest distance over the frames (gaps
+    left out), computed from the same distances."""
     rec = synthetic_subject("Ada", "mix", n_frames=900, seed=1)
     pos = rec.positions.copy()
     pos[100:300, 3] = np.nan  # a gap
-    dist = pair_distances(pos)
+    rare = pos.copy()
+    rare[5:, 7] = np.nan  # marker 7 seen in 5 frames only: left out of training
+    dist = pair_distances(rare)
     subject = np.zeros(45, dtype=np.intp)
-    direct, _ = train_bodies(pos, subject, ClusterParams(), min_frames=10)
-    shared, _ = train_bodies(pos, subject, ClusterParams(), min_frames=10, distances=dist)
+    direct, untracked = train_bodies(rare, subject, ClusterParams(), min_frames=10)
+    shared, _ = train_bodies(rare, subject, ClusterParams(), min_frames=10, distances=dist)
+    assert untracked.tolist() == [7]
     assert [b.tolist() for b in direct] == [b.tolist() for b in shared]
     model = fit_subject_model(pos, rec.marker_names, "Ada", rec.rate)
     d = np.linalg.norm(pos[:, :, None] - pos[:, None], axis=3)
