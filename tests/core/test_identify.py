@@ -136,6 +136,62 @@ def test_mirrored_subject_is_rejected() -> None:
         assert not found.found
 
 
+def test_a_leg_on_the_other_legs_points_is_taken_back() -> None:
+    """A hypothesis with the right lower leg's markers on the left one's points: the right
+    foot's rigid cluster fits the template far better mirrored, so the bodies holding its
+    markers lose their score and the markers only they hold give their points back; the rest
+    of the hypothesis stands. Placed right, or with ``mirror_veto_mm`` = 0, nothing changes."""
+    from mocaplabel.core.identify import _unflip
+
+    model = ada()
+    p = IdentifyParams()
+    names = list(model.markers)
+    leg = ("KNE", "SHN", "TIB", "ANK", "HEE", "TOE", "MT5")
+    right = [names.index("R" + n) for n in leg]
+    left = [names.index("L" + n) for n in leg]
+    foot = [names.index(n) for n in ("RANK", "RHEE", "RTOE", "RMT5")]
+    n_b = len(model.bodies)
+    for t in (100, 500):
+        pos = ada_recording()[t].copy()
+        assign = np.arange(model.n_markers)
+        score = np.ones(n_b)
+        _unflip(model, assign, score, pos, model.n_markers, p)
+        assert np.array_equal(assign, np.arange(model.n_markers)) and np.all(score == 1.0)
+        pos[right] = pos[left]
+        pos[left] = np.nan
+        assign[right] = assign[left]
+        assign[left] = -1
+        for q, changed in ((p, True), (dataclasses.replace(p, mirror_veto_mm=0.0), False)):
+            a, sc, ps = assign.copy(), score.copy(), pos.copy()
+            _unflip(model, a, sc, ps, model.n_markers, q)
+            assert np.all(a[foot] == -1) == changed
+            assert np.all(np.isnan(ps[foot])) == changed
+            holds = np.array([bool(set(b) & set(foot)) for b in model.bodies])
+            assert np.all(sc[holds] == 0.0) == changed
+            assert np.all(sc[~holds] == 1.0)
+            assert np.array_equal(a[: min(left)], assign[: min(left)])  # head to hips stand
+
+
+def test_cmu_hdm05_kneeling_leg_is_not_taken_mirrored() -> None:
+    """CMU/HDM05 at 30 Hz, frame 156: male kneels on his right knee with his feet close. The
+    best-scoring hypothesis put his right foot on his left foot's points (every foot body is a
+    triangle, its own mirror image); the foot group's mirror veto refuses it. Every marker of
+    his legs that is found gets its own point."""
+    from mocaplabel.sim.presets import named_scene
+
+    data = require_shared()
+    models = scene_models(named_scene("cmu-hdm05", data))
+    scene = named_scene("cmu-hdm05", data, downsample=4)
+    k = scene.subjects.index("male")
+    offset = int(np.flatnonzero(scene.marker_subject == k)[0])
+    truth = scene.frame_truth(156)
+    legs = [i for i, n in enumerate(models[k].markers) if n[1:] in ("KNE", "ANK", "HEE", "TOE")]
+    found = identify(models, scene.frame(156)).subjects[k]
+    taken = found.assign[legs]
+    assert np.count_nonzero(taken >= 0) >= 4
+    assert np.all(truth[taken[taken >= 0]] == offset + np.array(legs)[taken >= 0])
+
+
 def test_two_instances_of_one_model() -> None:
     """--count 2: one model, two people wearing the marker set; both found, points disjoint."""
     model = ada()
@@ -325,6 +381,12 @@ def test_bad_arguments() -> None:
         identify([model], np.zeros((4, 3)), wanted=[np.ones(3, dtype=bool)])
     with pytest.raises(InputError, match="known"):
         identify([model], np.zeros((4, 3)), known=[])
+    with pytest.raises(InputError, match="one entry per model"):
+        identify([model], np.zeros((4, 3)), trained_bodies=[])
+    with pytest.raises(InputError, match=r"trained_bodies\[0\]"):
+        identify([model], np.zeros((4, 3)), trained_bodies=[len(model.bodies) + 1])
+    with pytest.raises(InputError, match="mirror_veto_mm"):
+        IdentifyParams(mirror_veto_mm=-1.0)
     with pytest.raises(InputError):
         IdentifyParams(tol_mm=0.0)
     with pytest.raises(InputError, match="retry_seeds"):

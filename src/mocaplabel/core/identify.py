@@ -88,7 +88,10 @@ class IdentifyParams:
     accepted body match; ``min_subject_score``: smallest subject score (mean ``C`` over its
     bodies) of an accepted subject; ``min_bodies``: fewest bodies of an accepted subject
     (without ``known`` markers). ``mirror_margin_mm``: a match is mirrored when its proper fit's
-    RMS exceeds the improper one's by this much. ``fill_sd_mm``, ``fill_min_mates``: a marker
+    RMS exceeds the improper one's by this much. ``mirror_fit_mm``, ``mirror_veto_mm``: a
+    rigid cluster of 4+ markers placed in full that fits the template mirrored within
+    ``mirror_fit_mm`` and as it is at least ``mirror_veto_mm`` worse is taken back from its
+    hypothesis (0 disables; see :func:`_unflip`). ``fill_sd_mm``, ``fill_min_mates``: a marker
     of a found subject left without a point (its bodies could not be matched, e.g. a body-mate
     was occluded) takes the free point that fits its distances to at least ``fill_min_mates``
     placed markers whose ``A`` to it is at most ``fill_sd_mm`` (0 mates disables). A subject
@@ -141,6 +144,8 @@ class IdentifyParams:
     min_subject_score: float = 0.15
     min_bodies: int = 2
     mirror_margin_mm: float = 3.0
+    mirror_fit_mm: float = 8.0
+    mirror_veto_mm: float = 12.0
     fill_sd_mm: float = 15.0
     link_sd_mm: float = 15.0
     link_mm: float = 20.0
@@ -166,6 +171,9 @@ class IdentifyParams:
             "score_sd_floor_mm",
             "cross_margin_mm",
             "cross_margin_frac",
+            "mirror_margin_mm",
+            "mirror_fit_mm",
+            "mirror_veto_mm",
         ):
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name} must be non-negative, got {getattr(self, name)!r}")
@@ -785,6 +793,7 @@ def _grow(
     known_pos: FloatArray,
     p: IdentifyParams,
     beat: float = -np.inf,
+    trained: int | None = None,
 ) -> _Hyp | None:
     """Grow one hypothesis from the seed body match (or the known markers) over the skeleton.
 
@@ -893,6 +902,7 @@ def _grow(
         pos[mk] = g.pts[pt]
         owner[pt] = mk
         is_placed[mk] = True
+    _unflip(model, assign, body_score, pos, g.n_real, p, trained)
     score = float(body_score[consider].sum() / n_consider)
     if _mirror_vote(model, pos, p) > 0:
         score = 0.0
@@ -933,6 +943,7 @@ def _grow_many(
     seeds: list[tuple[int, int]],
     p: IdentifyParams,
     beat: float = -np.inf,
+    trained: int | None = None,
 ) -> list[_Hyp | None]:
     """:func:`_grow` from several seeds at once (no known markers), in lockstep.
 
@@ -1084,6 +1095,7 @@ def _grow_many(
         if not alive[h]:
             out.append(None)
             continue
+        _unflip(model, assign[h], body_score[h], pos[h], g.n_real, p, trained)
         score = float(body_score[h, consider].sum() / n_consider)
         if _mirror_vote(model, pos[h], p) > 0:
             score = 0.0
@@ -1179,6 +1191,88 @@ def _chirality_groups(model: SubjectModel) -> tuple[FloatArray, IntArray]:
         _GROUPS.clear()
     _GROUPS[id(model.mean)] = (model, shapes, idx)
     return shapes, idx
+
+
+def _rigid_clusters(model: SubjectModel, trained: int | None) -> tuple[FloatArray, IntArray]:
+    """The model's rigid clusters of 4+ markers with a known template position, padded.
+
+    A cluster is a body of 4+ markers, or two bodies sharing two markers (two triangles on a
+    foot: ankle-heel-fifth metatarsal and heel-toe-fifth metatarsal), with no other marker
+    added: unlike the chirality groups, nothing that only happened to stay near the body in
+    training. Only the first ``trained`` bodies count (None: all): the hubless bodies added for
+    matching (:func:`_matching_model`) are as rigid as their hub's bodies, but no more (both
+    shoulders and upper arms of a synthetic subject: a shape that turns over as the arms
+    rise). Returns template shapes ``(C, W, 3)`` and marker indices ``(C, W)`` (-1 padding).
+    """
+    n_bodies = len(model.bodies) if trained is None else trained
+
+    def make() -> tuple[FloatArray, IntArray]:
+        known = np.all(np.isfinite(model.template), axis=1)
+        sets: list[tuple[int, ...]] = []
+        bodies = [frozenset(b) for b in model.bodies[:n_bodies]]
+        cands = [b for b in bodies if len(b) >= 4]
+        for i, a in enumerate(bodies):
+            cands += [a | b for b in bodies[i + 1 :] if len(a & b) >= 2 and len(a | b) >= 4]
+        for c in cands:
+            key = tuple(sorted(i for i in c if known[i]))
+            if len(key) >= 4 and key not in sets:
+                sets.append(key)
+        width = max((len(x) for x in sets), default=4)
+        idx = np.full((len(sets), width), -1, dtype=np.intp)
+        for k, grp in enumerate(sets):
+            idx[k, : len(grp)] = grp
+        shapes = np.where((idx >= 0)[:, :, None], model.template[np.maximum(idx, 0)], 0.0)
+        return shapes, idx
+
+    return _per_model(model, ("rigid_clusters", n_bodies), make)
+
+
+def _unflip(
+    model: SubjectModel,
+    assign: IntArray,
+    body_score: FloatArray,
+    pos: FloatArray,
+    n_real: int,
+    p: IdentifyParams,
+    trained: int | None = None,
+) -> None:
+    """Take back the bodies of a hypothesis that put a rigid cluster on a mirror image.
+
+    A rigid cluster (:func:`_rigid_clusters`) placed in full that fits the template pose
+    mirrored within ``mirror_fit_mm`` and as it is ``mirror_veto_mm`` worse is on the wrong
+    points: a leg taken on the other leg's (a foot is as chiral as a hand; its bodies are
+    triangles, each its own mirror image). Every body holding one of its markers loses its
+    score, and the real points of markers no scoring body holds are given back; ``assign``,
+    ``body_score`` and ``pos`` (``(M, 3)``, NaN unplaced) change in place. The rest of the
+    hypothesis stands: the chirality vote (:func:`_mirror_vote`) of the groups placed right
+    would outvote the cluster, and the whole subject is not lost for one foot.
+    """
+    if p.mirror_veto_mm <= 0:
+        return
+    shapes, idx = _rigid_clusters(model, trained)
+    if idx.shape[0] == 0:
+        return
+    slot = np.maximum(idx, 0)
+    full = np.all(np.all(np.isfinite(pos[slot]), axis=2) | (idx < 0), axis=1)
+    if not full.any():
+        return
+    w = (idx[full] >= 0).astype(np.float64)
+    proper, improper = _kabsch_rms(shapes[full], np.nan_to_num(pos[slot[full]]), w)
+    flip = (improper <= p.mirror_fit_mm) & (proper >= improper + p.mirror_veto_mm)
+    if not flip.any():
+        return
+    bad = np.zeros(model.n_markers, dtype=bool)
+    rows = idx[full][flip]
+    bad[rows[rows >= 0]] = True
+    held = np.zeros(model.n_markers, dtype=bool)
+    for b, body in enumerate(model.bodies):
+        if bad[list(body)].any():
+            body_score[b] = 0.0
+        elif body_score[b] > 0:
+            held[list(body)] = True
+    off = (assign >= 0) & (assign < n_real) & ~held
+    assign[off] = -1
+    pos[off] = np.nan
 
 
 def _mirror_vote(model: SubjectModel, pos: FloatArray, p: IdentifyParams) -> int:
@@ -1363,6 +1457,7 @@ def identify(
     exclude: BoolArray | None = None,
     wanted: Sequence[BoolArray | None] | None = None,
     known: Sequence[FloatArray | None] | None = None,
+    trained_bodies: Sequence[int] | None = None,
 ) -> Identification:
     """Find each model's markers among ``points`` with no labeled frame and no prediction.
 
@@ -1370,12 +1465,23 @@ def identify(
     already taken (e.g. labeled by the tracker). ``wanted``, per model, ``(M,)`` markers to look
     for (default all; only bodies containing a wanted marker are matched). ``known``, per model,
     ``(M, 3)`` positions of markers already tracked (NaN where unknown): they anchor the subject
-    (cross-body consistency) and fix their slots in bodies being matched. Returns one
+    (cross-body consistency) and fix their slots in bodies being matched. ``trained_bodies``,
+    per model, how many of its bodies are its own, the rest added for matching (default: all;
+    the relaxed pass looks again with the models :func:`_matching_model` extended). Returns one
     :class:`SubjectIdentification` per model, in order; no point is given to two markers.
     """
     p = params or IdentifyParams()
     given = models
     models = [_matching_model(m, p) for m in given]
+    # the models' own bodies, before the hubless ones
+    trained = [len(m.bodies) for m in given] if trained_bodies is None else list(trained_bodies)
+    if len(trained) != len(given):
+        raise InputError(
+            f"trained_bodies needs one entry per model ({len(given)}), got {len(trained)}"
+        )
+    for k, (n, m) in enumerate(zip(trained, given, strict=True)):
+        if not 0 <= n <= len(m.bodies):
+            raise InputError(f"trained_bodies[{k}] must be in [0, {len(m.bodies)}], got {n!r}")
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InputError(f"points must be (P, 3), got {pts.shape}")
@@ -1510,7 +1616,16 @@ def identify(
         if has_known or len(seeds) <= 1:
             for s in seeds:
                 h = _grow(
-                    g, models[k], all_bodies[k], all_matches[k], us, consider[k], s, kpos[k], p
+                    g,
+                    models[k],
+                    all_bodies[k],
+                    all_matches[k],
+                    us,
+                    consider[k],
+                    s,
+                    kpos[k],
+                    p,
+                    trained=trained[k],
                 )
                 if h is not None:
                     out.append(h)
@@ -1530,7 +1645,16 @@ def identify(
                 got[s] = h  # this seed's last hypothesis kept all its points
             elif i == 0:
                 got[s] = _grow(
-                    g, models[k], all_bodies[k], all_matches[k], us, consider[k], s, kpos[k], p
+                    g,
+                    models[k],
+                    all_bodies[k],
+                    all_matches[k],
+                    us,
+                    consider[k],
+                    s,
+                    kpos[k],
+                    p,
+                    trained=trained[k],
                 )
             else:
                 todo.append(s)
@@ -1542,7 +1666,7 @@ def identify(
         if todo:
             if k not in padded:
                 padded[k] = _padded(all_bodies[k], all_matches[k])
-            grown = _grow_many(g, models[k], padded[k], us, consider[k], todo, p, beat)
+            grown = _grow_many(g, models[k], padded[k], us, consider[k], todo, p, beat, trained[k])
             got.update(zip(todo, grown, strict=True))
         # an accepted but poor best (a motion unlike the training one, or a pose where the
         # best body matches lead the growth astray: male's feet swapped left for right at a
@@ -1562,7 +1686,9 @@ def identify(
             if todo:
                 if k not in padded:
                     padded[k] = _padded(all_bodies[k], all_matches[k])
-                grown = _grow_many(g, models[k], padded[k], us, consider[k], todo, p, beat)
+                grown = _grow_many(
+                    g, models[k], padded[k], us, consider[k], todo, p, beat, trained[k]
+                )
                 got.update(zip(todo, grown, strict=True))
             seeds = seeds + list(more)
         memo[k].update(got)
@@ -1651,6 +1777,7 @@ def identify(
                 exclude=ex | taken[:n_pts],
                 wanted=[missing],
                 known=[anchor],
+                trained_bodies=[trained[k]],
             ).subjects[0]
             new = more.assign >= 0
             if new.any():
