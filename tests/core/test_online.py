@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import numpy as np
 import pytest
@@ -143,6 +144,8 @@ def test_interface_errors() -> None:
         OnlineParams(twin_near_sd_mm=-1.0)
     with pytest.raises(InputError, match="twin_near_max"):
         OnlineParams(twin_near_max=-1)
+    with pytest.raises(InputError, match="twin_margin_frac"):
+        OnlineParams(twin_margin_frac=1.0)
 
 
 def test_empty_frames_do_not_break_tracking() -> None:
@@ -285,6 +288,36 @@ def test_the_filter_alone_does_not_move_a_marker_to_a_free_point() -> None:
     m2[m, ghost], m2[m, own] = m2[m, own], m2[m, ghost]
     lab._twins(with_ghost, wrong, m2)
     assert np.array_equal(wrong, right)
+
+
+def test_body_mates_that_miss_both_points_need_a_margin_in_proportion() -> None:
+    """The first twins test moves a marker to a free point its body-mates put closer than its
+    own by ``twin_margin_mm`` and by ``twin_margin_frac`` of its own point's error: here they put
+    its own point 13 mm away and a free one 10 mm away. A 3 mm gain clears the 2 mm margin, but
+    not a quarter of 13 mm: the marker keeps its point (with ``twin_margin_frac`` = 0 it moves)."""
+    from mocaplabel.core.recovery import kabsch
+
+    t = 70
+    scene, lab = _tracked_until(t)
+    pts, truth = scene.frame(t), scene.frame_truth(t)
+    right = np.full(len(scene.labels), -1)
+    right[truth[truth >= 0]] = np.flatnonzero(truth >= 0)
+    m = scene.labels.index(f"{scene.subjects[0]}:RWRA")
+    prev = lab._prev_pos
+    assert prev is not None
+    mates = lab._mates[m][lab._mates[m] >= 0]
+    assert mates.size >= 3
+    rot, shift = kabsch(prev[mates][None], pts[right[mates]][None], np.ones((1, mates.size)))
+    est = rot[0] @ prev[m] + shift[0]  # where the body-mates put the marker
+    moved = np.vstack([pts, est + np.array([0.0, 10.0, 0.0])])  # a free point 10 mm away
+    moved[right[m]] = est + np.array([13.0, 0.0, 0.0])  # its own point, 13 mm away
+    ghost = moved.shape[0] - 1
+    for frac, expect in ((0.25, right[m]), (0.0, ghost)):
+        lab.params = dataclasses.replace(lab.params, twin_margin_frac=frac)
+        held = right.copy()
+        lab._twins(moved, held, None)
+        assert held[m] == expect
+        assert np.array_equal(np.delete(held, m), np.delete(right, m))
 
 
 def test_the_twins_step_runs_in_every_frame_unless_turned_off(

@@ -193,15 +193,17 @@ class OnlineParams:
     99.5 / 99.6 % in the two directions) and the largest cause of lasting swaps on every scene
     (CMU/HDM05, mean of three seeds at 120 / 60 / 30 Hz: 98.30 / 98.47 / 95.59 → 99.55 / 98.92 /
     96.53 %).
-    ``twin_mm``, ``twin_margin_mm``, ``twin_fit_mm``: a measured marker with a free point within
-    ``twin_mm`` of its own takes that point when it lies at least ``twin_margin_mm`` closer to
-    where the marker's body-mates put it (their last-frame shape fitted to this frame, Kabsch)
-    and within ``twin_fit_mm`` of it (0 disables; see :meth:`OnlineLabeler._twins`); or when
+    ``twin_mm``, ``twin_margin_mm``, ``twin_margin_frac``, ``twin_fit_mm``: a measured marker
+    with a free point within ``twin_mm`` of its own takes that point when it lies closer to
+    where the marker's body-mates put it (their last-frame shape fitted to this frame, Kabsch),
+    by at least ``twin_margin_mm`` and ``twin_margin_frac`` of its own point's distance (mates
+    that miss both points by 10 mm do not tell them apart by 2), and within ``twin_fit_mm`` of
+    it (0 disables; see :meth:`OnlineLabeler._twins`); or when
     its filter predicts the free point better and its near-rigid neighbours (the body-mates and
     up to ``twin_near_max`` markers of its subject whose training ``A`` to it is at most
     ``twin_near_sd_mm``) put it closer (``twin_near_max`` = 0 disables this second test). Ghosts
-    labeled, CMU/HDM05 at 30 Hz, first-frame start, seeds 0-2: 1.93 → 1.40 %; see
-    ``docs/labeler.md``.
+    labeled, CMU/HDM05 at 30 Hz, first-frame start, seeds 0-2: 1.93 → 1.40 % (→ 1.27 % with
+    ``twin_margin_frac``); see ``docs/labeler.md``.
     ``candidates_skipped``, ``skipped_from``: a frame that comes ``skipped_from`` or more
     frames after the last one labeled (a realtime server skipped the frames in between: the
     labeler fell behind) keeps ``candidates_skipped`` candidates per marker, not
@@ -296,6 +298,7 @@ class OnlineParams:
     window_hubless: bool = False
     twin_mm: float = 20.0
     twin_margin_mm: float = 2.0
+    twin_margin_frac: float = 0.25
     twin_fit_mm: float = 12.0
     twin_near_max: int = 8
     twin_near_sd_mm: float = 6.0
@@ -329,6 +332,8 @@ class OnlineParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise InputError(f"{name} must be a finite number of mm >= 0, got {value!r}")
+        if not (math.isfinite(self.twin_margin_frac) and 0 <= self.twin_margin_frac < 1):
+            raise InputError(f"twin_margin_frac must be in [0, 1), got {self.twin_margin_frac!r}")
         if self.twin_near_max < 0:
             raise InputError(f"twin_near_max must be >= 0, got {self.twin_near_max}")
         if self.candidates_skipped < 1 or self.skipped_from < 2:
@@ -723,8 +728,9 @@ class OnlineLabeler:
         ``twin_mm`` of its own takes it (in place on ``assign``; each free point goes to one
         marker, the largest gain first) when either
 
-        - three or more of its body-mates put the free point at least ``twin_margin_mm`` closer
-          than its own, and within ``twin_fit_mm``; or
+        - three or more of its body-mates put the free point closer than its own, by
+          ``twin_margin_mm`` and by ``twin_margin_frac`` of the own point's error, and within
+          ``twin_fit_mm``; or
         - its filter predicts the free point better (``m²``), and its near-rigid neighbours put
           it closer: three or more of the body-mates and the ``twin_near_max`` markers of its
           subject whose training deviation ``A`` to it is lowest, up to ``twin_near_sd_mm``.
@@ -762,14 +768,16 @@ class OnlineLabeler:
             e_free = np.where(near, np.linalg.norm(pts[cols][None] - est[:, None], axis=2), np.inf)
             return e_own, e_free
 
-        # 1. the body-mates alone, by a margin
+        # 1. the body-mates alone, by a margin (relative too: an estimate that misses both
+        # points by 10 mm does not tell them apart by 2)
         body = self._mates[rows]
         est, ok = estimate(body)
         e_own, e_free = errors(est)
         e_free[~ok] = np.inf
         best = np.argmin(e_free, axis=1)
         e_best = e_free[np.arange(rows.size), best]
-        take = (e_best + p.twin_margin_mm < e_own) & (e_best <= p.twin_fit_mm)
+        margin = np.maximum(p.twin_margin_mm, p.twin_margin_frac * e_own)
+        take = (e_best + margin < e_own) & (e_best <= p.twin_fit_mm)
         gain = np.where(take, e_own - e_best, 0.0)
         if m2 is not None and p.twin_near_max > 0:
             # 2. the filter and the near-rigid neighbours agree (body-mates included)
