@@ -7,7 +7,8 @@ is absent), models trained by :func:`mocaplabel.eval.run.models_from_truth` or, 
 - ``cold start``: the ``cmu-hdm05`` scene at 120, 60 and 30 Hz; the labeler is started from the
   models at ``STARTS`` frames spread over the scene, and for each subject we count the frames
   until at least 90 % of its visible markers carry their true label (``> LOOK`` frames = not
-  found). Reported: share found in the first frame and within 10 frames, worst case.
+  found). Reported: share found in the first frame and within 10 frames, worst case, and the
+  distribution (how many subject runs took each number of frames).
 - ``hidden 1 s``: at 120 Hz, every subject in turn loses all its points for 120 frames (at
   frames 300 and 700); frames after its return until 90 % of its visible markers are right again.
 - ``cross motion``: CMU subject 85, a model trained on one take (jump-twist or breakdance)
@@ -121,7 +122,14 @@ def cross_motion(train: Path, test: Path, n_frames: int) -> float:
 def _summary(frames: Sequence[int]) -> str:
     f = np.asarray(frames)
     worst = "not found" if f.max() > LOOK else f"{int(f.max())} frames"
-    return f"{f.size} | {100 * np.mean(f == 1):.0f} % | {100 * np.mean(f <= 10):.0f} % | {worst}"
+    value, count = np.unique(f, return_counts=True)
+    spread = ", ".join(
+        f"{'never' if v > LOOK else int(v)}: {int(c)}" for v, c in zip(value, count, strict=True)
+    )
+    return (
+        f"{f.size} | {100 * np.mean(f == 1):.0f} % | {100 * np.mean(f <= 10):.0f} % | {worst}"
+        f" | {spread}"
+    )
 
 
 def main() -> str:
@@ -134,8 +142,9 @@ def main() -> str:
     lines = [
         "subject models, no labeled frame (cmu-hdm05 scene, models trained on its truth)",
         "",
-        "| case | subject runs | right in frame 1 | within 10 frames | worst |",
-        "|---|---|---|---|---|",
+        "| case | subject runs | right in frame 1 | within 10 frames | worst "
+        "| frames until right: runs |",
+        "|---|---|---|---|---|---|",
     ]
     scene120 = named_scene("cmu-hdm05", DATA)
     models = models_from_truth(scene120)
