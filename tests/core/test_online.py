@@ -208,15 +208,19 @@ def test_repair_gives_a_marker_its_own_point_back_from_a_ghost() -> None:
     assert assign.tolist() == [0, 3, 2]
 
 
-def _tracked_until(t: int) -> tuple[Scene, OnlineLabeler]:
-    """One synthetic subject at 30 Hz, no ghosts or gaps, labeled up to frame ``t`` - 1."""
+def _tracked_until(t: int) -> tuple[Scene, OnlineLabeler, np.ndarray, np.ndarray]:
+    """One synthetic subject at 30 Hz, no ghosts or gaps, labeled up to frame ``t`` - 1; frame
+    ``t``'s points and, per marker, the index of its true point."""
     scene = synthetic_scene(1, n_frames=480, downsample=4, seed=2, ghost_rate=0.0,
                             occlusion_fraction=0.0)  # fmt: skip
     lab = OnlineLabeler()
     lab.start(scene.labels, scene.first_frame(), scene.rate)
     for k in range(1, t):
         lab.label(scene.frame(k))
-    return scene, lab
+    truth = scene.frame_truth(t)
+    right = np.full(len(scene.labels), -1)
+    right[truth[truth >= 0]] = np.flatnonzero(truth >= 0)
+    return scene, lab, scene.frame(t), right
 
 
 def _predicted_m2(lab: OnlineLabeler, pts: np.ndarray, rate: float) -> np.ndarray:
@@ -235,11 +239,7 @@ def test_a_marker_on_a_ghost_next_to_its_own_free_point_takes_its_point() -> Non
     two mates cannot place it, and without the filter's ``m²`` it is left alone. With it, its
     filter prefers its own point and its near-rigid neighbours (the body-mates and the markers
     of low training ``A`` to it) place it closer to its own point: it takes it back too."""
-    t = 70
-    scene, lab = _tracked_until(t)
-    pts, truth = scene.frame(t), scene.frame_truth(t)
-    right = np.full(len(scene.labels), -1)
-    right[truth[truth >= 0]] = np.flatnonzero(truth >= 0)
+    scene, lab, pts, right = _tracked_until(70)
     for name in ("LHEE", "RWRA", "T10", "LSHO"):
         m = scene.labels.index(f"{scene.subjects[0]}:{name}")
         own = int(right[m])
@@ -268,11 +268,7 @@ def test_the_filter_alone_does_not_move_a_marker_to_a_free_point() -> None:
     """The second twins test needs both the filter and the neighbours: a marker holding its own
     point keeps it when only its filter prefers a free point 7 mm away (``m²`` made up here),
     and takes the free point when the neighbours agree."""
-    t = 70
-    scene, lab = _tracked_until(t)
-    pts, truth = scene.frame(t), scene.frame_truth(t)
-    right = np.full(len(scene.labels), -1)
-    right[truth[truth >= 0]] = np.flatnonzero(truth >= 0)
+    scene, lab, pts, right = _tracked_until(70)
     m = scene.labels.index(f"{scene.subjects[0]}:LSHO")
     own = int(right[m])
     with_ghost = np.vstack([pts, pts[own] + np.array([4.0, -4.0, 4.0])])
@@ -297,11 +293,7 @@ def test_body_mates_that_miss_both_points_need_a_margin_in_proportion() -> None:
     not a quarter of 13 mm: the marker keeps its point (with ``twin_margin_frac`` = 0 it moves)."""
     from mocaplabel.core.recovery import kabsch
 
-    t = 70
-    scene, lab = _tracked_until(t)
-    pts, truth = scene.frame(t), scene.frame_truth(t)
-    right = np.full(len(scene.labels), -1)
-    right[truth[truth >= 0]] = np.flatnonzero(truth >= 0)
+    scene, lab, pts, right = _tracked_until(70)
     m = scene.labels.index(f"{scene.subjects[0]}:RWRA")
     prev = lab._prev_pos
     assert prev is not None
