@@ -1611,22 +1611,22 @@ def identify(
         def settled(h: _Hyp) -> bool:
             return h.score >= p.settled_score and bool(np.all(h.body_score[matchable] > 0))
 
+        def grow(s: tuple[int, int] | None) -> _Hyp | None:
+            return _grow(
+                g, models[k], all_bodies[k], all_matches[k], us, consider[k], s, kpos[k], p,
+                trained=trained[k],
+            )  # fmt: skip
+
+        def grow_many(todo: list[tuple[int, int]], beat: float) -> list[_Hyp | None]:
+            if k not in padded:
+                padded[k] = _padded(all_bodies[k], all_matches[k])
+            return _grow_many(g, models[k], padded[k], us, consider[k], todo, p, beat, trained[k])
+
         out: list[_Hyp] = []
         beat = -np.inf
         if has_known or len(seeds) <= 1:
             for s in seeds:
-                h = _grow(
-                    g,
-                    models[k],
-                    all_bodies[k],
-                    all_matches[k],
-                    us,
-                    consider[k],
-                    s,
-                    kpos[k],
-                    p,
-                    trained=trained[k],
-                )
+                h = grow(s)
                 if h is not None:
                     out.append(h)
             return out
@@ -1644,18 +1644,7 @@ def identify(
             if h is not None and not np.any(taken[h.points]):
                 got[s] = h  # this seed's last hypothesis kept all its points
             elif i == 0:
-                got[s] = _grow(
-                    g,
-                    models[k],
-                    all_bodies[k],
-                    all_matches[k],
-                    us,
-                    consider[k],
-                    s,
-                    kpos[k],
-                    p,
-                    trained=trained[k],
-                )
+                got[s] = grow(s)
             else:
                 todo.append(s)
         for h in got.values():
@@ -1664,10 +1653,7 @@ def identify(
         early = [h for h in got.values() if h is not None]
         todo = [s for s in todo if not any(holds(o, s) for o in early)]
         if todo:
-            if k not in padded:
-                padded[k] = _padded(all_bodies[k], all_matches[k])
-            grown = _grow_many(g, models[k], padded[k], us, consider[k], todo, p, beat, trained[k])
-            got.update(zip(todo, grown, strict=True))
+            got.update(zip(todo, grow_many(todo, beat), strict=True))
         # an accepted but poor best (a motion unlike the training one, or a pose where the
         # best body matches lead the growth astray: male's feet swapped left for right at a
         # cold start): more seeds, more chances
@@ -1684,12 +1670,7 @@ def identify(
                 else:
                     todo.append(s)
             if todo:
-                if k not in padded:
-                    padded[k] = _padded(all_bodies[k], all_matches[k])
-                grown = _grow_many(
-                    g, models[k], padded[k], us, consider[k], todo, p, beat, trained[k]
-                )
-                got.update(zip(todo, grown, strict=True))
+                got.update(zip(todo, grow_many(todo, beat), strict=True))
             seeds = seeds + list(more)
         memo[k].update(got)
         for s in seeds:
