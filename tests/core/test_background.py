@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from mocaplabel.core.background import IdentifyJob, LaggedIdentifier, follow_points
-from mocaplabel.core.identify import Identification
+from mocaplabel.core.identify import Identification, IdentifyParams
+from mocaplabel.core.model import SubjectModel
 from mocaplabel.core.online import OnlineLabeler, OnlineParams
 from mocaplabel.errors import InputError, MocapLabelError
 from mocaplabel.sim.presets import synthetic_scene
@@ -162,6 +163,9 @@ class FailingIdentifier:
     def __init__(self) -> None:
         self.sent = 0
 
+    def prepare(self, models: tuple[SubjectModel, ...], params: IdentifyParams | None) -> None:
+        pass
+
     def submit(self, job: IdentifyJob) -> None:
         self.sent += 1
 
@@ -194,6 +198,42 @@ def test_use_identifier_switches_where_jobs_go(scene: Scene) -> None:
     lab.start_models(scene_models(scene), scene.rate)
     acc, _ = label_run(lab, scene, range(1, 4))
     assert acc[0] > 0.95 and lagged.jobs == 0
+
+
+class PreparedIdentifier(LaggedIdentifier):
+    """A lagged identifier that records what it is asked to prepare and the jobs' models."""
+
+    def __init__(self, lag: int) -> None:
+        super().__init__(lag)
+        self.prepared: list[tuple[tuple[SubjectModel, ...], IdentifyParams | None]] = []
+        self.job_models: list[tuple[SubjectModel, ...]] = []
+
+    def prepare(self, models: tuple[SubjectModel, ...], params: IdentifyParams | None) -> None:
+        self.prepared.append((models, params))
+        super().prepare(models, params)
+
+    def submit(self, job: IdentifyJob) -> None:
+        self.job_models.append(job.models)
+        super().submit(job)
+
+
+def test_an_identifier_prepares_the_models_before_their_first_job(scene: Scene) -> None:
+    """start_models() hands the identifier the models (the very tuple its jobs will carry)
+    and the jobs' parameters before any frame; use_identifier() hands them to a new one."""
+    params = OnlineParams(identify=IdentifyParams(tol_mm=7.0))
+    first = PreparedIdentifier(2)
+    lab = OnlineLabeler(params, identifier=first)
+    lab.start_models(scene_models(scene), scene.rate)
+    assert len(first.prepared) == 1 and first.jobs == 0
+    models, id_params = first.prepared[0]
+    assert id_params is params.identify
+    label_run(lab, scene, range(1, 5))
+    assert first.job_models and all(m is models for m in first.job_models)
+    second = PreparedIdentifier(0)
+    lab.use_identifier(second)
+    assert len(second.prepared) == 1 and second.prepared[0][0] is models
+    acc, _ = label_run(lab, scene, range(5, 30))
+    assert np.mean(acc[5:]) > 0.99
 
 
 def test_background_parameters_are_checked() -> None:

@@ -12,7 +12,14 @@ import numpy.typing as npt
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mocaplabel.core.identify import Identification, IdentifyParams, identify, label_points
+from mocaplabel.core import identify as identify_module
+from mocaplabel.core.identify import (
+    Identification,
+    IdentifyParams,
+    identify,
+    label_points,
+    prepare,
+)
 from mocaplabel.core.model import SubjectModel, fit_subject_model
 from mocaplabel.errors import InputError
 from mocaplabel.io.recording import split_label
@@ -547,6 +554,71 @@ def test_settled_hypotheses_and_caches_do_not_change_results() -> None:
         for other in (again, fresh, slow):
             assert np.array_equal(other.assign, first.assign)
             assert other.score == pytest.approx(first.score)
+
+
+def test_prepare_builds_every_table_identify_uses() -> None:
+    """After prepare(models, params), identify() with those params builds no table of its own,
+    in the main pass or the relaxed one, and answers as it does without prepare()."""
+    x = ada_recording()[300].copy()
+    m = ada().markers.index("LELB")
+    out = x[m] - np.nanmean(x, axis=0)
+    x[m] += 15.0 * out / np.linalg.norm(out)  # found by the relaxed pass only (test above)
+    pts, where = shuffled(x, 5)
+    caches: list[dict[Any, Any]] = [
+        identify_module._PER_MODEL,
+        identify_module._LINKS,
+        identify_module._CHAIN,
+        identify_module._GROUPS,
+    ]
+    for params in (None, IdentifyParams(tol_mm=8.0, hubless_bodies=False)):
+        unprepared = SubjectModel.from_dict(ada().to_dict())  # arrays of its own: not cached
+        ref = identify([unprepared], pts, params=params).subjects[0]
+        model = SubjectModel.from_dict(ada().to_dict())
+        for c in caches:
+            c.clear()
+        prepare([model], params)
+        built = [len(c) for c in caches]
+        got = identify([model], pts, params=params).subjects[0]
+        assert [len(c) for c in caches] == built, f"params {params}"
+        assert np.array_equal(got.assign, ref.assign)
+        assert got.score == ref.score
+    assert got.assign[m] == where[m]
+
+
+def _greedy_growth_order(d: FloatArray, tol: FloatArray) -> list[int]:
+    """The growth order spelled out: the seed pair longest relative to its tolerance, then the
+    marker farthest from its nearest placed one, each the first maximum in body order."""
+    n = d.shape[0]
+    rel = np.where(np.eye(n, dtype=bool), -np.inf, d / tol)
+    i, j = np.unravel_index(int(np.argmax(rel)), rel.shape)
+    order = [int(i), int(j)]
+    rest = [k for k in range(n) if k not in order]
+    while rest:
+        spread = [float(np.min(d[k, order])) for k in rest]
+        order.append(rest.pop(int(np.argmax(spread))))
+    return order
+
+
+def test_growth_orders_of_all_bodies_at_once_are_each_bodys_greedy_order() -> None:
+    """Bodies of 3-8 markers padded together, with ties (whole-millimetre distances): each
+    body's order is its greedy order, and its padding slots come after it in place."""
+    rng = np.random.default_rng(4)
+    nb, w = 60, 8
+    size = rng.integers(3, w + 1, size=nb)
+    d = np.zeros((nb, w, w))
+    tol = np.full((nb, w, w), np.inf)
+    for b in range(nb):
+        n = int(size[b])
+        pos = rng.integers(0, 6, size=(n, 3)).astype(float) * 20.0
+        db = np.round(np.linalg.norm(pos[:, None] - pos[None], axis=2))
+        tb = rng.choice([4.0, 6.0], size=(n, n))
+        d[b, :n, :n] = db
+        tol[b, :n, :n] = np.minimum(tb, tb.T)
+    got = identify_module._growth_orders(d, tol, size)
+    for b in range(nb):
+        n = int(size[b])
+        assert got[b, :n].tolist() == _greedy_growth_order(d[b, :n, :n], tol[b, :n, :n])
+        assert got[b, n:].tolist() == list(range(n, w))
 
 
 def test_weak_subject_alone_gets_more_seeds() -> None:

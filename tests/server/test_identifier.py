@@ -83,6 +83,25 @@ def test_a_job_in_the_worker_gives_what_it_gives_in_process(three: Scene) -> Non
         assert tag == 2 and [s.name for s in got.subjects] == [m.name for m in flipped]
 
 
+def test_models_prepared_before_the_first_job_serve_it(three: Scene) -> None:
+    """prepare() sends the models at once (the worker builds their tables); the job that
+    follows names the same tuple and gives what it gives in process; a closed end refuses."""
+    models = tuple(models_from_truth(three))
+    pts = three.frame(7)
+    ident = ProcessIdentifier.start()
+    with ident:
+        ident.prepare(models, None)
+        assert ident.poll() is None  # nothing comes back for the models
+        ident.submit(job_for(models, pts, 3))
+        tag, got = wait_result(ident)
+        assert tag == 3
+        ref = job_for(models, pts, 3).run()
+        for a, b in zip(got.subjects, ref.subjects, strict=True):
+            np.testing.assert_array_equal(a.assign, b.assign)
+    with pytest.raises(WorkerError, match="closed"):
+        ident.prepare(models, None)
+
+
 def test_a_failing_job_is_reported_and_the_worker_goes_on(three: Scene) -> None:
     """A job identify() refuses comes back as WorkerError naming the error; the next job runs."""
     models = tuple(models_from_truth(three))

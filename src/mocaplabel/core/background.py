@@ -81,6 +81,11 @@ class Identifier(Protocol):
     from :meth:`poll` (the labeler then identifies in its own thread).
     """
 
+    def prepare(self, models: tuple[SubjectModel, ...], params: IdentifyParams | None) -> None:
+        """The models the next jobs will name (the same tuple object), and their parameters:
+        build their identification tables now (:func:`~mocaplabel.core.identify.prepare`), so
+        the first job does not pay for them. Must not wait either."""
+
     def submit(self, job: IdentifyJob) -> None: ...
 
     def poll(self) -> tuple[int, Identification] | None: ...
@@ -100,6 +105,11 @@ class LaggedIdentifier:
         self._queue: deque[tuple[int, int, Identification]] = deque()
         self._polls = 0
         self.jobs = 0  #: jobs run so far
+
+    def prepare(self, models: tuple[SubjectModel, ...], params: IdentifyParams | None) -> None:
+        from mocaplabel.core.identify import prepare
+
+        prepare(models, params)
 
     def submit(self, job: IdentifyJob) -> None:
         self._queue.append((self._polls + self.lag, job.tag, job.run()))

@@ -291,19 +291,6 @@ def _build_graph(
 
 
 # ---------------------------------------------------------------------- body matching --------
-def _growth_order(mean: FloatArray, tol: FloatArray) -> IntArray:
-    """Seed pair = the longest relative to its tolerance; then the best-spread marker next."""
-    n = mean.shape[0]
-    rel = np.where(np.eye(n, dtype=bool), -np.inf, mean / tol)
-    i, j = np.unravel_index(int(np.argmax(rel)), rel.shape)
-    order = [int(i), int(j)]
-    rest = [k for k in range(n) if k not in order]
-    while rest:
-        spread = [float(np.min(mean[k, order])) for k in rest]
-        order.append(rest.pop(int(np.argmax(spread))))
-    return np.array(order, dtype=np.intp)
-
-
 def _kabsch_rms(shape: FloatArray, pts: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Batched RMS of the best proper and improper fits of ``shape`` to each row of ``pts``.
 
@@ -381,57 +368,82 @@ class _BodyTables:
     radius: FloatArray
 
 
+def _growth_orders(d: FloatArray, tol: FloatArray, size: IntArray) -> IntArray:
+    """The order a body's markers are placed in, for every padded body: ``(B, W)``, padding
+    slots last.
+
+    ``d``, ``tol`` ``(B, W, W)`` in body order, ``size`` ``(B,)``. The seed pair is the
+    longest relative to its tolerance (``D / tol``); each next marker is the best spread, the
+    one farthest from its nearest placed marker. Every maximum is the first in body order.
+    """
+    nb, w, _ = d.shape
+    rows = np.arange(nb)
+    slot = np.arange(w)
+    valid = slot[None, :] < size[:, None]
+    pair = valid[:, :, None] & valid[:, None, :] & ~np.eye(w, dtype=bool)[None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(pair, d / tol, -np.inf)
+    i, j = np.divmod(np.argmax(rel.reshape(nb, -1), axis=1), w)
+    order = np.zeros((nb, w), dtype=np.intp)
+    order[:, 0], order[:, 1] = i, j
+    placed = np.zeros((nb, w), dtype=bool)
+    placed[rows, i] = placed[rows, j] = True
+    nearest = np.minimum(d[rows, i], d[rows, j])  # each marker's distance to the ordered set
+    for step in range(2, w):
+        k = np.argmax(np.where(valid & ~placed, nearest, -np.inf), axis=1)
+        order[:, step] = k
+        placed[rows, k] = True
+        nearest = np.minimum(nearest, d[rows, k])
+    return np.where(valid, order, slot[None, :])
+
+
 def _body_tables(model: SubjectModel, p: IdentifyParams) -> _BodyTables:
     def make() -> _BodyTables:
-        nb = len(model.bodies)
-        w = max((len(b) for b in model.bodies), default=2)
-        marker = np.full((nb, w), -1, dtype=np.intp)
-        inv = np.zeros((nb, w), dtype=np.intp)
-        d = np.zeros((nb, w, w))
-        tol = np.full((nb, w, w), np.inf)
-        var2 = np.ones((nb, w, w))
+        arrays = model.body_arrays()
+        nb = len(arrays)
+        w = max((b.size for b in arrays), default=2)
+        size = np.array([b.size for b in arrays], dtype=np.intp)
+        members = np.full((nb, w), -1, dtype=np.intp)
+        for b, body in enumerate(arrays):
+            members[b, : body.size] = body
+        valid = np.arange(w)[None, :] < size[:, None]
+        pair = valid[:, :, None] & valid[:, None, :]
+        mi = np.maximum(members, 0)
+        d_b = np.where(pair, model.mean[mi[:, :, None], mi[:, None, :]], 0.0)
+        a_b = np.where(pair, np.nan_to_num(model.sd[mi[:, :, None], mi[:, None, :]], nan=0.0), 0.0)
+        t_b = np.where(pair, p.tol_sd * a_b + p.tol_mm, np.inf)
+        order = _growth_orders(d_b, t_b, size)
+        rows = np.arange(nb)[:, None, None]
+        o_r, o_c = order[:, :, None], order[:, None, :]
+        marker = np.where(valid, np.take_along_axis(members, order, axis=1), -1)
+        inv = np.where(valid, np.argsort(order, axis=1), 0)
+        a_o = a_b[rows, o_r, o_c]
+        d = np.where(pair, d_b[rows, o_r, o_c], 0.0)
+        tol = np.where(pair, t_b[rows, o_r, o_c], np.inf)
+        var2 = np.where(pair, 2.0 * (a_o**2 + p.score_sd_floor_mm**2), 1.0)
         shape = np.zeros((nb, w, 3))
-        shape_ok = np.zeros((nb, w), dtype=bool)
-        size = np.zeros(nb, dtype=np.intp)
-        need = np.zeros(nb, dtype=np.intp)
-        max_missing = np.zeros(nb, dtype=np.intp)
-        n_pairs = np.ones(nb)
-        spread2 = np.ones(nb)
-        radius = np.zeros(nb)
-        for b, members in enumerate(model.body_arrays()):
-            n = members.size
-            d_b = model.mean[np.ix_(members, members)]
-            a_b = np.nan_to_num(model.sd[np.ix_(members, members)], nan=0.0)
-            t_b = p.tol_sd * a_b + p.tol_mm
-            order = _growth_order(d_b, t_b)
-            marker[b, :n] = members[order]
-            inv[b, :n] = np.argsort(order)
-            d[b, :n, :n] = d_b[np.ix_(order, order)]
-            tol[b, :n, :n] = t_b[np.ix_(order, order)]
-            var2[b, :n, :n] = 2.0 * (a_b[np.ix_(order, order)] ** 2 + p.score_sd_floor_mm**2)
-            s_b = model.body_shapes[b][order]
-            shape_ok[b, :n] = np.all(np.isfinite(s_b), axis=1)
-            shape[b, :n] = np.nan_to_num(s_b)
-            size[b] = n
-            need[b] = min(p.min_present, n)
-            max_missing[b] = min(p.max_missing, n - need[b])
-            n_pairs[b] = n * (n - 1) / 2
-            spread2[b] = float(np.mean(a_b[np.triu_indices(n, 1)] ** 2)) + p.score_sd_floor_mm**2
-            radius[b] = float(np.nanmax(d_b + t_b))
+        for b, s_b in enumerate(model.body_shapes):
+            shape[b, : s_b.shape[0]] = s_b
+        shape = np.where(valid[:, :, None], np.take_along_axis(shape, order[:, :, None], 1), np.nan)
+        shape_ok = np.all(np.isfinite(shape), axis=2)
+        need = np.minimum(p.min_present, size)
+        upper = np.triu(np.ones((w, w), dtype=bool), 1)
+        # mean A² over the body's pairs (in body order, as one array each: the same sums)
+        spread2 = np.array([float(np.mean(a_b[b][upper & pair[b]] ** 2)) for b in range(nb)])
         return _BodyTables(
             marker,
             inv,
             d,
             tol,
             var2,
-            shape,
+            np.nan_to_num(shape),
             shape_ok,
             size,
             need,
-            max_missing,
-            n_pairs,
-            spread2,
-            radius,
+            np.minimum(p.max_missing, size - need),
+            size * (size - 1) / 2,
+            spread2 + p.score_sd_floor_mm**2,
+            np.nanmax(np.where(pair, d_b + t_b, -np.inf), axis=(1, 2)),
         )
 
     key = ("bodies", p.tol_sd, p.tol_mm, p.score_sd_floor_mm, p.min_present, p.max_missing)
@@ -662,12 +674,13 @@ def _body_links(model: SubjectModel) -> FloatArray:
         return hit[1]
     sd = np.where(np.isfinite(model.sd), model.sd, np.inf)
     nb = len(model.bodies)
-    links = np.full((nb, nb), np.inf)
-    arrays = model.body_arrays()
-    for i in range(nb):
-        for j in range(nb):
-            if i != j:
-                links[i, j] = float(sd[np.ix_(arrays[i], arrays[j])].min())
+    member = np.zeros((nb, model.n_markers), dtype=bool)
+    for b, body in enumerate(model.bodies):
+        member[b, list(body)] = True
+    # per body, each marker's smallest A to it; then the smallest over the other body's markers
+    to_body = np.where(member[:, :, None], sd[None], np.inf).min(axis=1)  # (B, M)
+    links = np.where(member[None], to_body[:, None, :], np.inf).min(axis=2)
+    np.fill_diagonal(links, np.inf)
     if len(_LINKS) > 256:
         _LINKS.clear()
     _LINKS[id(model.mean)] = (model, links)
@@ -736,16 +749,17 @@ def _cross_tables(model: SubjectModel, p: IdentifyParams) -> _CrossTables:
         rigid = (sd_all <= p.link_sd_mm).astype(np.float64)
         stack = np.stack([lo, hi, sd_all, model.mean, fit, var2, rigid])
         tmpl_ok = np.all(np.isfinite(model.template), axis=1)
-        attached = []
-        for body in model.body_arrays():
-            cand = np.flatnonzero(tmpl_ok & ~np.isin(np.arange(model.n_markers), body))
-            worst = sd_all[np.ix_(cand, body)].max(axis=1)
-            o = np.argsort(worst, kind="stable")
-            attached.append(cand[o][np.isfinite(worst[o])])
-        width = max((a.size for a in attached), default=1)
-        pad = np.full((len(attached), max(width, 1)), -1, dtype=np.intp)
-        for b, a in enumerate(attached):
-            pad[b, : a.size] = a
+        member = np.zeros((len(model.bodies), model.n_markers), dtype=bool)
+        for b, body in enumerate(model.bodies):
+            member[b, list(body)] = True
+        # per body, each other marker's largest A to it; the finite ones, smallest first
+        worst = np.where(member[:, None, :], sd_all[None], -np.inf).max(axis=2)  # (B, M)
+        ok = tmpl_ok[None] & ~member & np.isfinite(worst)
+        order = np.argsort(np.where(ok, worst, np.inf), axis=1, kind="stable")
+        count = ok.sum(axis=1)
+        attached = [order[b, : count[b]] for b in range(member.shape[0])]
+        width = max(int(count.max(initial=0)), 1)
+        pad = np.where(np.arange(width)[None] < count[:, None], order[:, :width], -1)
         return _CrossTables(
             stack, sd_all, tmpl_ok, np.nan_to_num(model.template), tuple(attached), pad
         )
@@ -1170,18 +1184,20 @@ def _chirality_groups(model: SubjectModel) -> tuple[FloatArray, IntArray]:
         return hit[1], hit[2]
     sd = np.where(np.isfinite(model.sd), model.sd, np.inf)
     known = np.all(np.isfinite(model.template), axis=1)
+    member = np.zeros((len(model.bodies), model.n_markers), dtype=bool)
+    for b, body in enumerate(model.bodies):
+        member[b, list(body)] = known[list(body)]
+    # per body, each other known marker's largest A to its known markers; the two smallest
+    # (stable: the first in marker order on a tie), if finite
+    worst = np.where(member[:, None, :], sd[None], -np.inf).max(axis=2)  # (B, M)
+    others = known[None] & ~member
+    two = np.argsort(np.where(others, worst, np.inf), axis=1, kind="stable")[:, :2]
+    keep = np.take_along_axis(others & np.isfinite(worst), two, axis=1)
     groups: list[list[int]] = []
-    for body in model.bodies:
-        b = [i for i in body if known[i]]
-        others = np.flatnonzero(known & ~np.isin(np.arange(model.n_markers), b))
-        if others.size and b:
-            ba = np.array(b, dtype=np.intp)
-            worst = sd[np.ix_(others, ba)].max(axis=1)
-            extra = others[np.argsort(worst, kind="stable")[:2]]
-            extra = extra[np.isfinite(sd[np.ix_(extra, ba)].max(axis=1))]
-            b = b + [int(x) for x in extra]
-        if len(b) >= 4:
-            groups.append(b)
+    for b, body in enumerate(model.bodies):
+        grp = [i for i in body if known[i]] + [int(x) for x in two[b][keep[b]]]
+        if len(grp) >= 4:
+            groups.append(grp)
     width = max((len(x) for x in groups), default=4)
     idx = np.full((len(groups), width), -1, dtype=np.intp)
     for k, grp in enumerate(groups):
@@ -1447,6 +1463,37 @@ def _fill_pairs(
         taken[pu] = taken[pv] = True
         changed = True
     return changed
+
+
+def _relaxed(p: IdentifyParams) -> IdentifyParams:
+    """The relaxed pass's parameters (step 5 of :func:`identify`)."""
+    return dataclasses.replace(
+        p,
+        chain_ranges=True,
+        chain_keep_min=False,
+        relaxed_pass=False,
+        tol_mm=max(p.tol_mm, p.relaxed_tol_mm),
+    )
+
+
+def prepare(models: Sequence[SubjectModel], params: IdentifyParams | None = None) -> None:
+    """Build the per-model tables :func:`identify` uses with ``params``, so that its first call
+    does not pay for them (on five 45-marker subjects they are half of that call's time).
+
+    A labeler started from models, or a worker process sent them, calls this once; the tables
+    are cached per model arrays (bounded), as :func:`identify` caches them itself.
+    """
+    p = params or IdentifyParams()
+    passes = [p, _relaxed(p)] if p.relaxed_pass else [p]
+    for given in models:
+        model = given
+        for q in passes:  # the relaxed pass extends the main pass's matching model
+            model = _matching_model(model, q)
+            _body_tables(model, q)
+            _cross_tables(model, q)
+            _body_links(model)
+            _chirality_groups(model)
+            _rigid_clusters(model, len(given.bodies))
 
 
 def identify(
@@ -1729,13 +1776,7 @@ def identify(
     # 5. bodies still missing: a relaxed pass (motion-independent ranges) anchored on the
     # markers found, for motions unlike the training one
     if p.relaxed_pass:
-        relaxed = dataclasses.replace(
-            p,
-            chain_ranges=True,
-            chain_keep_min=False,
-            relaxed_pass=False,
-            tol_mm=max(p.tol_mm, p.relaxed_tol_mm),
-        )
+        relaxed = _relaxed(p)
         for k, h in chosen.items():
             if k in anchored_only:
                 continue  # no body of it matched: too little to anchor looser bodies on

@@ -464,6 +464,10 @@ class OnlineLabeler:
                 b += 1
         assert b == table.shape[0]
         self._started = True
+        # identification's tables (half its first call's time) and the bodies' links are built
+        # at start, not in the first frames; an identifier builds its tables where jobs run
+        self._prepare_identify()
+        self._link_table()
 
     def label(self, points: FloatArray, *, elapsed: int = 1) -> FrameResult:
         """Label the next frame; ``elapsed`` frames have passed since the previous call (a
@@ -485,6 +489,8 @@ class OnlineLabeler:
         :meth:`label`); a job still out with the previous one is forgotten."""
         self._identifier = identifier
         self._job = None
+        if self._from_models:
+            self._prepare_identify()
 
     @property
     def identifier(self) -> Identifier | None:
@@ -1235,16 +1241,18 @@ class OnlineLabeler:
         """Per body, its rigid links to the rest of its subject: ``(body, i, j, D, tol)``."""
         if self._links is None:
             p = self.params
-            rows: list[tuple[int, int, int]] = []
-            for b, body in enumerate(self.bodies_ or []):
-                s = self._subject_of[body[0]]
-                others = np.flatnonzero(self._subject_of == s)
-                others = others[~np.isin(others, body)]
-                sd = self._pair_sd[np.ix_(body, others)]
-                ii, jj = np.nonzero(np.isfinite(sd) & (sd <= p.link_sd_mm))
-                rows.extend((b, int(body[i]), int(others[j])) for i, j in zip(ii, jj, strict=True))
-            arr = np.array(rows, dtype=np.intp).reshape(-1, 3)
-            lb, li, lj = arr[:, 0], arr[:, 1], arr[:, 2]
+            table = self._bodyset.markers  # (B, W), -1 padding
+            n = len(self._labels)
+            m = np.maximum(table, 0)
+            inside = np.zeros((table.shape[0], n), dtype=bool)
+            b_of, _ = np.nonzero(table >= 0)
+            inside[b_of, table[table >= 0]] = True  # each body's own markers
+            sd = self._pair_sd[m]  # (B, W, N)
+            same = self._subject_of[m][:, :, None] == self._subject_of[None, None, :]
+            ok = (table >= 0)[:, :, None] & same & ~inside[:, None, :]
+            ok &= np.isfinite(sd) & (sd <= p.link_sd_mm)
+            lb, w, lj = np.nonzero(ok)  # body, then its slot, then the other marker: in order
+            li = table[lb, w]
             ld = self._pair_mean[li, lj]
             ltol = p.suspect_tol_sd * self._pair_sd[li, lj] + p.suspect_tol_mm + p.link_margin_mm
             self._links = (lb, li, lj, ld, ltol)
@@ -1355,12 +1363,40 @@ class OnlineLabeler:
         free[assign[held]] = False
         return free
 
+    def _identify_params(self) -> IdentifyParams | None:
+        """The parameters identification jobs run with (``None``: its defaults)."""
+        p = self.params
+        if self._from_models:
+            return p.identify
+        from mocaplabel.core.identify import IdentifyParams
+
+        # models fitted to a second of calm training know only its poses: a kick's leg is
+        # farther from the hip than any of them; the chain of rigid links bounds it instead
+        # (and their A, small everywhere, would take loose mates for rigid hubless bodies)
+        base = p.identify or IdentifyParams()
+        return replace(
+            base,
+            chain_ranges=p.window_chain_ranges or base.chain_ranges,
+            hubless_bodies=p.window_hubless,
+        )
+
+    def _prepare_identify(self) -> None:
+        """Have the subject models' identification tables built now, where jobs will run
+        (:func:`~mocaplabel.core.identify.prepare`), not in the first frame that needs them."""
+        if self._models is None:
+            return
+        # imported here in any case: an identifier's results are its classes
+        from mocaplabel.core.identify import prepare
+
+        if self._identifier is None:
+            prepare(self._models, self._identify_params())
+        else:
+            self._identifier.prepare(self._models, self._identify_params())
+
     def _identify_request(
         self, pts: FloatArray, assign: IntArray, kal: KalmanBank, *, now: bool = False
     ) -> _Pending | None:
         """What to look for this frame, as a job (``None``: nothing, or not due)."""
-        from mocaplabel.core.identify import IdentifyParams
-
         p = self.params
         models = self._models
         assert models is not None
@@ -1423,17 +1459,7 @@ class OnlineLabeler:
             findable[off[k] : off[k + 1]] if whole[k] else lost[off[k] : off[k + 1]] for k in looked
         ]
         known = [None if whole[k] else pos[off[k] : off[k + 1]] for k in looked]
-        id_params = p.identify
-        if not self._from_models:
-            # models fitted to a second of calm training know only its poses: a kick's leg is
-            # farther from the hip than any of them; the chain of rigid links bounds it instead
-            # (and their A, small everywhere, would take loose mates for rigid hubless bodies)
-            base = p.identify or IdentifyParams()
-            id_params = replace(
-                base,
-                chain_ranges=p.window_chain_ranges or base.chain_ranges,
-                hubless_bodies=p.window_hubless,
-            )
+        id_params = self._identify_params()
         self._job_tag += 1
         job = IdentifyJob(
             tag=self._job_tag,

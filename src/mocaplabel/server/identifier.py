@@ -12,11 +12,13 @@ beside each realtime session's labeling worker (a daemonic worker may not start 
 hands the worker its end (:meth:`IdentifyProcess.handles`).
 
 The labeler sends one job at a time (:class:`~mocaplabel.core.background.IdentifyJob`); the
-subject models go to the worker only when they change (a new tuple), not with every job. Both
-queues are :class:`multiprocessing.Queue`: ``put`` hands the message to a feeder thread and
-returns, so the labeling thread never waits on the pipe. A pipe nobody writes on links the
-labeler's end and the process: when either one is gone, the other reads end-of-file, so the
-labeler learns that the process died and a process whose labeler died stops.
+subject models go to the worker only when they change (a new tuple), not with every job, and
+as soon as the labeler knows them (:meth:`ProcessIdentifier.prepare`), so the worker builds
+their tables before the first job comes. Both queues are :class:`multiprocessing.Queue`:
+``put`` hands the message to a feeder thread and returns, so the labeling thread never waits
+on the pipe. A pipe nobody writes on links the labeler's end and the process: when either one
+is gone, the other reads end-of-file, so the labeler learns that the process died and a
+process whose labeler died stops.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from mocaplabel.server.worker import START_METHOD, WorkerError
 
 if TYPE_CHECKING:
     from mocaplabel.core.background import IdentifyJob
-    from mocaplabel.core.identify import Identification
+    from mocaplabel.core.identify import Identification, IdentifyParams
     from mocaplabel.core.model import SubjectModel
 
 log = logging.getLogger("mocaplabel.server.identifier")
@@ -47,11 +49,13 @@ LINK_CHECK_S = 0.5
 
 
 def _identify_main(jobs: Any, results: Any, link: Any) -> None:
-    """The worker process: ``("models", models)`` replaces the models, ``("job", job)`` runs one
-    job against them and replies ``("result", tag, identification)`` or ``("failed", tag,
-    message)``; ``None``, or the end of ``link`` (its labeler is gone), ends it."""
-    from mocaplabel.core import identify  # noqa: F401  (imported before ready: ~0.5 s)
+    """The worker process: ``("models", models, params)`` replaces the models and builds their
+    identification tables for ``params`` (:func:`~mocaplabel.core.identify.prepare`),
+    ``("job", job)`` runs one job against them and replies ``("result", tag, identification)``
+    or ``("failed", tag, message)``; ``None``, or the end of ``link`` (its labeler is gone),
+    ends it."""
     from mocaplabel.core.background import run_job
+    from mocaplabel.core.identify import prepare  # (imported before ready: ~0.5 s)
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # its owner stops it
     models: tuple[SubjectModel, ...] = ()
@@ -67,6 +71,10 @@ def _identify_main(jobs: Any, results: Any, link: Any) -> None:
             return
         if msg[0] == "models":
             models = msg[1]
+            try:
+                prepare(models, msg[2])
+            except Exception as exc:  # the jobs that use them will fail, and say why
+                log.warning("identification tables not built: %s: %s", type(exc).__name__, exc)
             continue
         job = msg[1]
         try:
@@ -193,13 +201,22 @@ class ProcessIdentifier:
         if msg != ("ready",):
             raise WorkerError(f"the identification process sent {msg[0]!r} instead of ready")
 
+    def prepare(self, models: tuple[SubjectModel, ...], params: IdentifyParams | None) -> None:
+        if self._closed:
+            raise WorkerError("the identification process was closed")
+        self._send_models(models, params)
+
     def submit(self, job: IdentifyJob) -> None:
         if self._closed:
             raise WorkerError("the identification process was closed")
-        if job.models is not self._sent:
-            self._jobs.put(("models", job.models))
-            self._sent = job.models
+        self._send_models(job.models, job.params)
         self._jobs.put(("job", dataclasses.replace(job, models=())))
+
+    def _send_models(self, models: tuple[SubjectModel, ...], params: IdentifyParams | None) -> None:
+        """Send ``models`` unless they were the last sent (the worker builds their tables)."""
+        if models is not self._sent:
+            self._jobs.put(("models", models, params))
+            self._sent = models
 
     def poll(self) -> tuple[int, Identification] | None:
         if self._closed:
