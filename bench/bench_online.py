@@ -98,8 +98,10 @@ def _os_threads() -> int | None:
     return None
 
 
-def _time_run(scene: Any, name: str) -> tuple[list[Any], list[float], list[bool], Any]:
-    """One run of labeler ``name`` on ``scene``: results, times (ms), trained-before-call flags."""
+def _time_run(scene: Any, name: str) -> tuple[list[Any], list[float], list[bool], Any, float]:
+    """One run of labeler ``name`` on ``scene``: results, times (ms), trained-before-call flags,
+    the labeler, and the time of its ``start()`` (ms; from models it builds identification's
+    tables, or has its identifier build them)."""
     from mocaplabel.core.online import ModelStartLabeler
     from mocaplabel.core.registry import make_labeler
     from mocaplabel.eval.run import models_from_truth
@@ -113,8 +115,10 @@ def _time_run(scene: Any, name: str) -> tuple[list[Any], list[float], list[bool]
         labeler = ModelStartLabeler(models_from_truth(scene), identifier=identifier)
     else:
         labeler = make_labeler(name)
-    labeler.start(scene.labels, scene.first_frame(), scene.rate)
     clock = time.perf_counter
+    t0 = clock()
+    labeler.start(scene.labels, scene.first_frame(), scene.rate)
+    start_ms = (clock() - t0) * 1e3
     results, times, trained = [], [], []
     try:
         start = clock()
@@ -133,7 +137,7 @@ def _time_run(scene: Any, name: str) -> tuple[list[Any], list[float], list[bool]
     finally:
         if identifier is not None:
             identifier.close()
-    return results, times, trained, labeler
+    return results, times, trained, labeler, start_ms
 
 
 def measure(subjects: Sequence[int], n_frames: int, repeats: int) -> dict[str, Any]:
@@ -153,11 +157,13 @@ def measure(subjects: Sequence[int], n_frames: int, repeats: int) -> dict[str, A
             build_s = time.perf_counter() - t0
             for name in LABELERS:
                 medians, p99s, boot_medians, train_ms, n_boot = [], [], [], [], 0
+                start_ms: list[float] = []
                 accuracy = float("nan")
                 cold_frames = -1
                 accuracy_after = float("nan")
                 for rep in range(repeats):
-                    results, times, trained, labeler = _time_run(scene, name)
+                    results, times, trained, labeler, start = _time_run(scene, name)
+                    start_ms.append(start)
                     ms = np.asarray(times)
                     is_tracking = np.asarray(trained)
                     if name == "closest-point":
@@ -206,6 +212,7 @@ def measure(subjects: Sequence[int], n_frames: int, repeats: int) -> dict[str, A
                         "boot_frames": n_boot,
                         "boot_median_ms": min(boot_medians, default=float("nan")),
                         "train_ms": min(train_ms, default=float("nan")),
+                        "start_ms": min(start_ms),
                         "accuracy": float(accuracy),
                         "cold_frames": cold_frames,
                         "accuracy_after": accuracy_after,
@@ -324,12 +331,24 @@ def report(data: dict[str, Any]) -> str:
             "current frame). @120Hz: frames fed at 120 Hz. Right from frame: the first frame "
             "with 90 % of its points labeled right."
         )
+        lines.append(
+            "start(): before the first frame, the labeler builds identification's tables (-bg: "
+            "sends the models; the process builds them)."
+        )
         lines += _table(
-            ("subjects", "labeler", "first call ms", "right from frame", "accuracy % from it"),
+            (
+                "subjects",
+                "labeler",
+                "start ms",
+                "first call ms",
+                "right from frame",
+                "accuracy % from it",
+            ),
             [
                 (
                     str(r["subjects"]),
                     r["labeler"],
+                    f"{r['start_ms']:.1f}",
                     f"{r['train_ms']:.1f}",
                     str(r["cold_frames"]),
                     f"{100 * r['accuracy_after']:.2f}",
