@@ -585,6 +585,34 @@ def test_prepare_builds_every_table_identify_uses() -> None:
     assert got.assign[m] == where[m]
 
 
+def test_prepare_can_leave_the_relaxed_pass_tables_for_later() -> None:
+    """prepare(relaxed=False) builds what a frame with every body found needs; a frame that
+    runs the relaxed pass builds the rest, and a full prepare() after that builds nothing."""
+    caches: list[dict[Any, Any]] = [
+        identify_module._PER_MODEL,
+        identify_module._LINKS,
+        identify_module._CHAIN,
+        identify_module._GROUPS,
+    ]
+    plain, _ = shuffled(ada_recording()[300], 6)
+    x = ada_recording()[300].copy()
+    m = ada().markers.index("LELB")
+    x[m] += 15.0 * (x[m] - np.nanmean(x, axis=0)) / np.linalg.norm(x[m] - np.nanmean(x, axis=0))
+    moved, _ = shuffled(x, 5)
+    model = SubjectModel.from_dict(ada().to_dict())
+    for c in caches:
+        c.clear()
+    prepare([model], relaxed=False)
+    main = [len(c) for c in caches]
+    assert np.all(identify([model], plain).subjects[0].body_found)
+    assert [len(c) for c in caches] == main
+    identify([model], moved)  # the relaxed pass runs (LELB)
+    full = [len(c) for c in caches]
+    assert sum(full) > sum(main)
+    prepare([model])
+    assert [len(c) for c in caches] == full
+
+
 def _greedy_growth_order(d: FloatArray, tol: FloatArray) -> list[int]:
     """The growth order spelled out: the seed pair longest relative to its tolerance, then the
     marker farthest from its nearest placed one, each the first maximum in body order."""

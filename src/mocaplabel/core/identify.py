@@ -1476,15 +1476,20 @@ def _relaxed(p: IdentifyParams) -> IdentifyParams:
     )
 
 
-def prepare(models: Sequence[SubjectModel], params: IdentifyParams | None = None) -> None:
+def prepare(
+    models: Sequence[SubjectModel], params: IdentifyParams | None = None, *, relaxed: bool = True
+) -> None:
     """Build the per-model tables :func:`identify` uses with ``params``, so that its first call
     does not pay for them (on five 45-marker subjects they are half of that call's time).
 
-    A labeler started from models, or a worker process sent them, calls this once; the tables
-    are cached per model arrays (bounded), as :func:`identify` caches them itself.
+    ``relaxed=False``: the main pass's tables only (the relaxed pass needs its own, a third of
+    the time, and only for subjects with a body not found). A labeler started from models, or
+    a worker process sent them, calls this once; the tables are cached per model arrays
+    (bounded), as :func:`identify` caches them itself, so a second call builds only what is
+    missing.
     """
     p = params or IdentifyParams()
-    passes = [p, _relaxed(p)] if p.relaxed_pass else [p]
+    passes = [p, _relaxed(p)] if p.relaxed_pass and relaxed else [p]
     for given in models:
         model = given
         for q in passes:  # the relaxed pass extends the main pass's matching model

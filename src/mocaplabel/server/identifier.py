@@ -46,35 +46,49 @@ log = logging.getLogger("mocaplabel.server.identifier")
 
 #: How often an idle identification process checks that its labeler is still there.
 LINK_CHECK_S = 0.5
+#: How long the process waits for a job before it builds the tables it left for later.
+IDLE_S = 0.001
 
 
 def _identify_main(jobs: Any, results: Any, link: Any) -> None:
     """The worker process: ``("models", models, params)`` replaces the models and builds their
-    identification tables for ``params`` (:func:`~mocaplabel.core.identify.prepare`),
+    identification tables for ``params`` (:func:`~mocaplabel.core.identify.prepare`; the
+    relaxed pass's when no job is waiting),
     ``("job", job)`` runs one job against them and replies ``("result", tag, identification)``
     or ``("failed", tag, message)``; ``None``, or the end of ``link`` (its labeler is gone),
     ends it."""
     from mocaplabel.core.background import run_job
     from mocaplabel.core.identify import prepare  # (imported before ready: ~0.5 s)
 
+    def build(models: tuple[SubjectModel, ...], params: Any, relaxed: bool) -> None:
+        try:
+            prepare(models, params, relaxed=relaxed)
+        except Exception as exc:  # the jobs that use them will fail, and say why
+            log.warning("identification tables not built: %s: %s", type(exc).__name__, exc)
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # its owner stops it
     models: tuple[SubjectModel, ...] = ()
+    later: tuple[tuple[SubjectModel, ...], Any] | None = None  # relaxed tables to build when idle
     results.put(("ready",))
     while True:
         try:
-            msg = jobs.get(timeout=LINK_CHECK_S)
+            msg = jobs.get(timeout=IDLE_S if later is not None else LINK_CHECK_S)
         except queue.Empty:
+            if later is not None:
+                build(*later, relaxed=True)
+                later = None
+                continue
             if link.poll():  # nobody writes on it: readable means end-of-file
                 return
             continue
         if msg is None:
             return
         if msg[0] == "models":
+            # the main pass's tables now; the relaxed pass's (a third of the time, needed by a
+            # job only for a subject with a body not found) once no job is waiting
             models = msg[1]
-            try:
-                prepare(models, msg[2])
-            except Exception as exc:  # the jobs that use them will fail, and say why
-                log.warning("identification tables not built: %s: %s", type(exc).__name__, exc)
+            build(models, msg[2], relaxed=False)
+            later = (models, msg[2])
             continue
         job = msg[1]
         try:
