@@ -161,6 +161,7 @@ def measure(subjects: Sequence[int], n_frames: int, repeats: int) -> dict[str, A
                 accuracy = float("nan")
                 cold_frames = -1
                 accuracy_after = float("nan")
+                cold_runs: list[int] = []  # per run (-bg: it depends on the process's timing)
                 for rep in range(repeats):
                     results, times, trained, labeler, start = _time_run(scene, name)
                     start_ms.append(start)
@@ -179,7 +180,7 @@ def measure(subjects: Sequence[int], n_frames: int, repeats: int) -> dict[str, A
                         boot_medians.append(float(np.median(boot)))
                         # the last bootstrap call is the one that trains the models
                         train_ms.append(float(boot[-1]))
-                    if rep == 0:
+                    if rep == 0 or name.startswith("online-models-bg"):
                         metrics = score(
                             scene,
                             results,
@@ -187,12 +188,14 @@ def measure(subjects: Sequence[int], n_frames: int, repeats: int) -> dict[str, A
                             body_scale=labeler_body_scale(labeler, scene.n_markers),
                             labels=labeler.labels,
                         )
-                        accuracy = metrics.accuracy
                         # the first frame with 90 % of its points labeled right
                         right = np.asarray(metrics.frame_correct) >= 0.9 * np.maximum(
                             np.asarray(metrics.frame_real), 1
                         )
-                        cold_frames = int(np.argmax(right)) + 1 if right.any() else -1
+                        cold_runs.append(int(np.argmax(right)) + 1 if right.any() else -1)
+                    if rep == 0:
+                        accuracy = metrics.accuracy
+                        cold_frames = cold_runs[0]
                         after = max(cold_frames - 1, 0) if right.any() else right.size
                         real_after = int(np.sum(metrics.frame_real[after:]))
                         accuracy_after = (
@@ -215,6 +218,7 @@ def measure(subjects: Sequence[int], n_frames: int, repeats: int) -> dict[str, A
                         "start_ms": min(start_ms),
                         "accuracy": float(accuracy),
                         "cold_frames": cold_frames,
+                        "cold_runs": cold_runs,
                         "accuracy_after": accuracy_after,
                         "build_s": build_s,
                     }
@@ -329,7 +333,7 @@ def report(data: dict[str, Any]) -> str:
         )
         lines.append(
             "current frame). @120Hz: frames fed at 120 Hz. Right from frame: the first frame "
-            "with 90 % of its points labeled right."
+            "with 90 % of its points labeled right (-bg: in each run; accuracy: the first run)."
         )
         lines.append(
             "start(): before the first frame, the labeler builds identification's tables (-bg: "
@@ -350,7 +354,7 @@ def report(data: dict[str, Any]) -> str:
                     r["labeler"],
                     f"{r['start_ms']:.1f}",
                     f"{r['train_ms']:.1f}",
-                    str(r["cold_frames"]),
+                    " ".join(str(c) for c in r["cold_runs"]),
                     f"{100 * r['accuracy_after']:.2f}",
                 )
                 for r in models
