@@ -63,6 +63,19 @@ def wait_result(ident: ProcessIdentifier) -> tuple[int, Identification]:
     raise AssertionError("no result within the deadline")
 
 
+def same_as_in_process(
+    ident: ProcessIdentifier, models: tuple[SubjectModel, ...], pts: np.ndarray, tag: int
+) -> Identification:
+    """Submit a job for ``models`` on ``pts``; assert its result is what it gives here."""
+    ident.submit(job_for(models, pts, tag))
+    back, got = wait_result(ident)
+    assert back == tag
+    ref = job_for(models, pts, tag).run()
+    for a, b in zip(got.subjects, ref.subjects, strict=True):
+        np.testing.assert_array_equal(a.assign, b.assign)
+    return got
+
+
 def test_a_job_in_the_worker_gives_what_it_gives_in_process(three: Scene) -> None:
     """Same assignment as running the job here; new models (another tuple) are used by the
     next job; poll() does not wait."""
@@ -70,12 +83,7 @@ def test_a_job_in_the_worker_gives_what_it_gives_in_process(three: Scene) -> Non
     pts = three.frame(3)
     with ProcessIdentifier.start() as ident:
         assert ident.poll() is None
-        ident.submit(job_for(models, pts, 1))
-        tag, got = wait_result(ident)
-        assert tag == 1
-        ref = job_for(models, pts, 1).run()
-        for a, b in zip(got.subjects, ref.subjects, strict=True):
-            np.testing.assert_array_equal(a.assign, b.assign)
+        got = same_as_in_process(ident, models, pts, 1)
         assert all(s.n_found > 0.9 * m.n_markers for s, m in zip(got.subjects, models, strict=True))
         flipped = models[::-1]
         ident.submit(job_for(flipped, pts, 2))
@@ -92,12 +100,7 @@ def test_models_prepared_before_the_first_job_serve_it(three: Scene) -> None:
     with ident:
         ident.prepare(models, None)
         assert ident.poll() is None  # nothing comes back for the models
-        ident.submit(job_for(models, pts, 3))
-        tag, got = wait_result(ident)
-        assert tag == 3
-        ref = job_for(models, pts, 3).run()
-        for a, b in zip(got.subjects, ref.subjects, strict=True):
-            np.testing.assert_array_equal(a.assign, b.assign)
+        same_as_in_process(ident, models, pts, 3)
     with pytest.raises(WorkerError, match="closed"):
         ident.prepare(models, None)
 

@@ -1198,14 +1198,23 @@ def _chirality_groups(model: SubjectModel) -> tuple[FloatArray, IntArray]:
         grp = [i for i in body if known[i]] + [int(x) for x in two[b][keep[b]]]
         if len(grp) >= 4:
             groups.append(grp)
+    shapes, idx = _template_groups(model, groups)
+    if len(_GROUPS) > 256:
+        _GROUPS.clear()
+    _GROUPS[id(model.mean)] = (model, shapes, idx)
+    return shapes, idx
+
+
+def _template_groups(
+    model: SubjectModel, groups: Sequence[Sequence[int]]
+) -> tuple[FloatArray, IntArray]:
+    """Marker groups padded to one width: their template shapes ``(G, W, 3)`` (0 in padding)
+    and marker indices ``(G, W)`` (-1 padding)."""
     width = max((len(x) for x in groups), default=4)
     idx = np.full((len(groups), width), -1, dtype=np.intp)
     for k, grp in enumerate(groups):
         idx[k, : len(grp)] = grp
     shapes = np.where((idx >= 0)[:, :, None], model.template[np.maximum(idx, 0)], 0.0)
-    if len(_GROUPS) > 256:
-        _GROUPS.clear()
-    _GROUPS[id(model.mean)] = (model, shapes, idx)
     return shapes, idx
 
 
@@ -1233,12 +1242,7 @@ def _rigid_clusters(model: SubjectModel, trained: int | None) -> tuple[FloatArra
             key = tuple(sorted(i for i in c if known[i]))
             if len(key) >= 4 and key not in sets:
                 sets.append(key)
-        width = max((len(x) for x in sets), default=4)
-        idx = np.full((len(sets), width), -1, dtype=np.intp)
-        for k, grp in enumerate(sets):
-            idx[k, : len(grp)] = grp
-        shapes = np.where((idx >= 0)[:, :, None], model.template[np.maximum(idx, 0)], 0.0)
-        return shapes, idx
+        return _template_groups(model, sets)
 
     return _per_model(model, ("rigid_clusters", n_bodies), make)
 
