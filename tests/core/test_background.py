@@ -236,6 +236,28 @@ def test_an_identifier_prepares_the_models_before_their_first_job(scene: Scene) 
     assert np.mean(acc[5:]) > 0.99
 
 
+class ClosedIdentifier(FailingIdentifier):
+    """An identifier that refuses the models too (a closed process's end)."""
+
+    def prepare(self, models: tuple[SubjectModel, ...], params: IdentifyParams | None) -> None:
+        raise MocapLabelError("the identification process was closed")
+
+
+def test_an_identifier_that_refuses_the_models_is_dropped_at_start(
+    scene: Scene, caplog: pytest.LogCaptureFixture
+) -> None:
+    """start_models() logs the refusal once and identifies inside label(): found in frame 1."""
+    closed = ClosedIdentifier()
+    lab = OnlineLabeler(identifier=closed)
+    with caplog.at_level(logging.ERROR, logger="mocaplabel.core.online"):
+        lab.start_models(scene_models(scene), scene.rate)
+    assert lab.identifier is None
+    errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errors) == 1 and "was closed" in errors[0].getMessage()
+    acc, _ = label_run(lab, scene, range(1, 4))
+    assert acc[0] > 0.95 and closed.sent == 0
+
+
 def test_background_parameters_are_checked() -> None:
     with pytest.raises(InputError, match="background_max_lag_s"):
         OnlineParams(background_max_lag_s=0.0)

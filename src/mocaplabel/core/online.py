@@ -1388,10 +1388,20 @@ class OnlineLabeler:
         # imported here in any case: an identifier's results are its classes
         from mocaplabel.core.identify import prepare
 
-        if self._identifier is None:
-            prepare(self._models, self._identify_params())
-        else:
-            self._identifier.prepare(self._models, self._identify_params())
+        if self._identifier is not None:
+            try:
+                self._identifier.prepare(self._models, self._identify_params())
+                return
+            except MocapLabelError as exc:  # as when a job fails: identify here from now on
+                log.error(
+                    "%s: background identification failed (%s); identifying in the labeling "
+                    "thread from now on",
+                    self.name,
+                    exc,
+                )
+                self._identifier = None
+                self._job = None
+        prepare(self._models, self._identify_params())
 
     def _identify_request(
         self, pts: FloatArray, assign: IntArray, kal: KalmanBank, *, now: bool = False
