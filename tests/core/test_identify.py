@@ -102,15 +102,21 @@ def test_chain_ranges_find_a_pose_the_training_window_never_saw() -> None:
     assert got[False][0] <= 38
 
 
+def lelb_moved() -> tuple[FloatArray, int]:
+    """Ada's frame 300 with LELB placed again 15 mm farther out, and LELB's index."""
+    x = ada_recording()[300].copy()
+    m = ada().markers.index("LELB")
+    out = x[m] - np.nanmean(x, axis=0)
+    x[m] += 15.0 * out / np.linalg.norm(out)
+    return x, m
+
+
 def test_relaxed_pass_finds_a_marker_placed_again_off_the_model() -> None:
     """A marker re-placed 15 mm off where the model learned it (another session) breaks its
     3-marker body in the main pass; the relaxed pass, anchored on the markers found, allows
     ``relaxed_tol_mm`` and finds it (with the main pass's 6 mm it stays unfound)."""
     model = ada()
-    x = ada_recording()[300].copy()
-    m = model.markers.index("LELB")
-    out = x[m] - np.nanmean(x, axis=0)
-    x[m] += 15.0 * out / np.linalg.norm(out)
+    x, m = lelb_moved()
     pts, where = shuffled(x, 5)
     for tol, found in ((16.0, True), (6.0, False)):
         got = identify([model], pts, params=IdentifyParams(relaxed_tol_mm=tol)).subjects[0]
@@ -556,20 +562,22 @@ def test_settled_hypotheses_and_caches_do_not_change_results() -> None:
             assert other.score == pytest.approx(first.score)
 
 
-def test_prepare_builds_every_table_identify_uses() -> None:
-    """After prepare(models, params), identify() with those params builds no table of its own,
-    in the main pass or the relaxed one, and answers as it does without prepare()."""
-    x = ada_recording()[300].copy()
-    m = ada().markers.index("LELB")
-    out = x[m] - np.nanmean(x, axis=0)
-    x[m] += 15.0 * out / np.linalg.norm(out)  # found by the relaxed pass only (test above)
-    pts, where = shuffled(x, 5)
-    caches: list[dict[Any, Any]] = [
+def identify_caches() -> list[dict[Any, Any]]:
+    """identify's per-model table caches."""
+    return [
         identify_module._PER_MODEL,
         identify_module._LINKS,
         identify_module._CHAIN,
         identify_module._GROUPS,
     ]
+
+
+def test_prepare_builds_every_table_identify_uses() -> None:
+    """After prepare(models, params), identify() with those params builds no table of its own,
+    in the main pass or the relaxed one, and answers as it does without prepare()."""
+    x, m = lelb_moved()  # LELB is found by the relaxed pass only (test above)
+    pts, where = shuffled(x, 5)
+    caches = identify_caches()
     for params in (None, IdentifyParams(tol_mm=8.0, hubless_bodies=False)):
         unprepared = SubjectModel.from_dict(ada().to_dict())  # arrays of its own: not cached
         ref = identify([unprepared], pts, params=params).subjects[0]
@@ -588,17 +596,9 @@ def test_prepare_builds_every_table_identify_uses() -> None:
 def test_prepare_can_leave_the_relaxed_pass_tables_for_later() -> None:
     """prepare(relaxed=False) builds what a frame with every body found needs; a frame that
     runs the relaxed pass builds the rest, and a full prepare() after that builds nothing."""
-    caches: list[dict[Any, Any]] = [
-        identify_module._PER_MODEL,
-        identify_module._LINKS,
-        identify_module._CHAIN,
-        identify_module._GROUPS,
-    ]
+    caches = identify_caches()
     plain, _ = shuffled(ada_recording()[300], 6)
-    x = ada_recording()[300].copy()
-    m = ada().markers.index("LELB")
-    x[m] += 15.0 * (x[m] - np.nanmean(x, axis=0)) / np.linalg.norm(x[m] - np.nanmean(x, axis=0))
-    moved, _ = shuffled(x, 5)
+    moved, _ = shuffled(lelb_moved()[0], 5)
     model = SubjectModel.from_dict(ada().to_dict())
     for c in caches:
         c.clear()

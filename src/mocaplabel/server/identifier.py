@@ -53,10 +53,9 @@ IDLE_S = 0.001
 def _identify_main(jobs: Any, results: Any, link: Any) -> None:
     """The worker process: ``("models", models, params)`` replaces the models and builds their
     identification tables for ``params`` (:func:`~mocaplabel.core.identify.prepare`; the
-    relaxed pass's when no job is waiting),
-    ``("job", job)`` runs one job against them and replies ``("result", tag, identification)``
-    or ``("failed", tag, message)``; ``None``, or the end of ``link`` (its labeler is gone),
-    ends it."""
+    relaxed pass's once no job is waiting); ``("job", job)`` runs one job against them and
+    replies ``("result", tag, identification)`` or ``("failed", tag, message)``; ``None``, or
+    the end of ``link`` (its labeler is gone), ends it."""
     from mocaplabel.core.background import run_job
     from mocaplabel.core.identify import prepare  # (imported before ready: ~0.5 s)
 
