@@ -236,6 +236,23 @@ def test_an_identifier_prepares_the_models_before_their_first_job(scene: Scene) 
     assert np.mean(acc[5:]) > 0.99
 
 
+def test_window_models_go_to_the_identifier_when_trained_and_refitted() -> None:
+    """From a labeled first frame: the models fitted to the training window, and each model
+    refit after, are handed to the identifier at once; every job names the latest tuple."""
+    scene = synthetic_scene(2, n_frames=420, seed=3)
+    params = OnlineParams(refit_seconds=1.0)
+    ident = PreparedIdentifier(1)
+    lab = OnlineLabeler(params, identifier=ident)
+    lab.start(scene.labels, scene.first_frame(), scene.rate)
+    label_run(lab, scene, range(1, params.train_frames + 1))
+    assert lab.trained and len(ident.prepared) == 1
+    label_run(lab, scene, range(params.train_frames + 1, scene.n_frames))
+    tuples = [m for m, _ in ident.prepared]
+    assert len(tuples) >= 2  # at least one refit
+    assert ident.job_models and all(any(j is t for t in tuples) for j in ident.job_models)
+    assert ident.prepared[-1][0] is lab._models
+
+
 class ClosedIdentifier(FailingIdentifier):
     """An identifier that refuses the models too (a closed process's end)."""
 

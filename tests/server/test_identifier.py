@@ -93,7 +93,8 @@ def test_a_job_in_the_worker_gives_what_it_gives_in_process(three: Scene) -> Non
 
 def test_models_prepared_before_the_first_job_serve_it(three: Scene) -> None:
     """prepare() sends the models at once (the worker builds their tables); the job that
-    follows names the same tuple and gives what it gives in process; a closed end refuses."""
+    follows names the same tuple and gives what it gives in process; so does a tuple with one
+    model changed (the others go as indices into the last one); a closed end refuses."""
     models = tuple(models_from_truth(three))
     pts = three.frame(7)
     ident = ProcessIdentifier.start()
@@ -101,6 +102,10 @@ def test_models_prepared_before_the_first_job_serve_it(three: Scene) -> None:
         ident.prepare(models, None)
         assert ident.poll() is None  # nothing comes back for the models
         same_as_in_process(ident, models, pts, 3)
+        mixed = (models[2], models[0].renamed("Other"), models[1])
+        ident.prepare(mixed, None)
+        got = same_as_in_process(ident, mixed, pts, 4)
+        assert [s.name for s in got.subjects] == [models[2].name, "Other", models[1].name]
     with pytest.raises(WorkerError, match="closed"):
         ident.prepare(models, None)
 

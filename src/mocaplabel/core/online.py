@@ -713,6 +713,7 @@ class OnlineLabeler:
             self._update_template(window[t], seen[t])
         if p.reacquire:
             self._models = self._window_models(window)
+            self._models_changed()
         h = round(p.refit_seconds * self._rate)
         if h >= 2 * self._train_n and p.refit_times > 0:
             self._history = np.full((h, len(self._labels), 3), np.nan)
@@ -911,6 +912,7 @@ class OnlineLabeler:
             else:
                 self._models = (*self._models[:k], new, *self._models[k + 1 :])
                 self._findable_ = None
+                self._models_changed()
         self._pending_models = (window, k + 1, frames) if k + 1 < len(self._models) else None
 
     def _window_models(self, window: FloatArray) -> tuple[SubjectModel, ...] | None:
@@ -1402,6 +1404,13 @@ class OnlineLabeler:
                 self._identifier = None
                 self._job = None
         prepare(self._models, self._identify_params())
+
+    def _models_changed(self) -> None:
+        """An identifier gets new models at once, to build their tables while it is idle (a
+        worker process is sent every model again, so it would rebuild them all in the next
+        job); inside :meth:`label`, identification builds them when it first needs them."""
+        if self._identifier is not None:
+            self._prepare_identify()
 
     def _identify_request(
         self, pts: FloatArray, assign: IntArray, kal: KalmanBank, *, now: bool = False

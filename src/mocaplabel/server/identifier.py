@@ -51,11 +51,12 @@ IDLE_S = 0.001
 
 
 def _identify_main(jobs: Any, results: Any, link: Any) -> None:
-    """The worker process: ``("models", models, params)`` replaces the models and builds their
-    identification tables for ``params`` (:func:`~mocaplabel.core.identify.prepare`; the
-    relaxed pass's once no job is waiting); ``("job", job)`` runs one job against them and
-    replies ``("result", tag, identification)`` or ``("failed", tag, message)``; ``None``, or
-    the end of ``link`` (its labeler is gone), ends it."""
+    """The worker process: ``("models", models, params)`` replaces the models (an int: the
+    previous models' one at that index) and builds their identification tables for ``params``
+    (:func:`~mocaplabel.core.identify.prepare`; the relaxed pass's once no job is waiting);
+    ``("job", job)`` runs one job against them and replies ``("result", tag,
+    identification)`` or ``("failed", tag, message)``; ``None``, or the end of ``link`` (its
+    labeler is gone), ends it."""
     from mocaplabel.core.background import run_job
     from mocaplabel.core.identify import prepare  # (imported before ready: ~0.5 s)
 
@@ -85,7 +86,7 @@ def _identify_main(jobs: Any, results: Any, link: Any) -> None:
         if msg[0] == "models":
             # the main pass's tables now; the relaxed pass's (a third of the time, needed by a
             # job only for a subject with a body not found) once no job is waiting
-            models = msg[1]
+            models = tuple(models[m] if isinstance(m, int) else m for m in msg[1])
             build(models, msg[2], relaxed=False)
             later = (models, msg[2])
             continue
@@ -226,10 +227,17 @@ class ProcessIdentifier:
         self._jobs.put(("job", dataclasses.replace(job, models=())))
 
     def _send_models(self, models: tuple[SubjectModel, ...], params: IdentifyParams | None) -> None:
-        """Send ``models`` unless they were the last sent (the worker builds their tables)."""
-        if models is not self._sent:
-            self._jobs.put(("models", models, params))
-            self._sent = models
+        """Send ``models`` unless they were the last sent (the worker builds their tables).
+
+        A model that was in the last tuple sent goes as its index there: the worker keeps its
+        copy, and the tables built for it (a refit changes one subject's model at a time).
+        """
+        if models is self._sent:
+            return
+        last = self._sent or ()
+        wire = tuple(next((i for i, old in enumerate(last) if old is m), m) for m in models)
+        self._jobs.put(("models", wire, params))
+        self._sent = models
 
     def poll(self) -> tuple[int, Identification] | None:
         if self._closed:
