@@ -1320,14 +1320,7 @@ class OnlineLabeler:
         try:
             back = self._identifier.poll()
         except MocapLabelError as exc:
-            log.error(
-                "%s: background identification failed (%s); identifying in the labeling "
-                "thread from now on",
-                self.name,
-                exc,
-            )
-            self._identifier = None
-            self._job = None
+            self._drop_identifier(exc)
             return
         max_lag = max(1, round(p.background_max_lag_s * self._rate))
         if back is None or back[0] != job.job.tag:
@@ -1395,20 +1388,24 @@ class OnlineLabeler:
                 self._identifier.prepare(self._models, self._identify_params())
                 return
             except MocapLabelError as exc:  # as when a job fails: identify here from now on
-                log.error(
-                    "%s: background identification failed (%s); identifying in the labeling "
-                    "thread from now on",
-                    self.name,
-                    exc,
-                )
-                self._identifier = None
-                self._job = None
+                self._drop_identifier(exc)
         prepare(self._models, self._identify_params())
 
+    def _drop_identifier(self, exc: MocapLabelError) -> None:
+        """The identifier failed: say so once, and identify inside :meth:`label` from now on."""
+        log.error(
+            "%s: background identification failed (%s); identifying in the labeling thread "
+            "from now on",
+            self.name,
+            exc,
+        )
+        self._identifier = None
+        self._job = None
+
     def _models_changed(self) -> None:
-        """An identifier gets new models at once, to build their tables while it is idle (a
-        worker process is sent every model again, so it would rebuild them all in the next
-        job); inside :meth:`label`, identification builds them when it first needs them."""
+        """An identifier gets new models at once, to build their tables while it is idle, not
+        in the next job; inside :meth:`label`, identification builds them when it first needs
+        them."""
         if self._identifier is not None:
             self._prepare_identify()
 
