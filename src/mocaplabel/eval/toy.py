@@ -38,8 +38,10 @@ def scene_from_truth(
     if truth.ndim != 3 or truth.shape[2] != 3:
         raise InputError(f"truth must have shape (T, M, 3), got {truth.shape}")
     n_frames, n_markers, _ = truth.shape
-    finite = np.isfinite(truth).all(axis=2)
-    vis = finite if visible is None else np.asarray(visible, dtype=bool) & finite
+    finite = np.asarray(np.isfinite(truth).all(axis=2), dtype=bool)
+    vis: npt.NDArray[np.bool_] = (
+        finite if visible is None else np.asarray(visible, dtype=bool) & finite
+    )
     if vis.shape != (n_frames, n_markers):
         raise InputError(f"visible must have shape {(n_frames, n_markers)}, got {vis.shape}")
     ghost_list = [np.zeros((0, 3))] * n_frames if ghosts is None else list(ghosts)
