@@ -142,6 +142,10 @@ def test_interface_errors() -> None:
         OnlineParams(twin_fit_mm=float("nan"))
     with pytest.raises(InputError, match="twin_near_sd_mm"):
         OnlineParams(twin_near_sd_mm=-1.0)
+    with pytest.raises(InputError, match="rescue_link_mm"):
+        OnlineParams(rescue_link_mm=float("nan"))
+    with pytest.raises(InputError, match="near_margin"):
+        OnlineParams(near_margin=-1.0)
     with pytest.raises(InputError, match="twin_near_max"):
         OnlineParams(twin_near_max=-1)
     with pytest.raises(InputError, match="twin_margin_frac"):
@@ -339,6 +343,163 @@ def test_the_twins_step_runs_in_every_frame_unless_turned_off(
         seen[twin_mm] = (len(calls), tracked)
     assert seen[20.0][0] == seen[20.0][1] > 30
     assert seen[0.0][0] == 0
+
+
+def _link_fit(lab: OnlineLabeler, pts: np.ndarray, assign: np.ndarray, m: int, x: int) -> float:
+    """Sum of ``z²`` of marker ``m``'s links to its measured body-mates, were it at point ``x``."""
+    mean, sd = lab._link_stats()
+    _, z, ok = lab._link_errors(pts, assign, np.array([m]), np.array([x]), mean, sd)
+    return float((z[ok] ** 2).sum())
+
+
+def test_a_marker_on_a_ghost_that_fits_its_links_worse_takes_its_free_point_back() -> None:
+    """One synthetic subject tracked for 2 s at 30 Hz; a ghost 8 mm from a heel marker's point,
+    moved towards one body-mate and away from the rest. Holding the ghost while its own point is
+    free, the marker takes its point back: the links fit it far better (``z²`` summed over
+    the measured body-mates). Holding its own point, it keeps it. A point inside the gate of
+    another marker measured in the last frame is not taken (it is likely that marker's)."""
+    scene, lab, pts, right = _tracked_until(70)
+    m = scene.labels.index(f"{scene.subjects[0]}:LHEE")
+    own = int(right[m])
+    mates = lab._mates[m][lab._mates[m] >= 0]
+    toward = pts[right[mates[0]]] - pts[own]
+    ghost_at = pts[own] + 8.0 * toward / np.linalg.norm(toward)
+    with_ghost = np.vstack([pts, ghost_at])
+    ghost = with_ghost.shape[0] - 1
+    m2 = _predicted_m2(lab, with_ghost, scene.rate)
+    mean, sd = lab._link_stats()
+    wrong = right.copy()
+    wrong[m] = ghost
+    fit_ghost, fit_own = (_link_fit(lab, with_ghost, wrong, m, x) for x in (ghost, own))
+    assert fit_ghost > fit_own + lab.params.near_margin + 10.0  # (the setup: a clear case)
+    moved = wrong.copy()
+    lab._near_points(with_ghost, moved, m2, mean, sd)
+    assert np.array_equal(moved, right)
+    kept = right.copy()
+    lab._near_points(with_ghost, kept, m2, mean, sd)
+    assert np.array_equal(kept, right)
+    # a free point inside the gate of another marker measured last frame is left to it
+    other = int(np.flatnonzero(lab._unseen == 0)[0])
+    assert other != m
+    claimed = m2.copy()
+    claimed[other, own] = 1.0
+    held = wrong.copy()
+    lab._near_points(with_ghost, held, claimed, mean, sd)
+    assert np.array_equal(held, wrong)
+
+
+def test_the_near_point_step_runs_in_every_tracked_frame_unless_turned_off(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``label()`` runs the near-point step once per tracked frame; ``near_margin=0`` turns it
+    off."""
+    calls: list[int] = []
+    real = OnlineLabeler._near_points
+
+    def counting(self: OnlineLabeler, *args: np.ndarray) -> None:
+        calls.append(1)
+        real(self, *args)
+
+    monkeypatch.setattr(OnlineLabeler, "_near_points", counting)
+    scene = synthetic_scene(1, n_frames=480, downsample=4, seed=2)
+    seen = {}
+    for margin in (6.0, 0.0):
+        calls.clear()
+        lab = OnlineLabeler(OnlineParams(near_margin=margin))
+        lab.start(scene.labels, scene.first_frame(), scene.rate)
+        tracked = 0
+        for k in range(1, 60):
+            tracked += lab.trained
+            lab.label(scene.frame(k))
+        seen[margin] = (len(calls), tracked)
+    assert seen[6.0][0] == seen[6.0][1] > 30
+    assert seen[0.0][0] == 0
+
+
+def test_a_free_point_that_fits_no_better_is_left_alone() -> None:
+    """A ghost 7 mm from a marker's own point, across its links, is not taken by a marker
+    holding its own point, nor is its own point taken back by a marker holding the ghost: the
+    links cannot tell them apart by ``near_margin``. LSHO has two body-mates (T10, LUPA); the
+    ghost lies square to both lines, so both distances barely change."""
+    scene, lab, pts, right = _tracked_until(70)
+    m = scene.labels.index(f"{scene.subjects[0]}:LSHO")
+    own = int(right[m])
+    mates = lab._mates[m][lab._mates[m] >= 0]
+    assert mates.size == 2
+    a, b = (pts[right[k]] - pts[own] for k in mates)
+    across = np.cross(a, b)
+    with_ghost = np.vstack([pts, pts[own] + 7.0 * across / np.linalg.norm(across)])
+    ghost = with_ghost.shape[0] - 1
+    m2 = _predicted_m2(lab, with_ghost, scene.rate)
+    m2[m, ghost] = m2[m, own]  # the motion model cannot tell either
+    mean, sd = lab._link_stats()
+    for held in (own, ghost):
+        assign = right.copy()
+        assign[m] = held
+        before = assign.copy()
+        lab._near_points(with_ghost, assign, m2, mean, sd)
+        assert np.array_equal(assign, before), held
+
+
+def test_a_rescue_onto_a_point_every_body_mate_contradicts_is_taken_back() -> None:
+    """A marker rescued (by a wide gate) onto a ghost 15 mm from one of its body-mates, which
+    the model puts far from it, loses the ghost: every measured link is off by more than
+    ``rescue_link_mm`` and ``rescue_link_z`` deviations. Rescued onto its own point, which fits
+    its links, it keeps it; a marker that was not rescued is not judged. A point that persists
+    (contradicted again in the next frame, where the last one was moved on by the filter's
+    velocity) is kept: a marker that slipped on the suit, not a ghost."""
+    scene, lab, pts, right = _tracked_until(70)
+    m = scene.labels.index(f"{scene.subjects[0]}:LANK")
+    own = int(right[m])
+    mate = int(lab._mates[m][0])
+    mean, sd = lab._link_stats()
+    dt = 1.0 / scene.rate
+    err, _, ok = lab._link_errors(pts, right, np.array([m]), np.array([own]), mean, sd)
+    assert ok.sum() >= 2 and np.abs(err[ok]).max() < 5.0  # its own point fits its links
+    with_ghost = np.vstack([pts, pts[right[mate]] + np.array([15.0, 0.0, 0.0])])
+    ghost = with_ghost.shape[0] - 1
+    rescued = np.zeros(right.size, dtype=bool)
+    rescued[m] = True
+    on_own = right.copy()
+    lab._drop_contradicted(with_ghost, on_own, rescued, mean, sd, dt)
+    assert np.array_equal(on_own, right)
+    not_rescued = right.copy()
+    not_rescued[m] = ghost
+    lab._drop_contradicted(with_ghost, not_rescued, ~rescued, mean, sd, dt)
+    assert not_rescued[m] == ghost
+    on_ghost = right.copy()
+    on_ghost[m] = ghost
+    lab._drop_contradicted(with_ghost, on_ghost, rescued, mean, sd, dt)
+    assert on_ghost[m] == -1 and np.array_equal(np.delete(on_ghost, m), np.delete(right, m))
+    assert lab.kalman_ is not None
+    again = with_ghost.copy()
+    again[ghost] += lab.kalman_.vel[m] * dt + np.array([0.0, 3.0, 0.0])  # where it went on to
+    kept = right.copy()
+    kept[m] = ghost
+    lab._drop_contradicted(again, kept, rescued, mean, sd, dt)
+    assert kept[m] == ghost
+    # a ghost by another body-mate, far from the last one, is dropped again
+    other = int(lab._mates[m][1])
+    elsewhere = with_ghost.copy()
+    elsewhere[ghost] = pts[right[other]] + np.array([15.0, 0.0, 0.0])
+    assert np.linalg.norm(elsewhere[ghost] - again[ghost]) > 2 * lab.params.rescue_link_mm
+    dropped = right.copy()
+    dropped[m] = ghost
+    lab._drop_contradicted(elsewhere, dropped, rescued, mean, sd, dt)
+    assert dropped[m] == -1
+
+
+def test_link_tables_name_each_markers_body_links() -> None:
+    """Each marker's link table holds, per body-mate, a body holding both and the pair's slot."""
+    _, lab, _, _ = _tracked_until(40)
+    bs = lab._bodyset
+    for m in range(lab._mates.shape[0]):
+        for w in np.flatnonzero(lab._mates[m] >= 0):
+            b, k = lab._link_body[m, w], lab._link_pair[m, w]
+            assert {int(bs.markers[b, bs.pair_i[k]]), int(bs.markers[b, bs.pair_j[k]])} == {
+                m,
+                int(lab._mates[m, w]),
+            }
 
 
 def test_take_near_gives_free_points_near_the_rigid_estimate() -> None:
@@ -694,12 +855,14 @@ def test_a_marker_that_slipped_on_the_suit_keeps_its_label() -> None:
 def test_two_markers_that_traded_points_get_them_back() -> None:
     """The tracks of two far-apart markers of one subject are exchanged (as after a swap the
     motion model then follows): judged on the pairs rigid in the first structure, the two
-    labels trade back within a frame, and stay right; with ``unswap`` off they stay swapped."""
+    labels trade back within a frame, and stay right. With ``unswap`` off, the rescues that
+    gave each the other's point are taken back (every body-mate contradicts them), and the two
+    are found again within 10 frames; with that test off too, they stay swapped."""
     scene = synthetic_scene(2, n_frames=300, seed=5, ghost_rate=0.0, occlusion_fraction=0.0)
     a, b = scene.labels.index("Ada:LWRA"), scene.labels.index("Ada:RWRA")
     right = {}
-    for on in (True, False):
-        lab = OnlineLabeler(OnlineParams(unswap=on))
+    for on, link_mm in ((True, 15.0), (False, 15.0), (False, 0.0)):
+        lab = OnlineLabeler(OnlineParams(unswap=on, rescue_link_mm=link_mm))
         lab.start(scene.labels, scene.first_frame(), scene.rate)
         held = []
         for t in range(1, scene.n_frames):
@@ -707,12 +870,13 @@ def test_two_markers_that_traded_points_get_them_back() -> None:
                 assert lab.kalman_ is not None
                 lab.kalman_.swap(a, b)  # both filters now predict the other's point
             r = lab.label(scene.frame(t))
-            if t >= 201:
+            if t >= 200:
                 hits = _hits(scene.frame_truth(t), r.point_index, np.array([a, b]))
                 held.append(bool(hits.all()))
-        right[on] = held
-    assert all(right[True])
-    assert not any(right[False][5:])
+        right[on, link_mm] = held
+    assert all(right[True, 15.0])
+    assert all(right[False, 15.0][10:])
+    assert not any(right[False, 0.0][5:])
 
 
 def test_second_pass_finds_a_marker_just_outside_its_gate() -> None:
@@ -868,12 +1032,14 @@ def labeled_every(params: OnlineParams, step: int) -> tuple[float, int]:
 
 def test_a_labeler_fed_every_eighth_frame_keeps_fewer_candidates_and_its_labels() -> None:
     """Fed every eighth frame (wide gates), two candidates per marker keep it accurate; with
-    the four of an ordinary frame it loses its subjects (the search grows as 5^n per body)."""
+    the four of an ordinary frame it labels fewer right (the search grows as 5^n per body, and
+    wrong points win it). Taking back rescues that every body-mate contradicts saves part of
+    the four-candidate run (0.78 → 0.89 here; two candidates: 0.91 → 0.92)."""
     fewer, n = labeled_every(OnlineParams(), 8)
     assert n > 80
-    assert fewer > 0.88
+    assert fewer > 0.9
     four, _ = labeled_every(OnlineParams(candidates_skipped=4), 8)
-    assert four < fewer - 0.05
+    assert four < fewer - 0.02
     with pytest.raises(InputError, match="candidates_skipped"):
         OnlineParams(candidates_skipped=0)
     with pytest.raises(InputError, match="skipped_from"):

@@ -97,7 +97,11 @@ class OnlineParams:
     markers takes the free point within this distance of its Kabsch estimate (0 disables): a
     hand that outran its filter is found from the markers of its body that did not.
     ``rescue_chi2``: markers Algorithm 1 leaves unassigned take an unclaimed point within this
-    squared Mahalanobis distance (0 disables). ``min_innovation_sd_mm``: floor of the gate's
+    squared Mahalanobis distance (0 disables); after the trading steps a rescued marker that
+    every measured body-mate contradicts, by more than ``rescue_link_mm`` and ``rescue_link_z``
+    deviations, loses its point again (``rescue_link_mm`` = 0 disables the test; see
+    :meth:`OnlineLabeler._drop_contradicted`).
+    ``min_innovation_sd_mm``: floor of the gate's
     innovation deviation, so a filter that converged on a calm stretch still admits a jolt.
     ``recovered_growth``: how fast the ``R`` of a fed-back recovered position grows with the frames
     the marker has been unseen (``R = recovered_sd² (1 + growth · unseen)²``).
@@ -204,6 +208,12 @@ class OnlineParams:
     ``twin_near_sd_mm``) put it closer (``twin_near_max`` = 0 disables this second test). Ghosts
     labeled, CMU/HDM05 at 30 Hz, first-frame start, seeds 0-2: 1.93 → 1.40 % (→ 1.27 % with
     ``twin_margin_frac``); see ``docs/labeler.md``.
+    ``near_margin``, ``near_z_cap``, ``near_mm``: after the twins step, a measured marker with
+    a free point within ``near_mm`` takes it when the joint Gaussian log-likelihood of its
+    links and its motion model, each link's ``z²`` capped at ``near_z_cap²``, is better there
+    by ``near_margin`` (0 disables; see :meth:`OnlineLabeler._near_points`). Ghosts labeled,
+    CMU/HDM05 at 30 Hz, first-frame start, seeds 0-5, with the rescue test above: 1.77 →
+    0.88 %; see ``docs/labeler.md``.
     ``candidates_skipped``, ``skipped_from``: a frame that comes ``skipped_from`` or more
     frames after the last one labeled (a realtime server skipped the frames in between: the
     labeler fell behind) keeps ``candidates_skipped`` candidates per marker, not
@@ -239,6 +249,8 @@ class OnlineParams:
     bootstrap_gate_mm: float = 100.0
     bootstrap_predict: bool = True
     rescue_chi2: float = 9.0
+    rescue_link_mm: float = 15.0
+    rescue_link_z: float = 10.0
     body_gate_mm: float = 10.0
     repair_far_chi2: float = 6.0
     repair_near_chi2: float = 3.0
@@ -302,6 +314,9 @@ class OnlineParams:
     twin_fit_mm: float = 12.0
     twin_near_max: int = 8
     twin_near_sd_mm: float = 6.0
+    near_margin: float = 6.0
+    near_z_cap: float = 5.0
+    near_mm: float = 30.0
     candidates_skipped: int = 2
     skipped_from: int = 3
     background_max_lag_s: float = 1.0
@@ -328,6 +343,10 @@ class OnlineParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise InputError(f"{name} must be a finite number of mm/s² > 0, got {value!r}")
+        for name in ("rescue_link_mm", "rescue_link_z", "near_margin", "near_z_cap", "near_mm"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise InputError(f"{name} must be a finite number >= 0, got {value!r}")
         for name in ("twin_mm", "twin_margin_mm", "twin_fit_mm", "twin_near_sd_mm"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -672,6 +691,16 @@ class OnlineLabeler:
         rank = np.arange(key.size) - (np.cumsum(count) - count)[owner]
         self._mates = np.full((n, max(int(count.max(initial=0)), 1)), -1, dtype=np.intp)
         self._mates[owner, rank] = mate
+        # aligned with it, the body and pair slot of each link (the first body holding the
+        # pair): the link tests of rescues and near points read D and A there
+        li, lj = bs.markers[:, bs.pair_i], bs.markers[:, bs.pair_j]  # (B, pairs)
+        pb, pk = np.nonzero((li >= 0) & (lj >= 0))
+        a, b = li[pb, pk], lj[pb, pk]
+        _, first = np.unique(np.concatenate([a * n + b, b * n + a]), return_index=True)  # = key
+        self._link_body = np.zeros_like(self._mates)
+        self._link_pair = np.zeros_like(self._mates)
+        self._link_body[owner, rank] = np.tile(pb, 2)[first]
+        self._link_pair[owner, rank] = np.tile(pk, 2)[first]
 
     def _start_motion(self, pos: FloatArray, vel: FloatArray, q: FloatArray) -> None:
         """One Kalman filter per marker (Eq. 3-4); NaN rows start when first measured."""
@@ -683,6 +712,7 @@ class OnlineLabeler:
         self._nis = np.ones(len(self._labels))
         self._model_est = np.full((len(self._labels), 3), np.nan)  # last frame's body estimates
         self._prev_pos = np.full((len(self._labels), 3), np.nan)  # last frame's measured markers
+        self._contradicted = np.full((len(self._labels), 3), np.nan)  # last frame's dropped rescues
 
     def _fit_models(self, window: FloatArray, bodies: list[IntArray]) -> None:
         p = self.params
@@ -813,6 +843,137 @@ class OnlineLabeler:
         r, c = r[order], c[order]
         _, first = np.unique(c, return_index=True)  # a free point goes to one marker
         assign[r[first]] = c[first]
+
+    def _link_stats(self) -> tuple[FloatArray, FloatArray]:
+        """The bodies' ``D`` and ``A`` per pair slot as Eq. 5 reads them (sliding window; ``A``
+        floored at ``sd_floor_mm``)."""
+        floor = self.params.sd_floor_mm
+        assert self._body_mean is not None and self._body_sd is not None
+        sd = np.maximum(np.nan_to_num(self._body_sd, nan=floor), floor)
+        return np.nan_to_num(self._body_mean, nan=0.0), sd
+
+    def _link_errors(
+        self,
+        pts: FloatArray,
+        assign: IntArray,
+        rows: IntArray,
+        points: IntArray,
+        mean: FloatArray,
+        sd: FloatArray,
+    ) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
+        """The links of marker ``rows[i]`` at point ``points[i]`` to its measured body-mates.
+
+        Returns ``(err, z, ok)``, each ``(R, W)``: the distance error ``d - D`` (mm), the same in
+        deviations ``(d - D) / A`` (Eq. 5's terms, from the sliding ``mean`` and ``sd`` of the
+        bodies), and which links count: a mate with a point of its own this frame, not this one.
+        """
+        mates = self._mates[rows]
+        held = assign[np.maximum(mates, 0)]
+        ok = (mates >= 0) & (held >= 0) & (held != points[:, None])
+        d = np.linalg.norm(pts[points][:, None, :] - pts[np.maximum(held, 0)], axis=2)
+        body, pair = self._link_body[rows], self._link_pair[rows]
+        err = np.where(ok, d - mean[body, pair], 0.0)
+        return err, err / sd[body, pair], ok
+
+    def _drop_contradicted(
+        self,
+        pts: FloatArray,
+        assign: IntArray,
+        rescued: npt.NDArray[np.bool_],
+        mean: FloatArray,
+        sd: FloatArray,
+        dt: float,
+    ) -> None:
+        """Take back the rescues that every measured body-mate contradicts (in place).
+
+        A marker hidden for a few frames has a wide gate, and a ghost 10-30 mm from one of its
+        body-mates falls inside it (CMU/HDM05 at 30 Hz: a hidden ankle marker took a ghost
+        13 mm from its heel, 84 mm away by the model). A marker ``rescued`` ``(M,)`` this frame
+        loses its point when each link to its measured body-mates is off by more than
+        ``rescue_link_mm`` and ``rescue_link_z`` deviations, unless it was dropped the same way
+        in the last frame at a point within ``rescue_link_mm`` of this one (moved on by its
+        filter's velocity over ``dt``): the sim's ghosts, like a camera system's, do not
+        persist, but a marker that slipped on the suit does, its links off for good (it is kept
+        from the second frame on). A marker with no measured body-mate is not judged. This runs
+        after the trading steps, so a rescue onto a neighbour's point that they traded back is
+        judged at its new point.
+        """
+        p = self.params
+        last = self._contradicted
+        self._contradicted = np.full_like(last, np.nan)
+        rows = np.flatnonzero(rescued & (assign >= 0))
+        if rows.size == 0:
+            return
+        err, z, ok = self._link_errors(pts, assign, rows, assign[rows], mean, sd)
+        off = (np.abs(err) > p.rescue_link_mm) & (np.abs(z) > p.rescue_link_z)
+        bad = ok.any(axis=1) & np.all(off | ~ok, axis=1)
+        at = pts[assign[rows[bad]]]
+        self._contradicted[rows[bad]] = at
+        # the same point again (moved on by the filter's velocity): it persists, a ghost does not
+        kal = self.kalman_
+        assert kal is not None
+        moved = last[rows[bad]] + kal.vel[rows[bad]] * dt
+        again = np.linalg.norm(at - moved, axis=1) <= p.rescue_link_mm  # NaN: False
+        assign[rows[bad][~again]] = -1
+
+    def _near_points(
+        self, pts: FloatArray, assign: IntArray, m2: FloatArray, mean: FloatArray, sd: FloatArray
+    ) -> None:
+        """A marker next to a free point takes it when the point fits its links far better.
+
+        The last word on a ghost a few millimetres from a marker (in place on ``assign``).
+        Eq. 5's bounded sum can prefer a point with one perfect link and one off by six
+        deviations to one with two good links (CMU/HDM05 at 30 Hz: a heel took a ghost 17 mm
+        from its point, ``z`` 0.16 and -6.0 to ankle and toe against 0.77 and -1.8). Each point
+        ``x`` is scored by the joint Gaussian log-likelihood of the marker's measured links and
+        its motion, ``L(x) = Σ min(z², near_z_cap²) + min(m², gate_chi2)`` (``-2 log``, capped so
+        a single wild link or a point outside the gate does not decide); a free point within
+        ``near_mm`` of the marker's own is taken when ``L`` is lower by ``near_margin``, unless
+        it lies inside the gate of another marker measured in the last frame (``m² ≤
+        gate_chi2``: likely that marker's point, as when a wrist passes a hip marker the tracker
+        lost this frame). Each free point goes to one marker, the largest gain first; a marker
+        with no measured body-mate keeps its point. This runs after the twins step and can undo
+        it: of three such cases at 30 Hz (seeds 0-5), two were the twins step's mistakes.
+        """
+        p = self.params
+        has = assign >= 0
+        free = np.ones(pts.shape[0], dtype=bool)
+        free[assign[has]] = False
+        cols = np.flatnonzero(free)
+        rows = np.flatnonzero(has)
+        if cols.size == 0 or rows.size == 0:
+            return
+        d = np.linalg.norm(pts[assign[rows]][:, None, :] - pts[cols][None], axis=2)
+        ri, ci = np.nonzero(d <= p.near_mm)
+        if ri.size == 0:
+            return
+        r, c = rows[ri], cols[ci]
+        cap = p.near_z_cap**2
+
+        def score(points: IntArray) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+            _, z, ok = self._link_errors(pts, assign, r, points, mean, sd)
+            links = np.where(ok, np.minimum(z**2, cap), 0.0).sum(axis=1)
+            judged = np.asarray(ok.any(axis=1), dtype=bool)
+            return links + np.minimum(m2[r, points], p.gate_chi2), judged
+
+        l_own, judged = score(assign[r])
+        l_free, _ = score(c)
+        gain = l_own - l_free
+        take = judged & (gain > p.near_margin)
+        # a point inside another marker's gate is likely that marker's (a hand on the hip)
+        others = np.where((self._unseen == 0)[:, None], m2[:, c], np.inf)  # (M, pairs)
+        others[r, np.arange(r.size)] = np.inf
+        take &= others.min(axis=0) > p.gate_chi2
+        if not take.any():
+            return
+        r, c, gain = r[take], c[take], gain[take]
+        order = np.argsort(-gain, kind="stable")
+        r, c = r[order], c[order]
+        _, first = np.unique(c, return_index=True)  # a free point goes to one marker,
+        keep = np.sort(first)
+        r, c = r[keep], c[keep]
+        _, once = np.unique(r, return_index=True)  # a marker takes one point, its best
+        assign[r[once]] = c[once]
 
     def _remember(self, positions: FloatArray, measured: npt.NDArray[np.bool_]) -> None:
         """Keep the labeled frames since training; refit the structure when enough have come."""
@@ -1709,17 +1870,18 @@ class OnlineLabeler:
             cm2 = np.full((n_markers, 1), np.inf)
 
         # 2. Algorithm 1 with the current structure model (Eq. 5)
-        sd = np.maximum(np.nan_to_num(self._body_sd, nan=p.sd_floor_mm), p.sd_floor_mm)
-        assert self._body_mean is not None
-        mean = np.nan_to_num(self._body_mean, nan=0.0)
+        mean, sd = self._link_stats()
         fit = fit_rigid_bodies(self._bodyset, mean, sd, pts, cand, cm2, p.fit)
         assign = fit.assign.copy()
         if p.repair_far_chi2 > 0 and k > 0:
             _repair(assign, cand, cm2, p.repair_far_chi2, p.repair_near_chi2)
+        rescued = None
         if p.rescue_chi2 > 0 and k > 0:
             s_raw = kal.innovation_var()
             ratio = np.maximum(s_raw, p.min_innovation_sd_mm**2) / s_raw
+            unassigned = assign < 0
             _rescue(assign, cand, cm2 * ratio[:, None], p.rescue_chi2)  # the filter's own gate
+            rescued = unassigned & (assign >= 0)
         if p.second_gate_chi2 > 0 and k > 0:
             self._second_pass(pts, assign, m2, sd, mean)
         if p.reacquire and self._models is not None:
@@ -1742,8 +1904,12 @@ class OnlineLabeler:
             self._unswap(pts, assign)
             if p.unswap_joint and self._frame % self._frames(p.unswap_joint_every_s) == 0:
                 self._unswap_joint(pts, assign)
+        if rescued is not None and p.rescue_link_mm > 0:
+            self._drop_contradicted(pts, assign, rescued, mean, sd, dt)
         if p.twin_mm > 0:
             self._twins(pts, assign, m2 if k > 0 else None)
+        if p.near_margin > 0 and k > 0:
+            self._near_points(pts, assign, m2, mean, sd)
         measured = assign >= 0
 
         # 3. recovery of markers left without a point
