@@ -99,8 +99,8 @@ class OnlineParams:
     ``rescue_chi2``: markers Algorithm 1 leaves unassigned take an unclaimed point within this
     squared Mahalanobis distance (0 disables); after the trading steps a rescued marker that
     every measured body-mate contradicts, by more than ``rescue_link_mm`` and ``rescue_link_z``
-    deviations, loses its point again (``rescue_link_mm`` = 0 disables the test; see
-    :meth:`OnlineLabeler._drop_contradicted`).
+    deviations, loses its point again unless that point persists from the last frame
+    (``rescue_link_mm`` = 0 disables the test; see :meth:`OnlineLabeler._drop_contradicted`).
     ``min_innovation_sd_mm``: floor of the gate's
     innovation deviation, so a filter that converged on a calm stretch still admits a jolt.
     ``recovered_growth``: how fast the ``R`` of a fed-back recovered position grows with the frames
