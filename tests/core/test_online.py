@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+from typing import Any
 
 import numpy as np
 import pytest
@@ -316,33 +317,41 @@ def test_body_mates_that_miss_both_points_need_a_margin_in_proportion() -> None:
         assert np.array_equal(np.delete(held, m), np.delete(right, m))
 
 
-def test_the_twins_step_runs_in_every_frame_unless_turned_off(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    """``label()`` runs the twins step once per tracked frame; ``twin_mm=0`` turns it off."""
+def _step_calls(
+    monkeypatch: pytest.MonkeyPatch, step: str, settings: dict[str, OnlineParams]
+) -> dict[str, tuple[int, int]]:
+    """Per labeler settings: calls of the method ``step`` and frames tracked, in the first 59
+    frames of one synthetic subject at 30 Hz."""
     calls: list[int] = []
-    real = OnlineLabeler._twins
+    real = getattr(OnlineLabeler, step)
 
-    def counting(
-        self: OnlineLabeler, pts: np.ndarray, assign: np.ndarray, m2: np.ndarray | None
-    ) -> None:
+    def counting(self: OnlineLabeler, *args: Any) -> None:
         calls.append(1)
-        real(self, pts, assign, m2)
+        real(self, *args)
 
-    monkeypatch.setattr(OnlineLabeler, "_twins", counting)
+    monkeypatch.setattr(OnlineLabeler, step, counting)
     scene = synthetic_scene(1, n_frames=480, downsample=4, seed=2)
     seen = {}
-    for twin_mm in (20.0, 0.0):
+    for key, params in settings.items():
         calls.clear()
-        lab = OnlineLabeler(OnlineParams(twin_mm=twin_mm))
+        lab = OnlineLabeler(params)
         lab.start(scene.labels, scene.first_frame(), scene.rate)
         tracked = 0
         for k in range(1, 60):
             tracked += lab.trained  # (frames after the bootstrap are tracked)
             lab.label(scene.frame(k))
-        seen[twin_mm] = (len(calls), tracked)
-    assert seen[20.0][0] == seen[20.0][1] > 30
-    assert seen[0.0][0] == 0
+        seen[key] = (len(calls), tracked)
+    return seen
+
+
+def test_the_twins_step_runs_in_every_frame_unless_turned_off(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``label()`` runs the twins step once per tracked frame; ``twin_mm=0`` turns it off."""
+    settings = {"on": OnlineParams(twin_mm=20.0), "off": OnlineParams(twin_mm=0.0)}
+    seen = _step_calls(monkeypatch, "_twins", settings)
+    assert seen["on"][0] == seen["on"][1] > 30
+    assert seen["off"][0] == 0
 
 
 def _link_fit(lab: OnlineLabeler, pts: np.ndarray, assign: np.ndarray, m: int, x: int) -> float:
@@ -393,27 +402,10 @@ def test_the_near_point_step_runs_in_every_tracked_frame_unless_turned_off(
 ) -> None:
     """``label()`` runs the near-point step once per tracked frame; ``near_margin=0`` turns it
     off."""
-    calls: list[int] = []
-    real = OnlineLabeler._near_points
-
-    def counting(self: OnlineLabeler, *args: np.ndarray) -> None:
-        calls.append(1)
-        real(self, *args)
-
-    monkeypatch.setattr(OnlineLabeler, "_near_points", counting)
-    scene = synthetic_scene(1, n_frames=480, downsample=4, seed=2)
-    seen = {}
-    for margin in (6.0, 0.0):
-        calls.clear()
-        lab = OnlineLabeler(OnlineParams(near_margin=margin))
-        lab.start(scene.labels, scene.first_frame(), scene.rate)
-        tracked = 0
-        for k in range(1, 60):
-            tracked += lab.trained
-            lab.label(scene.frame(k))
-        seen[margin] = (len(calls), tracked)
-    assert seen[6.0][0] == seen[6.0][1] > 30
-    assert seen[0.0][0] == 0
+    settings = {"on": OnlineParams(near_margin=6.0), "off": OnlineParams(near_margin=0.0)}
+    seen = _step_calls(monkeypatch, "_near_points", settings)
+    assert seen["on"][0] == seen["on"][1] > 30
+    assert seen["off"][0] == 0
 
 
 def test_a_free_point_that_fits_no_better_is_left_alone() -> None:
