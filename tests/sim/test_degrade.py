@@ -188,6 +188,9 @@ def test_shuffle_and_source_gaps() -> None:
         {"downsample": 0},
         {"occlusion_length": (5, 2)},
         {"ghost_near_fraction": 2.0},
+        {"ghost_near_sd_mm": 0.0},
+        {"hidden": np.zeros((3, 3), dtype=bool)},
+        {"extra_ghosts": np.zeros((3, 1, 3))},
     ],
 )
 def test_bad_parameters_raise_input_error(kwargs: dict[str, object]) -> None:
@@ -195,3 +198,66 @@ def test_bad_parameters_raise_input_error(kwargs: dict[str, object]) -> None:
     rec = synthetic_subject("A", "walk", n_frames=20)
     with pytest.raises(InputError):
         degrade(rec, **kwargs)  # type: ignore[arg-type]
+
+
+def _runs(hidden: np.ndarray) -> np.ndarray:
+    """Lengths of the runs of True per column of ``hidden`` ``(T, M)``."""
+    edges = np.diff(np.pad(hidden, ((1, 1), (0, 0))).astype(np.int8), axis=0)
+    starts, ends = np.argwhere(edges == 1), np.argwhere(edges == -1)
+    by_marker_s = starts[np.lexsort((starts[:, 0], starts[:, 1]))]
+    by_marker_e = ends[np.lexsort((ends[:, 0], ends[:, 1]))]
+    return by_marker_e[:, 0] - by_marker_s[:, 0]
+
+
+def test_occlusion_before_downsample_draws_bursts_at_the_capture_rate() -> None:
+    """Bursts of 8 capture frames hide 2 output frames at a quarter of the rate; drawn after
+    the reduction, the same lengths hide 8 output frames."""
+    rec = _recording()
+    kw = {"occlusion_rate": 0.001, "occlusion_length": (8, 8), "downsample": 4, "seed": 5}
+    before = degrade(rec, occlusion_before_downsample=True, clean_start_frames=5, **kw)  # type: ignore[arg-type]
+    after = degrade(rec, clean_start_frames=5, **kw)  # type: ignore[arg-type]
+    assert before.n_frames == after.n_frames == -(-rec.n_frames // 4)
+    b, a = _runs(~before.visible), _runs(~after.visible)
+    assert b.size and a.size
+    assert np.median(b) == 2 and b.max() <= 4  # 8 capture frames, maybe merged with a neighbour
+    assert np.median(a) == 8
+    assert before.visible[:5].all() and before.params["occlusion_before_downsample"] is True
+
+
+def test_hidden_samples_are_never_emitted_even_in_the_clean_start() -> None:
+    """A forced-hidden mask (a person not yet in the volume) hides its samples, frame 0
+    included, and leaves every other sample as it was."""
+    rec = _recording()
+    hidden = np.zeros((rec.n_frames, rec.n_points), dtype=bool)
+    hidden[:30, :5] = True
+    s = degrade(rec, hidden=hidden, seed=1)
+    assert not s.visible[:30, :5].any()
+    assert s.visible[:30, 5:].all() and s.visible[30:50].all()
+    assert np.isnan(s.first_frame()[:5]).all() and np.isfinite(s.first_frame()[5:]).all()
+
+
+def test_gaussian_near_ghosts_have_the_requested_spread() -> None:
+    """With ghost_near_sd_mm every ghost is placed near a marker with that sd per axis."""
+    rec = _recording()
+    s = degrade(rec, ghost_rate=3.0, ghost_near_fraction=1.0, ghost_near_sd_mm=25.0, seed=4)
+    tt, pp = np.nonzero(s.point_marker == GHOST)
+    d = np.linalg.norm(s.points[tt, pp][:, None, :] - s.truth[tt], axis=2).min(axis=1)
+    # the nearest marker is at most the one it was placed by: |N(0, 25² I)| has median 38.5 mm
+    assert 25.0 < np.median(d) < 40.0 and (d < 150.0).all()
+    assert s.params["ghost_near_sd_mm"] == 25.0
+
+
+def test_extra_ghosts_join_every_frame_including_the_first() -> None:
+    """Points the capture emitted beside its markers enter as ghosts in every frame where they
+    are finite, frame 0 too, whatever the clean start."""
+    rec = _recording()
+    extra = np.full((rec.n_frames, 2, 3), np.nan)
+    extra[:, 0] = [5000.0, 0.0, 0.0]
+    extra[::2, 1] = [0.0, 5000.0, 0.0]
+    s = degrade(rec, extra_ghosts=extra, seed=2)
+    ghosts = (s.point_marker == GHOST).sum(axis=1)
+    assert ghosts[0] == 2 and ghosts[1] == 1
+    assert np.array_equal(ghosts, 1 + (np.arange(rec.n_frames) % 2 == 0))
+    tt, pp = np.nonzero(s.point_marker == GHOST)
+    assert set(map(tuple, s.points[tt, pp].round(6))) == {(5000.0, 0.0, 0.0), (0.0, 5000.0, 0.0)}
+    assert s.visible.all()

@@ -91,8 +91,13 @@ def _ghosts(
     near_fraction: float,
     near_mm: float,
     clean: int,
+    near_sd_mm: float | None = None,
 ) -> tuple[IntArray, FloatArray]:
-    """Ghost count per frame ``(T,)`` and positions ``(T, G, 3)`` (NaN beyond the count)."""
+    """Ghost count per frame ``(T,)`` and positions ``(T, G, 3)`` (NaN beyond the count).
+
+    A near ghost is a random visible marker plus an offset: in a shell of radius
+    ``[GHOST_MIN_FRACTION, 1] * near_mm``, or, with ``near_sd_mm``, Gaussian of that sd per axis.
+    """
     n_frames = truth.shape[0]
     count = np.asarray(rng.poisson(rate, size=n_frames), dtype=np.intp)
     count[:clean] = 0
@@ -112,14 +117,38 @@ def _ghosts(
     near = (rng.random(n) < near_fraction) & (n_vis[tt] > 0)
     rank = np.floor(rng.random(n) * n_vis[tt]).astype(np.intp)
     direction = rng.standard_normal((n, 3))
-    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    radius = near_mm * rng.uniform(GHOST_MIN_FRACTION, 1.0, n)
+    if near_sd_mm is None:
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        offset = near_mm * rng.uniform(GHOST_MIN_FRACTION, 1.0, n)[:, None] * direction
+    else:
+        offset = near_sd_mm * direction
     if near.any():
         cum = np.cumsum(visible[tt[near]], axis=1)
         marker = np.argmax(cum > rank[near, None], axis=1)
-        pos[near] = truth[tt[near], marker] + radius[near, None] * direction[near]
+        pos[near] = truth[tt[near], marker] + offset[near]
     ghosts[tt, gg] = pos
     return count, ghosts
+
+
+def _with_extra_ghosts(
+    ghosts: FloatArray, count: IntArray, extra: FloatArray, n_frames: int
+) -> tuple[FloatArray, IntArray]:
+    """Synthetic ghosts ``(T, G, 3)`` (``count`` per frame) with ``extra``'s finite points
+    packed in after them, frame by frame: the new ``(T, G', 3)`` array and counts."""
+    more = np.asarray(extra, dtype=np.float64)
+    if more.ndim != 3 or more.shape[0] != n_frames or more.shape[2] != 3:
+        raise InputError(f"extra_ghosts must have shape ({n_frames}, G, 3), got {more.shape}")
+    ok = np.isfinite(more).all(axis=2)
+    n_more = ok.sum(axis=1).astype(np.intp)
+    total = count + n_more
+    width = int(total.max()) if n_frames else 0
+    out = np.full((n_frames, width, 3), np.nan)
+    out[:, : ghosts.shape[1]] = ghosts
+    # each extra point goes to slot count[t] + (its rank among the frame's finite extra points)
+    tt, gg = np.nonzero(ok)
+    rank = np.cumsum(ok, axis=1)[tt, gg] - 1
+    out[tt, count[tt] + rank] = more[tt, gg]
+    return out, total
 
 
 def degrade(
@@ -135,6 +164,10 @@ def degrade(
     shuffle: bool = True,
     seed: int = 0,
     clean_start_frames: int = 50,
+    occlusion_before_downsample: bool = False,
+    ghost_near_sd_mm: float | None = None,
+    hidden: BoolArray | None = None,
+    extra_ghosts: FloatArray | None = None,
 ) -> Scene:
     """The unlabeled scene an optical system would emit for ``recording``, with ground truth.
 
@@ -146,6 +179,15 @@ def degrade(
     box of all markers; shuffle each frame's points (unless ``shuffle`` is false). The first
     ``clean_start_frames`` output frames (at least frame 0, the labeled first frame) have no
     occlusion and no ghosts. Source gaps (NaN) are simply not emitted.
+
+    ``occlusion_before_downsample``: bursts are drawn at the recording's own rate (lengths in its
+    frames) and then down-sampled with the frames, as cameras lose markers during capture; the
+    clean start is then ``clean_start_frames * downsample`` source frames. ``ghost_near_sd_mm``:
+    near ghosts are Gaussian around their marker with this sd per axis (default: the shell of
+    ``ghost_near_mm``). ``hidden`` ``(T_out, M)``: samples that are never emitted whatever the
+    clean start says (a person not yet in the volume, or gone out of it). ``extra_ghosts``
+    ``(T_out, G, 3)``: points the capture itself emitted beside its labeled markers (NaN: none),
+    added as ghosts in every frame, the first included.
     """
     lo_len, hi_len = _check_length(occlusion_length)
     checks = {
@@ -156,6 +198,7 @@ def degrade(
         "ghost_near_mm": ghost_near_mm > 0,
         "downsample": int(downsample) == downsample and downsample >= 1,
         "clean_start_frames": clean_start_frames >= 0,
+        "ghost_near_sd_mm": ghost_near_sd_mm is None or ghost_near_sd_mm > 0,
     }
     bad = [k for k, ok in checks.items() if not ok]
     if bad:
@@ -173,14 +216,35 @@ def degrade(
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
     )
     available = np.isfinite(truth).all(axis=2)
-    hidden = _occlusion(occ_rng, (n_frames, n_markers), occlusion_rate, lo_len, hi_len, clean)
-    visible = available & ~hidden
+    if occlusion_before_downsample:
+        n_source = recording.n_frames
+        clean_source = min(clean * step, n_source)
+        occluded = _occlusion(
+            occ_rng, (n_source, n_markers), occlusion_rate, lo_len, hi_len, clean_source
+        )[::step]
+    else:
+        occluded = _occlusion(occ_rng, (n_frames, n_markers), occlusion_rate, lo_len, hi_len, clean)
+    if hidden is not None:
+        forced = np.asarray(hidden, dtype=bool)
+        if forced.shape != (n_frames, n_markers):
+            raise InputError(f"hidden must have shape {(n_frames, n_markers)}, got {forced.shape}")
+        occluded = occluded | forced
+    visible = available & ~occluded
     noise = (
         noise_mm * noise_rng.standard_normal(truth.shape) if noise_mm > 0 else np.zeros_like(truth)
     )
     g_count, ghosts = _ghosts(
-        ghost_rng, truth, visible, ghost_rate, ghost_near_fraction, ghost_near_mm, clean
+        ghost_rng,
+        truth,
+        visible,
+        ghost_rate,
+        ghost_near_fraction,
+        ghost_near_mm,
+        clean,
+        ghost_near_sd_mm,
     )
+    if extra_ghosts is not None:
+        ghosts, g_count = _with_extra_ghosts(ghosts, g_count, extra_ghosts, n_frames)
     g_max = ghosts.shape[1]
 
     # Candidate slots per frame: every marker, then every ghost slot; keep the valid ones.
@@ -224,6 +288,8 @@ def degrade(
         "shuffle": bool(shuffle),
         "seed": int(seed),
         "clean_start_frames": clean,
+        "occlusion_before_downsample": bool(occlusion_before_downsample),
+        "ghost_near_sd_mm": None if ghost_near_sd_mm is None else float(ghost_near_sd_mm),
         "source": recording.source,
         "source_rate": float(recording.rate),
     }
