@@ -50,7 +50,7 @@ from mocaplabel.core.types import (
     IntArray,
     check_points,
 )
-from mocaplabel.errors import InputError, LabelingError, MocapLabelError
+from mocaplabel.errors import ConfigError, InputError, LabelingError, MocapLabelError
 
 if TYPE_CHECKING:  # model.py builds on train_bodies below: imported where used, not here
     from mocaplabel.core.identify import IdentifyParams
@@ -59,6 +59,27 @@ if TYPE_CHECKING:  # model.py builds on train_bodies below: imported where used,
 log = logging.getLogger("mocaplabel.core.online")
 
 RECOVERY_METHODS = ("rigid", "displacement")
+
+#: The optional steps of the per-frame pipeline, by the name that switches each off
+#: (``OnlineParams.without``, ``--without``), and the settings that do it.
+STEPS: dict[str, dict[str, object]] = {
+    "repair": {"repair_far_chi2": 0.0},
+    "rescue": {"rescue_chi2": 0.0},
+    "second_pass": {"second_gate_chi2": 0.0},
+    "identify": {"reacquire": False},
+    "consistency": {"suspect_frames": 0},
+    "orphans": {"orphan_frames": 0},
+    "unswap": {"unswap": False},
+    "joint_unswap": {"unswap_joint": False},
+    "contradicted": {"rescue_link_mm": 0.0},
+    "twins": {"twin_mm": 0.0},
+    "near_points": {"near_margin": 0.0},
+    "claim": {"claim_mm": 0.0},
+    "body_gate": {"body_gate_mm": 0.0},
+    "reacquire_bodies": {"reacquire_bodies": False},
+    "noise_adaptation": {"noise_adaptation": 0.0},
+    "refit": {"refit_times": 0},
+}
 
 
 @dataclass(frozen=True)
@@ -326,6 +347,17 @@ class OnlineParams:
     cluster: ClusterParams = field(default_factory=ClusterParams)
     fit: FitParams = field(default_factory=FitParams)
 
+    def without(self, *steps: str) -> OnlineParams:
+        """These parameters with the named optional steps (:data:`STEPS`) switched off."""
+        changes: dict[str, object] = {}
+        for step in steps:
+            if step not in STEPS:
+                raise ConfigError(
+                    f"the online labeler has no step {step!r}; its steps: {', '.join(STEPS)}"
+                )
+            changes.update(STEPS[step])
+        return replace(self, **changes)  # type: ignore[arg-type]
+
     def __post_init__(self) -> None:
         if self.train_frames < 3:
             raise InputError(f"train_frames must be at least 3, got {self.train_frames}")
@@ -377,12 +409,14 @@ class OnlineLabeler:
     Implements the :class:`~mocaplabel.core.types.Labeler` interface. Learned state carries a
     trailing underscore: ``bodies_`` (marker-index arrays), ``training_report_``, ``kalman_``.
     ``identifier``: where identification jobs go (:mod:`mocaplabel.core.background`; ``None``:
-    they run inside :meth:`label`).
+    they run inside :meth:`label`). ``without``: optional steps switched off (:data:`STEPS`).
     """
 
     _models: tuple[SubjectModel, ...] | None
     _body_mean: FloatArray | None
     _job: _Pending | None
+    #: the steps ``without`` may name
+    optional_steps: tuple[str, ...] = tuple(STEPS)
 
     def __init__(
         self,
@@ -390,8 +424,9 @@ class OnlineLabeler:
         *,
         name: str | None = None,
         identifier: Identifier | None = None,
+        without: Sequence[str] = (),
     ) -> None:
-        self.params = params or OnlineParams()
+        self.params = (params or OnlineParams()).without(*without)
         self.name = name or ("online" if self.params.recovery == "rigid" else "online-displacement")
         self._labels: tuple[str, ...] = ()
         self._started = False
@@ -2029,9 +2064,9 @@ def train_bodies(
     return bodies, missing.astype(np.intp)
 
 
-def displacement_labeler() -> OnlineLabeler:
+def displacement_labeler(*, without: Sequence[str] = ()) -> OnlineLabeler:
     """The online labeler with the paper's displacement-vector recovery (for side-by-side runs)."""
-    return OnlineLabeler(OnlineParams(recovery="displacement"))
+    return OnlineLabeler(OnlineParams(recovery="displacement"), without=without)
 
 
 @dataclass

@@ -1,14 +1,17 @@
 """Named labelers, so evaluations and the command line can pick them by name.
 
-Adding a labeler is one line in :data:`LABELERS`: a name and a zero-argument factory. Factories
-made with :func:`lazy` import their module only when called, so this table stays cheap to import
-and never creates import cycles.
+Adding a labeler is one line in :data:`LABELERS`: a name and a factory that takes no positional
+argument. A labeler with optional per-frame steps lists them in ``optional_steps`` and its
+factory takes ``without=`` (names of steps to switch off, for ablations). Factories made with
+:func:`lazy` import their module only when called, so this table stays cheap to import and never
+creates import cycles.
 """
 
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import Any
 
 from mocaplabel.core.baseline import ClosestPointLabeler
 from mocaplabel.core.types import Labeler
@@ -20,12 +23,13 @@ BASELINE = "closest-point"
 ONLINE = "online"
 
 
-def lazy(module: str, attr: str) -> Callable[[], Labeler]:
-    """A factory that imports ``module`` and calls ``module.attr()`` when the labeler is made."""
+def lazy(module: str, attr: str) -> Callable[..., Labeler]:
+    """A factory that imports ``module`` and calls ``module.attr(**kwargs)`` when the labeler is
+    made."""
 
-    def factory() -> Labeler:
-        cls: Callable[[], Labeler] = getattr(importlib.import_module(module), attr)
-        return cls()
+    def factory(**kwargs: Any) -> Labeler:
+        cls: Callable[..., Labeler] = getattr(importlib.import_module(module), attr)
+        return cls(**kwargs)
 
     factory.__name__ = f"make_{attr}"
     factory.__qualname__ = factory.__name__
@@ -33,7 +37,7 @@ def lazy(module: str, attr: str) -> Callable[[], Labeler]:
 
 
 #: Every registered labeler: name → zero-argument factory.
-LABELERS: dict[str, Callable[[], Labeler]] = {
+LABELERS: dict[str, Callable[..., Labeler]] = {
     BASELINE: ClosestPointLabeler,
     ONLINE: lazy("mocaplabel.core.online", "OnlineLabeler"),
     "online-displacement": lazy("mocaplabel.core.online", "displacement_labeler"),
@@ -50,11 +54,24 @@ def best_labeler_name() -> str:
     return ONLINE if ONLINE in LABELERS else BASELINE
 
 
-def make_labeler(name: str) -> Labeler:
-    """A fresh labeler by registered name; :class:`ConfigError` naming the valid ones if unknown."""
+def make_labeler(name: str, *, without: Sequence[str] = ()) -> Labeler:
+    """A fresh labeler by registered name, with the optional steps ``without`` switched off;
+    :class:`ConfigError` naming the valid names if the labeler or a step is unknown."""
     try:
         factory = LABELERS[name]
     except KeyError:
         valid = ", ".join(LABELERS)
         raise ConfigError(f"unknown labeler {name!r}; choose from: {valid}") from None
-    return factory()
+    if not without:
+        return factory()
+    steps = labeler_steps(name)
+    unknown = [s for s in without if s not in steps]
+    if unknown:
+        listed = f"its steps: {', '.join(steps)}" if steps else "it has no optional steps"
+        raise ConfigError(f"labeler {name!r} has no step {unknown[0]!r}; {listed}")
+    return factory(without=tuple(without))
+
+
+def labeler_steps(name: str) -> tuple[str, ...]:
+    """The optional per-frame steps of a registered labeler (``without=`` may name them)."""
+    return tuple(getattr(make_labeler(name), "optional_steps", ()))

@@ -40,6 +40,9 @@ from mocaplabel.sim.scene import GHOST, Scene
 
 logger = logging.getLogger("mocaplabel.eval")
 
+#: A marker reported recovered this far (mm) from its true place while its own point was there
+#: and free is counted in :attr:`Metrics.n_recovered_visible_far`.
+RECOVERED_FAR_MM = 50.0
 #: ``body_scale_source`` when the labeler gave its rigid bodies' largest pair distances.
 SCALE_FROM_LABELER = "labeler rigid bodies"
 #: ``body_scale_source`` when the subject's largest pair distance in the first frame was used.
@@ -70,6 +73,12 @@ class Metrics:
     Per recovered sample (``R``): frame, marker, error in mm and relative to ``body_scale``,
     and the length in frames of the occlusion gap it lies in.
 
+    ``sample_correct`` and ``sample_visible`` ``(F, M)``, scene marker order: marker ``m`` was
+    correctly labeled, and was emitted, at scored frame ``f``. ``n_recovered_visible``: samples
+    reported recovered while the marker's own point was emitted and taken by no marker (it
+    should have been labeled); ``n_recovered_visible_far``: those more than
+    :data:`RECOVERED_FAR_MM` from the truth.
+
     ``instance_permutation`` maps each labeler subject that was scored as an interchangeable
     instance to the scene subject it was matched to over the whole run (``{"Ada": "Ada_2",
     "Ada_2": "Ada"}`` for a swap; identity entries when the names already fit); it is empty
@@ -94,6 +103,10 @@ class Metrics:
     body_scale: FloatArray
     body_scale_source: str
     instance_permutation: Mapping[str, str] = field(default_factory=dict)
+    sample_correct: npt.NDArray[np.bool_] | None = None
+    sample_visible: npt.NDArray[np.bool_] | None = None
+    n_recovered_visible: int = 0
+    n_recovered_visible_far: int = 0
 
     @property
     def instances_matched(self) -> bool:
@@ -403,6 +416,30 @@ def _check_points(scene: Scene, pidx: IntArray, frames: IntArray) -> None:
         )
 
 
+def _recovered_while_free(
+    scene: Scene, frames: IntArray, pidx: IntArray, flags: npt.NDArray[np.uint8], pos: FloatArray
+) -> tuple[int, int]:
+    """Samples flagged recovered while the marker's own point was emitted and free, and those
+    of them more than :data:`RECOVERED_FAR_MM` from the truth."""
+    n_frames, n_markers = pidx.shape
+    if n_frames == 0:
+        return 0, 0
+    point_marker = scene.point_marker[frames]
+    width = point_marker.shape[1]
+    own = np.full((n_frames, n_markers), width, dtype=np.intp)  # width: no point emitted
+    ff, pp = np.nonzero(point_marker >= 0)
+    own[ff, point_marker[ff, pp]] = pp
+    taken = np.zeros((n_frames, width + 1), dtype=bool)
+    lf, lm = np.nonzero(pidx >= 0)
+    taken[lf, pidx[lf, lm]] = True
+    free = (own < width) & ~np.take_along_axis(taken, own, axis=1)
+    rec = ((flags & FLAG_RECOVERED) != 0) & free & np.isfinite(pos).all(axis=2)
+    err = np.linalg.norm(pos - scene.truth[frames], axis=2)
+    with np.errstate(invalid="ignore"):
+        far = rec & (err > RECOVERED_FAR_MM)
+    return int(rec.sum()), int(far.sum())
+
+
 def score(
     scene: Scene,
     results: Sequence[FrameResult],
@@ -497,6 +534,7 @@ def score(
     with np.errstate(divide="ignore", invalid="ignore"):
         rel = np.where(scale[rm] > 0, err / scale[rm], np.nan)
     gaps = gap_lengths(visible)[frames][rf, rm] if rf.size else np.zeros(0, dtype=np.intp)
+    rec_vis, rec_far = _recovered_while_free(scene, frames, pidx, flags, pos)
 
     metrics = Metrics(
         frames=frames,
@@ -521,6 +559,10 @@ def score(
         body_scale=scale,
         body_scale_source=source,
         instance_permutation=permutation,
+        sample_correct=correct,
+        sample_visible=vis,
+        n_recovered_visible=rec_vis,
+        n_recovered_visible_far=rec_far,
     )
     logger.debug(
         "scored %d frames: accuracy %.4f, %d recovered samples",

@@ -211,6 +211,12 @@ def interchangeable_groups(labeler: Labeler) -> list[list[str]] | None:
         return None
     if not all(isinstance(m, SubjectModel) for m in models):
         return None
+    return model_groups(models)
+
+
+def model_groups(models: Sequence[SubjectModel]) -> list[list[str]]:
+    """The models' subject names grouped by :func:`same_model`, in model order (every subject
+    once; single-model groups included)."""
     groups: list[tuple[SubjectModel, list[str]]] = []
     for model in models:
         for first, names in groups:
