@@ -235,3 +235,46 @@ def test_label_and_train_errors_exit_2(
     assert "frame range" in capsys.readouterr().err
     assert main(["train", str(first), "--subject", "Zed"]) == 2
     assert "no subject 'Zed'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["eval", "--suite", "--scene", "vicon53"], "--scene describe(s) one preset scene"),
+        (["eval", "--suite", "--rates", "60", "--seed", "3"], "--rates, --seed describe(s)"),
+        (["eval", "--quick"], "--quick go(es) with --suite"),
+        (["eval", "--without", "twins", "--ablate"], "--without, --ablate go(es) with --suite"),
+        (["eval", "--suite", "--split", "middle"], "argument --split: invalid choice"),
+        (["eval", "--suite", "--data", "/no/such/dir"], "/no/such/dir does not exist"),
+    ],
+)
+def test_eval_suite_refuses_options_that_do_not_go_with_it(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Scene options with --suite, suite options without it, bad values: exit 2, one line."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_eval_suite_quick_with_the_baseline_writes_tables_and_json(
+    shared_mocap: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`eval --suite --quick` end to end (baseline only, one composition per half)."""
+    out = tmp_path / "suite.json"
+    argv = ["eval", "--suite", "--quick", "--compositions", "1", "--labelers", "closest-point"]
+    argv += ["--jobs", "1", "--no-progress", "--data", str(shared_mocap), "--json", str(out)]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "Summary" in text and "Truth audit" in text and f"json: {out}" in text
+    data = json.loads(out.read_text())
+    assert {r["half"] for r in data["runs"]} == {"tune", "test"}
+    assert not (tmp_path / "eval-out").exists()
+
+
+def test_eval_suite_names_an_unknown_step_before_running(
+    shared_mocap: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["eval", "--suite", "--without", "nope", "--data", str(shared_mocap)]) == 2
+    err = capsys.readouterr().err
+    assert "labeler 'online' has no step 'nope'; its steps: repair" in err

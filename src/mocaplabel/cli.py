@@ -175,22 +175,44 @@ def _write_outputs(report: EvalReport, args: argparse.Namespace) -> None:
     fig8 = plot_recovery_vs_gap(report, plots / FIG8)
     _emit(f"plots: {fig6}, {fig8}", to_stderr=json_to_stdout)
     if args.json:
-        text = json.dumps(to_json(report), indent=2)
-        if json_to_stdout:
-            _emit(text)
-        else:
-            try:
-                Path(args.json).write_text(text + "\n")
-            except OSError as exc:
-                raise ConfigError(f"cannot write {args.json}: {exc.strerror or exc}") from exc
-            _emit(f"json: {args.json}")
+        _write_json(to_json(report), args.json, indent=2)
+
+
+def _write_json(data: Any, target: str, indent: int | None = None) -> None:
+    """``data`` as JSON to the file ``target`` (``-``: standard output)."""
+    text = json.dumps(data, indent=indent)
+    if target == "-":
+        _emit(text)
+        return
+    try:
+        Path(target).write_text(text + "\n")
+    except OSError as exc:
+        raise ConfigError(f"cannot write {target}: {exc.strerror or exc}") from exc
+    _emit(f"json: {target}")
 
 
 # --- eval ----------------------------------------------------------------------------------
+#: Options that describe one preset scene, with their defaults: none of them applies to --suite.
+_SCENE_DEFAULTS: dict[str, Any] = {
+    "scene": "synthetic",
+    "subjects": 5,
+    "frames": None,
+    "rates": [120.0, 60.0, 30.0],
+    "noise": 0.5,
+    "occlusion": 0.03,
+    "ghosts": 1.0,
+    "approach": None,
+    "seed": 0,
+    "with_models": False,
+    "plots": "eval-out",
+}
+#: Options of --suite alone.
+_SUITE_OPTIONS = ("split", "quick", "without", "ablate", "jobs", "compositions")
+
+
 def _configure_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--scene",
-        default="synthetic",
         metavar="NAME",
         help=f"scene preset: {', '.join(KNOWN_SCENES)} (default: synthetic)",
     )
@@ -200,14 +222,13 @@ def _configure_eval(p: argparse.ArgumentParser) -> None:
         help=f"folder of real recordings (default: ${DATA_ENV}, else {DEFAULT_DATA} from the "
         "current directory)",
     )
-    p.add_argument("--subjects", type=_positive_int, default=5, help="people (default: 5)")
+    p.add_argument("--subjects", type=_positive_int, help="people (default: 5)")
     p.add_argument(
         "--frames", type=_positive_int, metavar="N", help="scene length (default: the preset's)"
     )
     p.add_argument(
         "--rates",
         type=_rates,
-        default=[120.0, 60.0, 30.0],
         metavar="HZ,...",
         help="frame rates to evaluate, each dividing the source rate (default: 120,60,30)",
     )
@@ -215,31 +236,76 @@ def _configure_eval(p: argparse.ArgumentParser) -> None:
         "--labelers",
         type=_names,
         metavar="NAME,...",
-        help="labelers to run (default: all registered); the closest-point baseline always runs",
+        help="labelers to run (default: all registered; with --suite: online); the "
+        "closest-point baseline always runs",
     )
-    p.add_argument("--noise", type=_nonneg_float, default=0.5, metavar="MM",
+    p.add_argument("--noise", type=_nonneg_float, metavar="MM",
                    help="point jitter, mm (default: 0.5)")  # fmt: skip
-    p.add_argument("--occlusion", type=_fraction, default=0.03, metavar="FRACTION",
+    p.add_argument("--occlusion", type=_fraction, metavar="FRACTION",
                    help="fraction of marker samples hidden in bursts (default: 0.03)")  # fmt: skip
-    p.add_argument("--ghosts", type=_nonneg_float, default=1.0, metavar="RATE",
+    p.add_argument("--ghosts", type=_nonneg_float, metavar="RATE",
                    help="mean ghost points per frame (default: 1.0)")  # fmt: skip
     p.add_argument("--approach", type=_nonneg_float, metavar="MM",
                    help="closest approach between people, mm (default: the preset's)")  # fmt: skip
-    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("--seed", type=int, help="random seed (default: 0)")
     p.add_argument(
         "--with-models",
         action="store_true",
+        default=None,
         help="also run the online labeler started from subject models (no labeled "
         "frame), trained on each subject's trajectories in the scene",
     )
     p.add_argument("--json", metavar="FILE", help="write the report as JSON to FILE ('-': stdout)")
-    p.add_argument("--plots", default="eval-out", metavar="DIR",
+    p.add_argument("--plots", metavar="DIR",
                    help="folder for the Fig. 6 and Fig. 8 PNGs (default: ./eval-out)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    suite = p.add_argument_group(
+        "accuracy suite",
+        "--suite runs every shared recording as captured and randomized compositions of 2-8 "
+        "people, each in its half of the fixed tuning/test split, from a first frame and from "
+        "models, beside the closest-point baseline (docs/suite.md)",
+    )
+    suite.add_argument("--suite", action="store_true", help="run the accuracy suite")
+    suite.add_argument("--split", choices=("tune", "test", "all"),
+                       help="which half to run (default: all, both reported)")  # fmt: skip
+    suite.add_argument("--quick", action="store_true",
+                       help="a fixed subset for daily use: recordings cut to 1200 frames, "
+                       "4 short compositions per half")  # fmt: skip
+    suite.add_argument("--without", action="append", metavar="STEP",
+                       help="run the labelers without this optional step (repeatable)")  # fmt: skip
+    suite.add_argument("--ablate", action="store_true",
+                       help="also run the test half with each optional step of the first "
+                       "labeler off, one at a time, and report each step's effect")  # fmt: skip
+    suite.add_argument("--compositions", type=_positive_int, metavar="N",
+                       help="compositions per half (default: 16; 4 with --quick)")  # fmt: skip
+    suite.add_argument("--jobs", type=_positive_int, metavar="N",
+                       help="worker processes (default: one per core)")  # fmt: skip
+
+
+def _flag(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    """Evaluate labelers on a scene at several frame rates; table, plots and JSON."""
+    """Evaluate labelers on a scene at several frame rates, or run the accuracy suite."""
+    if args.suite:
+        conflict = [_flag(k) for k in _SCENE_DEFAULTS if getattr(args, k) is not None]
+        if conflict:
+            raise ConfigError(
+                f"{', '.join(conflict)} describe(s) one preset scene and do(es) not apply to "
+                "--suite, which builds its own scenes"
+            )
+        return _eval_suite(args)
+    extra = [_flag(k) for k in _SUITE_OPTIONS if getattr(args, k)]
+    if extra:
+        raise ConfigError(f"{', '.join(extra)} go(es) with --suite")
+    for key, value in _SCENE_DEFAULTS.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    return _eval_scene(args)
+
+
+def _eval_scene(args: argparse.Namespace) -> int:
     from mocaplabel.eval.report import format_table
     from mocaplabel.eval.run import evaluate_rates
 
@@ -280,6 +346,29 @@ def cmd_eval(args: argparse.Namespace) -> int:
     )
     _emit(format_table(report), to_stderr=args.json == "-")
     _write_outputs(report, args)
+    return 0
+
+
+def _eval_suite(args: argparse.Namespace) -> int:
+    from mocaplabel.core.registry import ONLINE
+    from mocaplabel.eval.suite import format_suite, run_suite
+    from mocaplabel.eval.suite.report import to_json
+
+    names = list(_labelers(args.labelers or [ONLINE]))
+    result = run_suite(
+        _data_dir(args.data),
+        half=args.split or "all",
+        labelers=names,
+        without=args.without or (),
+        ablate=args.ablate,
+        quick=args.quick,
+        compositions=args.compositions,
+        jobs=args.jobs,
+        progress=not args.no_progress,
+    )
+    _emit(format_suite(result), to_stderr=args.json == "-")
+    if args.json:
+        _write_json(to_json(result.rows, meta=result.meta, ablation=result.ablation), args.json)
     return 0
 
 
