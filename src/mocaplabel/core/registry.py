@@ -40,6 +40,7 @@ def lazy(module: str, attr: str) -> Callable[..., Labeler]:
 LABELERS: dict[str, Callable[..., Labeler]] = {
     BASELINE: ClosestPointLabeler,
     ONLINE: lazy("mocaplabel.core.online", "OnlineLabeler"),
+    "online-v2": lazy("mocaplabel.core.labeler", "Labeler"),
     "online-displacement": lazy("mocaplabel.core.online", "displacement_labeler"),
 }
 

@@ -1,0 +1,285 @@
+"""Lost markers found again: by their pair distances, or from subject models.
+
+A marker without a motion prediction is lost. First, each lost marker with three or more
+measured candidates rigid to it is looked for among the points nobody took, by its distances
+to them (Eq. 1-2), a trilateration: a point is where it is if at least :data:`DISTANCE_LINKS`
+of those distances, and half of them, fit their pair statistics, ``(d - D)² / (A² + σ₀²)`` at
+most :data:`DISTANCE_Z2` (``A²`` the posterior variance; the others may have changed while it
+was hidden: a squat bends the trunk); the most links first, then the best fit, one point per
+marker. A marker whose body moved on while it was hidden is found this way the frame it
+reappears.
+
+Then, every ``every_s`` of capture while a subject still has lost markers,
+:func:`~mocaplabel.core.identify.identify` looks for them among the points the others did not
+take, anchored by the subject's measured markers; what it finds enters the frame's assignment
+as one more prediction (the found point, within a few millimetres), where it competes with
+everything else. A subject whose search finds nothing is looked for half as often next time,
+down to once per :data:`SLOWEST_S` (a marker that never comes back must not cost a search
+every few frames).
+
+The models are given (a model start) or fitted once to the labeler's own first ``window_s`` of
+tracking (:func:`~mocaplabel.core.model.fit_subject_model`). With an
+:class:`~mocaplabel.core.background.Identifier`, searches run off the labeling path: a result
+comes back frames later and its points are followed to the current frame
+(:func:`~mocaplabel.core.background.follow_points`).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from mocaplabel.core.background import Identifier, IdentifyJob, follow_points
+from mocaplabel.core.labeler.params import IdentifyStepParams
+from mocaplabel.core.labeler.state import BoolArray, Prediction, Structure
+from mocaplabel.core.model import SubjectModel, fit_subject_model
+from mocaplabel.core.types import FloatArray, IntArray
+from mocaplabel.errors import MocapLabelError
+
+log = logging.getLogger("mocaplabel.core.labeler")
+
+#: A subject whose searches find nothing is looked for at least this often (s).
+SLOWEST_S = 1.0
+#: Sd (mm) of a found point as a prediction of its marker.
+FOUND_SD_MM = 3.0
+#: Gates (mm) for following a background result's points to the current frame: the first
+#: step, then each later one.
+FOLLOW_FIRST_MM = 40.0
+FOLLOW_MM = 20.0
+#: A background result older than this (s of capture) is dropped.
+MAX_LAG_S = 0.5
+#: A lost marker's distance to a measured partner fits at a point when its squared z is at
+#: most this; the point is where the marker is when this many distances fit.
+DISTANCE_Z2 = 6.25
+DISTANCE_LINKS = 3
+#: Sd (mm) added to each pair's own in that test (noise, a marker pressed on the skin).
+DISTANCE_SD_MM = 3.0
+
+
+def by_distances(
+    structure: Structure,
+    points: FloatArray,
+    free: BoolArray,
+    lost: BoolArray,
+    positions: FloatArray,
+    rigid_sd_mm: float,
+) -> Prediction:
+    """Lost markers found among the ``free`` points by their distances to measured candidates
+    rigid to them (posterior sd at most ``rigid_sd_mm``)."""
+    n = lost.shape[0]
+    out = Prediction.none(n)
+    measured = np.all(np.isfinite(positions), axis=1)
+    slot = np.maximum(structure.cand, 0)
+    var_all = structure.posterior_var()
+    links = (structure.cand >= 0) & measured[slot] & (var_all <= rigid_sd_mm**2)
+    want = np.flatnonzero(lost & (links.sum(axis=1) >= DISTANCE_LINKS))
+    q = np.flatnonzero(free)
+    if want.size == 0 or q.size == 0:
+        return out
+    # (L, C, Q): distance from each candidate partner of each lost marker to each free point
+    part = positions[slot[want]]  # (L, C, 3)
+    d = np.linalg.norm(part[:, :, None, :] - points[q][None, None, :, :], axis=3)
+    mean = structure.mean[want][:, :, None]
+    var = var_all[want][:, :, None] + DISTANCE_SD_MM**2
+    use = links[want][:, :, None]
+    z2 = (d - mean) ** 2 / var
+    fit = use & (z2 <= DISTANCE_Z2)
+    count = fit.sum(axis=1)  # (L, Q)
+    mean_z2 = np.where(fit, z2, 0.0).sum(axis=1) / np.maximum(count, 1)
+    # enough links, and most of the measured ones; the most first, then the best fit
+    need = np.maximum(DISTANCE_LINKS, (links[want].sum(axis=1) + 1) // 2)[:, None]
+    cost = np.where(count >= need, -count + mean_z2 / (DISTANCE_Z2 + 1.0), np.inf)
+    ok_rows = np.isfinite(cost).any(axis=1)
+    if not ok_rows.any():
+        return out
+    rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e6)[ok_rows])
+    good = cost[ok_rows][rows, cols] < np.inf
+    m = want[ok_rows][rows[good]]
+    out.mu[m] = points[q[cols[good]]]
+    out.var[m] = FOUND_SD_MM**2
+    out.ok[m] = True
+    return out
+
+
+@dataclass
+class _Job:
+    tag: int
+    looked: tuple[int, ...]
+    frames: deque[tuple[FloatArray, BoolArray]]
+
+
+class Finder:
+    """Schedules the searches, runs or sends them, and turns results into predictions."""
+
+    def __init__(
+        self,
+        subject_of: IntArray,
+        names: Sequence[str],
+        rate: float,
+        p: IdentifyStepParams,
+        models: Sequence[SubjectModel] | None = None,
+        identifier: Identifier | None = None,
+    ) -> None:
+        self.subject_of = subject_of
+        self.names = list(names)
+        self.rate = rate
+        self.p = p
+        self.cols = [np.flatnonzero(subject_of == s) for s in range(len(names))]
+        self.models: list[SubjectModel | None] = list(models) if models else [None] * len(names)
+        self.every = max(1, round(p.every_s * rate))
+        self.wait = np.full(len(names), self.every, dtype=np.intp)
+        self.next_at = np.zeros(len(names), dtype=np.intp)
+        self.identifier = identifier
+        self._job: _Job | None = None
+        self._tag = 0
+        self._sent: tuple[SubjectModel, ...] | None = None
+        self.frame = 0
+
+    # --- models ----------------------------------------------------------------------------
+    def fit_window(self, window: FloatArray, markers: Sequence[Sequence[str]]) -> None:
+        """Each subject without a model gets one fitted to ``window`` ``(T, M, 3)``."""
+        for s, cols in enumerate(self.cols):
+            if self.models[s] is not None:
+                continue
+            try:
+                self.models[s] = fit_subject_model(
+                    window[:, cols], list(markers[s]), self.names[s], self.rate
+                )
+            except MocapLabelError as exc:
+                log.info("no model for re-finding %s: %s", self.names[s], exc)
+        self._sent = None
+
+    def has_models(self) -> bool:
+        return any(m is not None for m in self.models)
+
+    # --- per frame -------------------------------------------------------------------------
+    def find(
+        self,
+        frame: int,
+        points: FloatArray,
+        lost: BoolArray,
+        taken: BoolArray,
+        positions: FloatArray,
+    ) -> Prediction | None:
+        """A prediction for the lost markers identification found this frame (``None``:
+        nothing). ``frame`` counts the labeled frames; ``taken`` ``(P,)``: points held by
+        markers that are not lost; ``positions``: their measured positions (NaN elsewhere),
+        which anchor each subject."""
+        self.frame = frame
+        found = self._collect(points, taken)
+        due = [
+            s
+            for s, cols in enumerate(self.cols)
+            if self.models[s] is not None and lost[cols].any() and self.frame >= self.next_at[s]
+        ]
+        if due and (self.identifier is None or self._job is None):
+            job = self._job_for(due, points, lost, taken, positions)
+            if self.identifier is None:
+                found = self._merge(found, self._placed(job, job.run(), points))
+            else:
+                self._send(job)
+        if self._job is not None:
+            self._job.frames.append((points, ~taken))
+        return found
+
+    def _job_for(
+        self,
+        due: list[int],
+        points: FloatArray,
+        lost: BoolArray,
+        taken: BoolArray,
+        positions: FloatArray,
+    ) -> IdentifyJob:
+        for s in due:
+            self.next_at[s] = self.frame + self.wait[s]
+        models = tuple(m for m in self.models if m is not None)
+        index = [sum(m is not None for m in self.models[:s]) for s in due]
+        self._tag += 1
+        return IdentifyJob(
+            tag=self._tag,
+            models=models,
+            looked=tuple(index),
+            points=points,
+            params=None,
+            exclude=taken.copy(),
+            wanted=tuple(lost[self.cols[s]].copy() for s in due),
+            known=tuple(
+                np.where(lost[self.cols[s], None], np.nan, positions[self.cols[s]]) for s in due
+            ),
+        )
+
+    def _send(self, job: IdentifyJob) -> None:
+        assert self.identifier is not None
+        if job.models is not self._sent:
+            self.identifier.prepare(job.models, None)
+            self._sent = job.models
+        self.identifier.submit(job)
+        subjects = [s for s, m in enumerate(self.models) if m is not None]
+        self._job = _Job(job.tag, tuple(subjects[k] for k in job.looked), deque())
+
+    def _collect(self, points: FloatArray, taken: BoolArray) -> Prediction | None:
+        """A background result that came back, its points followed to this frame."""
+        if self.identifier is None or self._job is None:
+            return None
+        try:
+            got = self.identifier.poll()
+        except MocapLabelError as exc:  # the identifier failed: search inline from now on
+            log.warning("identification off the labeling path failed (%s); searching inline", exc)
+            self.identifier = None
+            self._job = None
+            return None
+        job = self._job
+        if len(job.frames) > MAX_LAG_S * self.rate:
+            self._job = None
+            return None
+        if got is None:
+            return None
+        tag, result = got
+        if tag != job.tag:
+            return None
+        self._job = None
+        start = np.full((len(self.subject_of), 3), np.nan)
+        first_points = job.frames[0][0] if job.frames else points
+        for k, s in enumerate(job.looked):
+            a = result.subjects[k].assign
+            ok = a >= 0
+            start[self.cols[s][ok]] = first_points[a[ok]]
+            self._backoff(s, bool(ok.any()))
+        frames = [*list(job.frames)[1:], (points, ~taken)]
+        where = follow_points(start, frames, FOLLOW_FIRST_MM, FOLLOW_MM)
+        return self._prediction(where, points)
+
+    def _placed(self, job: IdentifyJob, result: object, points: FloatArray) -> Prediction:
+        where = np.full(len(self.subject_of), -1, dtype=np.intp)
+        subjects = [s for s, m in enumerate(self.models) if m is not None]
+        for k, idx in enumerate(job.looked):
+            s = subjects[idx]
+            a = result.subjects[k].assign  # type: ignore[attr-defined]
+            where[self.cols[s]] = a
+            self._backoff(s, bool((a >= 0).any()))
+        return self._prediction(where, points)
+
+    def _backoff(self, s: int, found: bool) -> None:
+        slowest = max(self.every, round(SLOWEST_S * self.rate))
+        self.wait[s] = self.every if found else min(2 * self.wait[s], slowest)
+
+    @staticmethod
+    def _prediction(where: IntArray, points: FloatArray) -> Prediction:
+        ok = where >= 0
+        mu = np.full((where.shape[0], 3), np.nan)
+        mu[ok] = points[where[ok]]
+        return Prediction(mu, np.where(ok, FOUND_SD_MM**2, np.inf), ok)
+
+    @staticmethod
+    def _merge(a: Prediction | None, b: Prediction) -> Prediction:
+        if a is None:
+            return b
+        take = b.ok & ~a.ok
+        return Prediction(
+            np.where(take[:, None], b.mu, a.mu), np.where(take, b.var, a.var), a.ok | b.ok
+        )

@@ -1,0 +1,182 @@
+"""What the labeler keeps from frame to frame, apart from one frame's working set.
+
+- :class:`Tracks`: each marker's motion model (a Kalman filter, Eq. 3-4) and how long it has
+  gone unseen;
+- :class:`Structure`: each marker's candidate partners with their pair-distance statistics
+  (Eq. 1-2), its chosen rigid neighbourhood and that neighbourhood's reference shape, and how
+  well the neighbourhood has predicted the marker;
+- :class:`History`: the last frames' labeled positions (for acquisition and window models).
+
+:class:`Frame` is one frame's working set; it lives for one call of ``label()``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from mocaplabel.core.motion import KalmanBank
+from mocaplabel.core.types import FloatArray, IntArray
+
+BoolArray = npt.NDArray[np.bool_]
+
+#: Candidate partners tracked per marker: its nearest markers of the same subject.
+CANDIDATES = 12
+#: A pair's variance is judged as though this many frames had also shown the prior's.
+PRIOR_OBSERVATIONS = 20.0
+
+
+@dataclass
+class Tracks:
+    """Motion state: the filters, frames unseen, whether each marker was ever measured, each
+    one's running normalised innovation ``nis`` and the least ``q`` it may have."""
+
+    kalman: KalmanBank
+    unseen: IntArray
+    ever: BoolArray
+    nis: FloatArray
+    q_floor: FloatArray
+
+    @classmethod
+    def start(cls, first: FloatArray, q: FloatArray, r: float) -> Tracks:
+        """Filters at ``first`` ``(M, 3)`` (NaN rows: not yet seen), at rest."""
+        kal = KalmanBank.create(first, np.zeros_like(first), q, r)
+        seen = np.all(np.isfinite(first), axis=1)
+        unseen = np.where(seen, 0, 1 << 30).astype(np.intp)
+        return cls(kal, unseen, seen.copy(), np.ones(first.shape[0]), kal.q.copy())
+
+
+@dataclass
+class Structure:
+    """Rigid neighbourhoods, learned from tracked motion.
+
+    ``cand`` ``(M, C)``: candidate partners (-1: none), with the running statistics of their
+    distance to the marker: ``n`` observations (capped), ``mean`` and ``var`` (mm, mm²).
+    ``partners`` ``(M, K)``: the chosen neighbourhood (-1: none); ``ref`` ``(M, K + 1, 3)``: its
+    reference shape, the marker first, then its partners (``ref_ok`` marks known rows);
+    ``link`` ``(M, K)``: each partner's slot in ``cand``; ``pose_r`` ``(M, 3, 3)`` the rotation
+    of each neighbourhood's last full fit and ``pose_age`` ``(M,)`` how long ago that was (s).
+    """
+
+    cand: IntArray
+    n: FloatArray
+    mean: FloatArray
+    var: FloatArray
+    partners: IntArray
+    link: IntArray
+    ref: FloatArray
+    ref_ok: BoolArray
+    pose_r: FloatArray
+    pose_age: FloatArray
+    prior_var: float = 100.0
+    built: bool = False
+
+    @classmethod
+    def empty(cls, n_markers: int, k: int, prior_var: float) -> Structure:
+        c = CANDIDATES
+        return cls(
+            cand=np.full((n_markers, c), -1, dtype=np.intp),
+            n=np.zeros((n_markers, c)),
+            mean=np.full((n_markers, c), np.nan),
+            var=np.full((n_markers, c), np.nan),
+            partners=np.full((n_markers, k), -1, dtype=np.intp),
+            link=np.full((n_markers, k), -1, dtype=np.intp),
+            ref=np.full((n_markers, k + 1, 3), np.nan),
+            ref_ok=np.zeros((n_markers, k + 1), dtype=bool),
+            pose_r=np.tile(np.eye(3), (n_markers, 1, 1)),
+            pose_age=np.full(n_markers, np.inf),
+            prior_var=prior_var,
+        )
+
+    def posterior_var(self) -> FloatArray:
+        """``(M, C)`` each candidate pair's distance variance ``A²`` shrunk towards
+        ``prior_var`` as though :data:`PRIOR_OBSERVATIONS` frames had shown that much: a
+        pair seen in a few calm frames is not yet known to be rigid (inf: never seen)."""
+        n = self.n
+        var = np.where(np.isfinite(self.var), self.var, 0.0)
+        post = (n * var + PRIOR_OBSERVATIONS * self.prior_var) / (n + PRIOR_OBSERVATIONS)
+        return np.where((n > 0) & (self.cand >= 0), post, np.inf)
+
+    def link_var(self) -> FloatArray:
+        """``(M, K)`` the posterior variance ``A²`` of each partner's distance to the marker
+        (mm²; inf where there is no partner)."""
+        rows = np.arange(self.partners.shape[0])[:, None]
+        var = self.posterior_var()[rows, np.maximum(self.link, 0)]
+        ok = (self.partners >= 0) & (self.link >= 0) & np.isfinite(var)
+        return np.where(ok, var, np.inf)
+
+    @property
+    def has_body(self) -> BoolArray:
+        """Markers with a neighbourhood of three or more partners and a known place in it."""
+        enough: BoolArray = (self.ref_ok[:, 1:] & (self.partners >= 0)).sum(axis=1) >= 3
+        return enough & self.ref_ok[:, 0]
+
+
+@dataclass
+class History:
+    """The last ``F`` frames' labeled positions ``(F, M, 3)`` (NaN: not measured), a ring."""
+
+    positions: FloatArray
+    filled: int = 0
+    at: int = 0
+
+    @classmethod
+    def empty(cls, frames: int, n_markers: int) -> History:
+        return cls(np.full((frames, n_markers, 3), np.nan))
+
+    def push(self, positions: FloatArray) -> None:
+        self.positions[self.at] = positions
+        self.at = (self.at + 1) % self.positions.shape[0]
+        self.filled = min(self.filled + 1, self.positions.shape[0])
+
+    def ordered(self) -> FloatArray:
+        """The stored frames, oldest first."""
+        f = self.positions.shape[0]
+        idx = (self.at - self.filled + np.arange(self.filled)) % f
+        return self.positions[idx]
+
+
+@dataclass
+class Prediction:
+    """Where each marker is expected by one source: ``mu`` ``(M, 3)``, per-axis variance
+    ``var`` ``(M,)`` (mm²), ``ok`` ``(M,)`` where the source predicts anything; ``wide``
+    ``(M,)``: the variance if the marker jolted (motion only)."""
+
+    mu: FloatArray
+    var: FloatArray
+    ok: BoolArray
+    wide: FloatArray | None = None
+
+    @classmethod
+    def none(cls, n_markers: int) -> Prediction:
+        return cls(
+            np.full((n_markers, 3), np.nan),
+            np.full(n_markers, np.inf),
+            np.zeros(n_markers, dtype=bool),
+        )
+
+
+@dataclass
+class Frame:
+    """One frame's working set: its points and what the steps made of them."""
+
+    points: FloatArray
+    dt: float
+    motion: Prediction
+    body: Prediction | None = None
+    found: Prediction | None = None
+    assign: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
+    cost: FloatArray = field(default_factory=lambda: np.zeros(0))
+    positions: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    measured: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    recovered: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    recovered_conf: FloatArray = field(default_factory=lambda: np.zeros(0))
+
+    def set_assignment(self, assign: IntArray, cost: FloatArray) -> None:
+        self.assign = assign
+        self.cost = cost
+        self.measured = assign >= 0
+        self.positions = np.full((assign.shape[0], 3), np.nan)
+        self.positions[self.measured] = self.points[assign[self.measured]]
