@@ -23,13 +23,13 @@ BASELINE = "closest-point"
 ONLINE = "online"
 
 
-def lazy(module: str, attr: str) -> Callable[..., Labeler]:
-    """A factory that imports ``module`` and calls ``module.attr(**kwargs)`` when the labeler is
-    made."""
+def lazy(module: str, attr: str, **fixed: Any) -> Callable[..., Labeler]:
+    """A factory that imports ``module`` and calls ``module.attr(**fixed, **kwargs)`` when the
+    labeler is made."""
 
     def factory(**kwargs: Any) -> Labeler:
         cls: Callable[..., Labeler] = getattr(importlib.import_module(module), attr)
-        return cls(**kwargs)
+        return cls(**fixed, **kwargs)
 
     factory.__name__ = f"make_{attr}"
     factory.__qualname__ = factory.__name__
@@ -40,7 +40,7 @@ def lazy(module: str, attr: str) -> Callable[..., Labeler]:
 LABELERS: dict[str, Callable[..., Labeler]] = {
     BASELINE: ClosestPointLabeler,
     ONLINE: lazy("mocaplabel.core.online", "OnlineLabeler"),
-    "online-v2": lazy("mocaplabel.core.labeler", "Labeler"),
+    "online-v2": lazy("mocaplabel.core.labeler", "Labeler", name="online-v2"),
     "online-displacement": lazy("mocaplabel.core.online", "displacement_labeler"),
 }
 
