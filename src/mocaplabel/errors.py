@@ -53,12 +53,24 @@ class ProtocolError(MocapLabelError):
 
     ``code`` is the :class:`mocaplabel.protocol.limits.ErrorCode` sent back to the client,
     ``message`` says what was wrong, ``seq`` is the offending frame's sequence number if known.
+    ``session`` and ``request_id`` are the offending message's ``session`` and ``id`` when the
+    decoder could read them (so the error reply can say whose request it answers).
     """
 
-    def __init__(self, code: ErrorCode, message: str, seq: int | None = None) -> None:
+    def __init__(
+        self,
+        code: ErrorCode,
+        message: str,
+        seq: int | None = None,
+        *,
+        session: str | None = None,
+        request_id: int | None = None,
+    ) -> None:
         self.code = code
         self.message = message
         self.seq = seq
+        self.session = session
+        self.request_id = request_id
         where = "" if seq is None else f" (seq {seq})"
         super().__init__(f"{code.name}: {message}{where}")
 

@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from mocaplabel.protocol import (
+    Close,
+    Closed,
     Error,
     ErrorCode,
     Frame,
@@ -83,6 +85,8 @@ EXAMPLES: dict[str, Callable[[], Message]] = {
     "error": lambda: Error(
         ErrorCode.BAD_POINTS, "points contains NaN or infinite values", 7, "lab1"
     ),
+    "close_with_id": lambda: Close("lab1", id=12),
+    "closed_with_id": lambda: Closed("lab1", "closed by connection 3", id=12),
 }
 
 

@@ -35,6 +35,7 @@ names = st.text(NAME_CHARS, min_size=1, max_size=16)
 sessions = st.one_of(names, st.text(NAME_CHARS, min_size=1, max_size=8).map(lambda s: s + ":x"))
 uint32 = st.integers(0, 2**32 - 1)
 times = st.integers(-1, 2**63 - 1)
+request_ids = st.one_of(st.none(), uint32)
 finite32 = st.floats(-1e6, 1e6, width=32, allow_nan=False, allow_infinity=False)
 maybe_nan32 = st.one_of(finite32, st.just(float("nan")))
 
@@ -64,6 +65,7 @@ def opens(draw: st.DrawFn) -> Open:
         "count": draw(st.integers(1, 64)),
         "labeler": draw(names),
         "train_frames": draw(st.integers(1, 1000)),
+        "id": draw(request_ids),
     }
     if draw(st.booleans()):
         subjects = draw(st.lists(names, min_size=1, max_size=3, unique=True))
@@ -117,25 +119,29 @@ stat_values = st.one_of(
 messages: st.SearchStrategy[Message] = st.one_of(
     opens(),
     frames(),
-    st.builds(Subscribe, sessions, st.sampled_from(["msgpack", "json"])),
-    st.builds(Unsubscribe, sessions),
-    st.builds(Describe, sessions),
-    st.builds(Reset, sessions),
-    st.builds(Close, sessions),
-    st.builds(GetStats, st.one_of(st.none(), sessions)),
-    st.builds(Opened, sessions, subject_info_tuples),
-    st.builds(Subscribed, sessions),
+    st.builds(Subscribe, sessions, st.sampled_from(["msgpack", "json"]), request_ids),
+    st.builds(Unsubscribe, sessions, request_ids),
+    st.builds(Describe, sessions, request_ids),
+    st.builds(Reset, sessions, request_ids),
+    st.builds(Close, sessions, request_ids),
+    st.builds(GetStats, st.one_of(st.none(), sessions), request_ids),
+    st.builds(Opened, sessions, subject_info_tuples, request_ids),
+    st.builds(Subscribed, sessions, request_ids),
     st.builds(
         Description,
         sessions,
         st.floats(0.5, 1000.0),
         st.sampled_from(["realtime", "lossless"]),
         subject_info_tuples,
+        request_ids,
     ),
-    st.builds(Closed, sessions, st.text(max_size=30)),
+    st.builds(Closed, sessions, st.text(max_size=30), request_ids),
     labeled_frames(),
     st.builds(
-        Stats, st.one_of(st.none(), sessions), st.dictionaries(stat_keys, stat_values, max_size=8)
+        Stats,
+        st.one_of(st.none(), sessions),
+        st.dictionaries(stat_keys, stat_values, max_size=8),
+        request_ids,
     ),
     st.builds(
         Error,
@@ -143,5 +149,6 @@ messages: st.SearchStrategy[Message] = st.one_of(
         st.text(max_size=40),
         st.one_of(st.none(), uint32),
         st.one_of(st.none(), st.text(max_size=20)),
+        request_ids,
     ),
 )

@@ -29,6 +29,7 @@ from mocaplabel.protocol import (
     GetStats,
     LabeledFrame,
     Open,
+    Opened,
     Reset,
     Stats,
     Subscribe,
@@ -491,13 +492,112 @@ def test_declared_huge_length_does_not_allocate(header: bytes) -> None:
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    assert info.value.code in (ErrorCode.TOO_LARGE, ErrorCode.BAD_MESSAGE)
+    assert info.value.code is ErrorCode.TOO_LARGE  # docs/protocol.md §4 and §6
     assert peak < 1_000_000
 
 
 def test_declared_lengths_over_the_limits_are_too_large() -> None:
     rejects(b"\xdd" + (100_000).to_bytes(4, "big") + b"\x00" * 100_000, ErrorCode.TOO_LARGE)
     rejects(pack({"v": 1, "x": b"\x00" * 49_153}), ErrorCode.TOO_LARGE)
+
+
+def test_a_bin32_declaring_100_mb_in_a_short_frame_is_too_large_not_truncated() -> None:
+    """The integrator's case: a frame whose points header claims 100 MB in a 51-byte message."""
+    head = pack({"v": 1, "type": "frame", "session": "lab1", "seq": 7, "points": b""})[:-2]
+    data = head + b"\xc6" + (100_000_000).to_bytes(4, "big") + b"\x00" * 4
+    with pytest.raises(ProtocolError) as info:
+        decode(data)
+    assert info.value.code is ErrorCode.TOO_LARGE and "100000000" in info.value.message
+    # A declared length within the limit but past the end of the message is truncation.
+    short = head + b"\xc4\x0c" + b"\x00" * 4
+    with pytest.raises(ProtocolError) as info:
+        decode(short)
+    assert info.value.code is ErrorCode.BAD_MESSAGE and "truncated" in info.value.message
+
+
+def test_request_id_travels_on_every_request_but_frame_and_on_every_reply() -> None:
+    """`id` is optional, an unsigned 32-bit integer, absent from the wire when None."""
+    with_id: list[Any] = [
+        Open("s", 60.0, models=("{}",), id=1),
+        Subscribe("s", "json", 2),
+        Unsubscribe("s", 3),
+        Describe("s", 4),
+        Reset("s", 5),
+        Close("s", 6),
+        GetStats(None, 7),
+        Opened("s", (), 8),
+        Subscribed("s", 9),
+        Description("s", 120.0, "lossless", (), 10),
+        Closed("s", "bye", 11),
+        Stats("s", {}, 12),
+        Error(ErrorCode.UNKNOWN_SESSION, "no", None, "s", 2**32 - 1),
+    ]
+    for msg in with_id:
+        assert wire(msg)["id"] == msg.id
+        assert messages_equal(decode(encode(msg)), msg)
+        assert json.loads(encode_json(msg))["id"] == msg.id
+        assert "id" not in wire(type(msg)(**{**vars(msg), "id": None}))
+    for bad in (-1, 2**32, True, "7", 1.5):
+        rejects(pack(wire(Describe("s"), id=bad)), ErrorCode.BAD_FIELD)
+    assert messages_equal(decode(pack(wire(Describe("s"), id=None))), Describe("s"))
+    rejects(pack(wire(frame(), id=1)), ErrorCode.BAD_FIELD)  # a frame's seq names it
+
+
+def test_a_rejected_message_says_whose_it_was() -> None:
+    """Validation errors carry the session, seq and id of the message when it had them."""
+    with pytest.raises(ProtocolError) as info:
+        decode(pack(wire(Describe("lab1", 42), format="json")))  # an unknown field
+    exc = info.value
+    assert (exc.code, exc.session, exc.request_id, exc.seq) == (
+        ErrorCode.BAD_FIELD,
+        "lab1",
+        42,
+        None,
+    )
+    reply = Error.from_exception(exc)
+    assert (reply.session, reply.id) == ("lab1", 42)
+    nan_points = np.array([[np.nan, 0, 0]], "<f4").tobytes()
+    with pytest.raises(ProtocolError) as info:
+        decode(pack(wire(frame(session="lab1", seq=7), points=nan_points)))
+    exc = info.value
+    assert (exc.code, exc.session, exc.seq) == (ErrorCode.BAD_POINTS, "lab1", 7)
+    with pytest.raises(ProtocolError) as info:  # an invalid name is still quoted
+        decode_json('{"v":1,"type":"close","session":"a/b","id":3}')
+    assert (info.value.code, info.value.session, info.value.request_id) == (
+        ErrorCode.BAD_FIELD,
+        "a/b",
+        3,
+    )
+    with pytest.raises(ProtocolError) as info:
+        decode(pack(wire(Describe("lab1", 1), v=2)))
+    assert info.value.code is ErrorCode.UNSUPPORTED_VERSION and info.value.session == "lab1"
+    with pytest.raises(ProtocolError) as info:  # not even a map: nothing to repeat
+        decode(b"\xc1")
+    assert info.value.session is None and info.value.request_id is None
+
+
+@pytest.mark.parametrize(
+    ("tail", "code"),
+    [
+        (b"\xa6points\xc5\xc0\x0c", ErrorCode.TOO_LARGE),  # a bin of 49,164 bytes, one over
+        (b"\xa6points\xc6\x05\xf5\xe1\x00\x00", ErrorCode.TOO_LARGE),  # 100 MB declared
+        (b"\xa6points\xc4\x0c\x00\x00", ErrorCode.BAD_MESSAGE),  # truncated
+        (b"\xa3seq\x08", ErrorCode.BAD_FIELD),  # seq given twice
+    ],
+    ids=["bin-over-limit", "bin-declared-100mb", "truncated", "duplicate-key"],
+)
+def test_a_message_msgpack_refuses_still_says_whose_it_was(tail: bytes, code: ErrorCode) -> None:
+    """The session, seq and id read before the point where the message went wrong are
+    repeated, even when msgpack could not build the map."""
+    head = b"\x86\xa1v\x01\xa4type\xa5frame\xa7session\xa4lab1\xa3seq\x08\xa2id\x05"
+    with pytest.raises(ProtocolError) as info:
+        decode(head + tail + b"\x00" * 8 * (code is ErrorCode.TOO_LARGE))
+    exc = info.value
+    assert (exc.code, exc.session, exc.seq, exc.request_id) == (code, "lab1", 8, 5)
+    big = pack({"v": 1, "type": "describe", "session": "lab1", "pad": b"\x00" * 200})
+    with pytest.raises(ProtocolError) as info:
+        decode(big, max_bytes=100)
+    assert (info.value.code, info.value.session) == (ErrorCode.TOO_LARGE, "lab1")
 
 
 def test_too_many_points() -> None:

@@ -23,6 +23,7 @@ from mocaplabel.protocol.limits import (
     MAX_STATS_VALUES,
     MAX_SUBJECTS,
     MAX_TEXT_BYTES,
+    PROTOCOL_REVISION,
     PROTOCOL_VERSION,
     ErrorCode,
 )
@@ -87,6 +88,7 @@ __all__ = [
     "MESSAGE_TYPES",
     "PRESETS",
     "PROFILES",
+    "PROTOCOL_REVISION",
     "PROTOCOL_VERSION",
     "SERVER_MESSAGES",
     "TYPE_NAMES",

@@ -12,6 +12,7 @@ type and every field, and raise only :class:`mocaplabel.errors.ProtocolError`.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from collections.abc import Callable
@@ -102,6 +103,10 @@ def _f(name: str, kind: str, required: bool = True, nullable: bool = False) -> _
     return _Field(name, kind, required, nullable)
 
 
+# The optional request id: on every request but frame, and on every reply to one.
+_ID = _f("id", _INT, False, True)
+
+
 _SPECS: tuple[_Spec, ...] = (
     _Spec(
         "open",
@@ -117,6 +122,7 @@ _SPECS: tuple[_Spec, ...] = (
             _f("count", _INT, False),
             _f("labeler", _STR, False),
             _f("train_frames", _INT, False),
+            _ID,
         ),
     ),
     _Spec(
@@ -131,14 +137,14 @@ _SPECS: tuple[_Spec, ...] = (
             _f("track_ids", _I32, False, True),
         ),
     ),
-    _Spec("subscribe", Subscribe, (_f("session", _STR), _f("format", _STR, False))),
-    _Spec("unsubscribe", Unsubscribe, (_f("session", _STR),)),
-    _Spec("describe", Describe, (_f("session", _STR),)),
-    _Spec("reset", Reset, (_f("session", _STR),)),
-    _Spec("close", Close, (_f("session", _STR),)),
-    _Spec("get_stats", GetStats, (_f("session", _STR, False, True),)),
-    _Spec("opened", Opened, (_f("session", _STR), _f("subjects", _SUBJECT_INFOS))),
-    _Spec("subscribed", Subscribed, (_f("session", _STR),)),
+    _Spec("subscribe", Subscribe, (_f("session", _STR), _f("format", _STR, False), _ID)),
+    _Spec("unsubscribe", Unsubscribe, (_f("session", _STR), _ID)),
+    _Spec("describe", Describe, (_f("session", _STR), _ID)),
+    _Spec("reset", Reset, (_f("session", _STR), _ID)),
+    _Spec("close", Close, (_f("session", _STR), _ID)),
+    _Spec("get_stats", GetStats, (_f("session", _STR, False, True), _ID)),
+    _Spec("opened", Opened, (_f("session", _STR), _f("subjects", _SUBJECT_INFOS), _ID)),
+    _Spec("subscribed", Subscribed, (_f("session", _STR), _ID)),
     _Spec(
         "description",
         Description,
@@ -147,9 +153,10 @@ _SPECS: tuple[_Spec, ...] = (
             _f("rate", _FLOAT),
             _f("mode", _STR),
             _f("subjects", _SUBJECT_INFOS),
+            _ID,
         ),
     ),
-    _Spec("closed", Closed, (_f("session", _STR), _f("reason", _STR, False))),
+    _Spec("closed", Closed, (_f("session", _STR), _f("reason", _STR, False), _ID)),
     _Spec(
         "labeled_frame",
         LabeledFrame,
@@ -167,7 +174,7 @@ _SPECS: tuple[_Spec, ...] = (
             _f("skipped", _INT, False),
         ),
     ),
-    _Spec("stats", Stats, (_f("session", _STR, False, True), _f("values", _VALUES))),
+    _Spec("stats", Stats, (_f("session", _STR, False, True), _f("values", _VALUES), _ID)),
     _Spec(
         "error",
         Error,
@@ -176,6 +183,7 @@ _SPECS: tuple[_Spec, ...] = (
             _f("message", _STR),
             _f("seq", _INT, False, True),
             _f("session", _STR, False, True),
+            _ID,
         ),
     ),
 )
@@ -440,17 +448,16 @@ def _decode_fields(
     return kwargs
 
 
-def _seq_of(obj: dict[Any, Any]) -> int | None:
-    seq = obj.get("seq")
-    if isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq <= UINT32_MAX:
-        return seq
+def _uint32_of(obj: dict[Any, Any], key: str) -> int | None:
+    value = obj.get(key)
+    if isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= UINT32_MAX:
+        return value
     return None
 
 
 def _from_wire(obj: object, binary: bool) -> Message:
     if not isinstance(obj, dict):
         raise _bad(f"a message must be a map, got {_wire_type(obj)}", ErrorCode.BAD_MESSAGE)
-    seq = _seq_of(obj)
     try:
         if "v" not in obj:
             raise _bad("message is missing the version field 'v'")
@@ -473,9 +480,16 @@ def _from_wire(obj: object, binary: bool) -> Message:
         msg: Message = spec.cls(**kwargs)
         return msg
     except ProtocolError as exc:
-        if exc.seq is None and seq is not None:
-            raise ProtocolError(exc.code, exc.message, seq) from None
-        raise
+        # What the reply needs to say whose message it was: the map's seq, session and id
+        # when they are there and of the right wire type (the session may be an invalid name).
+        session = obj.get("session")
+        raise ProtocolError(
+            exc.code,
+            exc.message,
+            exc.seq if exc.seq is not None else _uint32_of(obj, "seq"),
+            session=session if isinstance(session, str) else None,
+            request_id=_uint32_of(obj, "id"),
+        ) from None
 
 
 def _pairs_no_duplicates(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
@@ -485,6 +499,152 @@ def _pairs_no_duplicates(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
         dup = next(k for k, _ in pairs if k in seen or seen.add(k))  # type: ignore[func-returns-value]
         raise _bad(f"map has the key {dup!r} more than once")
     return out
+
+
+# msgpack headers that declare a length: first byte → (what, bytes of the length, limit key).
+_LENGTH_HEADERS: dict[int, tuple[str, int, str]] = {
+    0xC4: ("bin", 1, "max_bin_len"),
+    0xC5: ("bin", 2, "max_bin_len"),
+    0xC6: ("bin", 4, "max_bin_len"),
+    0xD9: ("str", 1, "max_str_len"),
+    0xDA: ("str", 2, "max_str_len"),
+    0xDB: ("str", 4, "max_str_len"),
+    0xDC: ("array", 2, "max_array_len"),
+    0xDD: ("array", 4, "max_array_len"),
+    0xDE: ("map", 2, "max_map_len"),
+    0xDF: ("map", 4, "max_map_len"),
+}
+# Fixed-size msgpack items: first byte → bytes after it (ints, floats, fixext with type byte).
+_FIXED_SIZES: dict[int, int] = {
+    0xCA: 4, 0xCB: 8, 0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8,
+    0xD0: 1, 0xD1: 2, 0xD2: 4, 0xD3: 8, 0xD4: 2, 0xD5: 3, 0xD6: 5, 0xD7: 9, 0xD8: 17,
+}  # fmt: skip
+
+
+class _Stop(Exception):
+    """The header walk ends: the data ends or is not a length this protocol allows
+    (``over`` is None), or a declared length is over its limit (``over`` says which)."""
+
+    def __init__(self, over: str | None = None) -> None:
+        self.over = over
+
+
+#: Items the header walk looks at before it gives up (it runs only for a rejected message).
+_SCAN_ITEMS = 10_000
+
+
+class _HeaderWalk:
+    """Reads msgpack headers without unpacking (or allocating) what they declare."""
+
+    def __init__(self, data: bytes | bytearray | memoryview) -> None:
+        self.data = memoryview(data).cast("B")
+        self.pos = 0
+        self.items = 0
+
+    def _take(self, n: int) -> memoryview:
+        if self.pos + n > len(self.data):
+            raise _Stop()
+        out = self.data[self.pos : self.pos + n]
+        self.pos += n
+        return out
+
+    def header(self) -> tuple[str, int]:
+        """The next item's kind (``scalar``, ``str``, ``bin``, ``array``, ``map``) and its
+        declared length (scalars: 0, their bytes already passed)."""
+        self.items += 1
+        if self.items > _SCAN_ITEMS:
+            raise _Stop()
+        b = self._take(1)[0]
+        if b <= 0x7F or b >= 0xE0 or b in (0xC0, 0xC2, 0xC3):  # fixint, nil, bool
+            return "scalar", 0
+        if b <= 0x8F:
+            return "map", b & 0x0F
+        if b <= 0x9F:
+            return "array", b & 0x0F
+        if b <= 0xBF:
+            return "str", b & 0x1F
+        if b in _FIXED_SIZES:
+            self._take(_FIXED_SIZES[b])
+            return "scalar", 0
+        header = _LENGTH_HEADERS.get(b)
+        if header is None:  # ext types or the unused 0xc1
+            raise _Stop()
+        kind, width, limit_key = header
+        n = int.from_bytes(self._take(width), "big")
+        limit = _UNPACK_LIMITS[limit_key]
+        if n > limit:
+            unit = "items" if kind in ("array", "map") else "bytes"
+            raise _Stop(f"a msgpack {kind} declares {n} {unit}, over the limit of {limit}")
+        return kind, n
+
+    def skip(self) -> None:
+        """Pass one whole item (containers with everything in them)."""
+        pending = 1
+        while pending:
+            pending -= 1
+            kind, n = self.header()
+            if kind in ("str", "bin"):
+                self._take(n)
+            elif kind == "array":
+                pending += n
+            elif kind == "map":
+                pending += 2 * n
+
+    def value(self) -> object:
+        """The next item if it is a str or an integer (else it is passed and None returned)."""
+        start = self.pos
+        kind, n = self.header()
+        if kind == "str":
+            return bytes(self._take(n)).decode("utf-8", "replace")
+        if kind == "scalar":
+            with contextlib.suppress(Exception):
+                value = msgpack.unpackb(self.data[start : self.pos])
+                if isinstance(value, int) and not isinstance(value, bool):
+                    return value
+            return None
+        self.pos = start
+        self.items -= 1
+        self.skip()
+        return None
+
+
+def _scan(data: bytes | bytearray | memoryview) -> tuple[str | None, dict[str, Any]]:
+    """For a message msgpack refused: the declared length over its limit, if one comes before
+    the data ends, and the top-level ``session``, ``seq`` and ``id`` read before that point."""
+    walk = _HeaderWalk(data)
+    found: dict[str, Any] = {}
+    try:
+        kind, n = walk.header()
+        if kind != "map":
+            walk.pos = 0
+            walk.skip()
+            return None, found
+        for _ in range(n):
+            key = walk.value()
+            if key in ("session", "seq", "id"):
+                found[str(key)] = walk.value()
+            else:
+                walk.skip()
+    except _Stop as stop:
+        return stop.over, found
+    return None, found
+
+
+def _refused(message: str, code: ErrorCode, data: bytes | bytearray | memoryview) -> ProtocolError:
+    """A ProtocolError for a message msgpack could not unpack, naming its session, seq and id
+    when they come before the point where it went wrong (and TOO_LARGE when a declared length
+    there is over its limit: msgpack checks that a str or bin is all there first)."""
+    over, found = _scan(data)
+    if over is not None:
+        code, message = ErrorCode.TOO_LARGE, over
+    session = found.get("session")
+    return ProtocolError(
+        code,
+        message,
+        _uint32_of(found, "seq"),
+        session=session if isinstance(session, str) else None,
+        request_id=_uint32_of(found, "id"),
+    )
 
 
 def decode(data: bytes | bytearray | memoryview, *, max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
@@ -498,7 +658,15 @@ def decode(data: bytes | bytearray | memoryview, *, max_bytes: int = MAX_MESSAGE
         raise _bad(f"expected bytes, got {type(data).__name__}", ErrorCode.BAD_MESSAGE)
     size = data.nbytes if isinstance(data, memoryview) else len(data)
     if size > max_bytes:
-        raise _bad(f"message is {size} bytes, over the limit of {max_bytes}", ErrorCode.TOO_LARGE)
+        message = f"message is {size} bytes, over the limit of {max_bytes}"
+        error = _refused(message, ErrorCode.TOO_LARGE, data)
+        raise ProtocolError(  # the message's own size is what is wrong
+            ErrorCode.TOO_LARGE,
+            message,
+            error.seq,
+            session=error.session,
+            request_id=error.request_id,
+        )
     if size == 0:
         raise _bad("empty message", ErrorCode.BAD_MESSAGE)
     try:
@@ -510,23 +678,24 @@ def decode(data: bytes | bytearray | memoryview, *, max_bytes: int = MAX_MESSAGE
             object_pairs_hook=_pairs_no_duplicates,
             **_UNPACK_LIMITS,
         )
-    except ProtocolError as exc:
-        raise ProtocolError(exc.code, exc.message) from None
+    except ProtocolError as exc:  # a key given twice
+        raise _refused(exc.message, exc.code, data) from None
     except msgpack.ExtraData as exc:
-        raise _bad("trailing bytes after the message", ErrorCode.BAD_MESSAGE) from exc
+        raise _refused("trailing bytes after the message", ErrorCode.BAD_MESSAGE, data) from exc
     except ValueError as exc:
         text = str(exc)
         if "max_ext_len" in text:
-            raise _bad(
-                "msgpack ext types are not used by this protocol", ErrorCode.BAD_MESSAGE
-            ) from exc
-        if "exceeds max" in text:
-            raise _bad(
-                f"a length in the message is over its limit ({text})", ErrorCode.TOO_LARGE
-            ) from exc
-        if "incomplete" in text:
-            raise _bad("truncated msgpack message", ErrorCode.BAD_MESSAGE) from exc
-        raise _bad(f"not a valid msgpack message ({text})", ErrorCode.BAD_MESSAGE) from exc
+            message, code = "msgpack ext types are not used by this protocol", ErrorCode.BAD_MESSAGE
+        elif "exceeds max" in text:
+            message, code = (
+                f"a length in the message is over its limit ({text})",
+                ErrorCode.TOO_LARGE,
+            )
+        elif "incomplete" in text:
+            message, code = "truncated msgpack message", ErrorCode.BAD_MESSAGE
+        else:
+            message, code = f"not a valid msgpack message ({text})", ErrorCode.BAD_MESSAGE
+        raise _refused(message, code, data) from exc
     except Exception as exc:  # StackError, FormatError, UnicodeDecodeError, ...
         raise _bad(
             f"not a valid msgpack message ({type(exc).__name__}: {exc})", ErrorCode.BAD_MESSAGE

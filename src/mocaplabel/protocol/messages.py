@@ -8,6 +8,12 @@ unless the session was opened with other ``units``); times are integer microseco
 
 Classes that hold arrays compare by identity (``eq=False``); use :func:`messages_equal` to compare
 two messages by value (NaN equal to NaN).
+
+Every request but ``Frame`` (whose ``seq`` plays that part) has an optional ``id``, an integer
+0..UINT32_MAX the client chooses; the server repeats it in the reply (``Opened``,
+``Subscribed``, ``Description``, ``Closed``, ``Stats``) or the ``Error`` that answers the
+request. None (the default) is left out of the wire form, so a client that never sets it sees
+exactly the messages it always saw.
 """
 
 from __future__ import annotations
@@ -120,6 +126,11 @@ def _int(value: object, what: str, low: int, high: int) -> int:
     if not low <= result <= high:
         raise _bad(f"{what} = {result} is outside [{low}, {high}]")
     return result
+
+
+def _request_id(value: object) -> int | None:
+    """An optional request ``id``: None, or an integer 0..UINT32_MAX."""
+    return None if value is None else _int(value, "id", 0, UINT32_MAX)
 
 
 def _float(value: object, what: str) -> float:
@@ -241,7 +252,8 @@ class Open:
     position of ``labels[i]``, shape (len(labels), 3), float32, session units, NaN = marker absent)
     or ``models`` (model-file JSON texts, each at most MAX_MODEL_BYTES), never both.
     ``rate`` is the capture rate in Hz; ``count`` how many copies of each model to look for;
-    ``labeler`` the labeling algorithm's name; ``train_frames`` the training-window length.
+    ``labeler`` the labeling algorithm's name; ``train_frames`` the training-window length;
+    ``id`` the optional request id repeated in the reply.
     """
 
     session: str
@@ -254,8 +266,10 @@ class Open:
     count: int = 1
     labeler: str = "online"
     train_frames: int = 50
+    id: int | None = None
 
     def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
         check_name(self.session, "session")
         rate = _float(self.rate, "rate")
         if not (math.isfinite(rate) and 0.0 < rate <= MAX_RATE_HZ):
@@ -353,8 +367,10 @@ class Subscribe:
 
     session: str
     format: SubscribeFormat = "msgpack"
+    id: int | None = None
 
     def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
         check_name(self.session, "session")
         _choice(self.format, "format", FORMATS)
 
@@ -364,8 +380,10 @@ class Unsubscribe:
     """Stop receiving a session's labeled frames on this connection."""
 
     session: str
+    id: int | None = None
 
     def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
         check_name(self.session, "session")
 
 
@@ -374,8 +392,10 @@ class Describe:
     """Ask for a session's rate, mode, subjects and marker names (answered by ``Description``)."""
 
     session: str
+    id: int | None = None
 
     def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
         check_name(self.session, "session")
 
 
@@ -384,8 +404,10 @@ class Reset:
     """Forget a session's tracking state (re-identify subjects from the next frame)."""
 
     session: str
+    id: int | None = None
 
     def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
         check_name(self.session, "session")
 
 
@@ -394,8 +416,10 @@ class Close:
     """Close a session (answered by ``Closed``, also sent to its subscribers)."""
 
     session: str
+    id: int | None = None
 
     def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
         check_name(self.session, "session")
 
 
@@ -404,8 +428,10 @@ class GetStats:
     """Ask for counters of one session, or of the whole server when ``session`` is None."""
 
     session: str | None = None
+    id: int | None = None
 
     def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
         if self.session is not None:
             check_name(self.session, "session")
 
@@ -447,12 +473,14 @@ def _subject_infos(value: object, what: str) -> tuple[SubjectInfo, ...]:
 
 @dataclass(frozen=True)
 class Opened:
-    """Reply to ``Open``: the session's subjects and their markers."""
+    """Reply to ``Open``: the session's subjects and their markers (``id``: the request's)."""
 
     session: str
     subjects: tuple[SubjectInfo, ...]
+    id: int | None = None
 
     def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
         check_name(self.session, "session")
         _set(self, "subjects", _subject_infos(self.subjects, "subjects"))
 
@@ -462,8 +490,10 @@ class Subscribed:
     """Reply to ``Subscribe``: labeled frames of ``session`` follow on this connection."""
 
     session: str
+    id: int | None = None
 
     def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
         check_name(self.session, "session")
 
 
@@ -475,8 +505,10 @@ class Description:
     rate: float
     mode: str
     subjects: tuple[SubjectInfo, ...]
+    id: int | None = None
 
     def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
         check_name(self.session, "session")
         rate = _float(self.rate, "rate")
         if not (math.isfinite(rate) and 0.0 < rate <= MAX_RATE_HZ):
@@ -488,12 +520,15 @@ class Description:
 
 @dataclass(frozen=True)
 class Closed:
-    """A session was closed; ``reason`` is free text (truncated to MAX_TEXT_BYTES)."""
+    """A session was closed; ``reason`` is free text (truncated to MAX_TEXT_BYTES). ``id`` is
+    set in the reply to a ``Close``, never in the notice a subscriber gets."""
 
     session: str
     reason: str = ""
+    id: int | None = None
 
     def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
         check_name(self.session, "session")
         _set(self, "reason", _text(self.reason, "reason", truncate=True))
 
@@ -672,8 +707,10 @@ class Stats:
 
     session: str | None
     values: Mapping[str, int | float]
+    id: int | None = None
 
     def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
         if self.session is not None:
             check_name(self.session, "session")
         _set(self, "values", _stats_values(self.values))
@@ -682,15 +719,18 @@ class Stats:
 @dataclass(frozen=True)
 class Error:
     """An error reply: ``code``, a readable ``message`` (truncated to MAX_TEXT_BYTES), the
-    offending frame's ``seq`` when known and the ``session`` it concerns when known (free text,
-    not validated as a name, so it can quote an invalid one; truncated to MAX_TEXT_BYTES)."""
+    offending frame's ``seq`` when known, the ``session`` it concerns when known (free text,
+    not validated as a name, so it can quote an invalid one; truncated to MAX_TEXT_BYTES) and
+    the ``id`` of the request it answers when that request had one."""
 
     code: ErrorCode
     message: str
     seq: int | None = None
     session: str | None = None
+    id: int | None = None
 
     def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
         if isinstance(self.code, bool) or not isinstance(self.code, int):
             raise _bad(f"error code must be an integer, got {type(self.code).__name__}")
         try:
@@ -705,9 +745,13 @@ class Error:
 
     @classmethod
     def from_exception(cls, exc: ProtocolError, session: str | None = None) -> Error:
-        """The error reply for a :class:`ProtocolError` raised while decoding or validating."""
+        """The error reply for a :class:`ProtocolError` raised while decoding or validating:
+        its ``seq``, ``session`` (unless ``session`` is given) and request id are repeated."""
         seq = exc.seq if exc.seq is not None and 0 <= exc.seq <= UINT32_MAX else None
-        return cls(exc.code, exc.message, seq, session)
+        rid = exc.request_id
+        if rid is not None and not 0 <= rid <= UINT32_MAX:
+            rid = None
+        return cls(exc.code, exc.message, seq, exc.session if session is None else session, rid)
 
 
 Message: TypeAlias = Union[  # noqa: UP007 - a runtime alias used with isinstance
