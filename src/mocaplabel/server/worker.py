@@ -36,6 +36,7 @@ import numpy as np
 import numpy.typing as npt
 
 from mocaplabel.errors import MocapLabelError
+from mocaplabel.protocol.messages import FLAG_MEASURED, FLAG_RECOVERED
 
 log = logging.getLogger("mocaplabel.server.worker")
 
@@ -111,6 +112,34 @@ def _start_from_models(labeler: Any, spec: WorkerSpec) -> Any:
         models.extend(SubjectModel.from_dict(data).instances(spec.count))
     labeler.start_models(models, spec.rate)
     return labeler
+
+
+def result_problem(
+    point_index: npt.NDArray[np.intp],
+    unlabeled: npt.NDArray[np.intp],
+    flags: npt.NDArray[np.uint8],
+    n_points: int,
+) -> str | None:
+    """What in a labeler's result breaks the promises of a ``labeled_frame``, or None.
+
+    docs/protocol.md §3 promises: every input point is in exactly one place, the
+    ``point_index`` of one marker or ``unlabeled_index``; a marker has a point exactly when it
+    is measured, so a recovered (model-filled) marker has ``point_index`` -1.
+    """
+    taken = point_index[point_index >= 0]
+    if np.any(point_index < -1) or np.any(taken >= n_points):
+        return "a point_index is outside [-1, number of points)"
+    if unlabeled.size and (unlabeled.min() < 0 or unlabeled.max() >= n_points):
+        return "an unlabeled index is outside the frame's points"
+    count = np.bincount(np.concatenate([taken, unlabeled]), minlength=n_points)
+    if count.size != n_points or np.any(count != 1):
+        return "not every input point is labeled once or unlabeled once"
+    measured = (flags & FLAG_MEASURED) != 0
+    if np.any(measured != (point_index >= 0)):
+        return "a marker has a point_index but is not measured, or is measured without one"
+    if np.any(measured & ((flags & FLAG_RECOVERED) != 0)):
+        return "a marker is both measured and recovered"
+    return None
 
 
 def worker_main(
@@ -224,13 +253,18 @@ def _serve(
                 result = labeler.label(pts)
             label_ms = (time.perf_counter() - start) * 1e3
             unl = np.asarray(result.unlabeled, dtype=np.intp)
+            flags = np.asarray(result.flags, dtype=np.uint8)
+            point_index = np.asarray(result.point_index, dtype=np.intp)
+            problem = result_problem(point_index, unl, flags, pts.shape[0])
+            if problem is not None:
+                raise MocapLabelError(f"the labeler's result breaks the protocol: {problem}")
             ids = tracker.update(pts[unl])
             reply = (
                 "result",
                 token,
                 (np.asarray(result.positions) / scale).astype(np.float32),
-                np.asarray(result.flags, dtype=np.uint8),
-                np.asarray(result.point_index, dtype=np.int32),
+                flags,
+                point_index.astype(np.int32),
                 np.clip(np.nan_to_num(result.confidence), 0.0, 1.0).astype(np.float32),
                 unl.astype(np.int32),
                 ids,
@@ -263,6 +297,9 @@ class WorkerHandle:
         self._stopping = False
         self._exited = False
         self._identify: Any = None  # the identification process beside it, if any
+        # Process starts run in a thread; stop() waits for them (a start cancelled half-way
+        # still ends in the thread, and its process must be stopped too).
+        self._spawning: asyncio.Future[Any] | None = None
 
     @property
     def pid(self) -> int | None:
@@ -276,6 +313,11 @@ class WorkerHandle:
     @property
     def alive(self) -> bool:
         return self._conn is not None and not self._exited
+
+    @property
+    def exited(self) -> bool:
+        """The worker stopped (or was stopped); False before and while it starts."""
+        return self._exited
 
     async def start(self, timeout: float) -> tuple[str, ...]:
         """Spawn the worker and wait until its labeler started; returns the labeler's labels.
@@ -292,7 +334,8 @@ class WorkerHandle:
             from mocaplabel.server.identifier import IdentifyProcess
 
             # started here: a daemonic worker may not start processes of its own
-            self._identify = await loop.run_in_executor(None, IdentifyProcess)
+            self._spawning = loop.run_in_executor(None, IdentifyProcess)
+            self._identify = await asyncio.shield(self._spawning)
             handles = self._identify.handles()
         self._process = self._ctx.Process(
             target=worker_main,
@@ -300,7 +343,8 @@ class WorkerHandle:
             name=f"mocaplabel-worker-{self.spec.session}",
             daemon=True,
         )
-        await loop.run_in_executor(None, self._process.start)
+        self._spawning = loop.run_in_executor(None, self._process.start)
+        await asyncio.shield(self._spawning)
         child.close()
         if self._identify is not None:
             self._identify.release()  # the worker has its end: its exit is the process's too
@@ -359,9 +403,12 @@ class WorkerHandle:
             return
         self._exited = True
         self._detach()
-        if self._ready is not None and not self._ready.done():
-            self._ready.set_exception(WorkerError(reason))
+        ready = self._ready
+        if ready is not None and not ready.done():
+            ready.set_exception(WorkerError(reason))
             return
+        if ready is not None and (ready.cancelled() or ready.exception() is not None):
+            return  # it never started: start() has said why
         if not self._stopping:
             log.error("session %s: %s", self.spec.session, reason)
             self._on_exit(reason)
@@ -384,12 +431,18 @@ class WorkerHandle:
                 self._conn.send(("stop",))
         self._exited = True
         self._detach()
+        spawning, self._spawning = self._spawning, None
+        if spawning is not None:
+            with contextlib.suppress(Exception):
+                started = await spawning
+                if self._identify is None and started is not None:  # start cancelled after it
+                    self._identify = started
         proc, self._process = self._process, None
         identify, self._identify = self._identify, None
         loop = asyncio.get_running_loop()
         if identify is not None:
             await loop.run_in_executor(None, identify.close, timeout)
-        if proc is None:
+        if proc is None or proc.pid is None:  # never started
             return
         await loop.run_in_executor(None, proc.join, timeout)
         if proc.exitcode is None:
