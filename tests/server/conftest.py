@@ -6,7 +6,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
-from collections.abc import AsyncIterator
+import os
+import signal
+from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -89,6 +91,27 @@ class Client:
 async def client(server: Server, json: bool = False, **kw: Any) -> AsyncIterator[Client]:
     async with connect(f"ws://127.0.0.1:{server.ws_port}", max_size=None, **kw) as ws:
         yield Client(ws, json)
+
+
+@contextlib.contextmanager
+def paused(server: Server, name: str) -> Iterator[None]:
+    """The session's labeling worker stopped (SIGSTOP) inside the block: frames pile up."""
+    pid = server.sessions[name]._worker.pid
+    assert pid is not None
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
+async def until(condition: Callable[[], bool], what: str) -> None:
+    """Wait (bounded) until ``condition()`` is true."""
+    for _ in range(int(TIMEOUT / 0.01)):
+        if condition():
+            return
+        await asyncio.sleep(0.01)
+    raise AssertionError(f"timed out waiting until {what}")
 
 
 def offline(scene: Scene, frames: range, msg: Open) -> list[tuple[np.ndarray, ...]]:

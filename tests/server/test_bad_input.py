@@ -89,10 +89,6 @@ async def bad_websocket_inputs(server: Server, scene: Scene) -> None:
         await expect_error(
             c, codec.encode(open_msg(scene, "x", labeler="nope")), ErrorCode.BAD_OPEN
         )
-        # Frames before the session is open: it is starting (its worker loads for ~1 s).
-        await c.send(open_msg(scene, "late"))
-        await expect_error(c, codec.encode(Frame("late", 1, pts)), ErrorCode.NOT_ALLOWED)
-        assert (await c.expect(Opened)).session == "late"
         # A first frame the labeler cannot start from.
         nan_first = open_msg(scene, "nanfirst")
         bad_open = Open(
@@ -110,7 +106,7 @@ async def bad_websocket_inputs(server: Server, scene: Scene) -> None:
         assert "train_frames" in error.message
         assert "nanfirst" not in server.sessions and "train1" not in server.sessions
         # The connection still works after all that.
-        await c.send(Subscribe("late"))
+        await c.send(Subscribe("healthy"))
         await c.expect(Subscribed)
 
 
@@ -131,17 +127,9 @@ async def bad_udp_inputs(server: Server, scene: Scene) -> int:
         for data in bad:
             sock.sendto(data, address)
             await asyncio.sleep(0.01)
-        # Frames before open: a session that is still starting.
-        async with client(server) as c:
-            await c.send(open_msg(scene, "udp-late"))
-            while "udp-late" not in server.sessions:
-                await asyncio.sleep(0.001)
-            assert server.sessions["udp-late"].state == "starting"
-            sock.sendto(codec.encode(Frame("udp-late", 1, pts)), address)
-            await c.expect(Opened)
     finally:
         sock.close()
-    return len(bad) + 1
+    return len(bad)
 
 
 async def test_bad_input_is_answered_and_costs_the_healthy_session_nothing(scene: Scene) -> None:
@@ -168,9 +156,11 @@ async def test_bad_input_is_answered_and_costs_the_healthy_session_nothing(scene
         for frame, ref in zip(got, offline(scene, frames, msg), strict=True):
             assert_matches_offline(frame, ref)
         stats = server.stats()
-        assert stats["datagrams_rejected"] == n_udp
-        assert stats["udp_datagrams"] == n_udp
+        for _ in range(500):  # the last datagrams may still be on their way
+            if server.stats()["udp_datagrams"] == n_udp:
+                break
+            await asyncio.sleep(0.01)
+        stats = server.stats()
+        assert stats["udp_rejected"] == stats["udp_datagrams"] == n_udp
         assert server.stats("healthy")["frames_labeled"] == len(frames)
         assert server.stats("healthy")["frames_rejected"] == 0
-        assert server.stats("udp-late")["frames_rejected"] == 1
-        assert server.stats("late")["frames_rejected"] == 1

@@ -1,17 +1,20 @@
 """What a client may rely on in a labeled frame (docs/protocol.md §3): every input point once,
-model-filled markers without a point, the sender's track ids."""
+model-filled markers without a point, the sender's track ids; and what an ``open`` needs."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from mocaplabel.protocol.limits import ErrorCode
 from mocaplabel.protocol.messages import (
     FLAG_MEASURED,
     FLAG_OCCLUDED,
     FLAG_RECOVERED,
+    Error,
     Frame,
     LabeledFrame,
+    Open,
     Opened,
     Subscribe,
     Subscribed,
@@ -88,3 +91,28 @@ def test_a_labeler_result_that_breaks_the_promises_is_named(
         np.array([1, -1]), np.array([0]), np.array([2, FLAG_RECOVERED], np.uint8), 2
     )
     assert good is None
+
+
+async def test_each_subject_needs_two_visible_markers_in_the_first_frame(scene: Scene) -> None:
+    """An open whose subject has one visible marker is BAD_OPEN naming it; with two visible
+    markers (the rest absent) it opens."""
+    base = open_msg(scene, "x")
+    assert base.first_points is not None
+    ben = np.array([label.startswith("Ben:") for label in base.labels])
+    rows = np.flatnonzero(ben)
+
+    def with_visible(name: str, k: int) -> Open:
+        first = base.first_points.copy()  # type: ignore[union-attr]
+        first[rows[k:]] = np.nan
+        first[rows[k:][:1], 0] = 1.0  # a partly NaN row is absent too
+        return Open(name, scene.rate, labels=base.labels, first_points=first, train_frames=12)
+
+    async with running() as server, client(server) as c:
+        await c.send(with_visible("one", 1))
+        error = await c.expect(Error)
+        assert error.code == ErrorCode.BAD_OPEN and error.session == "one"
+        assert "'Ben' has 1 visible marker" in error.message and "at least 2" in error.message
+        assert "one" not in server.sessions
+        await c.send(with_visible("two", 2))
+        opened = await c.expect(Opened)
+        assert [s.name for s in opened.subjects] == ["Ada", "Ben"]

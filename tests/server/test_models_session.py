@@ -25,9 +25,9 @@ async def test_session_from_models_labels_like_the_core_offline(scene: Scene) ->
     frames = range(1, 41)
     async with running() as server, client(server) as ctl:
         await ctl.send(msg)
-        await ctl.send(Subscribe("from-models"))
-        await ctl.expect(Subscribed)
+        await ctl.send(Subscribe("from-models"))  # answered after opened
         opened = await ctl.expect(Opened)
+        await ctl.expect(Subscribed)
         assert [s.name for s in opened.subjects] == list(scene.subjects)
         for t in frames:
             await ctl.send(frame_msg(scene, "from-models", t))

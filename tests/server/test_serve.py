@@ -15,8 +15,19 @@ from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
 from mocaplabel.cli import main
+from mocaplabel.core.registry import labeler_names
 from mocaplabel.errors import ConfigError
-from mocaplabel.protocol.messages import Closed, LabeledFrame, Opened, Subscribe, Subscribed
+from mocaplabel.protocol.limits import PROTOCOL_REVISION, ErrorCode
+from mocaplabel.protocol.messages import (
+    Closed,
+    Error,
+    GetStats,
+    LabeledFrame,
+    Opened,
+    Stats,
+    Subscribe,
+    Subscribed,
+)
 from mocaplabel.server.config import ServerConfig, resolve
 from mocaplabel.server.health import check
 from mocaplabel.server.health import main as health_main
@@ -66,8 +77,12 @@ def test_bad_configuration_says_what_is_wrong(
 
 
 def test_serve_help_lists_every_setting(capsys: pytest.CaptureFixture[str]) -> None:
+    """Every setting, the default ports and WebSocket URL, and the labelers an open may name
+    (the registry's current names, docs/protocol.md §1 and §3)."""
     assert main(["serve", "--help"]) == 0
-    out = capsys.readouterr().out
+    out = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    assert "UDP to port 7600" in out and "ws://HOST:7601/" in out
+    assert f"Labelers an open may name: {', '.join(labeler_names())}." in out
     for flag in (
         "--config",
         "--host",
@@ -138,6 +153,43 @@ def test_docker_example_config_is_valid() -> None:
     path = Path(__file__).resolve().parents[2] / "docker" / "server.toml"
     config = resolve({}, {}, path)
     assert config.max_sessions == 8
+
+
+async def test_server_stats_use_the_spec_names_and_any_websocket_path_works() -> None:
+    """`udp_rejected` (and its old name), `protocol_revision`; the server ignores the
+    WebSocket path and query and negotiates no compression or subprotocol (docs/protocol.md
+    §1)."""
+    async with running() as server:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.sendto(b"not msgpack", ("127.0.0.1", server.udp_port))
+        url = f"ws://127.0.0.1:{server.ws_port}/any/path?x=1"
+        async with connect(url, compression="deflate") as ws:  # offered, declined
+            assert ws.response is not None
+            assert "Sec-WebSocket-Extensions" not in ws.response.headers
+            assert "Sec-WebSocket-Protocol" not in ws.response.headers
+            c = Client(ws)
+            for _ in range(500):
+                await c.send(GetStats(id=1))
+                stats = await c.expect(Stats)
+                if stats.values["udp_datagrams"] == 1:
+                    break
+                await asyncio.sleep(0.01)
+    assert stats.id == 1
+    assert stats.values["udp_rejected"] == stats.values["datagrams_rejected"] == 1
+    assert stats.values["protocol_revision"] == PROTOCOL_REVISION
+
+
+async def test_an_open_may_name_every_registered_labeler(scene: Scene) -> None:
+    """The spec's labeler names are the registry's: `closest-point` opens (not `closest`), and
+    an unknown name is answered BAD_OPEN listing them all."""
+    async with running() as server, connect(f"ws://127.0.0.1:{server.ws_port}/") as ws:
+        c = Client(ws)
+        await c.send(open_msg(scene, "baseline", labeler="closest-point"))
+        assert (await c.expect(Opened)).session == "baseline"
+        await c.send(open_msg(scene, "nope", labeler="closest"))
+        error = await c.expect(Error)
+        assert error.code == ErrorCode.BAD_OPEN
+        assert f"choose from: {', '.join(labeler_names())}" in error.message
 
 
 async def test_health_check_asks_a_running_server_for_stats() -> None:

@@ -40,11 +40,11 @@ async def test_lossless_websocket_stream_equals_offline_labels(scene: Scene) -> 
     msg = open_msg(scene, "ws-lossless")
     async with running() as server, client(server) as ctl, client(server, json=True) as js:
         await ctl.send(msg)
-        await ctl.send(Subscribe("ws-lossless"))
+        await ctl.send(Subscribe("ws-lossless"))  # before opened: answered after it
         await js.send(Subscribe("ws-lossless", format="json"))
+        opened = await ctl.expect(Opened)
         assert (await ctl.expect(Subscribed)).session == "ws-lossless"
         await js.expect(Subscribed)
-        opened = await ctl.expect(Opened)
         assert [s.name for s in opened.subjects] == list(scene.subjects)
         assert sum(len(s.markers) for s in opened.subjects) == scene.n_markers
         for t in frames:
@@ -74,9 +74,8 @@ async def test_lossless_websocket_stream_equals_offline_labels(scene: Scene) -> 
         await js.send(Unsubscribe("ws-lossless"))
         await ctl.send(Close("ws-lossless"))
         closed = await ctl.expect(Closed)
-        assert closed.session == "ws-lossless"
-        assert "closed" in (await ctl.expect(Closed)).reason  # request's reply or notice
-        await ctl.send(GetStats())
+        assert closed.session == "ws-lossless" and "closed" in closed.reason
+        await ctl.send(GetStats())  # the next message is its reply: `closed` came once
         server_stats = (await ctl.expect(Stats)).values
         assert server_stats["sessions"] == 0
         assert server_stats["frames_labeled"] == len(frames)
@@ -139,6 +138,7 @@ async def test_worker_crash_is_reported_and_other_sessions_carry_on(scene: Scene
         await ctl.send(Subscribe("fine"))
         replies = [await ctl.recv() for _ in range(4)]
         assert sum(isinstance(r, Opened) for r in replies) == 2
+        assert sum(isinstance(r, Subscribed) for r in replies) == 2
         pid = server.sessions["doomed"]._worker.pid
         assert pid is not None
         os.kill(pid, signal.SIGKILL)

@@ -9,20 +9,30 @@ reason, workers stop.
 WebSocket messages are msgpack (binary frames) or JSON (text frames); replies use the format of
 the request, labeled frames the format asked for in ``Subscribe``. Replies: ``Open`` →
 ``Opened`` once the labeling worker is ready; ``Subscribe`` → ``Subscribed``; ``Describe`` →
-``Description``; ``Close`` → ``Closed`` (also sent to the session's subscribers); ``GetStats``
-→ ``Stats``; ``Frame``, ``Unsubscribe`` and ``Reset`` → nothing unless wrong. ``Reset``
-restarts the labeler from the session's labeled first frame once the frame in the worker is
-done; frames waiting are discarded. Anything wrong → ``Error`` saying what. UDP datagrams carry
-one msgpack ``Frame`` each; bad ones are counted and logged (rate-limited), never answered.
+``Description``; ``Close`` → ``Closed``; ``GetStats`` → ``Stats``; ``Frame``, ``Unsubscribe``
+and ``Reset`` → nothing unless wrong. Every reply, and every ``Error`` answering a request,
+repeats the request's ``id``. ``Reset`` restarts the labeler from the session's labeled first
+frame once the frame in the worker is done; frames waiting are discarded. Anything wrong →
+``Error`` saying what, naming the session and the frame's ``seq`` when the request had them.
+UDP datagrams carry one msgpack ``Frame`` each; bad ones are counted and logged (rate-limited),
+never answered.
 
-While a session starts (its worker loads, ~1 s) it already exists: a second ``Open`` gets
-``SESSION_EXISTS``, ``Subscribe`` is accepted, frames get ``NOT_ALLOWED``. Sessions outlive the
-connection that opened them (UDP senders need no connection): they end with ``Close``, when
-their worker dies (subscribers get ``Error`` ``INTERNAL`` then ``Closed``) or with the server.
-Sizes are bounded by :class:`~mocaplabel.server.config.ServerConfig`: sessions, connections,
-subscribers per session, each subscriber's queue, each lossless queue, message and datagram
-bytes (a WebSocket message over ``max_message_bytes`` gets ``TOO_LARGE``; one over twice that is
-refused by the WebSocket layer, which closes the connection with code 1009).
+A session's life (docs/protocol.md §1): while it opens (its worker starts, seconds) it already
+exists: a second ``Open`` gets ``SESSION_EXISTS``; frames are accepted and wait (lossless: in
+the bounded queue; realtime: the newest); any other request naming it waits until the ``open``
+is answered, and the connection reads nothing else meanwhile, so the replies about a session
+come in the order of its requests. Once ``opened`` is sent, the waiting requests are answered,
+and only then do frames go to the worker, so a ``subscribe`` sent before ``opened`` misses no
+frame. ``Close`` stops taking frames, waits until every frame the session accepted is labeled
+and published (up to ``close_timeout``), then answers ``Closed``: it is the last message of the
+session on every subscribed connection, and the closing connection gets it once (its reply).
+Sessions outlive the connection that opened them (UDP senders need no connection): they end
+with ``Close``, when their worker dies (subscribers get ``Error`` ``INTERNAL`` then ``Closed``)
+or with the server. Sizes are bounded by :class:`~mocaplabel.server.config.ServerConfig`:
+sessions, connections, subscribers per session, each subscriber's queue, each lossless queue,
+message and datagram bytes (a WebSocket message over ``max_message_bytes`` gets ``TOO_LARGE``;
+one over twice that is refused by the WebSocket layer, which closes the connection with code
+1009).
 """
 
 from __future__ import annotations
@@ -34,6 +44,7 @@ import logging
 import signal
 import socket
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any, ClassVar
 
@@ -44,7 +55,7 @@ from websockets.exceptions import ConnectionClosed
 from mocaplabel.core.registry import labeler_names
 from mocaplabel.errors import MocapLabelError, ProtocolError
 from mocaplabel.protocol import codec
-from mocaplabel.protocol.limits import ErrorCode
+from mocaplabel.protocol.limits import PROTOCOL_REVISION, ErrorCode
 from mocaplabel.protocol.messages import (
     Close,
     Closed,
@@ -68,7 +79,7 @@ from mocaplabel.server.fanout import Payload, Subscriber, encode_for, publish
 from mocaplabel.server.logs import RateLimitedLog
 from mocaplabel.server.osc_out import OscPublisher
 from mocaplabel.server.recorder import IngestRecorder, ingest_path
-from mocaplabel.server.session import Session, SessionClosed, now_us
+from mocaplabel.server.session import Session, SessionClosed, now_us, subject_infos
 from mocaplabel.server.worker import WorkerError
 
 log = logging.getLogger("mocaplabel.server")
@@ -78,6 +89,11 @@ SHUTDOWN_CODE = 1001
 SHUTDOWN_REASON = "server shutting down"
 #: Receive buffer asked for the UDP socket (the kernel may cap it at net.core.rmem_max).
 UDP_RECEIVE_BUFFER = 4 * 1024 * 1024
+#: Markers of each subject that must be visible in an ``open``'s first frame: a subject is
+#: learned from rigid bodies (2 to 8 markers) of the markers tracked from that frame.
+MIN_VISIBLE_MARKERS = 2
+#: Closed session names remembered, so a request naming one says why it is gone.
+CLOSED_NAMES_KEPT = 64
 
 
 class _Connection:
@@ -98,6 +114,10 @@ class _UdpProtocol(asyncio.DatagramProtocol):
 
     def error_received(self, exc: Exception) -> None:
         self._server._udp_log.warning("UDP socket error: %s", exc)
+
+
+def _form(as_json: bool) -> str:
+    return "json" if as_json else "msgpack"
 
 
 class Server:
@@ -130,7 +150,7 @@ class Server:
         self.counters: dict[str, int] = dict.fromkeys(
             (
                 "udp_datagrams",
-                "datagrams_rejected",
+                "udp_rejected",
                 "ws_messages",
                 "ws_rejected",
                 "ws_connections_total",
@@ -142,6 +162,8 @@ class Server:
         )
         # Counters of sessions already closed, so server totals do not go backwards.
         self._closed_totals: dict[str, int] = {}
+        # Why each recently closed session is gone (name → "it was closed by ...").
+        self._gone: OrderedDict[str, str] = OrderedDict()
 
     # ------------------------------------------------------------------ life cycle --------------
     @property
@@ -202,6 +224,8 @@ class Server:
         for task in list(self._tasks):
             task.cancel()
         sessions = list(self.sessions.values())
+        for session in sessions:
+            session.answered.set()  # requests waiting for an open are refused: shutting down
         await asyncio.gather(*(s.drain(cfg.shutdown_timeout) for s in sessions))
         subs = [sub for s in sessions for sub in s.subscribers.values()]
         for session in sessions:
@@ -210,7 +234,7 @@ class Server:
         await asyncio.gather(*(sub.finish(cfg.shutdown_timeout) for sub in subs))
         if self._ws is not None:
             self._ws.close(close_connections=True, code=SHUTDOWN_CODE, reason=reason)
-        await asyncio.gather(*(self._drop_session(s.name) for s in sessions))
+        await asyncio.gather(*(self._drop_session(s, reason) for s in sessions))
         if self._ws is not None:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self._ws.wait_closed(), cfg.shutdown_timeout)
@@ -243,6 +267,8 @@ class Server:
             one["osc_targets"] = len(self.config.osc_targets)
             return one
         values: dict[str, int | float] = dict(self.counters)
+        values["datagrams_rejected"] = self.counters["udp_rejected"]  # its name before revision 1
+        values["protocol_revision"] = PROTOCOL_REVISION
         totals = dict.fromkeys(
             (
                 "frames_in",
@@ -263,9 +289,7 @@ class Server:
                 totals[key] += int(st[key])
             samples.extend(s.latency_samples())
         values.update(totals)
-        values["frames_rejected"] += (
-            self.counters["datagrams_rejected"] + self.counters["ws_rejected"]
-        )
+        values["frames_rejected"] += self.counters["udp_rejected"] + self.counters["ws_rejected"]
         values["sessions"] = len(self.sessions)
         values["connections"] = len(self._connections)
         values["subscribers"] = sum(len(c.subscriptions) for c in self._connections.values())
@@ -298,37 +322,66 @@ class Server:
         self._osc.publish(frame, session.units, session.subjects)
 
     def _on_failed(self, session: Session, reason: str) -> None:
+        if self.sessions.get(session.name) is not session:  # already closed: its end is told
+            return
         self.counters["sessions_failed"] += 1
         error = Error(
             ErrorCode.INTERNAL, f"session {session.name!r} failed: {reason}", session=session.name
         )
         publish(error, session.subscribers.values())
         self._notify_closed(session, f"session failed: {reason}")
-        self._spawn(self._drop_session(session.name))
+        self._forget(session, f"it failed: {reason}")
+        self._spawn(session.close(self.config.shutdown_timeout))
 
-    def _notify_closed(self, session: Session, reason: str) -> None:
-        """Send ``Closed`` to the session's subscribers as their last message and detach them."""
-        publish(Closed(session.name, reason), session.subscribers.values(), final=True)
+    def _notify_closed(
+        self,
+        session: Session,
+        reason: str,
+        *,
+        own: Subscriber | None = None,
+        reply: Payload | None = None,
+    ) -> None:
+        """Send ``Closed`` to the session's subscribers as their last message and detach them.
+
+        ``own``: the subscription of the connection that closed the session, which gets
+        ``reply`` (its ``Closed`` reply, with the request's id) instead of the notice, so it
+        receives ``closed`` once, after the frames queued for it."""
+        others = [sub for sub in session.subscribers.values() if sub is not own]
+        publish(Closed(session.name, reason), others, final=True)
+        if own is not None and reply is not None:
+            own.push_final(reply)
         for sub in list(session.subscribers.values()):
             for conn in self._connections.values():
                 if conn.subscriptions.get(session.name) is sub:
                     del conn.subscriptions[session.name]
         session.subscribers.clear()
 
-    async def _drop_session(self, name: str) -> None:
-        session = self.sessions.pop(name, None)
-        if session is None:
-            return
-        self._osc.forget(name)
-        for key, value in session.stats().items():
-            if key.startswith("frames_") and isinstance(value, int):
-                self._closed_totals[key] = self._closed_totals.get(key, 0) + value
+    def _forget(self, session: Session, why: str) -> None:
+        """Take the session off the server (its name is free again) and remember ``why``."""
+        if self.sessions.get(session.name) is session:
+            del self.sessions[session.name]
+            self._osc.forget(session.name)
+            for key, value in session.stats().items():
+                if key.startswith("frames_") and isinstance(value, int):
+                    self._closed_totals[key] = self._closed_totals.get(key, 0) + value
+        self._gone[session.name] = why
+        self._gone.move_to_end(session.name)
+        while len(self._gone) > CLOSED_NAMES_KEPT:
+            self._gone.popitem(last=False)
+
+    async def _drop_session(self, session: Session, reason: str) -> None:
+        self._forget(session, f"it was closed ({reason})")
         await session.close(self.config.shutdown_timeout)
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.get_running_loop().create_task(coro)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
+
+    def _no_session(self, name: str) -> str:
+        """The message of an UNKNOWN_SESSION error about ``name``."""
+        why = self._gone.get(name)
+        return f"no session {name!r}: {why}" if why else f"no session {name!r}: open it first"
 
     # ------------------------------------------------------------------ UDP ---------------------
     def _on_datagram(self, data: bytes, addr: tuple[Any, ...], receive_us: int) -> None:
@@ -344,18 +397,12 @@ class Server:
                 )
             session = self.sessions.get(msg.session)
             if session is None:
-                raise ProtocolError(
-                    ErrorCode.UNKNOWN_SESSION, f"no session {msg.session!r}", msg.seq
-                )
+                raise ProtocolError(ErrorCode.UNKNOWN_SESSION, self._no_session(msg.session))
             if not session.accepting:
                 session.frames_rejected += 1
-                raise ProtocolError(
-                    ErrorCode.NOT_ALLOWED,
-                    f"session {msg.session!r} is not open yet (or closing)",
-                    msg.seq,
-                )
+                raise ProtocolError(ErrorCode.NOT_ALLOWED, _not_accepting(session), msg.seq)
         except ProtocolError as exc:
-            self.counters["datagrams_rejected"] += 1
+            self.counters["udp_rejected"] += 1
             self._udp_log.warning("bad UDP datagram from %s:%s: %s", addr[0], addr[1], exc)
             return
         if not session.submit(msg, receive_us):
@@ -398,22 +445,28 @@ class Server:
             conn.subscriptions.clear()
 
     async def _reply(self, conn: _Connection, msg: Message, as_json: bool) -> None:
-        payload: Payload = encode_for(msg, "json" if as_json else "msgpack")
+        payload: Payload = encode_for(msg, _form(as_json))
         with contextlib.suppress(ConnectionClosed):
             await conn.ws.send(payload)
 
-    async def _error(
-        self,
-        conn: _Connection,
-        as_json: bool,
-        code: ErrorCode,
-        message: str,
-        seq: int | None = None,
-        session: str | None = None,
-    ) -> None:
+    async def _send_error(self, conn: _Connection, as_json: bool, error: Error) -> None:
         self.counters["ws_rejected"] += 1
-        log.info("connection %d: %s: %s", conn.id, code.name, message)
-        await self._reply(conn, Error(code, message, seq, session), as_json)
+        log.info("connection %d: %s: %s", conn.id, error.code.name, error.message)
+        await self._reply(conn, error, as_json)
+
+    async def _refuse(
+        self, conn: _Connection, request: Message, as_json: bool, code: ErrorCode, message: str
+    ) -> None:
+        """Answer ``request`` with an error naming its session, its seq (a frame's) and id."""
+        seq = request.seq if isinstance(request, Frame | LabeledFrame) else None
+        error = Error(
+            code,
+            message,
+            seq,
+            getattr(request, "session", None),
+            getattr(request, "id", None),
+        )
+        await self._send_error(conn, as_json, error)
 
     async def _on_ws_message(self, conn: _Connection, data: str | bytes, receive_us: int) -> None:
         self.counters["ws_messages"] += 1
@@ -424,12 +477,13 @@ class Server:
             else:
                 msg = codec.decode(data, max_bytes=self.config.max_message_bytes)
         except ProtocolError as exc:
-            await self._error(conn, as_json, exc.code, exc.message, exc.seq)
+            await self._send_error(conn, as_json, Error.from_exception(exc))
             return
         handler = self._HANDLERS.get(type(msg))
         if handler is None:
-            await self._error(
+            await self._refuse(
                 conn,
+                msg,
                 as_json,
                 ErrorCode.NOT_ALLOWED,
                 f"{type(msg).__name__} messages are sent by the server, not by clients",
@@ -437,51 +491,49 @@ class Server:
             return
         await handler(self, conn, msg, as_json, receive_us)
 
-    def _session_or_none(self, name: str) -> Session | None:
-        return self.sessions.get(name)
+    async def _session_for(self, conn: _Connection, msg: Any, as_json: bool) -> Session | None:
+        """The session ``msg`` names, once its ``open`` is answered; None (and the error sent)
+        when there is none. While the session opens this waits, and the connection reads
+        nothing else: its requests are answered in order, after ``opened``."""
+        name: str = msg.session
+        session = self.sessions.get(name)
+        if session is not None and session.state == "opening" and not session.answered.is_set():
+            await session.wait_answered()
+            if self.sessions.get(name) is not session:
+                session = None
+        if self._stopping:
+            await self._refuse(conn, msg, as_json, ErrorCode.NOT_ALLOWED, SHUTDOWN_REASON)
+            return None
+        if session is None:
+            await self._refuse(
+                conn, msg, as_json, ErrorCode.UNKNOWN_SESSION, self._no_session(name)
+            )
+        return session
 
     async def _ws_frame(self, conn: _Connection, msg: Any, as_json: bool, receive_us: int) -> None:
         frame: Frame = msg
-        session = self.sessions.get(frame.session)
         if self._stopping:
-            await self._error(
-                conn, as_json, ErrorCode.NOT_ALLOWED, SHUTDOWN_REASON, frame.seq, frame.session
-            )
+            await self._refuse(conn, frame, as_json, ErrorCode.NOT_ALLOWED, SHUTDOWN_REASON)
             return
+        session = self.sessions.get(frame.session)
         if session is None:
-            await self._error(
-                conn,
-                as_json,
-                ErrorCode.UNKNOWN_SESSION,
-                f"no session {frame.session!r}: open it first",
-                frame.seq,
-                frame.session,
+            await self._refuse(
+                conn, frame, as_json, ErrorCode.UNKNOWN_SESSION, self._no_session(frame.session)
             )
             return
         if not session.accepting:
             session.frames_rejected += 1
-            await self._error(
-                conn,
-                as_json,
-                ErrorCode.NOT_ALLOWED,
-                f"session {frame.session!r} is not open yet: wait for its opened reply",
-                frame.seq,
-                frame.session,
-            )
+            await self._refuse(conn, frame, as_json, ErrorCode.NOT_ALLOWED, _not_accepting(session))
             return
         try:
             await session.submit_wait(frame, receive_us)
         except SessionClosed as exc:
-            await self._error(
-                conn, as_json, ErrorCode.NOT_ALLOWED, str(exc), frame.seq, frame.session
-            )
+            await self._refuse(conn, frame, as_json, ErrorCode.NOT_ALLOWED, str(exc))
 
     async def _ws_open(self, conn: _Connection, msg: Any, as_json: bool, receive_us: int) -> None:
         error = self._check_open(msg)
         if error is not None:
-            self.counters["ws_rejected"] += 1
-            log.info("connection %d: %s: %s", conn.id, error.code.name, error.message)
-            await self._reply(conn, error, as_json)
+            await self._send_error(conn, as_json, error)
             return
         cfg = self.config
         session = Session(
@@ -492,79 +544,107 @@ class Server:
             publish=self._on_labeled,
             failed=self._on_failed,
         )
-        # Registered at once (state "starting"): a second Open gets SESSION_EXISTS, Subscribe
-        # is accepted, frames get NOT_ALLOWED until the worker is ready. Starting takes ~1 s:
-        # it runs apart so this connection keeps reading.
+        # Registered at once (state "opening"): a second Open gets SESSION_EXISTS, frames wait,
+        # other requests naming it wait for the reply. Opening takes seconds (a worker process
+        # starts): it runs apart so this connection keeps reading.
         self.sessions[msg.session] = session
-        self._spawn(self._start_session(conn, session, as_json, receive_us))
+        self._gone.pop(msg.session, None)
+        if cfg.record_dir:
+            self._start_recording(session, receive_us)
+        self._spawn(self._open_session(conn, session, as_json))
 
     def _check_open(self, msg: Open) -> Error | None:
         """The error reply for an Open that cannot start, or None."""
         name = msg.session
+
+        def refuse(code: ErrorCode, message: str) -> Error:
+            return Error(code, message, session=name, id=msg.id)
+
         if self._stopping:
-            return Error(ErrorCode.NOT_ALLOWED, SHUTDOWN_REASON, session=name)
+            return refuse(ErrorCode.NOT_ALLOWED, SHUTDOWN_REASON)
         if name in self.sessions:
-            return Error(
+            return refuse(
                 ErrorCode.SESSION_EXISTS,
                 f"session {name!r} is already open; close it first or pick another name",
-                session=name,
             )
         if len(self.sessions) >= self.config.max_sessions:
-            return Error(
-                ErrorCode.OVERLOADED,
-                f"too many sessions (limit {self.config.max_sessions})",
-                session=name,
+            return refuse(
+                ErrorCode.OVERLOADED, f"too many sessions (limit {self.config.max_sessions})"
+            )
+        if msg.labeler not in labeler_names():
+            return refuse(
+                ErrorCode.BAD_OPEN,
+                f"unknown labeler {msg.labeler!r}; choose from: {', '.join(labeler_names())}",
             )
         first = msg.first_points
-        if first is not None and not np.any(np.all(np.isfinite(first), axis=1)):
-            return Error(
+        if first is None:
+            return None
+        visible = np.all(np.isfinite(first), axis=1)
+        if not np.any(visible):
+            return refuse(
                 ErrorCode.BAD_OPEN,
                 "first_points has no visible marker (every row is NaN): the labeler needs a "
                 "labeled first frame",
-                session=name,
             )
-        if msg.labeler not in labeler_names():
-            return Error(
-                ErrorCode.BAD_OPEN,
-                f"unknown labeler {msg.labeler!r}; choose from: {', '.join(labeler_names())}",
-                session=name,
-            )
+        infos, index = subject_infos(msg.labels)
+        for info, idx in zip(infos, index, strict=True):
+            seen = int(np.count_nonzero(visible[idx]))
+            if seen < MIN_VISIBLE_MARKERS:
+                return refuse(
+                    ErrorCode.BAD_OPEN,
+                    f"subject {info.name!r} has {seen} visible marker(s) in first_points; each "
+                    f"subject needs at least {MIN_VISIBLE_MARKERS} (a row is visible when its "
+                    "x, y and z are all finite)",
+                )
         return None
 
-    async def _start_session(
-        self, conn: _Connection, session: Session, as_json: bool, receive_us: int
-    ) -> None:
+    async def _open_session(self, conn: _Connection, session: Session, as_json: bool) -> None:
+        """Start the worker, answer the ``open``, let the requests that waited for it go, then
+        let the frames go to the worker."""
         cfg = self.config
         name = session.name
+        request: Open = session.open_msg
         try:
-            subjects = await session.start(cfg.worker_start_timeout)
-        except WorkerError as exc:
-            if self.sessions.get(name) is session:
-                del self.sessions[name]
-            self.counters["sessions_failed"] += 1
-            self._notify_closed(session, f"session could not start: {exc}")
-            await session.close(cfg.shutdown_timeout)
-            await self._error(
-                conn,
-                as_json,
-                ErrorCode.BAD_OPEN,
-                f"cannot start session {name!r}: {exc}",
-                session=name,
-            )
-            return
-        if self.sessions.get(name) is not session or session.state != "open":
-            await self._error(
-                conn,
-                as_json,
-                ErrorCode.NOT_ALLOWED,
-                f"session {name!r} was closed while it started",
-                session=name,
-            )
-            return
-        self.counters["sessions_opened"] += 1
-        if cfg.record_dir:
-            self._start_recording(session, receive_us)
-        await self._reply(conn, Opened(name, subjects), as_json)
+            try:
+                subjects = await session.start(cfg.worker_start_timeout)
+            except WorkerError as exc:
+                self.counters["sessions_failed"] += 1
+                why = f"it could not open: {exc}"
+                session.state = "closed"  # frames waiting for room are refused now
+                session.frames_rejected += session.discard_waiting()  # they have no session
+                self._forget(session, why)
+                if session.recorder is not None:
+                    session.recorder.discard()
+                await self._send_error(
+                    conn,
+                    as_json,
+                    Error(
+                        ErrorCode.BAD_OPEN,
+                        f"cannot start session {name!r}: {exc}",
+                        session=name,
+                        id=request.id,
+                    ),
+                )
+                session.answered.set()
+                await session.close(cfg.shutdown_timeout)
+                return
+            if self.sessions.get(name) is not session or session.state != "opening":
+                session.answered.set()  # the worker died as it became ready, or the server stops
+                code = ErrorCode.NOT_ALLOWED if self._stopping else ErrorCode.BAD_OPEN
+                why = SHUTDOWN_REASON if self._stopping else self._gone.get(name, "it failed")
+                await self._refuse(
+                    conn, request, as_json, code, f"cannot start session {name!r}: {why}"
+                )
+                return
+            self.counters["sessions_opened"] += 1
+            await self._reply(conn, Opened(name, subjects, request.id), as_json)
+            if session.state == "opening":
+                session.state = "open"
+            session.answered.set()
+            await session.waiters_resumed()
+            session.activate()
+        finally:
+            session.answered.set()
 
     def _start_recording(self, session: Session, receive_us: int) -> None:
         """Record the session's ingest; a file that cannot be created is logged, not fatal."""
@@ -579,26 +659,23 @@ class Server:
     ) -> None:
         sub_msg: Subscribe = msg
         name = sub_msg.session
-        session = self.sessions.get(name)
+        session = await self._session_for(conn, sub_msg, as_json)
         if session is None:
-            await self._error(
-                conn, as_json, ErrorCode.UNKNOWN_SESSION, f"no session {name!r}", session=name
-            )
             return
+        reply = Subscribed(name, sub_msg.id)
         old = conn.subscriptions.get(name)
         if old is not None and old.format == sub_msg.format:
-            await self._reply(conn, Subscribed(name), as_json)
+            await self._reply(conn, reply, as_json)
             return
         if old is None and len(session.subscribers) >= self.config.max_subscribers:
-            await self._error(
+            await self._refuse(
                 conn,
+                sub_msg,
                 as_json,
                 ErrorCode.OVERLOADED,
                 f"session {name!r} has too many subscribers (limit {self.config.max_subscribers})",
-                session=name,
             )
             return
-        await self._reply(conn, Subscribed(name), as_json)
         if old is not None:
             old.cancel()
             session.subscribers.pop(old.id, None)
@@ -609,94 +686,105 @@ class Server:
             conn.ws.send,
             self.config.subscriber_queue,
         )
-        sub.start()
+        # Registered before any await, so frames published from now on are queued for it; it
+        # starts sending them once the reply is out: `subscribed` comes first.
         conn.subscriptions[name] = sub
         session.subscribers[sub.id] = sub
+        await self._reply(conn, reply, as_json)
+        sub.start()
 
     async def _ws_unsubscribe(
         self, conn: _Connection, msg: Any, as_json: bool, receive_us: int
     ) -> None:
         name = msg.session
+        session = await self._session_for(conn, msg, as_json)
+        if session is None:
+            return
         sub = conn.subscriptions.pop(name, None)
         if sub is None:
-            await self._error(
+            await self._refuse(
                 conn,
+                msg,
                 as_json,
                 ErrorCode.NOT_ALLOWED,
                 f"this connection is not subscribed to {name!r}",
-                session=name,
             )
             return
         sub.cancel()
-        session = self.sessions.get(name)
-        if session is not None:
-            session.subscribers.pop(sub.id, None)
+        session.subscribers.pop(sub.id, None)
 
-    async def _known(self, conn: _Connection, name: str, as_json: bool) -> Session | None:
-        session = self.sessions.get(name)
-        if session is None:
-            await self._error(
-                conn, as_json, ErrorCode.UNKNOWN_SESSION, f"no session {name!r}", session=name
-            )
-        elif session.state != "open":
-            await self._error(
-                conn,
-                as_json,
-                ErrorCode.NOT_ALLOWED,
-                f"session {name!r} is not open yet",
-                session=name,
-            )
-            return None
-        return session
-
-    def _description(self, session: Session) -> Description:
-        return Description(session.name, session.rate, session.mode, session.subjects)
+    def _description(self, session: Session, request_id: int | None) -> Description:
+        return Description(session.name, session.rate, session.mode, session.subjects, request_id)
 
     async def _ws_describe(
         self, conn: _Connection, msg: Any, as_json: bool, receive_us: int
     ) -> None:
-        session = await self._known(conn, msg.session, as_json)
+        session = await self._session_for(conn, msg, as_json)
         if session is not None:
-            await self._reply(conn, self._description(session), as_json)
+            await self._reply(conn, self._description(session, msg.id), as_json)
 
     async def _ws_reset(self, conn: _Connection, msg: Any, as_json: bool, receive_us: int) -> None:
-        session = await self._known(conn, msg.session, as_json)
+        session = await self._session_for(conn, msg, as_json)
         if session is None:
+            return
+        if session.state != "open":
+            await self._refuse(conn, msg, as_json, ErrorCode.NOT_ALLOWED, _not_accepting(session))
             return
         try:
             await session.reset(self.config.worker_start_timeout)
         except (WorkerError, TimeoutError) as exc:
-            await self._error(
+            await self._refuse(
                 conn,
+                msg,
                 as_json,
                 ErrorCode.INTERNAL,
                 f"session {session.name!r} could not reset: {exc}",
-                session=session.name,
             )
-            return
 
     async def _ws_close(self, conn: _Connection, msg: Any, as_json: bool, receive_us: int) -> None:
-        name = msg.session
-        session = self.sessions.get(name)
+        request: Close = msg
+        name = request.session
+        session = await self._session_for(conn, request, as_json)
         if session is None:
-            await self._error(
-                conn, as_json, ErrorCode.UNKNOWN_SESSION, f"no session {name!r}", session=name
+            return
+        if session.state != "open":
+            await self._refuse(
+                conn,
+                request,
+                as_json,
+                ErrorCode.NOT_ALLOWED,
+                f"session {name!r} is already closing",
+            )
+            return
+        # No more frames; every frame accepted is labeled and published first.
+        session.state = "closing"
+        left = await session.drain(self.config.close_timeout)
+        if self.sessions.get(name) is not session:  # it failed meanwhile: its subscribers know
+            await self._refuse(
+                conn, request, as_json, ErrorCode.INTERNAL, f"session {name!r} failed while closing"
             )
             return
         reason = f"closed by connection {conn.id}"
+        if left:
+            reason += f"; {left} frames were not labeled within {self.config.close_timeout:g} s"
         self._log_session_stats(session)
-        self._notify_closed(session, reason)
-        await self._drop_session(name)
-        await self._reply(conn, Closed(name, reason), as_json)
+        reply = Closed(name, reason, request.id)
+        own = conn.subscriptions.get(name)
+        self._notify_closed(session, reason, own=own, reply=encode_for(reply, _form(as_json)))
+        self._forget(session, f"it was closed ({reason})")
+        # The reply goes after the frames queued for this connection; nothing else is read
+        # meanwhile, so later replies cannot overtake it.
+        if own is None or not await own.finish(self.config.shutdown_timeout):
+            await self._reply(conn, reply, as_json)
+        await session.close(self.config.shutdown_timeout)
 
     async def _ws_stats(self, conn: _Connection, msg: Any, as_json: bool, receive_us: int) -> None:
-        name = msg.session
-        if name is not None and name not in self.sessions:
-            await self._error(
-                conn, as_json, ErrorCode.UNKNOWN_SESSION, f"no session {name!r}", session=name
-            )
+        request: GetStats = msg
+        if request.session is not None and await self._session_for(conn, request, as_json) is None:
             return
-        await self._reply(conn, Stats(name, self.stats(name)), as_json)
+        await self._reply(
+            conn, Stats(request.session, self.stats(request.session), request.id), as_json
+        )
 
     _HANDLERS: ClassVar[dict[type, Callable[..., Any]]] = {
         Frame: _ws_frame,
@@ -708,6 +796,13 @@ class Server:
         Close: _ws_close,
         GetStats: _ws_stats,
     }
+
+
+def _not_accepting(session: Session) -> str:
+    """Why ``session`` takes no frames (or resets) now."""
+    if session.state == "closing":
+        return f"session {session.name!r} is closing: it accepts no more frames"
+    return f"session {session.name!r} has stopped (its labeling worker is gone)"
 
 
 def _fmt(values: dict[str, int | float]) -> str:

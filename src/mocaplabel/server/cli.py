@@ -9,17 +9,25 @@ import logging
 import os
 import sys
 
-from mocaplabel.server.config import ENV_CONFIG, SETTINGS
+from mocaplabel.server.config import ENV_CONFIG, SETTINGS, ServerConfig
 
 HELP = "run the streaming server (UDP/WebSocket ingest, WebSocket and OSC output)"
 
 
 def configure(p: argparse.ArgumentParser) -> None:
     """Add ``--config`` and one flag per setting (flags > MOCAPLABEL_* env > TOML > defaults)."""
+    from mocaplabel.core.registry import labeler_names
+
+    defaults = ServerConfig()
     p.description = (
         f"{HELP}. Every setting can also come from the environment (MOCAPLABEL_<NAME>, e.g. "
         "MOCAPLABEL_WS_PORT) or from a TOML file (key <name>, top level or under [server]); "
         "flags win over the environment, which wins over the file."
+    )
+    p.epilog = (
+        f"Clients: frames over UDP to port {defaults.udp_port}, control, frames and "
+        f"subscriptions over WebSocket at ws://HOST:{defaults.ws_port}/ (docs/protocol.md). "
+        f"Labelers an open may name: {', '.join(labeler_names())}."
     )
     p.add_argument(
         "--config",

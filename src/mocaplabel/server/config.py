@@ -48,6 +48,8 @@ class ServerConfig:
     (0 = never). ``latency_window``: frames kept for the latency percentiles.
     ``worker_start_timeout``: how long a labeling worker may take to start.
     ``shutdown_timeout``: how long shutdown waits for in-flight frames and subscribers.
+    ``close_timeout``: how long a ``close`` waits for the frames the session accepted to be
+    labeled and published (a lossless queue can hold ``lossless_queue`` of them).
     ``error_log_interval``: at most one log line per this period for bad UDP input.
     ``record_dir``: when not empty, each session's ingest (its open message and every frame it
     accepted) is written to a stream file there (:mod:`mocaplabel.server.recorder`).
@@ -75,6 +77,7 @@ class ServerConfig:
     latency_window: int = 4096
     worker_start_timeout: float = 60.0
     shutdown_timeout: float = 5.0
+    close_timeout: float = 60.0
     error_log_interval: float = 5.0
     record_dir: str = ""
     background_identify: bool = True
@@ -120,7 +123,7 @@ class ServerConfig:
         for name in ("stats_interval", "error_log_interval"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0 seconds, got {getattr(self, name)}")
-        for name in ("worker_start_timeout", "shutdown_timeout"):
+        for name in ("worker_start_timeout", "shutdown_timeout", "close_timeout"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be > 0 seconds, got {getattr(self, name)}")
 
@@ -189,6 +192,7 @@ _HELP: dict[str, tuple[str, str]] = {
     "latency_window": ("frames kept per session for latency p50/p99 (default 4096)", "N"),
     "worker_start_timeout": ("seconds a labeling worker may take to start (default 60)", "S"),
     "shutdown_timeout": ("seconds shutdown waits for in-flight work (default 5)", "S"),
+    "close_timeout": ("seconds a close waits for the session's queued frames (default 60)", "S"),
     "error_log_interval": ("seconds between log lines about bad UDP input (default 5)", "S"),
     "record_dir": ("record each session's ingest to a stream file in DIR (default: off)", "DIR"),
     "background_identify": (

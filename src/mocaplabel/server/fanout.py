@@ -50,6 +50,7 @@ class Subscriber:
         self._task: asyncio.Task[None] | None = None
 
     def start(self) -> None:
+        """Start sending (frames pushed before are kept and sent first)."""
         self._task = asyncio.get_running_loop().create_task(
             self._run(), name=f"mocaplabel-subscriber-{self.id}"
         )
@@ -91,19 +92,22 @@ class Subscriber:
             self._queue.clear()
             self._closing = True
 
-    async def finish(self, timeout: float) -> None:
-        """Send what is queued (up to ``timeout`` s), then stop the sender task."""
+    async def finish(self, timeout: float) -> bool:
+        """Send what is queued (up to ``timeout`` s), then stop the sender task. Returns False
+        if the time ran out first (what was left is not sent)."""
         self._closing = True
         self._wake.set()
         task = self._task
         if task is None:
-            return
+            return False
         try:
             await asyncio.wait_for(asyncio.shield(task), timeout)
         except TimeoutError:
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
+            return False
+        return True
 
     def cancel(self) -> None:
         """Stop at once, discarding what is queued."""

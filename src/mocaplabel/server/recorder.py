@@ -9,8 +9,9 @@ limit) is logged once and recording stops, the session goes on.
 The server calls, for a session with recording on::
 
     rec = IngestRecorder.open(ingest_path(record_dir, name, now_us), open_msg, receive_us)
-    rec.frame(frame, receive_us)   # for each frame the session accepted
+    rec.frame(frame, receive_us)   # for each frame the session accepted (also while it opens)
     rec.close()                    # when the session closes (or the server stops)
+    rec.discard()                  # instead, when the session could not open
 """
 
 from __future__ import annotations
@@ -92,6 +93,18 @@ class IngestRecorder:
             self.failed = True
             self._writer = None
             log.error("session %s: ingest recording stopped: %s", self.session, exc)
+
+    def discard(self) -> None:
+        """Delete what was written (the session never opened). Never raises."""
+        writer, self._writer = self._writer, None
+        if writer is None:
+            return
+        try:
+            writer.abort()
+        except OSError as exc:  # the temporary file could not be removed
+            log.error("session %s: ingest recording not removed: %s", self.session, exc)
+        else:
+            log.info("session %s: ingest recording discarded (it did not open)", self.session)
 
     def close(self) -> None:
         """Finish the file (rename it into place). Idempotent; never raises."""

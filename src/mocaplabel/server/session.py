@@ -5,6 +5,11 @@ a time. In ``realtime`` mode one more waits in a one-slot "latest" buffer; a new
 replaces it and the replaced one is counted in ``frames_skipped`` (the published frame carries
 how many were skipped before it). In ``lossless`` mode frames wait in a bounded queue:
 WebSocket ingest waits for room (backpressure), UDP ingest counts ``frames_dropped`` when full.
+
+Life (``state``): ``opening`` from the ``open`` until the worker is ready and the server has
+answered what waited for it, then ``open``; ``closing`` while a ``close`` waits for the frames
+already accepted; ``closed``. Frames are accepted while ``opening`` (they wait, scheduled as
+above) and sent to the worker only once the server calls :meth:`Session.activate`.
 """
 
 from __future__ import annotations
@@ -69,7 +74,8 @@ class Session:
     """One open session. Created by the server, started with :meth:`start`.
 
     ``publish(session, frame)`` is called with every labeled frame; ``failed(session, reason)``
-    once if the worker dies. ``state`` is ``starting``, ``open``, ``closing`` or ``closed``.
+    once if the worker dies. ``state`` is ``opening``, ``open``, ``closing`` or ``closed``
+    (module docstring).
     """
 
     def __init__(
@@ -87,7 +93,7 @@ class Session:
         self.mode = open_msg.mode
         self.rate = open_msg.rate
         self.units = open_msg.units
-        self.state = "starting"
+        self.state = "opening"
         self.subjects: tuple[SubjectInfo, ...] = ()
         self.subscribers: dict[str, Subscriber] = {}
         self._subject_index: list[np.ndarray] = []
@@ -115,6 +121,13 @@ class Session:
             self._on_worker,
             self._on_worker_exit,
         )
+        self._active = False  # frames go to the worker (after activate())
+        #: Set once the server answered the ``open`` (``opened`` or an error): requests naming
+        #: the session wait for it (:meth:`wait_answered`).
+        self.answered = asyncio.Event()
+        self._waiting = 0
+        self._none_waiting = asyncio.Event()
+        self._none_waiting.set()
         self._inflight: _Pending | None = None
         self._latest: _Pending | None = None
         self._queue: deque[_Pending] = deque()
@@ -139,23 +152,71 @@ class Session:
 
     # ------------------------------------------------------------------ life cycle --------------
     async def start(self, timeout: float) -> tuple[SubjectInfo, ...]:
-        """Start the worker; returns the subjects. :class:`WorkerError` if it cannot start."""
+        """Start the worker; returns the subjects. :class:`WorkerError` if it cannot start.
+
+        Frames accepted meanwhile keep waiting until :meth:`activate`."""
         labels = await self._worker.start(timeout)
         self.subjects, self._subject_index = subject_infos(labels)
-        if self.state == "starting":
-            self.state = "open"
-            self._log.info(
-                "session %s open: %d subjects, %s mode", self.name, len(self.subjects), self.mode
-            )
+        self._log.info(
+            "session %s ready: %d subjects, %s mode", self.name, len(self.subjects), self.mode
+        )
         return self.subjects
 
-    async def drain(self, timeout: float) -> None:
-        """Wait (up to ``timeout`` s) until every accepted frame is labeled and published."""
+    async def wait_answered(self) -> None:
+        """Wait until the ``open`` is answered (counted, see :meth:`waiters_resumed`)."""
+        self._waiting += 1
+        self._none_waiting.clear()
+        try:
+            await self.answered.wait()
+        finally:
+            self._waiting -= 1
+            if self._waiting == 0:
+                self._none_waiting.set()
+
+    async def waiters_resumed(self) -> None:
+        """Wait until every request that waited in :meth:`wait_answered` has resumed (each one
+        acts on the session, e.g. registers a subscriber, before its first await)."""
+        await self._none_waiting.wait()
+
+    def activate(self) -> None:
+        """Let the frames go to the worker (the server answered ``open`` and what waited)."""
+        if not self._active:
+            self._active = True
+            self._dispatch()
+
+    async def drain(self, timeout: float) -> int:
+        """Wait (up to ``timeout`` s) until every accepted frame is labeled and published;
+        returns how many were still waiting or in the worker when the time ran out (a
+        session still opening is not waited for: all its frames count)."""
+        if self.state == "opening":
+            return self.queued
         if self._worker.alive:
+            self.activate()
             try:
                 await asyncio.wait_for(self._idle.wait(), timeout)
             except TimeoutError:
-                self._log.warning("session %s: frames still in flight at shutdown", self.name)
+                left = self.queued + (self._inflight is not None)
+                self._log.warning(
+                    "session %s: %d frames not labeled within %g s", self.name, left, timeout
+                )
+                return left
+        return 0
+
+    @property
+    def queued(self) -> int:
+        """Frames accepted and waiting for the worker."""
+        return len(self._queue) + (self._latest is not None)
+
+    def discard_waiting(self) -> int:
+        """Forget the frames waiting for the worker (a ``reset``, an open that failed); returns
+        how many."""
+        n = self.queued
+        self._queue.clear()
+        self._latest = None
+        self._space.set()
+        if self._inflight is None:
+            self._idle.set()
+        return n
 
     async def close(self, timeout: float) -> None:
         """Stop the worker (no more frames are accepted)."""
@@ -174,9 +235,7 @@ class Session:
         if self._resetting is not None:
             await asyncio.wait_for(asyncio.shield(self._resetting), timeout)
             return
-        self._queue.clear()
-        self._latest = None
-        self._space.set()
+        self.discard_waiting()
         self._resetting = asyncio.get_running_loop().create_future()
         try:
             self._worker.send(("reset",))
@@ -188,7 +247,8 @@ class Session:
     # ------------------------------------------------------------------ frames ------------------
     @property
     def accepting(self) -> bool:
-        return self.state == "open" and self._worker.alive
+        """Whether frames are taken: while opening and open (not closing, not failed)."""
+        return self.state in ("opening", "open") and not self._worker.exited
 
     def submit(self, frame: Frame, receive_us: int) -> bool:
         """Accept a frame without waiting. Returns False if a lossless queue is full (counted in
@@ -202,15 +262,12 @@ class Session:
             return True
         if self.recorder is not None:
             self.recorder.frame(frame, receive_us)
-        item = self._new_pending(frame, receive_us)
-        if self._inflight is None and self._resetting is None:
-            self._send(item)
-        else:
-            if self._latest is not None:
-                self.frames_skipped += 1
-                self._skipped_since_publish += 1
-            self._latest = item
-            self._idle.clear()
+        if self._latest is not None:  # the newest wins
+            self.frames_skipped += 1
+            self._skipped_since_publish += 1
+        self._latest = self._new_pending(frame, receive_us)
+        self._idle.clear()
+        self._dispatch()
         return True
 
     async def submit_wait(self, frame: Frame, receive_us: int) -> None:
@@ -238,7 +295,12 @@ class Session:
         self._dispatch()
 
     def _dispatch(self) -> None:
-        if self._inflight is not None or self._resetting is not None or not self._worker.alive:
+        if (
+            not self._active
+            or self._inflight is not None
+            or self._resetting is not None
+            or not self._worker.alive
+        ):
             return
         item: _Pending | None = None
         if self._queue:
@@ -329,7 +391,7 @@ class Session:
         self._latest = None
         self._space.set()
         self._idle.set()
-        if self.state in ("open", "starting"):
+        if self.state in ("opening", "open", "closing"):
             self.state = "closed"
             self._failed(self, reason)
 
@@ -353,7 +415,7 @@ class Session:
             "frames_dropped": self.frames_dropped,
             "frames_rejected": self.frames_rejected,
             "frames_failed": self.frames_failed,
-            "queued": len(self._queue) + (self._latest is not None),
+            "queued": self.queued,
             "subscribers": len(self.subscribers),
             "latency_p50_ms": p50,
             "latency_p99_ms": p99,
