@@ -581,7 +581,7 @@ class AsyncClient:
         if not sub.subjects:
             try:
                 sub.subjects = (await self.describe(name)).subjects
-            except ServerError as exc:  # e.g. still starting: markers are named by index
+            except ServerError as exc:  # e.g. closed meanwhile: markers are named by index
                 log.info("no description of %s yet: %s", name, exc)
         return sub
 
