@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import re
+import struct
 
+import msgpack
+import numpy as np
 import pytest
 
 from mocaplabel.protocol import ErrorCode, decode, decode_json, messages_equal
@@ -53,3 +56,23 @@ def test_doc_json_decodes_to_the_example_message(name: str) -> None:
 def test_doc_lists_every_error_code() -> None:
     for code in ErrorCode:
         assert f"| {code.value} | `{code.name}` |" in TEXT
+
+
+def test_another_encoders_bytes_decode_to_the_same_example() -> None:
+    """§8: key order, integer widths, NaN bit patterns and written-out defaults are free."""
+    example = doc_examples.EXAMPLES["open"]()
+    first = np.array([[0.0, 0.0, 1700.0], [250.0, np.nan, np.nan]], "<f4").tobytes()
+    other_nan = first.replace(b"\x00\x00\xc0\x7f", b"\xff\xff\xff\xff")  # a negative NaN
+    packer = msgpack.Packer(use_bin_type=True)
+    pairs = [
+        ("first_points", other_nan),
+        ("labels", ["alice:head", "alice:hand"]),
+        ("session", "lab1"),
+        ("rate", 120.0),
+        ("type", "open"),
+        ("v", 1),
+    ]
+    body = b"".join(packer.pack(k) + packer.pack(v) for k, v in pairs)
+    count = b"\xce" + struct.pack(">I", 1)  # uint 32 for the integer 1
+    data = b"\x87" + body + packer.pack("count") + count
+    assert messages_equal(decode(data), example)
