@@ -4,6 +4,8 @@ answered in order, frames before it are queued, ``close`` labels what was accept
 
 from __future__ import annotations
 
+import socket
+
 import msgpack
 import numpy as np
 
@@ -72,6 +74,31 @@ async def test_requests_sent_before_opened_wait_and_are_answered_in_order(scene:
         assert [f.seq for f in got] == list(frames)
         for frame, ref in zip(got, offline(scene, frames, msg), strict=True):
             assert_matches_offline(frame, ref)
+
+
+async def test_udp_frames_sent_while_a_session_opens_are_queued_and_labeled(scene: Scene) -> None:
+    """UDP frames that arrive while the session's worker still starts wait, and are labeled."""
+    frames = range(1, 6)
+    msg = open_msg(scene, "udp-early")
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    async with running() as server, client(server) as c:
+        try:
+            await c.send(msg)
+            await c.send(Subscribe("udp-early"))
+            await until(lambda: "udp-early" in server.sessions, "the open is read")
+            assert server.sessions["udp-early"].state == "opening"
+            for t in frames:
+                data = codec.encode(frame_msg(scene, "udp-early", t))
+                sock.sendto(data, ("127.0.0.1", server.udp_port))
+            await until(lambda: server.stats("udp-early")["frames_in"] == len(frames), "arrived")
+            assert server.sessions["udp-early"].state == "opening"  # queued, not refused
+            await c.expect(Opened)
+            await c.expect(Subscribed)
+            got = [await c.expect(LabeledFrame) for _ in frames]
+        finally:
+            sock.close()
+    for frame, ref in zip(got, offline(scene, frames, msg), strict=True):
+        assert_matches_offline(frame, ref)
 
 
 async def test_a_failed_open_answers_the_requests_that_waited_for_it(scene: Scene) -> None:
