@@ -8,7 +8,15 @@ import numpy as np
 
 from mocaplabel.eval.run import models_from_truth
 from mocaplabel.protocol.limits import ErrorCode
-from mocaplabel.protocol.messages import Error, LabeledFrame, Open, Opened, Subscribe, Subscribed
+from mocaplabel.protocol.messages import (
+    Describe,
+    Error,
+    LabeledFrame,
+    Open,
+    Opened,
+    Subscribe,
+    Subscribed,
+)
 from mocaplabel.server.worker import WorkerSpec, build_labeler
 from mocaplabel.sim.scene import Scene
 from tests.server.conftest import client, flatten, frame_msg, running
@@ -57,3 +65,21 @@ async def test_bad_model_text_is_refused_and_count_names_instances(scene: Scene)
         opened = await ctl.expect(Opened)
         name = json.loads(text)["name"]
         assert [s.name for s in opened.subjects] == [name, f"{name}_2"]
+
+
+async def test_a_model_whose_names_cannot_travel_is_a_bad_open(scene: Scene) -> None:
+    """A model subject named with a character the protocol forbids (a space) opens no session:
+    the open is answered BAD_OPEN, and a request that waited gets UNKNOWN_SESSION."""
+    texts = model_texts(scene)
+    data = json.loads(texts[0])
+    data["name"] = "Ada Lovelace"
+    msg = Open("bad-names", scene.rate, models=(json.dumps(data), *texts[1:]), id=1)
+    async with running() as server, client(server) as ctl:
+        await ctl.send(msg)
+        await ctl.send(Describe("bad-names", id=2))
+        error = await ctl.expect(Error)
+        assert (error.code, error.id) == (ErrorCode.BAD_OPEN, 1)
+        assert "Ada Lovelace" in error.message
+        waited = await ctl.expect(Error)
+        assert (waited.code, waited.id) == (ErrorCode.UNKNOWN_SESSION, 2)
+        assert "bad-names" not in server.sessions

@@ -607,7 +607,7 @@ class Server:
         try:
             try:
                 subjects = await session.start(cfg.worker_start_timeout)
-            except WorkerError as exc:
+            except MocapLabelError as exc:  # the worker failed, or its labels are no names
                 self.counters["sessions_failed"] += 1
                 why = f"it could not open: {exc}"
                 session.state = "closed"  # frames waiting for room are refused now

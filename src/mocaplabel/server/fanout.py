@@ -94,7 +94,7 @@ class Subscriber:
 
     async def finish(self, timeout: float) -> bool:
         """Send what is queued (up to ``timeout`` s), then stop the sender task. Returns False
-        if the time ran out first (what was left is not sent)."""
+        when not all of it was sent (the sender never started, or the time ran out)."""
         self._closing = True
         self._wake.set()
         task = self._task
