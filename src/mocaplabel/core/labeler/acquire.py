@@ -1,4 +1,5 @@
-"""Markers never placed (absent from the labeled frame), acquired from the points nobody explains.
+"""Markers nothing else places (absent from the labeled frame, or lost with neither a body nor
+distances to find them by), acquired from the points nobody explains.
 
 A point left unlabeled is followed from frame to frame (:class:`~mocaplabel.core.tracks.
 UnlabeledTracker`). Once it has been followed for ``frames`` frames in a row keeping its distance

@@ -94,49 +94,53 @@ def _threshold(p: AssignParams) -> float:
 def pair_costs(
     points: FloatArray, comps: Sequence[Component], p: AssignParams, tree: cKDTree | None = None
 ) -> tuple[IntArray, IntArray, FloatArray]:
-    """The pairs ``(marker, point)`` with a negative cost, and their costs."""
+    """The pairs ``(marker, point)`` with a negative cost, and their costs.
+
+    Each distinct centre (motion, body, fused, found) is queried once for its
+    :data:`NEIGHBOURS` nearest points within the widest gate of its components; every
+    component then prices each marker's candidates, and a pair costs its best component's."""
     n_points = points.shape[0]
-    limit = _threshold(p)
-    rows_all, cols_all, cost_all = [], [], []
-    if n_points == 0:
-        empty = np.zeros(0, dtype=np.intp)
+    empty = np.zeros(0, dtype=np.intp)
+    if n_points == 0 or not comps:
         return empty, empty, np.zeros(0)
+    limit = _threshold(p)
+    n_markers = comps[0].mu.shape[0]
     tree = tree if tree is not None else cKDTree(points)
     k = min(NEIGHBOURS, n_points)
-    for c in comps:  # a handful of components, each vectorised over markers
-        idx = np.flatnonzero(c.ok)
-        if idx.size == 0:
-            continue
-        var = c.var[idx]
-        base = 1.5 * (_LOG_2PI + np.log(var)) - c.logw  # -log w N at the centre
-        room = limit - base
-        keep = room > 0
-        idx, var, base = idx[keep], var[keep], base[keep]
-        if idx.size == 0:
-            continue
-        radius = np.sqrt(2.0 * var * room[keep])  # c < 0 inside this distance
-        dist, near = tree.query(c.mu[idx], k=k, distance_upper_bound=float(radius.max()))
-        dist = dist.reshape(idx.size, k)
-        near = near.reshape(idx.size, k)
-        inside = dist < radius[:, None]
-        r_i, k_i = np.nonzero(inside)
-        d = dist[r_i, k_i]
-        rows_all.append(idx[r_i])
-        cols_all.append(near[r_i, k_i])
-        cost_all.append(base[r_i] + d * d / (2.0 * var[r_i]) - limit)
-    if not rows_all:
-        empty = np.zeros(0, dtype=np.intp)
-        return empty, empty, np.zeros(0)
-    rows = np.concatenate(rows_all)
-    cols = np.concatenate(cols_all)
-    cost = np.concatenate(cost_all)
-    # the best component of each pair (the max-mixture): sort by pair, then cost, keep the first
-    key = rows.astype(np.int64) * n_points + cols
-    order = np.lexsort((cost, key))
-    key, rows, cols, cost = key[order], rows[order], cols[order], cost[order]
-    first = np.ones(key.size, dtype=bool)
-    first[1:] = key[1:] != key[:-1]
-    return rows[first], cols[first], cost[first]
+    # per component: -log w N at the centre, and the gate (c < 0 inside it)
+    base, radius = [], []
+    for c in comps:
+        var = np.where(c.ok, c.var, 1.0)  # markers it does not predict are priced out below
+        b = 1.5 * (_LOG_2PI + np.log(var)) - c.logw
+        room = limit - b
+        good = c.ok & (room > 0)
+        base.append(np.where(good, b, np.inf))
+        radius.append(np.where(good, np.sqrt(2.0 * var * np.maximum(room, 0.0)), -1.0))
+    grids = []
+    centres: dict[int, list[int]] = {}
+    for n, c in enumerate(comps):
+        centres.setdefault(id(c.mu), []).append(n)
+    for members in centres.values():  # a few distinct centres
+        mu = comps[members[0]].mu
+        reach = np.max([radius[n] for n in members], axis=0)
+        idx = np.flatnonzero(reach > 0)
+        grid = np.full((n_markers, k), n_points, dtype=np.intp)
+        if idx.size:
+            _, near = tree.query(mu[idx], k=k, distance_upper_bound=float(reach[idx].max()))
+            grid[idx] = np.asarray(near, dtype=np.intp).reshape(idx.size, k)
+        grids.append(grid)
+    cand = np.sort(np.concatenate(grids, axis=1), axis=1)
+    cand[:, 1:][cand[:, 1:] == cand[:, :-1]] = n_points  # each point once per marker
+    padded = np.concatenate([points, np.full((1, 3), np.nan)], axis=0)
+    where = padded[cand]  # (M, C, 3)
+    best = np.full(cand.shape, np.inf)
+    for n, c in enumerate(comps):  # each component prices every candidate (max-mixture)
+        d2 = ((where - c.mu[:, None, :]) ** 2).sum(axis=2)
+        with np.errstate(invalid="ignore"):
+            cost = base[n][:, None] + d2 / (2.0 * c.var[:, None]) - limit
+        np.fmin(best, cost, out=best)
+    rows, slot = np.nonzero((cand < n_points) & (best < 0.0))
+    return rows, cand[rows, slot], best[rows, slot]
 
 
 def solve(

@@ -30,6 +30,7 @@ import logging
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -41,10 +42,13 @@ from mocaplabel.core.model import SubjectModel, fit_subject_model
 from mocaplabel.core.types import FloatArray, IntArray
 from mocaplabel.errors import MocapLabelError
 
+if TYPE_CHECKING:
+    from mocaplabel.core.identify import IdentifyParams
+
 log = logging.getLogger("mocaplabel.core.labeler")
 
 #: A subject whose searches find nothing is looked for at least this often (s).
-SLOWEST_S = 1.0
+SLOWEST_S = 0.25
 #: Sd (mm) of a found point as a prediction of its marker.
 FOUND_SD_MM = 3.0
 #: Gates (mm) for following a background result's points to the current frame: the first
@@ -131,6 +135,7 @@ class Finder:
         self.p = p
         self.cols = [np.flatnonzero(subject_of == s) for s in range(len(names))]
         self.models: list[SubjectModel | None] = list(models) if models else [None] * len(names)
+        self.given = [m is not None for m in self.models]
         self.every = max(1, round(p.every_s * rate))
         self.wait = np.full(len(names), self.every, dtype=np.intp)
         self.next_at = np.zeros(len(names), dtype=np.intp)
@@ -142,9 +147,10 @@ class Finder:
 
     # --- models ----------------------------------------------------------------------------
     def fit_window(self, window: FloatArray, markers: Sequence[Sequence[str]]) -> None:
-        """Each subject without a model gets one fitted to ``window`` ``(T, M, 3)``."""
+        """Each subject without a given model gets one fitted to ``window`` ``(T, M, 3)``
+        (again at each window: the models follow the motion the labeler has seen)."""
         for s, cols in enumerate(self.cols):
-            if self.models[s] is not None:
+            if self.given[s]:
                 continue
             try:
                 self.models[s] = fit_subject_model(
@@ -205,7 +211,7 @@ class Finder:
             models=models,
             looked=tuple(index),
             points=points,
-            params=None,
+            params=self._params(due),
             exclude=taken.copy(),
             wanted=tuple(lost[self.cols[s]].copy() for s in due),
             known=tuple(
@@ -213,10 +219,20 @@ class Finder:
             ),
         )
 
+    def _params(self, due: list[int]) -> IdentifyParams | None:
+        """Models of the labeler's own calm frames bound their cross-body distances by chains
+        of rigid links (:attr:`~mocaplabel.core.identify.IdentifyParams.chain_ranges`): the
+        ranges they saw are narrower than the motion to come."""
+        if all(self.given[s] for s in due):
+            return None
+        from mocaplabel.core.identify import IdentifyParams
+
+        return IdentifyParams(chain_ranges=True)
+
     def _send(self, job: IdentifyJob) -> None:
         assert self.identifier is not None
         if job.models is not self._sent:
-            self.identifier.prepare(job.models, None)
+            self.identifier.prepare(job.models, job.params)
             self._sent = job.models
         self.identifier.submit(job)
         subjects = [s for s, m in enumerate(self.models) if m is not None]

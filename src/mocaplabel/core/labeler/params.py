@@ -125,8 +125,8 @@ class VerifyParams:
     distance by more than ``link_z`` sds and more than ``link_mm`` (> 0 each).
     """
 
-    link_z: float = 5.0
-    link_mm: float = 15.0
+    link_z: float = 3.0
+    link_mm: float = 8.0
 
     def __post_init__(self) -> None:
         _check("link_z", self.link_z, 0.0, open_lo=True)
@@ -170,8 +170,8 @@ class IdentifyStepParams:
     """Lost markers found from subject models (given, or fitted to the labeler's own tracking).
 
     ``every_s``: seconds of capture between identification runs while markers are lost (>= 0;
-    0: every frame). ``window_s``: from a labeled frame, seconds of tracking a subject's own
-    model is fitted to, once (> 0).
+    0: every frame). ``window_s``: from a labeled frame, each subject's own model is fitted
+    to a uniform sample of all the frames labeled so far, every this many seconds (> 0).
     """
 
     every_s: float = 1.0 / 30.0

@@ -44,13 +44,15 @@ from mocaplabel.core.labeler.pose import Poses, body_prediction, fit_poses, reme
 from mocaplabel.core.labeler.predict import adapt_noise, predict
 from mocaplabel.core.labeler.recover import recover
 from mocaplabel.core.labeler.state import Frame, History, Structure, Tracks
-from mocaplabel.core.labeler.verify import contradicted
+from mocaplabel.core.labeler.verify import compete, contradicted
 from mocaplabel.core.model import ModelStack, SubjectModel
 from mocaplabel.core.types import FloatArray, FrameResult, IntArray, check_points
 from mocaplabel.errors import InputError, LabelingError
 
 log = logging.getLogger("mocaplabel.core.labeler")
 
+#: Frames kept (a uniform sample of all so far) for the models that re-find lost subjects.
+SAMPLE_FRAMES = 600
 #: An unseen marker's velocity fades with this time constant (s): a hidden marker's filter
 #: must not fly off on the last velocity it had.
 COAST_S = 0.1
@@ -110,6 +112,7 @@ class Labeler:
         st.start_from_frame(self.structure, first, self.subject_of)
         self.history.push(first)
         self._window: list[FloatArray] | None = [first]
+        self._rng = np.random.default_rng(0)
         self._from_models = False
 
     def start_models(self, models: Sequence[SubjectModel], rate: float) -> None:
@@ -157,7 +160,7 @@ class Labeler:
         self._find(frame)
         if frame.body is not None or frame.found is not None:
             self._assign(frame, tree)
-        self._verify(frame)
+        self._verify(frame, tree)
         acquired = self._acquire(frame)
         poses = self._recover(frame)
         self._update(frame, poses, acquired, int(elapsed))
@@ -251,19 +254,32 @@ class Labeler:
             found = found if more is None else Finder._merge(found, more)
         frame.found = found if found.ok.any() else None
 
-    def _verify(self, frame: Frame) -> None:
+    def _verify(self, frame: Frame, tree: cKDTree | None) -> None:
         if not (self.structure.built and self.params.runs("verify")):
             return
         bad = contradicted(self.structure, frame.positions, frame.measured, self.params.verify)
         if bad.any():
-            assign = frame.assign.copy()
-            assign[bad] = -1
-            frame.set_assignment(assign, np.where(bad, 0.0, frame.cost))
+            assign = compete(
+                self.structure,
+                frame.points,
+                frame.assign,
+                bad,
+                tree,
+                frame.motion.mu,
+                frame.motion.var,
+                frame.motion.ok,
+            )
+            if not np.array_equal(assign, frame.assign):
+                frame.set_assignment(assign, frame.cost)
 
     def _acquire(self, frame: Frame) -> list[tuple[int, int]]:
         if not self.params.runs("acquire"):
             return []
-        unplaced = ~self.tracks.ever & ~self.structure.has_body
+        # markers nothing else can place: never seen, or lost with neither body nor distances
+        unplaced = ~frame.measured & ~frame.motion.ok
+        for pred in (frame.body, frame.found):
+            if pred is not None:
+                unplaced &= ~pred.ok
         if not unplaced.any():
             return []
         taken = np.zeros(frame.points.shape[0], dtype=bool)
@@ -275,7 +291,7 @@ class Labeler:
             assign = frame.assign.copy()
             for m, q in pairs:
                 assign[m] = q
-                log.info("%s acquired (absent from the labeled frame)", self._labels[m])
+                log.info("%s acquired from a point that moves with its body", self._labels[m])
             frame.set_assignment(assign, np.where(assign >= 0, frame.cost, 0.0))
         return pairs
 
@@ -317,7 +333,7 @@ class Labeler:
         beta = min(1.0, frame.dt / p.structure.shape_s)
         st.update_statistics(s, frame.positions, measured, alpha)
         if s.built:
-            st.update_shapes(s, frame.positions, measured, beta)
+            st.update_shapes(s, poses.r, poses.t, poses.full, frame.positions, measured, beta)
             remember(s, poses, frame.dt)
         self.frame_no += 1
         self.history.push(frame.positions)
@@ -326,8 +342,19 @@ class Labeler:
         if self.frame_no % self.refresh_frames == 0 or acquired or not s.built:
             st.choose_partners(s, self.history.ordered(), p.structure)
         if self._window is not None:
-            self._window.append(frame.positions)
-            if len(self._window) >= self.window_frames:
+            self._keep_frame(frame.positions)
+            if self.frame_no % self.window_frames == 0:
                 markers = [[self.marker_names[i] for i in cols] for cols in self.finder.cols]
                 self.finder.fit_window(np.stack(self._window), markers)
-                self._window = None
+
+    def _keep_frame(self, positions: FloatArray) -> None:
+        """Keep a uniform sample of every frame labeled so far, at most :data:`SAMPLE_FRAMES`
+        (reservoir sampling, seeded): the models of re-finding see every posture met, not only
+        the calm first seconds."""
+        assert self._window is not None
+        if len(self._window) < SAMPLE_FRAMES:
+            self._window.append(positions)
+            return
+        k = int(self._rng.integers(0, self.frame_no + 1))
+        if k < SAMPLE_FRAMES:
+            self._window[k] = positions

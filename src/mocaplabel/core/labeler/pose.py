@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mocaplabel.core.kernels import kabsch
 from mocaplabel.core.labeler.state import BoolArray, Prediction, Structure
-from mocaplabel.core.recovery import kabsch
 from mocaplabel.core.types import FloatArray, IntArray
 
 #: A partner whose fitted position misses by more than this many sds (of the fit's own

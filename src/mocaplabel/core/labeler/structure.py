@@ -18,7 +18,6 @@ import numpy as np
 
 from mocaplabel.core.labeler.params import StructureParams
 from mocaplabel.core.labeler.state import CANDIDATES, BoolArray, Structure
-from mocaplabel.core.recovery import kabsch
 from mocaplabel.core.types import FloatArray, IntArray
 
 #: Observations of a pair before it may be chosen as a partner.
@@ -165,20 +164,28 @@ def choose_partners(s: Structure, history: FloatArray, p: StructureParams) -> No
     s.built = True
 
 
-def update_shapes(s: Structure, positions: FloatArray, measured: BoolArray, beta: float) -> None:
+def update_shapes(
+    s: Structure,
+    r: FloatArray,
+    t: FloatArray,
+    fitted: BoolArray,
+    positions: FloatArray,
+    measured: BoolArray,
+    beta: float,
+) -> None:
     """Blend this frame's measured neighbourhoods into their reference shapes (weight ``beta``):
-    each is aligned to its reference by the rows known in both, then its measured rows move
-    the reference rows towards them (unknown rows are set)."""
+    each neighbourhood whose pose was fitted in full (``r``, ``t``: reference → world,
+    ``fitted``) is brought back to its reference frame by that pose, then its measured rows
+    move the reference rows towards them (unknown rows are set)."""
     rows = np.concatenate([np.arange(s.partners.shape[0])[:, None], s.partners], axis=1)
     have = (rows >= 0) & measured[np.maximum(rows, 0)]
-    both = have & s.ref_ok
-    idx = np.flatnonzero(both.sum(axis=1) >= 3)
+    idx = np.flatnonzero(fitted)
     if idx.size == 0:
         return
     cur = np.where(have[idx, :, None], positions[np.maximum(rows[idx], 0)], 0.0)
     ref = np.where(s.ref_ok[idx, :, None], s.ref[idx], 0.0)
-    r, t = kabsch(cur, ref, both[idx].astype(np.float64))  # current → reference frame
-    aligned = np.einsum("bij,bnj->bni", r, cur) + t[:, None, :]
+    # world → reference frame: x_ref = Rᵀ (x - t)
+    aligned = np.einsum("bji,bnj->bni", r[idx], cur - t[idx][:, None, :])
     # a row off its reference place by far more than its distance varies is a wrong point
     var = np.concatenate([np.full((idx.size, 1), np.nan), s.link_var()[idx]], axis=1)
     sd = np.sqrt(np.where(np.isfinite(var), var, 0.0))

@@ -1,34 +1,96 @@
-"""Each label checked against its neighbourhood's pair distances (Eq. 1-2).
+"""Each label checked against its neighbourhood's pair distances (Eq. 1-2); contradicted labels
+compete again.
 
-A marker whose measured links to its partners (at least two) are mostly off their mean distance
-``D`` by more than ``link_z`` sds ``A`` and more than ``link_mm`` is on a point its body does
-not put it at: its label is released (the point stays unlabeled this frame) and it competes
-again from the next frame on.
+A measured marker whose links to its measured partners (at least two) are mostly off their mean
+distance ``D`` by more than ``link_z`` sds ``A`` and more than ``link_mm`` is contradicted. The
+contradicted markers then compete again for the points they hold and the free points near them
+(within :data:`NEAR_MM`), by how well each point fits their links to the partners that are not
+contradicted (mean ``min(z², Z2_CAP)``): one optimal assignment, each marker taking a point. Two
+markers that traded points get them back; a marker on a ghost beside its own point moves to it;
+a marker whose links merely changed (a joint that had not bent for seconds) keeps its point,
+since no other fits better.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
 
 from mocaplabel.core.labeler.params import VerifyParams
 from mocaplabel.core.labeler.state import BoolArray, Structure
-from mocaplabel.core.types import FloatArray
+from mocaplabel.core.types import FloatArray, IntArray
+
+#: Free points this close (mm) to a contradicted marker's point compete for it too.
+NEAR_MM = 60.0
+#: A link's squared z counts at most this much in the competition.
+Z2_CAP = 25.0
+
+
+def _links(s: Structure) -> tuple[IntArray, FloatArray, FloatArray]:
+    rows = np.arange(s.partners.shape[0])[:, None]
+    link = np.maximum(s.link, 0)
+    return np.maximum(s.partners, 0), s.mean[rows, link], s.posterior_var()[rows, link]
 
 
 def contradicted(
     s: Structure, positions: FloatArray, measured: BoolArray, p: VerifyParams
 ) -> BoolArray:
     """``(M,)`` measured markers most of whose measured links break the structure."""
-    slot = np.maximum(s.partners, 0)
-    rows = np.arange(s.partners.shape[0])[:, None]
-    link = np.maximum(s.link, 0)
+    slot, mean, var = _links(s)
     both = (s.partners >= 0) & (s.link >= 0) & measured[:, None] & measured[slot]
     d = np.linalg.norm(positions[slot] - positions[:, None, :], axis=2)
-    mean = s.mean[rows, link]
-    sd = np.sqrt(np.maximum(s.var[rows, link], 0.0))
     with np.errstate(invalid="ignore"):
         off = np.abs(d - mean)
-        bad = both & (off > p.link_mm) & (off > p.link_z * sd)
+        bad = both & (off > p.link_mm) & (off > p.link_z * np.sqrt(var))
     n_links = both.sum(axis=1)
     out: BoolArray = (n_links >= 2) & (2 * bad.sum(axis=1) > n_links)
+    return out
+
+
+def compete(
+    s: Structure,
+    points: FloatArray,
+    assign: IntArray,
+    bad: BoolArray,
+    tree: cKDTree | None,
+    motion_mu: FloatArray,
+    motion_var: FloatArray,
+    motion_ok: BoolArray,
+) -> IntArray:
+    """The assignment with the contradicted markers ``bad`` re-assigned by their links and
+    their own motion predictions (``motion_mu`` ``(M, 3)``, per-axis ``motion_var``)."""
+    markers = np.flatnonzero(bad)
+    if markers.size == 0:
+        return assign
+    held = assign[markers]
+    taken = np.zeros(points.shape[0], dtype=bool)
+    taken[assign[assign >= 0]] = True
+    options = set(held.tolist())
+    if tree is not None:
+        for near in tree.query_ball_point(points[held], NEAR_MM):  # a few markers
+            options.update(q for q in near if not taken[q])
+    cand = np.array(sorted(options), dtype=np.intp)
+    measured = assign >= 0
+    positions = np.full((assign.shape[0], 3), np.nan)
+    positions[measured] = points[assign[measured]]
+    slot, mean, var = _links(s)
+    sure = measured & ~bad  # partners that vouch: measured and not contradicted themselves
+    use = (s.partners[markers] >= 0) & (s.link[markers] >= 0) & sure[slot[markers]]
+    part = positions[slot[markers]]  # (R, K, 3)
+    d = np.linalg.norm(part[:, :, None, :] - points[cand][None, None, :, :], axis=3)  # (R, K, Q)
+    z2 = np.minimum((d - mean[markers][:, :, None]) ** 2 / var[markers][:, :, None], Z2_CAP)
+    n_use = use.sum(axis=1)
+    cost = np.where(use[:, :, None], z2, 0.0).sum(axis=1) / np.maximum(n_use, 1)[:, None]
+    # its own motion: the squared z of each point from its prediction, capped like a link's
+    dm = ((points[cand][None, :, :] - motion_mu[markers][:, None, :]) ** 2).sum(axis=2)
+    with np.errstate(invalid="ignore"):
+        zm = np.minimum(dm / (3.0 * motion_var[markers][:, None]), Z2_CAP)
+    cost = cost + np.where(motion_ok[markers][:, None], zm, 0.0)
+    # a marker with no partner to judge by keeps its point
+    own = cand[None, :] == held[:, None]
+    cost = np.where((n_use == 0)[:, None], np.where(own, 0.0, Z2_CAP), cost)
+    rows, cols = linear_sum_assignment(cost)
+    out = assign.copy()
+    out[markers[rows]] = cand[cols]
     return out
