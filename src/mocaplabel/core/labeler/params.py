@@ -171,7 +171,8 @@ class IdentifyStepParams:
 
     ``every_s``: seconds of capture between identification runs while markers are lost (>= 0;
     0: every frame). ``window_s``: from a labeled frame, each subject's own model is fitted
-    to a uniform sample of all the frames labeled so far, every this many seconds (> 0).
+    to a uniform sample of all the frames labeled so far after this many seconds (> 0), and
+    again each time the time labeled has doubled.
     """
 
     every_s: float = 1.0 / 30.0

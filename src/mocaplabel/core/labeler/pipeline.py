@@ -113,6 +113,7 @@ class Labeler:
         self.history.push(first)
         self._window: list[FloatArray] | None = [first]
         self._rng = np.random.default_rng(0)
+        self._next_fit = self.window_frames
         self._from_models = False
 
     def start_models(self, models: Sequence[SubjectModel], rate: float) -> None:
@@ -343,9 +344,11 @@ class Labeler:
             st.choose_partners(s, self.history.ordered(), p.structure)
         if self._window is not None:
             self._keep_frame(frame.positions)
-            if self.frame_no % self.window_frames == 0:
+            if self.frame_no >= self._next_fit:
                 markers = [[self.marker_names[i] for i in cols] for cols in self.finder.cols]
                 self.finder.fit_window(np.stack(self._window), markers)
+                # at 1, 2, 4, 8... windows: the models change most while the motion is new
+                self._next_fit = 2 * self.frame_no
 
     def _keep_frame(self, positions: FloatArray) -> None:
         """Keep a uniform sample of every frame labeled so far, at most :data:`SAMPLE_FRAMES`

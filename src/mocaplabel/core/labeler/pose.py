@@ -16,8 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from mocaplabel.core.kernels import kabsch
+from mocaplabel.core.kernels import _kabsch_rows
 from mocaplabel.core.labeler.state import BoolArray, Prediction, Structure
 from mocaplabel.core.types import FloatArray, IntArray
 
@@ -64,19 +65,173 @@ class Poses:
         )
 
 
-def _spread(pts: FloatArray, w: BoolArray) -> FloatArray:
-    """Second principal spread (mm) of each row's weighted points ``(B, n, 3)``."""
-    n = np.maximum(w.sum(axis=1), 1)[:, None]
-    c = np.where(w[:, :, None], pts, 0.0).sum(axis=1) / n
-    d = np.where(w[:, :, None], pts - c[:, None], 0.0)
-    cov = np.einsum("bni,bnj->bij", d, d) / n[:, :, None]
-    ev = np.linalg.eigvalsh(cov)  # ascending
-    return np.sqrt(np.maximum(ev[:, 1], 0.0))
+@njit(cache=True, error_model="numpy")
+def _middle_eigenvalue(a: float, b: float, c: float, d: float, e: float, f: float) -> float:
+    """The middle eigenvalue of the symmetric 3×3 matrix ``[[a, d, e], [d, b, f], [e, f, c]]``
+    (Smith 1961: the trigonometric solution of the characteristic cubic)."""
+    p1 = d * d + e * e + f * f
+    q = (a + b + c) / 3.0
+    p2 = (a - q) ** 2 + (b - q) ** 2 + (c - q) ** 2 + 2.0 * p1
+    if p2 <= 0.0:
+        return q
+    p = np.sqrt(p2 / 6.0)
+    b00, b11, b22 = (a - q) / p, (b - q) / p, (c - q) / p
+    b01, b02, b12 = d / p, e / p, f / p
+    det = (
+        b00 * (b11 * b22 - b12 * b12)
+        - b01 * (b01 * b22 - b12 * b02)
+        + b02 * (b01 * b12 - b11 * b02)
+    )
+    half = min(max(det / 2.0, -1.0), 1.0)
+    phi = np.arccos(half) / 3.0
+    largest = q + 2.0 * p * np.cos(phi)
+    smallest = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    return 3.0 * q - largest - smallest
 
 
-def _weights(s: Structure, rows: IntArray) -> FloatArray:
-    """Each partner's weight: as much as its distance to the marker is steady (``1 / A²``)."""
-    return 1.0 / np.maximum(s.link_var()[rows], 1.0)
+@njit(cache=True, error_model="numpy")
+def _fit_all(
+    partners: IntArray,
+    link_var: FloatArray,
+    ref: FloatArray,
+    ref_ok: BoolArray,
+    positions: FloatArray,
+    measured: BoolArray,
+    pose_r: FloatArray,
+    pose_age: FloatArray,
+    max_age_s: float,
+    est: FloatArray,
+    ok: BoolArray,
+    rms: FloatArray,
+    used: BoolArray,
+    r_out: FloatArray,
+    t_out: FloatArray,
+    full: BoolArray,
+    lever: FloatArray,
+) -> None:
+    """:func:`fit_poses`, marker by marker (the outputs are filled in place)."""
+    n_markers, k = partners.shape
+    src = np.zeros((1, k, 3))
+    dst = np.zeros((1, k, 3))
+    w = np.zeros((1, k))
+    r1 = np.empty((1, 3, 3))
+    t1 = np.empty((1, 3))
+    miss = np.zeros(k)
+    for m in range(n_markers):
+        if not ref_ok[m, 0]:
+            continue
+        n = 0
+        for j in range(k):
+            p = partners[m, j]
+            use = p >= 0 and measured[p] and ref_ok[m, j + 1]
+            used[m, j] = use
+            w[0, j] = 1.0 / max(link_var[m, j], 1.0) if use else 0.0
+            for a in range(3):
+                src[0, j, a] = ref[m, j + 1, a] if use else 0.0
+                dst[0, j, a] = positions[p, a] if use else 0.0
+            n += use
+        if n == 0:
+            continue
+        fitted = False
+        if n >= 3:
+            # the measured partners must span a plane (second principal spread)
+            c0 = c1 = c2 = 0.0
+            for j in range(k):
+                if used[m, j]:
+                    c0 += dst[0, j, 0]
+                    c1 += dst[0, j, 1]
+                    c2 += dst[0, j, 2]
+            c0 /= n
+            c1 /= n
+            c2 /= n
+            sxx = syy = szz = sxy = sxz = syz = 0.0
+            for j in range(k):
+                if used[m, j]:
+                    x, y, z = dst[0, j, 0] - c0, dst[0, j, 1] - c1, dst[0, j, 2] - c2
+                    sxx += x * x
+                    syy += y * y
+                    szz += z * z
+                    sxy += x * y
+                    sxz += x * z
+                    syz += y * z
+            mid = _middle_eigenvalue(sxx / n, syy / n, szz / n, sxy / n, sxz / n, syz / n)
+            if np.sqrt(max(mid, 0.0)) >= MIN_SPREAD_MM:
+                _kabsch_rows(src, dst, w, r1, t1)
+                # one trim: refit without the worst partner where it misses badly and three remain
+                worst, total = -1, 0.0
+                for j in range(k):
+                    miss[j] = 0.0
+                    if used[m, j]:
+                        e2 = 0.0
+                        for a in range(3):
+                            v = r1[0, a, 0] * src[0, j, 0] + r1[0, a, 1] * src[0, j, 1]
+                            v += r1[0, a, 2] * src[0, j, 2] + t1[0, a] - dst[0, j, a]
+                            e2 += v * v
+                        miss[j] = np.sqrt(e2)
+                        total += miss[j]
+                        if worst < 0 or miss[j] > miss[worst]:
+                            worst = j
+                others = max((total - miss[worst]) / max(n - 1, 1), 1.0)
+                if n >= 4 and miss[worst] > max(TRIM_SD * others, TRIM_MM):
+                    used[m, worst] = False
+                    w[0, worst] = 0.0
+                    n -= 1
+                    _kabsch_rows(src, dst, w, r1, t1)
+                fitted = True
+                full[m] = True
+        if not fitted:
+            if pose_age[m] > max_age_s:
+                for j in range(k):
+                    used[m, j] = False
+                continue
+            # one or two partners: the last full fit's rotation, this frame's translation
+            wsum = 0.0
+            for j in range(k):
+                if used[m, j]:
+                    wsum += w[0, j]
+            tx = ty = tz = 0.0
+            cx = cy = cz = 0.0
+            for j in range(k):
+                if used[m, j]:
+                    wj = w[0, j] / wsum if wsum > 0.0 else 1.0 / n
+                    for a in range(3):
+                        rot = pose_r[m, a, 0] * src[0, j, 0] + pose_r[m, a, 1] * src[0, j, 1]
+                        rot += pose_r[m, a, 2] * src[0, j, 2]
+                        d = wj * (dst[0, j, a] - rot)
+                        if a == 0:
+                            tx += d
+                        elif a == 1:
+                            ty += d
+                        else:
+                            tz += d
+                    cx += src[0, j, 0] / n
+                    cy += src[0, j, 1] / n
+                    cz += src[0, j, 2] / n
+            for a in range(3):
+                for b in range(3):
+                    r1[0, a, b] = pose_r[m, a, b]
+            t1[0, 0], t1[0, 1], t1[0, 2] = tx, ty, tz
+            lx, ly, lz = ref[m, 0, 0] - cx, ref[m, 0, 1] - cy, ref[m, 0, 2] - cz
+            lever[m] = np.sqrt(lx * lx + ly * ly + lz * lz)
+        # every reference row moved by the pose; the fit's residual over the partners used
+        e2sum = 0.0
+        for j in range(k + 1):
+            for a in range(3):
+                if ref_ok[m, j]:
+                    v = r1[0, a, 0] * ref[m, j, 0] + r1[0, a, 1] * ref[m, j, 1]
+                    est[m, j, a] = v + r1[0, a, 2] * ref[m, j, 2] + t1[0, a]
+                else:
+                    est[m, j, a] = np.nan
+            if j > 0 and used[m, j - 1]:
+                for a in range(3):
+                    v = est[m, j, a] - dst[0, j - 1, a]
+                    e2sum += v * v
+        rms[m] = np.sqrt(e2sum / n)
+        ok[m] = True
+        for a in range(3):
+            t_out[m, a] = t1[0, a]
+            for b in range(3):
+                r_out[m, a, b] = r1[0, a, b]
 
 
 def fit_poses(
@@ -84,66 +239,36 @@ def fit_poses(
 ) -> Poses:
     """Fit every marker's neighbourhood to the measured positions of its partners.
 
-    With three or more partners the whole pose is fitted (and trimmed once); with one or two,
-    only its translation, the rotation kept from the last full fit if that is less than
+    With three or more partners spanning a plane (:data:`MIN_SPREAD_MM`) the whole pose is
+    fitted, each partner weighted by its steadiness ``1 / A²``, and trimmed once; with one or
+    two, only its translation, the rotation kept from the last full fit if that is less than
     ``max_age_s`` old (a hand with two of its markers hidden still predicts the third).
+    Compiled (numba): one pass over the markers.
     """
     s = structure
     n_markers, k1 = s.ref_ok.shape
     out = Poses.none(n_markers, k1 - 1)
-    slot = np.maximum(s.partners, 0)
-    use = (s.partners >= 0) & measured[slot] & s.ref_ok[:, 1:]
-    n_use = use.sum(axis=1)
-    cand = np.flatnonzero((n_use >= 3) & s.ref_ok[:, 0])
-    if cand.size:
-        src = np.where(s.ref_ok[cand, :, None], s.ref[cand], 0.0)
-        dst = np.where(use[cand, :, None], positions[slot[cand]], 0.0)
-        w = use[cand]
-        spread_ok = _spread(dst, w) >= MIN_SPREAD_MM
-        cand, src, dst, w = cand[spread_ok], src[spread_ok], dst[spread_ok], w[spread_ok]
-    if cand.size:
-        steady = _weights(s, cand)
-        r, t = kabsch(src[:, 1:], dst, w * steady)
-        # one trim: refit without the worst partner where it misses badly and three remain
-        moved = np.einsum("bij,bnj->bni", r, src[:, 1:]) + t[:, None, :]
-        miss = np.where(w, np.linalg.norm(moved - dst, axis=2), 0.0)
-        worst = np.argmax(miss, axis=1)
-        rows = np.arange(cand.size)
-        others = np.where(w, miss, 0.0).sum(axis=1) - miss[rows, worst]
-        spread = np.maximum(others / np.maximum(w.sum(axis=1) - 1, 1), 1.0)
-        trim = (miss[rows, worst] > np.maximum(TRIM_SD * spread, TRIM_MM)) & (w.sum(axis=1) >= 4)
-        if trim.any():
-            w2 = w[trim].copy()
-            w2[np.arange(w2.shape[0]), worst[trim]] = False
-            r[trim], t[trim] = kabsch(src[trim, 1:], dst[trim], w2 * steady[trim])
-            w[trim] = w2
-        full = np.einsum("bij,bnj->bni", r, src) + t[:, None, :]
-        fit = np.linalg.norm(full[:, 1:] - dst, axis=2)
-        out.rms[cand] = np.sqrt(np.where(w, fit**2, 0.0).sum(axis=1) / np.maximum(w.sum(axis=1), 1))
-        out.est[cand] = np.where(s.ref_ok[cand, :, None], full, np.nan)
-        out.ok[cand] = True
-        out.full[cand] = True
-        out.used[cand] = w
-        out.r[cand], out.t[cand] = r, t
-    # one or two partners: the last full fit's rotation, this frame's translation
-    part = np.flatnonzero(~out.ok & (n_use >= 1) & s.ref_ok[:, 0] & (s.pose_age <= max_age_s))
-    if part.size:
-        r = s.pose_r[part]
-        w = use[part]
-        src = np.where(s.ref_ok[part, :, None], s.ref[part], 0.0)
-        dst = np.where(w[:, :, None], positions[slot[part]], 0.0)
-        rotated = np.einsum("bij,bnj->bni", r, src)
-        wt = w * _weights(s, part)
-        t = (wt[:, :, None] * (dst - rotated[:, 1:])).sum(axis=1) / wt.sum(axis=1)[:, None]
-        est = rotated + t[:, None, :]
-        fit = np.linalg.norm(est[:, 1:] - dst, axis=2)
-        centre = (w[:, :, None] * src[:, 1:]).sum(axis=1) / w.sum(axis=1)[:, None]
-        out.lever[part] = np.linalg.norm(src[:, 0] - centre, axis=1)
-        out.rms[part] = np.sqrt(np.where(w, fit**2, 0.0).sum(axis=1) / w.sum(axis=1))
-        out.est[part] = np.where(s.ref_ok[part, :, None], est, np.nan)
-        out.ok[part] = True
-        out.used[part] = w
-        out.r[part], out.t[part] = r, t
+    out.est[:] = np.nan
+    pos = np.ascontiguousarray(np.where(np.isfinite(positions), positions, 0.0))
+    _fit_all(
+        np.ascontiguousarray(s.partners),
+        np.ascontiguousarray(s.link_var()),
+        np.ascontiguousarray(np.where(s.ref_ok[:, :, None], s.ref, 0.0)),
+        np.ascontiguousarray(s.ref_ok),
+        pos,
+        np.ascontiguousarray(measured),
+        np.ascontiguousarray(s.pose_r),
+        np.ascontiguousarray(s.pose_age),
+        float(max_age_s),
+        out.est,
+        out.ok,
+        out.rms,
+        out.used,
+        out.r,
+        out.t,
+        out.full,
+        out.lever,
+    )
     return out
 
 
