@@ -15,8 +15,8 @@ of giving point ``p`` to marker ``m`` is the negative log-likelihood ratio of "`
 with ``P_D`` the detection probability and ``λ`` the ghost density (per mm³). The best
 component stands for the sum (a max-mixture). Only pairs with ``c < 0`` can be worth taking; they
 form a sparse bipartite graph, completed with a "missing" node per marker and a "ghost" node per
-point, and solved exactly by one sparse minimum-weight full matching (LAPJVsp) over the whole
-frame: its connected components are solved together.
+point, and solved exactly by one minimum-weight full matching over the whole frame (LAPJV, dense
+while small, LAPJVsp above): its connected components are solved together.
 """
 
 from __future__ import annotations
@@ -26,6 +26,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
+from scipy.optimize import linear_sum_assignment
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import min_weight_full_bipartite_matching
 from scipy.spatial import cKDTree
@@ -36,6 +38,9 @@ from mocaplabel.core.types import FloatArray, IntArray
 
 #: Nearest points looked at around each component's centre.
 NEIGHBOURS = 4
+#: Markers plus points up to which the matching is solved as a dense square problem (faster
+#: there than building the sparse graph); above, sparse.
+DENSE_NODES = 300
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
@@ -91,6 +96,37 @@ def _threshold(p: AssignParams) -> float:
     return math.log(p.detect_prob / (1.0 - p.detect_prob)) - math.log(density)
 
 
+@njit(cache=True)
+def _price(
+    cand: IntArray,
+    points: FloatArray,
+    mu: FloatArray,
+    var: FloatArray,
+    base: FloatArray,
+    limit: float,
+) -> FloatArray:
+    """``(M, C)`` cost of each marker's candidate points: the least over the components ``k``
+    of ``base[k] + |p - mu[k]|² / (2 var[k]) - limit`` (``inf`` where none prices it)."""
+    n_comps, n_markers = base.shape
+    n_points = points.shape[0]
+    best = np.full(cand.shape, np.inf)
+    for m in range(n_markers):
+        for j in range(cand.shape[1]):
+            p = cand[m, j]
+            if p >= n_points:
+                continue
+            for k in range(n_comps):
+                if not base[k, m] < np.inf:
+                    continue
+                d2 = 0.0
+                for a in range(3):
+                    d2 += (points[p, a] - mu[k, m, a]) ** 2
+                cost = base[k, m] + d2 / (2.0 * var[k, m]) - limit
+                if cost < best[m, j]:
+                    best[m, j] = cost
+    return best
+
+
 def pair_costs(
     points: FloatArray, comps: Sequence[Component], p: AssignParams, tree: cKDTree | None = None
 ) -> tuple[IntArray, IntArray, FloatArray]:
@@ -131,14 +167,10 @@ def pair_costs(
         grids.append(grid)
     cand = np.sort(np.concatenate(grids, axis=1), axis=1)
     cand[:, 1:][cand[:, 1:] == cand[:, :-1]] = n_points  # each point once per marker
-    padded = np.concatenate([points, np.full((1, 3), np.nan)], axis=0)
-    where = padded[cand]  # (M, C, 3)
-    best = np.full(cand.shape, np.inf)
-    for n, c in enumerate(comps):  # each component prices every candidate (max-mixture)
-        d2 = ((where - c.mu[:, None, :]) ** 2).sum(axis=2)
-        with np.errstate(invalid="ignore"):
-            cost = base[n][:, None] + d2 / (2.0 * c.var[:, None]) - limit
-        np.fmin(best, cost, out=best)
+    # each component prices every candidate (max-mixture), compiled
+    mus = np.stack([c.mu for c in comps])
+    variances = np.stack([c.var for c in comps])
+    best = _price(cand, points, mus, variances, np.stack(base), limit)
     rows, slot = np.nonzero((cand < n_points) & (best < 0.0))
     return rows, cand[rows, slot], best[rows, slot]
 
@@ -153,23 +185,42 @@ def solve(
     "ghost" node, both at cost 0; every candidate pair ``(m, p)`` costs ``c(m, p)`` and brings
     the edge "ghost of p" - "missing of m" at cost 0, so that a full matching always exists and
     its cost is the sum of the pairs taken. Weights are shifted by a constant (every full
-    matching has the same number of edges), as the solver wants them positive.
+    matching has the same number of edges), as the sparse solver wants them positive. A pair
+    whose marker and point have no other candidate is taken without the solver; a small rest
+    is solved densely (:data:`DENSE_NODES`).
     """
     assign = np.full(n_markers, -1, dtype=np.intp)
     taken_cost = np.zeros(n_markers)
+    # a pair whose marker and point have no other candidate is its own component: taken
+    # (its cost is negative, so it beats "missing" and "ghost")
+    alone = (np.bincount(rows, minlength=n_markers)[rows] == 1) & (
+        np.bincount(cols, minlength=n_points)[cols] == 1
+    )
+    assign[rows[alone]] = cols[alone]
+    taken_cost[rows[alone]] = cost[alone]
+    rows, cols, cost = rows[~alone], cols[~alone], cost[~alone]
     if rows.size == 0:
         return assign, taken_cost
     # only markers and points with a candidate pair take part
     mk, m_inv = np.unique(rows, return_inverse=True)
     pt, p_inv = np.unique(cols, return_inverse=True)
     nm, npt = mk.size, pt.size
-    shift = 1.0 - min(float(cost.min()), 0.0)
-    r = np.concatenate([m_inv, np.arange(nm), nm + np.arange(npt), nm + p_inv])
-    c = np.concatenate([p_inv, npt + np.arange(nm), np.arange(npt), npt + m_inv])
-    w = np.concatenate([cost, np.zeros(nm), np.zeros(npt), np.zeros(cost.size)]) + shift
-    graph = csr_matrix((w, (r, c)), shape=(nm + npt, npt + nm))
-    row_of, col_of = min_weight_full_bipartite_matching(graph)
-    del row_of
+    if nm + npt <= DENSE_NODES:
+        # small: the same matching as a dense square problem (LAPJV), every ghost-missing
+        # pair allowed at cost 0, absent pairs forbidden
+        square = np.full((nm + npt, npt + nm), np.inf)
+        square[m_inv, p_inv] = cost
+        square[np.arange(nm), npt + np.arange(nm)] = 0.0
+        square[nm + np.arange(npt), np.arange(npt)] = 0.0
+        square[nm:, npt:] = 0.0
+        col_of = linear_sum_assignment(square)[1]
+    else:
+        shift = 1.0 - min(float(cost.min()), 0.0)
+        r = np.concatenate([m_inv, np.arange(nm), nm + np.arange(npt), nm + p_inv])
+        c = np.concatenate([p_inv, npt + np.arange(nm), np.arange(npt), npt + m_inv])
+        w = np.concatenate([cost, np.zeros(nm), np.zeros(npt), np.zeros(cost.size)]) + shift
+        graph = csr_matrix((w, (r, c)), shape=(nm + npt, npt + nm))
+        col_of = min_weight_full_bipartite_matching(graph)[1]
     matched = col_of[:nm]
     real = matched < npt
     assign[mk[real]] = pt[matched[real]]
