@@ -146,11 +146,17 @@ class Finder:
         self.frame = 0
 
     # --- models ----------------------------------------------------------------------------
-    def fit_window(self, window: FloatArray, markers: Sequence[Sequence[str]]) -> None:
-        """Each subject without a given model gets one fitted to ``window`` ``(T, M, 3)``
-        (again at each window: the models follow the motion the labeler has seen)."""
+    def fit_window(
+        self,
+        window: FloatArray,
+        markers: Sequence[Sequence[str]],
+        subjects: Sequence[int] | None = None,
+    ) -> None:
+        """Each subject (of ``subjects``; default all) without a given model gets one fitted
+        to ``window`` ``(T, M, 3)`` (again at each window: the models follow the motion the
+        labeler has seen)."""
         for s, cols in enumerate(self.cols):
-            if self.given[s]:
+            if self.given[s] or (subjects is not None and s not in subjects):
                 continue
             try:
                 self.models[s] = fit_subject_model(

@@ -114,6 +114,7 @@ class Labeler:
         self._window: list[FloatArray] | None = [first]
         self._rng = np.random.default_rng(0)
         self._next_fit = self.window_frames
+        self._refits: tuple[FloatArray, list[int]] | None = None
         self._from_models = False
 
     def start_models(self, models: Sequence[SubjectModel], rate: float) -> None:
@@ -345,10 +346,22 @@ class Labeler:
         if self._window is not None:
             self._keep_frame(frame.positions)
             if self.frame_no >= self._next_fit:
-                markers = [[self.marker_names[i] for i in cols] for cols in self.finder.cols]
-                self.finder.fit_window(np.stack(self._window), markers)
                 # at 1, 2, 4, 8... windows: the models change most while the motion is new
                 self._next_fit = 2 * self.frame_no
+                self._refits = (np.stack(self._window), list(range(len(self.finder.cols))))
+            self._refit_one()
+
+    def _refit_one(self) -> None:
+        """Refit the next subject's re-finding model due (one per frame: a frame never pays
+        for every subject's fit)."""
+        if self._refits is None:
+            return
+        window, due = self._refits
+        s = due.pop(0)
+        if not due:
+            self._refits = None
+        markers = [[self.marker_names[i] for i in cols] for cols in self.finder.cols]
+        self.finder.fit_window(window, markers, [s])
 
     def _keep_frame(self, positions: FloatArray) -> None:
         """Keep a uniform sample of every frame labeled so far, at most :data:`SAMPLE_FRAMES`
