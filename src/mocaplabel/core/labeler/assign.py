@@ -143,34 +143,34 @@ def pair_costs(
     n_markers = comps[0].mu.shape[0]
     tree = tree if tree is not None else cKDTree(points)
     k = min(NEIGHBOURS, n_points)
-    # per component: -log w N at the centre, and the gate (c < 0 inside it)
-    base, radius = [], []
-    for c in comps:
-        var = np.where(c.ok, c.var, 1.0)  # markers it does not predict are priced out below
-        b = 1.5 * (_LOG_2PI + np.log(var)) - c.logw
-        room = limit - b
-        good = c.ok & (room > 0)
-        base.append(np.where(good, b, np.inf))
-        radius.append(np.where(good, np.sqrt(2.0 * var * np.maximum(room, 0.0)), -1.0))
+    # per component (rows): -log w N at the centre, and the gate (c < 0 inside it)
+    mus = np.stack([c.mu for c in comps])
+    variances = np.stack([c.var for c in comps])
+    ok = np.stack([c.ok for c in comps])
+    logw = np.array([c.logw for c in comps])
+    var = np.where(ok, variances, 1.0)  # markers it does not predict are priced out below
+    b = 1.5 * (_LOG_2PI + np.log(var)) - logw[:, None]
+    room = limit - b
+    good = ok & (room > 0)
+    base = np.where(good, b, np.inf)
+    radius = np.where(good, np.sqrt(2.0 * var * np.maximum(room, 0.0)), -1.0)
     grids = []
     centres: dict[int, list[int]] = {}
     for n, c in enumerate(comps):
         centres.setdefault(id(c.mu), []).append(n)
     for members in centres.values():  # a few distinct centres
-        mu = comps[members[0]].mu
-        reach = np.max([radius[n] for n in members], axis=0)
+        reach = radius[members].max(axis=0)
         idx = np.flatnonzero(reach > 0)
         grid = np.full((n_markers, k), n_points, dtype=np.intp)
         if idx.size:
-            _, near = tree.query(mu[idx], k=k, distance_upper_bound=float(reach[idx].max()))
+            mu = mus[members[0], idx]
+            _, near = tree.query(mu, k=k, distance_upper_bound=float(reach[idx].max()))
             grid[idx] = np.asarray(near, dtype=np.intp).reshape(idx.size, k)
         grids.append(grid)
     cand = np.sort(np.concatenate(grids, axis=1), axis=1)
     cand[:, 1:][cand[:, 1:] == cand[:, :-1]] = n_points  # each point once per marker
     # each component prices every candidate (max-mixture), compiled
-    mus = np.stack([c.mu for c in comps])
-    variances = np.stack([c.var for c in comps])
-    best = _price(cand, points, mus, variances, np.stack(base), limit)
+    best = _price(cand, points, mus, variances, base, limit)
     rows, slot = np.nonzero((cand < n_points) & (best < 0.0))
     return rows, cand[rows, slot], best[rows, slot]
 
