@@ -8,7 +8,7 @@ frame against the scene's truth. It says where to subscribe (WebSocket URL, OSC 
 preset, Unity and Unreal hints), shows frames per second, accuracy, latency, skipped and dropped
 frames, and ends on Ctrl-C or after ``duration`` seconds with a summary.
 
-This module is the one place that imports both the server and the client (design §2: the
+This module is the one place that imports both the server and the client (docs/design.md §2: the
 client never imports the server); it sits beside ``cli``, which may import both.
 """
 

@@ -228,13 +228,13 @@ class OnlineParams:
     up to ``twin_near_max`` markers of its subject whose training ``A`` to it is at most
     ``twin_near_sd_mm``) put it closer (``twin_near_max`` = 0 disables this second test). Ghosts
     labeled, CMU/HDM05 at 30 Hz, first-frame start, seeds 0-2: 1.93 → 1.40 % (→ 1.27 % with
-    ``twin_margin_frac``); see ``docs/labeler.md``.
+    ``twin_margin_frac``); see ``docs/experiments/2026-12-22-online-v1-notebook.md``.
     ``near_margin``, ``near_z_cap``, ``near_mm``: after the twins step, a measured marker with
     a free point within ``near_mm`` takes it when the joint Gaussian log-likelihood of its
     links and its motion model, each link's ``z²`` capped at ``near_z_cap²``, is better there
     by ``near_margin`` (0 disables; see :meth:`OnlineLabeler._near_points`). Ghosts labeled,
     CMU/HDM05 at 30 Hz, first-frame start, seeds 0-5, with the rescue test above: 1.77 →
-    0.88 %; see ``docs/labeler.md``.
+    0.88 %; see ``docs/experiments/2026-12-22-online-v1-notebook.md``.
     ``candidates_skipped``, ``skipped_from``: a frame that comes ``skipped_from`` or more
     frames after the last one labeled (a realtime server skipped the frames in between: the
     labeler fell behind) keeps ``candidates_skipped`` candidates per marker, not
@@ -794,7 +794,8 @@ class OnlineLabeler:
 
         The sim (and a real camera system) puts ghosts a few millimetres from a marker; at 30 Hz
         neither the motion model nor Eq. 5 with a sliding ``D`` tells the two apart reliably (see
-        ``docs/labeler.md``). The marker's neighbours measured in this frame and the last one
+        ``docs/experiments/2026-12-22-online-v1-notebook.md``). The marker's neighbours measured
+        in this frame and the last one
         say where it is now: their last-frame shape with the marker, fitted to this frame
         (Kabsch), moved only by 1/30 s of non-rigid motion. A marker with a free point within
         ``twin_mm`` of its own takes it (in place on ``assign``; each free point goes to one

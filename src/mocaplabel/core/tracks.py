@@ -1,4 +1,4 @@
-"""Stable ids for unlabeled points across frames (design §3: users complain when ids churn).
+"""Stable ids for unlabeled points across frames (docs/design.md §3: users complain when ids churn).
 
 Each frame's unlabeled points are matched one-to-one to the tracks of the previous frames by the
 optimal assignment (Hungarian, :func:`scipy.optimize.linear_sum_assignment`) of distances between

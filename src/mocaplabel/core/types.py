@@ -1,6 +1,6 @@
 """Types shared by every labeler: the per-frame result and the labeler interface.
 
-Flag bits follow OptiTrack NatNet's marker ``params`` so users recognise them (design §3).
+Flag bits follow OptiTrack NatNet's marker ``params`` so users recognise them (docs/design.md §3).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Scoring a labeler's per-frame results against a scene's ground truth (design §5).
+"""Scoring a labeler's per-frame results against a scene's ground truth (docs/design.md §5).
 
 Definitions (frame ``t``, point ``p`` of that frame, marker ``m``):
 

@@ -3,7 +3,7 @@
 Each labeler is started from the scene's labeled first frame (``scene.first_frame()`` with
 ``scene.labels`` and ``scene.rate``) and then labels frames ``1 .. T-1``; every ``label()`` call is
 timed with :func:`time.perf_counter`. The closest-point baseline always runs in the same
-evaluation, so each labeler's cost can be given as a ratio to it (design §5).
+evaluation, so each labeler's cost can be given as a ratio to it (docs/design.md §5).
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""OSC output of labeled frames (design §3; Qualisys' layout is the model; docs/protocol.md §OSC).
+"""OSC output of labeled frames (docs/design.md §3; Qualisys' layout is the model;
+docs/protocol.md §7).
 
 One labeled frame becomes one logical bundle, split into datagrams (each an OSC bundle with the
 "immediately" timetag) no larger than the chosen profile:

@@ -25,7 +25,7 @@ ENV_PREFIX = "MOCAPLABEL_"
 #: Environment variable naming the TOML file when ``--config`` is not given.
 ENV_CONFIG = "MOCAPLABEL_CONFIG"
 
-#: OSC datagram profiles by name (bytes): design §3 (1,472 default, 4,096 OscJack/OscCore).
+#: OSC datagram profiles by name (bytes): docs/design.md §3 (1,472 default, 4,096 OscJack/OscCore).
 OSC_PROFILES = {"default": 1472, "oscjack": 4096}
 OSC_PRESETS = ("unity", "unreal", "raw")
 #: Largest UDP payload (IPv4).

@@ -2,7 +2,7 @@
 
 A :class:`Subscriber` owns a queue of encoded messages and a task that sends them one by one.
 When the queue is full the oldest frame is dropped and counted, so a slow subscriber loses
-frames but never slows the labeler or another subscriber (design §3: drop, not block).
+frames but never slows the labeler or another subscriber (docs/design.md §3: drop, not block).
 :func:`publish` encodes a frame once per wire format, whatever the number of subscribers.
 """
 

@@ -1,4 +1,5 @@
-"""OSC output: every labeled frame, as design §3's bundles, to each configured ``host:port``.
+"""OSC output: every labeled frame, as docs/design.md §3's bundles, to each configured
+``host:port``.
 
 The datagrams are built by :class:`mocaplabel.protocol.osc.OscEncoder` (one per session, so
 address templates are cached; python-osc builders, split to the profile's size, in the chosen

@@ -1,7 +1,7 @@
 """A labeling session: its worker process, its frame scheduling, its subscribers and its stats.
 
-Scheduling (design §3, real time means drop, not block): at most one frame is in the worker at
-a time. In ``realtime`` mode one more waits in a one-slot "latest" buffer; a newer frame
+Scheduling (docs/design.md §3, real time means drop, not block): at most one frame is in the
+worker at a time. In ``realtime`` mode one more waits in a one-slot "latest" buffer; a newer frame
 replaces it and the replaced one is counted in ``frames_skipped`` (the published frame carries
 how many were skipped before it). In ``lossless`` mode frames wait in a bounded queue:
 WebSocket ingest waits for room (backpressure), UDP ingest counts ``frames_dropped`` when full.

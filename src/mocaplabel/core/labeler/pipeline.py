@@ -11,8 +11,8 @@ recover → update.
    labeling. It re-acquires markers after a gap (their body predicts them), undoes swaps (the
    body overrules a motion model that followed the wrong point) and leaves ghosts that fit no
    body unlabeled.
-6. **verify** (:mod:`.verify`): a label that breaks most of its neighbourhood's distances is
-   released.
+6. **verify** (:mod:`.verify`): markers whose labels break most of their neighbourhoods'
+   distances compete again for the points they hold and the free points near them.
 7. **acquire** (:mod:`.acquire`): a marker never placed takes a point nobody explains that
    moves with its subject's body.
 8. **recover** (:mod:`.recover`): hidden markers placed by their neighbourhoods' poses.
