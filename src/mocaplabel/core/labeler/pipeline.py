@@ -18,9 +18,9 @@ recover → update.
 8. **recover** (:mod:`.recover`): hidden markers placed by their neighbourhoods' poses.
 9. **update** (:mod:`.structure`): filters, pair statistics, neighbourhoods and their shapes.
 
-Started from a labeled first frame, the first frames are tracked by motion alone, until pairs
-have been seen often enough for neighbourhoods (their variance is shrunk towards a prior, so
-confidence in the body grows with the frames); they are refined from then on. Started
+Started from a labeled first frame, the neighbourhoods come from that frame's shape, each pair
+held rigid by the prior on its variance until motion shows otherwise; they are refined from
+then on. Started
 from subject models, the neighbourhoods and shapes come from the models and every subject is
 found by identification.
 """
@@ -111,6 +111,7 @@ class Labeler:
         self.tracks = Tracks.start(first, q, self.params.predict.measurement_sd_mm**2)
         st.start_from_frame(self.structure, first, self.subject_of)
         self.history.push(first)
+        st.choose_partners(self.structure, self.history.ordered(), self.params.structure)
         self._window: list[FloatArray] | None = [first]
         self._rng = np.random.default_rng(0)
         self._next_fit = self.window_frames

@@ -4,8 +4,9 @@ Each marker keeps running statistics of its distance to its :data:`~.state.CANDI
 markers of the same subject: the mean ``D`` and variance ``A²`` of Eq. 1-2, as a running mean
 at first and an exponential one with time constant ``memory_s`` once that many frames are in.
 Its neighbourhood is the ``partners`` candidates whose distance varies least (sd under
-``rigid_sd_mm``, at least :data:`MIN_OBSERVATIONS` observations), chosen again every
-``refresh_s``: a neighbourhood chosen while the subject barely moved is dropped once motion
+``rigid_sd_mm``; the labeled first frame is each pair's first observation, and the prior on
+its variance holds it rigid until motion says otherwise), chosen again every ``refresh_s``: a
+neighbourhood chosen while the subject barely moved is dropped once motion
 shows it spans a joint. Its reference shape (the marker and its partners) follows the body:
 each frame the measured configuration is aligned to it (Kabsch) and blended in, row by row
 where a row lies within :data:`SHAPE_GATE_SD` sds of its place, so it stays current while the
@@ -20,8 +21,6 @@ from mocaplabel.core.labeler.params import StructureParams
 from mocaplabel.core.labeler.state import CANDIDATES, BoolArray, Structure
 from mocaplabel.core.types import FloatArray, IntArray
 
-#: Observations of a pair before it may be chosen as a partner.
-MIN_OBSERVATIONS = 10
 #: Partners of one neighbourhood must be rigid to each other to this many ``rigid_sd_mm``
 #: (their fit weighs each by its steadiness; a residual left by a bent one widens the body).
 MUTUAL_FACTOR = 2.0
@@ -56,9 +55,11 @@ def _pair_distances(positions: FloatArray, cand: IntArray) -> FloatArray:
 
 
 def start_from_frame(s: Structure, first: FloatArray, subject_of: IntArray) -> None:
-    """Candidates from the labeled first frame: each marker's nearest markers of its subject."""
+    """Candidates from the labeled first frame: each marker's nearest markers of its subject,
+    their distances there its first observation."""
     dist = np.linalg.norm(first[:, None, :] - first[None, :, :], axis=2)
     s.cand = _nearest(dist, subject_of[:, None] == subject_of[None, :])
+    update_statistics(s, first, np.all(np.isfinite(first), axis=1), 1.0)
 
 
 def start_from_models(
@@ -107,14 +108,14 @@ def choose_partners(s: Structure, history: FloatArray, p: StructureParams) -> No
     (oldest first, NaN: not measured) that measured it and three of its new partners; one
     never measured with them keeps its old neighbourhood."""
     sd = np.sqrt(s.posterior_var())
-    usable = (s.cand >= 0) & (s.n >= MIN_OBSERVATIONS) & (sd <= p.rigid_sd_mm)
+    usable = (s.cand >= 0) & (s.n >= 1) & (sd <= p.rigid_sd_mm)
     key = np.where(usable, sd, np.inf)
     order = np.argsort(key, axis=1, kind="stable")
     # greedily, most rigid first: a candidate joins if it is rigid to the partners already in
     # (the pose fit takes the whole neighbourhood as one rigid body)
     n_markers = s.cand.shape[0]
     rigid = np.zeros((n_markers, n_markers), dtype=bool)
-    loose = (s.cand >= 0) & (s.n >= MIN_OBSERVATIONS) & (sd <= MUTUAL_FACTOR * p.rigid_sd_mm)
+    loose = (s.cand >= 0) & (s.n >= 1) & (sd <= MUTUAL_FACTOR * p.rigid_sd_mm)
     mm, cc = np.nonzero(loose)
     rigid[mm, s.cand[mm, cc]] = True
     rigid &= rigid.T  # known (nearly) rigid both ways
