@@ -70,6 +70,14 @@ class Acquirer:
                 other = counterpart(self.names[i], local)
                 if other is not None:
                     self.mate[i] = idx[local.index(other)]
+        # the left one of each pair: where the two names differ, it has the "L"
+        self.left = np.array(
+            [
+                m >= 0 and next(a == "L" for a, b in zip(n, self.names[m], strict=False) if a != b)
+                for n, m in zip(self.names, self.mate.tolist(), strict=True)
+            ],
+            dtype=bool,
+        )
         self.tracker = UnlabeledTracker(TrackParams(gate_mm=60.0, max_missed=0))
         self.paths: dict[int, deque[FloatArray]] = {}
 
@@ -142,9 +150,8 @@ class Acquirer:
             return cost
         seen = members & np.all(np.isfinite(now), axis=1)
         mate = self.mate
-        left = np.array(
-            [i for i in np.flatnonzero(seen) if mate[i] > i and seen[mate[i]]], dtype=np.intp
-        )
+        left = np.flatnonzero(seen & self.left)
+        left = left[seen[mate[left]]]
         plane = mirror_plane(now[left], now[mate[left]]) if left.size else None
         if plane is None:
             return cost

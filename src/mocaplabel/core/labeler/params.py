@@ -64,11 +64,12 @@ class PredictParams:
 class StructureParams:
     """Each marker's rigid neighbourhood, learned and refined from tracked motion (Eq. 1-2).
 
-    ``partners``: markers of its subject in each marker's neighbourhood (2-8): those whose
-    distance to it varies least. ``rigid_sd_mm``: a partner's distance varies by at most this
-    (sd, mm, > 0); a pair is taken to vary this much until frames show otherwise (the prior of
-    its variance). ``memory_s``: time constant of the pair statistics (seconds of capture,
-    > 0): rigidity is a property of the body, judged over a long stretch of motion.
+    ``partners``: markers of its subject in each marker's neighbourhood (3-8; a pose needs
+    three): those whose distance to it varies least. ``rigid_sd_mm``: a partner's distance
+    varies by at most this (sd, mm, > 0); a pair is taken to vary this much until frames show
+    otherwise (the prior of its variance). ``memory_s``: time constant of the pair statistics
+    (seconds of capture, > 0): rigidity is a property of the body, judged over a long stretch
+    of motion.
     ``shape_s``: time constant of each neighbourhood's reference shape (seconds, > 0): it
     follows the body.
     ``refresh_s``: neighbourhoods are chosen again this often (seconds, > 0).
@@ -81,8 +82,8 @@ class StructureParams:
     refresh_s: float = 0.5
 
     def __post_init__(self) -> None:
-        if not 2 <= self.partners <= 8:
-            raise InputError(f"partners must be in 2..8, got {self.partners!r}")
+        if not 3 <= self.partners <= 8:
+            raise InputError(f"partners must be in 3..8, got {self.partners!r}")
         _check("rigid_sd_mm", self.rigid_sd_mm, 0.0, open_lo=True)
         _check("memory_s", self.memory_s, 0.0, open_lo=True)
         _check("shape_s", self.shape_s, 0.0, open_lo=True)

@@ -1,0 +1,147 @@
+"""Each label checked against its neighbourhood's pair distances; contradicted labels compete."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mocaplabel.core.labeler.params import VerifyParams
+from mocaplabel.core.labeler.state import Structure
+from mocaplabel.core.labeler.verify import compete, contradicted
+from mocaplabel.core.types import FloatArray, IntArray
+
+#: Markers A (0) and B (1), 80 mm apart, each with the rigid partners 2, 3, 4 (mm).
+TRUE = np.array(
+    [
+        [0.0, 0.0, 1000.0],
+        [80.0, 0.0, 1000.0],
+        [10.0, 120.0, 1000.0],
+        [110.0, 60.0, 1110.0],
+        [-60.0, 90.0, 950.0],
+    ]
+)
+P = VerifyParams()
+ALL = np.ones(5, dtype=bool)
+
+
+def structure() -> Structure:
+    """A and B each linked to 2, 3, 4 at their true distances (sd 1 mm, 100 frames)."""
+    s = Structure.empty(5, 3, 100.0)
+    for m in (0, 1):
+        s.cand[m, :3] = [2, 3, 4]
+        s.partners[m] = [2, 3, 4]
+        s.link[m] = [0, 1, 2]
+        s.mean[m, :3] = np.linalg.norm(TRUE[2:] - TRUE[m], axis=1)
+        s.var[m, :3] = 1.0
+        s.n[m, :3] = 100.0
+    s.built = True
+    return s
+
+
+def no_motion() -> tuple[FloatArray, FloatArray, np.ndarray]:
+    return np.full((5, 3), np.nan), np.full(5, np.inf), np.zeros(5, dtype=bool)
+
+
+def positions_of(points: FloatArray, assign: IntArray) -> FloatArray:
+    out = np.full((assign.size, 3), np.nan)
+    out[assign >= 0] = points[assign[assign >= 0]]
+    return out
+
+
+def test_true_labels_are_not_contradicted() -> None:
+    """Every link at its mean distance: nothing is contradicted."""
+    assert not contradicted(structure(), TRUE.copy(), ALL, P).any()
+
+
+def test_swapped_pair_is_contradicted() -> None:
+    """A and B on each other's points: both break their links to 2, 3, 4."""
+    pos = TRUE[[1, 0, 2, 3, 4]]
+    assert contradicted(structure(), pos, ALL, P).tolist() == [True, True, False, False, False]
+
+
+def test_small_offsets_and_single_broken_links_are_not_contradicted() -> None:
+    """A 5 mm off (below link_mm) is kept; a partner on a wrong point breaks only one of A's
+    three links (not most) and condemns nothing; a marker with one measured link is never
+    contradicted."""
+    s = structure()
+    pos = TRUE.copy()
+    pos[0] += [0.0, 0.0, 5.0]
+    assert not contradicted(s, pos, ALL, P).any()
+    pos = TRUE.copy()
+    pos[2] += [0.0, 0.0, 60.0]
+    assert not contradicted(s, pos, ALL, P).any()
+    # A on B's point with only one partner measured: one link is not enough to judge
+    pos = TRUE[[1, 0, 2, 3, 4]]
+    measured = np.array([True, True, True, False, False])
+    assert not contradicted(s, pos, measured, P).any()
+
+
+def test_link_thresholds_come_from_the_params() -> None:
+    """A 20 mm offset breaks the links at link_mm 8 but not at link_mm 50."""
+    s = structure()
+    pos = TRUE.copy()
+    pos[0] += [0.0, -20.0, -20.0]
+    assert contradicted(s, pos, ALL, P)[0]
+    assert not contradicted(s, pos, ALL, VerifyParams(link_mm=50.0))[0]
+
+
+def test_compete_gives_a_swapped_pair_their_points_back() -> None:
+    """A holds B's point and B A's: re-assigned by their links, each gets its own."""
+    points = TRUE.copy()
+    assign = np.array([1, 0, 2, 3, 4])
+    s = structure()
+    bad = contradicted(s, positions_of(points, assign), ALL, P)
+    out = compete(s, points, assign, bad, cKDTree(points), *no_motion())
+    assert out.tolist() == [0, 1, 2, 3, 4]
+    assert assign.tolist() == [1, 0, 2, 3, 4]  # the input is not changed
+
+
+def test_compete_moves_a_marker_from_a_ghost_to_its_free_point() -> None:
+    """A holds a ghost 20 mm beside its own point, which nobody holds: A moves to it."""
+    ghost = TRUE[0] + [0.0, -20.0, -20.0]
+    points = np.vstack([TRUE[1:], ghost, TRUE[0]])  # B, 2, 3, 4, ghost, A's point
+    assign = np.array([4, 0, 1, 2, 3])
+    s = structure()
+    bad = contradicted(s, positions_of(points, assign), ALL, P)
+    assert bad.tolist() == [True, False, False, False, False]
+    out = compete(s, points, assign, bad, cKDTree(points), *no_motion())
+    assert out.tolist() == [5, 0, 1, 2, 3]
+    # without a tree the free points are not looked at: A keeps what it holds
+    assert compete(s, points, assign, bad, None, *no_motion()).tolist() == assign.tolist()
+
+
+def test_compete_breaks_a_tie_of_links_by_the_motion_prediction() -> None:
+    """A's point and its mirror image through the plane of its partners fit every link alike:
+    the one its motion prediction expects is taken."""
+    a, b, c = TRUE[2], TRUE[3], TRUE[4]
+    n = np.cross(b - a, c - a)
+    n /= np.linalg.norm(n)
+    mirror = TRUE[0] - 2.0 * ((TRUE[0] - a) @ n) * n
+    assert np.linalg.norm(mirror - TRUE[0]) < 60.0  # near enough to compete
+    points = np.vstack([TRUE[1:], mirror, TRUE[0]])  # B, 2, 3, 4, mirror, A's point
+    assign = np.array([4, 0, 1, 2, 3])  # A on the mirror
+    s = structure()
+    bad = np.array([True, False, False, False, False])
+    tree = cKDTree(points)
+    mu, var, ok = no_motion()
+    mu[0], var[0], ok[0] = TRUE[0], 9.0, True
+    assert compete(s, points, assign, bad, tree, mu, var, ok)[0] == 5
+    mu[0] = mirror
+    assert compete(s, points, assign, bad, tree, mu, var, ok)[0] == 4
+
+
+def test_compete_keeps_the_point_of_a_marker_nobody_vouches_for() -> None:
+    """A's partners are all contradicted themselves: A keeps what it holds."""
+    ghost = TRUE[0] + [0.0, -20.0, -20.0]
+    points = np.vstack([TRUE[1:], ghost, TRUE[0]])
+    assign = np.array([4, 0, 1, 2, 3])
+    bad = np.array([True, False, True, True, True])
+    out = compete(structure(), points, assign, bad, cKDTree(points), *no_motion())
+    assert out.tolist() == assign.tolist()
+
+
+def test_compete_with_nothing_contradicted_returns_the_assignment() -> None:
+    """No contradicted marker: the assignment comes back unchanged."""
+    assign = np.array([0, 1, 2, 3, 4])
+    out = compete(structure(), TRUE.copy(), assign, np.zeros(5, dtype=bool), None, *no_motion())
+    assert out.tolist() == assign.tolist()
