@@ -167,3 +167,31 @@ def test_mirror_naming_does_not_depend_on_the_order_of_left_and_right_markers() 
         got = _run(names, np.array([body[x] for x in names]), ["LD", "LE"])
         ld, le = names.index("LD"), names.index("LE")
         assert sorted(got[-1]) == sorted([(ld, n_measured + 1), (le, n_measured)]), names
+
+
+def test_an_acquired_marker_learns_its_distances_from_the_frames_it_was_followed_in() -> None:
+    """Through the labeler: a marker absent from the labeled frame appears, is acquired, and
+    its candidate pairs carry the statistics of the frames its point was followed in (each
+    seen that many times, at its true distances), so it has a neighbourhood at once."""
+    from mocaplabel.core.labeler import Labeler, LabelerParams
+
+    names = [f"S:{n}" for n in BODY]
+    body = np.array(list(BODY.values()))
+    first = body.copy()
+    late = names.index("S:LE")
+    first[late] = np.nan
+    frames = LabelerParams().acquire.frames
+    lab = Labeler()
+    lab.start(names, first, 120.0)
+    for f in range(1, 3 * frames):
+        turn = 0.002 * f
+        c, s = np.cos(turn), np.sin(turn)
+        r = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        lab.label((body @ r.T + [0.0, 2.0 * f, 0.0])[::-1])  # points in another order
+    st = lab.structure
+    seen = st.cand[late] >= 0
+    assert seen.sum() >= 3
+    assert (st.n[late][seen] >= frames).all()
+    true = np.linalg.norm(body[st.cand[late][seen]] - body[late], axis=1)
+    assert np.allclose(st.mean[late][seen], true, atol=0.5)
+    assert st.has_body[late]

@@ -80,6 +80,7 @@ class Acquirer:
         )
         self.tracker = UnlabeledTracker(TrackParams(gate_mm=60.0, max_missed=0))
         self.paths: dict[int, deque[FloatArray]] = {}
+        self.paths_of: dict[int, FloatArray] = {}
 
     def follow(self, points: FloatArray) -> npt.NDArray[np.int32]:
         """Track this frame's unexplained points; their ids."""
@@ -100,7 +101,9 @@ class Acquirer:
     ) -> list[tuple[int, int]]:
         """``(marker, point)`` pairs to acquire this frame. ``free`` indexes this frame's
         unexplained points (in :meth:`follow`'s order); ``history`` ``(F, M, 3)`` holds the
-        last ``frames`` frames' measured positions, this one last."""
+        last ``frames`` frames' measured positions, this one last. :attr:`paths_of` then
+        holds each acquired marker's path over those frames ``(frames, 3)``, this one last."""
+        self.paths_of = {}
         ids = self.follow(points[free])
         f = self.p.frames
         ready = [i for i, pid in enumerate(ids.tolist()) if len(self.paths[pid]) == f]
@@ -131,6 +134,7 @@ class Acquirer:
                 if point not in taken:
                     taken.add(point)
                     out.append((int(wanted[c]), point))
+                    self.paths_of[int(wanted[c])] = paths[tracks[r]]
         return out
 
     def _costs(

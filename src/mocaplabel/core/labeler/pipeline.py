@@ -340,8 +340,10 @@ class Labeler:
             remember(s, poses, frame.dt)
         self.frame_no += 1
         self.history.push(frame.positions)
-        for m, _ in acquired:
-            st.add_marker(s, m, self.history.ordered(), self.subject_of)
+        for m, _ in acquired:  # its statistics from the frames its point was followed in
+            window = self.history.ordered()[-self.params.acquire.frames :].copy()
+            window[:, m] = self.acquirer.paths_of[m]
+            st.add_marker(s, m, window, self.subject_of)
         if self.frame_no % self.refresh_frames == 0 or acquired or not s.built:
             st.choose_partners(s, self.history.ordered(), p.structure)
         if self._window is not None:
