@@ -16,9 +16,10 @@ marker is hidden.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from mocaplabel.core.labeler.params import StructureParams
-from mocaplabel.core.labeler.state import CANDIDATES, BoolArray, Structure
+from mocaplabel.core.labeler.state import CANDIDATES, PRIOR_OBSERVATIONS, BoolArray, Structure
 from mocaplabel.core.types import FloatArray, IntArray
 
 #: Partners of one neighbourhood must be rigid to each other to this many ``rigid_sd_mm``
@@ -83,21 +84,50 @@ def update_statistics(
     """One frame into the pair statistics (Eq. 1-2): running mean and variance of each
     candidate pair measured at both ends, exponential with weight ``alpha`` once enough. Each
     deviation counts at most :data:`CLIP_SD` posterior sds (Huber): a wrong label moves the
-    statistics little, a joint that bends widens them frame after frame."""
-    d = _pair_distances(np.where(measured[:, None], positions, np.nan), s.cand)
-    ok = np.isfinite(d)
-    if not ok.any():
-        return
-    n = s.n[ok] + 1.0
-    a = np.maximum(alpha, 1.0 / n)
-    first = ~np.isfinite(s.mean[ok])
-    mean = np.where(first, d[ok], s.mean[ok])
-    var = np.where(np.isfinite(s.var[ok]), s.var[ok], 0.0)
-    limit = CLIP_SD * np.sqrt(s.posterior_var()[ok])
-    delta = np.clip(d[ok] - mean, -limit, limit)
-    s.mean[ok] = mean + a * delta  # D ← D + a (d - D)
-    s.var[ok] = (1.0 - a) * (var + a * delta * delta)  # A² ← (1 - a)(A² + a (d - D)²)
-    s.n[ok] = np.minimum(n, 1e9)
+    statistics little, a joint that bends widens them frame after frame. Compiled: one pass
+    over the pairs."""
+    _update_pairs(
+        s.cand, s.n, s.mean, s.var, positions, measured, alpha, s.prior_var, PRIOR_OBSERVATIONS
+    )
+
+
+@njit(cache=True)
+def _update_pairs(
+    cand: IntArray,
+    count: FloatArray,
+    mean: FloatArray,
+    var: FloatArray,
+    positions: FloatArray,
+    measured: BoolArray,
+    alpha: float,
+    prior_var: float,
+    prior_n: float,
+) -> None:
+    """:func:`update_statistics`, pair by pair (``count``, ``mean``, ``var`` updated in place)."""
+    n_markers, n_cand = cand.shape
+    for m in range(n_markers):
+        if not measured[m]:
+            continue
+        for c in range(n_cand):
+            j = cand[m, c]
+            if j < 0 or not measured[j]:
+                continue
+            d = 0.0
+            for a in range(3):
+                d += (positions[j, a] - positions[m, a]) ** 2
+            d = np.sqrt(d)
+            n_old = count[m, c]
+            v = var[m, c] if np.isfinite(var[m, c]) else 0.0
+            mu = mean[m, c] if np.isfinite(mean[m, c]) else d
+            n = n_old + 1.0
+            w = max(alpha, 1.0 / n)
+            delta = d - mu
+            if n_old > 0.0:  # at most CLIP_SD posterior sds (a first observation is not clipped)
+                limit = CLIP_SD * np.sqrt((n_old * v + prior_n * prior_var) / (n_old + prior_n))
+                delta = min(max(delta, -limit), limit)
+            mean[m, c] = mu + w * delta  # D ← D + a (d - D)
+            var[m, c] = (1.0 - w) * (v + w * delta * delta)  # A² ← (1 - a)(A² + a (d - D)²)
+            count[m, c] = min(n, 1e9)
 
 
 def choose_partners(s: Structure, history: FloatArray, p: StructureParams) -> None:
@@ -176,29 +206,62 @@ def update_shapes(
 ) -> None:
     """Blend this frame's measured neighbourhoods into their reference shapes (weight ``beta``):
     each neighbourhood whose pose was fitted in full (``r``, ``t``: reference → world,
-    ``fitted``) is brought back to its reference frame by that pose, then its measured rows
-    move the reference rows towards them (unknown rows are set)."""
-    rows = np.concatenate([np.arange(s.partners.shape[0])[:, None], s.partners], axis=1)
-    have = (rows >= 0) & measured[np.maximum(rows, 0)]
-    idx = np.flatnonzero(fitted)
-    if idx.size == 0:
-        return
-    cur = np.where(have[idx, :, None], positions[np.maximum(rows[idx], 0)], 0.0)
-    ref = np.where(s.ref_ok[idx, :, None], s.ref[idx], 0.0)
-    # world → reference frame: x_ref = Rᵀ (x - t)
-    aligned = np.einsum("bji,bnj->bni", r[idx], cur - t[idx][:, None, :])
-    # a row off its reference place by far more than its distance varies is a wrong point
-    var = np.concatenate([np.full((idx.size, 1), np.nan), s.link_var()[idx]], axis=1)
-    sd = np.sqrt(np.where(np.isfinite(var), var, 0.0))
-    sd[:, 0] = np.nanmin(np.where(np.isfinite(var[:, 1:]), sd[:, 1:], np.inf), axis=1)
-    gate = SHAPE_GATE_SD * np.maximum(np.where(np.isfinite(sd), sd, 0.0), SHAPE_SD_FLOOR_MM)
-    far = np.linalg.norm(aligned - ref, axis=2) > gate
-    h, k = have[idx], s.ref_ok[idx]
-    h = h & ~(far & k)
-    blended = np.where((h & k)[:, :, None], (1.0 - beta) * ref + beta * aligned, s.ref[idx])
-    blended = np.where((h & ~k)[:, :, None], aligned, blended)
-    s.ref[idx] = blended
-    s.ref_ok[idx] = k | h
+    ``fitted``) is brought back to its reference frame by that pose, ``x_ref = Rᵀ (x - t)``,
+    then its measured rows move the reference rows towards them (unknown rows are set). A row
+    off its place by more than :data:`SHAPE_GATE_SD` sds of its distance to the marker (the
+    marker's own row: its steadiest partner's; at least :data:`SHAPE_SD_FLOOR_MM`) is a wrong
+    point and left out. Compiled: one pass over the neighbourhoods."""
+    _blend_shapes(
+        s.partners, s.link_var(), s.ref, s.ref_ok, r, t, fitted, positions, measured, beta
+    )
+
+
+@njit(cache=True)
+def _blend_shapes(
+    partners: IntArray,
+    link_var: FloatArray,
+    ref: FloatArray,
+    ref_ok: BoolArray,
+    r: FloatArray,
+    t: FloatArray,
+    fitted: BoolArray,
+    positions: FloatArray,
+    measured: BoolArray,
+    beta: float,
+) -> None:
+    """:func:`update_shapes`, neighbourhood by neighbourhood (``ref``, ``ref_ok`` in place)."""
+    n_markers, k = partners.shape
+    aligned = np.empty(3)
+    for m in range(n_markers):
+        if not fitted[m]:
+            continue
+        steadiest = np.inf
+        for j in range(k):
+            if np.isfinite(link_var[m, j]):
+                steadiest = min(steadiest, np.sqrt(link_var[m, j]))
+        for row in range(k + 1):
+            who = m if row == 0 else partners[m, row - 1]
+            if who < 0 or not measured[who]:
+                continue
+            for a in range(3):  # world → reference frame: x_ref = Rᵀ (x - t)
+                aligned[a] = 0.0
+                for b in range(3):
+                    aligned[a] += r[m, b, a] * (positions[who, b] - t[m, b])
+            if ref_ok[m, row]:
+                sd = steadiest if row == 0 else np.sqrt(link_var[m, row - 1])
+                sd = sd if np.isfinite(sd) else 0.0
+                gate = SHAPE_GATE_SD * max(sd, SHAPE_SD_FLOOR_MM)
+                off = 0.0
+                for a in range(3):
+                    off += (aligned[a] - ref[m, row, a]) ** 2
+                if np.sqrt(off) > gate:
+                    continue
+                for a in range(3):
+                    ref[m, row, a] = (1.0 - beta) * ref[m, row, a] + beta * aligned[a]
+            else:
+                for a in range(3):
+                    ref[m, row, a] = aligned[a]
+                ref_ok[m, row] = True
 
 
 def add_marker(s: Structure, m: int, window: FloatArray, subject_of: IntArray) -> None:
