@@ -195,3 +195,29 @@ def test_an_acquired_marker_learns_its_distances_from_the_frames_it_was_followed
     true = np.linalg.norm(body[st.cand[late][seen]] - body[late], axis=1)
     assert np.allclose(st.mean[late][seen], true, atol=0.5)
     assert st.has_body[late]
+
+
+@pytest.mark.parametrize(("other_moves", "acquired"), [(False, True), (True, False)])
+def test_a_point_moving_with_two_people_is_nobodys_yet(other_moves: bool, acquired: bool) -> None:
+    """A point rigid to three markers of subject 0 is its only unplaced marker, unless it
+    keeps its distances to three markers of subject 1 too (a hand resting on another person:
+    both walk together); then it waits."""
+    own = np.array(list(BODY.values()))[:6]
+    other = own + np.array([1000.0, 0.0, 0.0])
+    names = [f"A:{n}" for n in list(BODY)[:6]] + ["A:LE"] + [f"B:{n}" for n in list(BODY)[:6]]
+    subject_of = np.array([0] * 7 + [1] * 6)
+    acq = Acquirer(names, subject_of, AcquireParams(frames=FRAMES))
+    wanted = np.zeros(13, dtype=bool)
+    wanted[6] = True
+    point = np.array(BODY["LE"])
+    history: list[FloatArray] = []
+    out: list[tuple[int, int]] = []
+    for f in range(FRAMES):
+        step = np.array([0.0, 8.0 * f, 0.0])
+        b_step = step if other_moves else np.array([0.0, 0.0, 60.0 * f * f])
+        known = np.vstack([own + step, np.full((1, 3), np.nan), other + b_step])
+        history.append(known)
+        points = np.vstack([own + step, other + b_step, (point + step)[None]])
+        free = np.array([12])
+        out = acq.acquire(points, free, np.stack(history), wanted)
+    assert out == ([(6, 12)] if acquired else [])

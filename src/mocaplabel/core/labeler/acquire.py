@@ -114,12 +114,19 @@ class Acquirer:
         with np.errstate(invalid="ignore"):
             sd = d.std(axis=1)
         rigid = np.isfinite(sd) & (sd <= self.p.rigid_sd_mm)
+        # subjects each point moves with (rigid to three of their markers): a point that moves
+        # with two (a hand resting on another person) is nobody's yet
+        n_subjects = int(self.subject_of.max()) + 1
+        moves_with = np.stack(
+            [(rigid & (self.subject_of == s)).sum(axis=1) >= 3 for s in range(n_subjects)], axis=1
+        )
+        alone = moves_with.sum(axis=1) == 1
         out: list[tuple[int, int]] = []
         taken: set[int] = set()
         for s in np.unique(self.subject_of[unplaced]):  # the few subjects with unplaced markers
             members = self.subject_of == s
             count = (rigid & members).sum(axis=1)
-            tracks = [t for t in range(len(ready)) if count[t] >= 3]
+            tracks = [t for t in range(len(ready)) if moves_with[t, s] and alone[t]]
             wanted = np.flatnonzero(unplaced & members)
             if not tracks or wanted.size == 0:
                 continue
