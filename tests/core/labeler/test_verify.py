@@ -6,7 +6,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mocaplabel.core.labeler.params import VerifyParams
-from mocaplabel.core.labeler.state import Structure
+from mocaplabel.core.labeler.state import Prediction, Structure
 from mocaplabel.core.labeler.verify import compete, contradicted
 from mocaplabel.core.types import FloatArray, IntArray
 
@@ -145,3 +145,62 @@ def test_compete_with_nothing_contradicted_returns_the_assignment() -> None:
     assign = np.array([0, 1, 2, 3, 4])
     out = compete(structure(), TRUE.copy(), assign, np.zeros(5, dtype=bool), None, *no_motion())
     assert out.tolist() == assign.tolist()
+
+
+def _mirror_pair() -> tuple[Structure, FloatArray, FloatArray]:
+    """A (0) and B (1) mirror images of each other through the plane of 2, 3, 4 (z = 1000):
+    swapped, every distance holds. Their bodies put them at their true places, sd 3 mm."""
+    pts = np.array(
+        [
+            [30.0, 40.0, 1060.0],
+            [30.0, 40.0, 940.0],
+            [0.0, 0.0, 1000.0],
+            [120.0, 10.0, 1000.0],
+            [20.0, 130.0, 1000.0],
+        ]
+    )
+    s = Structure.empty(5, 3, 100.0)
+    for m in (0, 1):
+        s.cand[m, :3] = [2, 3, 4]
+        s.partners[m] = [2, 3, 4]
+        s.link[m] = [0, 1, 2]
+        s.mean[m, :3] = np.linalg.norm(pts[2:] - pts[m], axis=1)
+        s.var[m, :3] = 1.0
+        s.n[m, :3] = 100.0
+    s.built = True
+    return s, pts, pts[[1, 0, 2, 3, 4]]
+
+
+def _body_at(where: FloatArray) -> Prediction:
+    ok = np.array([True, True, False, False, False])
+    return Prediction(mu=where.copy(), var=np.where(ok, 9.0, np.inf), ok=ok)
+
+
+def test_a_mirror_swap_keeps_every_distance_but_not_its_pose() -> None:
+    """Two markers swapped through their partners' plane keep every link (distances cannot
+    tell), but each is far from where its body's pose puts it: contradicted."""
+    s, true, swapped = _mirror_pair()
+    assert not contradicted(s, swapped, ALL, P).any()
+    assert contradicted(s, swapped, ALL, P, _body_at(true)).tolist() == [
+        True,
+        True,
+        False,
+        False,
+        False,
+    ]
+    assert not contradicted(s, true, ALL, P, _body_at(true)).any()
+
+
+def test_a_mirror_swap_is_undone_by_the_bodies_against_the_motion() -> None:
+    """Each marker's motion followed the wrong point for a while (its prediction is there):
+    the bodies' poses still give both their own points back; motion only breaks ties."""
+    s, true, swapped = _mirror_pair()
+    points = true
+    assign = np.array([1, 0, 2, 3, 4])  # A holds B's point, B holds A's
+    bad = np.array([True, True, False, False, False])
+    motion_mu = swapped  # the motion of each marker predicts the point it holds
+    motion_var = np.full(5, 4.0)
+    out = compete(
+        s, points, assign, bad, cKDTree(points), motion_mu, motion_var, ALL, _body_at(true)
+    )
+    assert out.tolist() == [0, 1, 2, 3, 4]

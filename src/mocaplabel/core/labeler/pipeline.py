@@ -260,10 +260,11 @@ class Labeler:
     def _verify(self, frame: Frame, tree: cKDTree | None) -> None:
         if not (self.structure.built and self.params.runs("verify")):
             return
-        bad = contradicted(self.structure, frame.positions, frame.measured, self.params.verify)
+        s, body = self.structure, frame.body
+        bad = contradicted(s, frame.positions, frame.measured, self.params.verify, body)
         if bad.any():
             assign = compete(
-                self.structure,
+                s,
                 frame.points,
                 frame.assign,
                 bad,
@@ -271,6 +272,7 @@ class Labeler:
                 frame.motion.mu,
                 frame.motion.var,
                 frame.motion.ok,
+                body,
             )
             if not np.array_equal(assign, frame.assign):
                 frame.set_assignment(assign, frame.cost)

@@ -1,14 +1,16 @@
-"""Each label checked against its neighbourhood's pair distances (Eq. 1-2); contradicted labels
-compete again.
+"""Each label checked against its neighbourhood's pair distances (Eq. 1-2) and its body's pose;
+contradicted labels compete again.
 
 A measured marker whose links to its measured partners (at least two) are mostly off their mean
-distance ``D`` by more than ``link_z`` sds ``A`` and more than ``link_mm`` is contradicted. The
-contradicted markers then compete again for the points they hold and the free points near them
-(within :data:`NEAR_MM`), by how well each point fits their links to the partners that are not
-contradicted (mean ``min(z², Z2_CAP)``): one optimal assignment, each marker taking a point. Two
-markers that traded points get them back; a marker on a ghost beside its own point moves to it;
-a marker whose links merely changed (a joint that had not bent for seconds) keeps its point,
-since no other fits better.
+distance ``D`` by more than ``link_z`` sds ``A`` and more than ``link_mm``, or whose point is that
+far from where its body's pose puts it, is contradicted (distances cannot see a mirror image; a
+pose can). The contradicted markers then compete again for the points they hold and the free
+points near them (within :data:`NEAR_MM`), by how well each point fits their links to the
+partners that are not contradicted (mean ``min(z², Z2_CAP)``), their bodies' poses and, as a
+tie-breaker, their own motion: one optimal assignment, each marker taking a point. Two markers
+that traded points get them back; a marker on a ghost beside its own point moves to it; a marker
+whose links merely changed (a joint that had not bent for seconds) keeps its point, since no
+other fits better.
 """
 
 from __future__ import annotations
@@ -18,13 +20,15 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from mocaplabel.core.labeler.params import VerifyParams
-from mocaplabel.core.labeler.state import BoolArray, Structure
+from mocaplabel.core.labeler.state import BoolArray, Prediction, Structure
 from mocaplabel.core.types import FloatArray, IntArray
 
 #: Free points this close (mm) to a contradicted marker's point compete for it too.
 NEAR_MM = 60.0
-#: A link's squared z counts at most this much in the competition.
+#: A link's squared z counts at most this much in the competition, and so does the body's.
 Z2_CAP = 25.0
+#: The marker's own motion counts at most this much: a tie-breaker.
+MOTION_Z2_CAP = 9.0
 
 
 def _links(s: Structure) -> tuple[IntArray, FloatArray, FloatArray]:
@@ -34,9 +38,16 @@ def _links(s: Structure) -> tuple[IntArray, FloatArray, FloatArray]:
 
 
 def contradicted(
-    s: Structure, positions: FloatArray, measured: BoolArray, p: VerifyParams
+    s: Structure,
+    positions: FloatArray,
+    measured: BoolArray,
+    p: VerifyParams,
+    body: Prediction | None = None,
 ) -> BoolArray:
-    """``(M,)`` measured markers most of whose measured links break the structure."""
+    """``(M,)`` measured markers most of whose measured links break the structure, or whose
+    point is off where their body's pose puts them (``body``) by more than ``link_z`` sds and
+    ``link_mm``: distances cannot see a mirror image (two markers swapped across a limb keep
+    every distance), a pose can."""
     slot, mean, var = _links(s)
     both = (s.partners >= 0) & (s.link >= 0) & measured[:, None] & measured[slot]
     d = np.linalg.norm(positions[slot] - positions[:, None, :], axis=2)
@@ -45,6 +56,11 @@ def contradicted(
         bad = both & (off > p.link_mm) & (off > p.link_z * np.sqrt(var))
     n_links = both.sum(axis=1)
     out: BoolArray = (n_links >= 2) & (2 * bad.sum(axis=1) > n_links)
+    if body is not None:
+        with np.errstate(invalid="ignore"):
+            miss2 = ((positions - body.mu) ** 2).sum(axis=1)
+            far = (miss2 > p.link_mm**2) & (miss2 > 3.0 * p.link_z**2 * body.var)
+        out |= measured & body.ok & far
     return out
 
 
@@ -57,9 +73,13 @@ def compete(
     motion_mu: FloatArray,
     motion_var: FloatArray,
     motion_ok: BoolArray,
+    body: Prediction | None = None,
 ) -> IntArray:
-    """The assignment with the contradicted markers ``bad`` re-assigned by their links and
-    their own motion predictions (``motion_mu`` ``(M, 3)``, per-axis ``motion_var``)."""
+    """The assignment with the contradicted markers ``bad`` re-assigned by their links, their
+    bodies' poses (``body``) and their own motion predictions (``motion_mu`` ``(M, 3)``,
+    per-axis ``motion_var``). The motion counts at most :data:`MOTION_Z2_CAP`: a motion model
+    follows whatever point its marker was given, so it only breaks ties between points the
+    structure finds alike."""
     markers = np.flatnonzero(bad)
     if markers.size == 0:
         return assign
@@ -85,8 +105,15 @@ def compete(
     # its own motion: the squared z of each point from its prediction, capped like a link's
     dm = ((points[cand][None, :, :] - motion_mu[markers][:, None, :]) ** 2).sum(axis=2)
     with np.errstate(invalid="ignore"):
-        zm = np.minimum(dm / (3.0 * motion_var[markers][:, None]), Z2_CAP)
+        zm = np.minimum(dm / (3.0 * motion_var[markers][:, None]), MOTION_Z2_CAP)
     cost = cost + np.where(motion_ok[markers][:, None], zm, 0.0)
+    if body is not None:  # where its body's pose puts it, capped like a link
+        db = ((points[cand][None, :, :] - body.mu[markers][:, None, :]) ** 2).sum(axis=2)
+        with np.errstate(invalid="ignore"):
+            zb = np.minimum(db / (3.0 * body.var[markers][:, None]), Z2_CAP)
+        has = body.ok[markers]
+        cost = cost + np.where(has[:, None], zb, 0.0)
+        n_use = n_use + has
     # a marker with no partner to judge by keeps its point
     own = cand[None, :] == held[:, None]
     cost = np.where((n_use == 0)[:, None], np.where(own, 0.0, Z2_CAP), cost)
