@@ -281,3 +281,15 @@ def test_accuracy_meter_counts_real_points_and_ghosts() -> None:
     assert meter.correct == meter.real == real.size and meter.accuracy == 1.0
     assert meter.latency(0.5) == pytest.approx(0.02)
     assert frame.points.shape[0] == truth.size
+
+
+async def test_a_lossless_replay_that_does_not_subscribe_counts_every_frame_labeled() -> None:
+    """Without a subscription the replay cannot see the labeled frames: its report reads the
+    session's stats once the lossless queue has been labeled to its end, so frames sent
+    faster than they are labeled are all counted."""
+    scene = small_scene()
+    plan = plan_from_scene(scene, "nosub", mode="lossless", train_frames=TRAIN)
+    async with running() as server:
+        report = await run_replay(plan, _url(server.ws_port), speed=100.0)
+    assert report.frames_sent == len(plan.frames)
+    assert report.frames_labeled == report.frames_sent

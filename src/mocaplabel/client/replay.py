@@ -31,7 +31,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -55,6 +55,8 @@ CLEAN_START_FRAMES = 50
 FAST_WINDOW = 16
 #: After the last frame, how long a checking replay waits for the rest of the labeled frames.
 SETTLE_SECONDS = 5.0
+#: How often (s) the final stats are asked for while a lossless queue is still being labeled.
+STATS_POLL_SECONDS = 0.05
 
 
 def session_name(text: str, prefix: str = "") -> str:
@@ -546,7 +548,7 @@ async def run_replay(
             await asyncio.gather(consumer, return_exceptions=True)
         report_status(force=True)
         try:
-            stats = await client.stats(plan.session)
+            stats = await _drained_stats(client, plan.session, stop)
         except ClientError as exc:
             log.info("no stats for %s: %s", plan.session, exc)
             stats = {}
@@ -592,6 +594,32 @@ async def _sleep_or_stop(delay: float, stop: asyncio.Event) -> None:
         return
     with contextlib.suppress(TimeoutError):
         await asyncio.wait_for(stop.wait(), delay)
+
+
+async def _drained_stats(client: AsyncClient, session: str, stop: asyncio.Event) -> dict[str, Any]:
+    """The session's stats once every frame it took in is accounted for (labeled, skipped,
+    dropped or failed: a lossless queue is labeled to its end), or once none more was for
+    :data:`SETTLE_SECONDS`."""
+    last, idle = -1, 0.0
+    while True:
+        stats = await client.stats(session)
+        done = sum(
+            int(stats.get(f"frames_{k}", 0)) for k in ("labeled", "skipped", "dropped", "failed")
+        )
+        if done >= int(stats.get("frames_in", 0)) or stop.is_set():
+            return stats
+        if done == last:
+            idle += STATS_POLL_SECONDS
+            if idle >= SETTLE_SECONDS:
+                log.warning(
+                    "%d frames taken in by %s were never labeled",
+                    int(stats["frames_in"]) - done,
+                    session,
+                )
+                return stats
+        else:
+            last, idle = done, 0.0
+        await asyncio.sleep(STATS_POLL_SECONDS)
 
 
 async def _settle(
