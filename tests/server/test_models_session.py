@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from mocaplabel.eval.run import models_from_truth
 from mocaplabel.protocol.limits import ErrorCode
@@ -26,10 +27,12 @@ def model_texts(scene: Scene) -> tuple[str, ...]:
     return tuple(json.dumps(m.to_dict()) for m in models_from_truth(scene))
 
 
-async def test_session_from_models_labels_like_the_core_offline(scene: Scene) -> None:
-    """Open with models only; every lossless labeled frame equals the core's model start."""
+@pytest.mark.parametrize("name", ["online", "online-v2"])
+async def test_session_from_models_labels_like_the_core_offline(scene: Scene, name: str) -> None:
+    """Open with models only; every lossless labeled frame equals the core's model start,
+    for both online labelers."""
     texts = model_texts(scene)
-    msg = Open("from-models", scene.rate, mode="lossless", models=texts)
+    msg = Open("from-models", scene.rate, mode="lossless", models=texts, labeler=name)
     frames = range(1, 41)
     async with running() as server, client(server) as ctl:
         await ctl.send(msg)
@@ -40,7 +43,7 @@ async def test_session_from_models_labels_like_the_core_offline(scene: Scene) ->
         for t in frames:
             await ctl.send(frame_msg(scene, "from-models", t))
         got = [await ctl.expect(LabeledFrame) for _ in frames]
-    spec = WorkerSpec("x", "online", (), np.zeros((0, 3), np.float32), scene.rate, models=texts)
+    spec = WorkerSpec("x", name, (), np.zeros((0, 3), np.float32), scene.rate, models=texts)
     labeler = build_labeler(spec)
     correct = total = 0
     for frame, t in zip(got, frames, strict=True):

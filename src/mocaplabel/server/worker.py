@@ -98,11 +98,13 @@ def _start_from_models(labeler: Any, spec: WorkerSpec) -> Any:
     import json
 
     from mocaplabel.core.model import SubjectModel
-    from mocaplabel.core.online import OnlineLabeler
     from mocaplabel.errors import InputError
 
-    if not isinstance(labeler, OnlineLabeler):
-        raise InputError(f"labeler {spec.labeler!r} cannot start from subject models; use 'online'")
+    if not hasattr(labeler, "start_models"):
+        raise InputError(
+            f"labeler {spec.labeler!r} cannot start from subject models; use 'online' or "
+            "'online-v2'"
+        )
     models: list[SubjectModel] = []
     for k, text in enumerate(spec.models):
         try:
@@ -200,12 +202,13 @@ def _identifier_for(labeler: Any, identify: Any) -> Any:
 
 
 def _online_of(labeler: Any) -> Any:
-    """The :class:`OnlineLabeler` inside ``labeler`` (itself, or a model-start wrapper's)."""
-    from mocaplabel.core.online import ModelStartLabeler, OnlineLabeler
+    """The online labeler inside ``labeler`` (itself, or a model-start wrapper's): one that
+    identifies subjects and can do it in another process (``use_identifier``); else None."""
+    from mocaplabel.core.online import ModelStartLabeler
 
     if isinstance(labeler, ModelStartLabeler):
         return labeler.online
-    return labeler if isinstance(labeler, OnlineLabeler) else None
+    return labeler if hasattr(labeler, "use_identifier") else None
 
 
 def _serve(
@@ -216,6 +219,7 @@ def _serve(
 ) -> None:
     """Label frames from the pipe until ``stop`` or the pipe closes (``identifier``: the
     labeler's identification process, given to the labeler built again on ``reset``)."""
+    from mocaplabel.core.labeler import Labeler
     from mocaplabel.core.online import OnlineLabeler
     from mocaplabel.core.tracks import UnlabeledTracker
 
@@ -247,7 +251,7 @@ def _serve(
         try:
             pts = np.asarray(points, dtype=np.float64) * scale
             start = time.perf_counter()
-            if elapsed > 1 and isinstance(labeler, OnlineLabeler):
+            if elapsed > 1 and isinstance(labeler, (OnlineLabeler, Labeler)):
                 result = labeler.label(pts, elapsed=elapsed)  # frames were skipped
             else:
                 result = labeler.label(pts)
