@@ -25,9 +25,9 @@ import numpy.typing as npt
 from scipy.optimize import linear_sum_assignment
 
 from mocaplabel.core.model import ModelParams, SubjectModel, fit_subject_model
-from mocaplabel.core.online import OnlineLabeler, OnlineParams, train_bodies
+from mocaplabel.core.online import OnlineLabeler, OnlineParams
 from mocaplabel.core.registry import make_labeler
-from mocaplabel.core.structure import ClusterParams, pair_distance_stats
+from mocaplabel.core.structure import ClusterParams, pair_distance_stats, train_bodies
 from mocaplabel.core.types import FLAG_MEASURED, FLAG_RECOVERED, Labeler
 from mocaplabel.errors import ConfigError, FileFormatError, InputError
 from mocaplabel.io import Recording, read, write_c3d
@@ -552,7 +552,7 @@ def train_structure(
     Only labeled (``Subject:Marker``) channels count; ``subject`` keeps one subject prefix.
     ``frames`` is a ``(start, stop)`` range like a slice (``None`` = open end); the default is
     the first :data:`TRAIN_FRAMES` frames, the paper's training window. Clustering as the online
-    labeler trains (:func:`mocaplabel.core.online.train_bodies`), with ``params``.
+    labeler trains (:func:`mocaplabel.core.structure.train_bodies`), with ``params``.
     """
     params = params or ClusterParams()
     rec, names = _labeled_subjects(path, subject)

@@ -17,8 +17,12 @@ from mocaplabel.core.model import (
     fit_subject_model,
     instance_name,
 )
-from mocaplabel.core.online import train_bodies
-from mocaplabel.core.structure import ClusterParams, pair_distance_stats, pair_distances
+from mocaplabel.core.structure import (
+    ClusterParams,
+    pair_distance_stats,
+    pair_distances,
+    train_bodies,
+)
 from mocaplabel.errors import InputError, ModelError, TrainingError
 from mocaplabel.sim.synthetic import synthetic_subject
 

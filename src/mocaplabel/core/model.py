@@ -2,7 +2,7 @@
 
 A :class:`SubjectModel` is the counterpart of a Vicon VSK, a Qualisys AIM model or an OptiTrack
 asset. It holds the subject's marker names, its rigid bodies (the same clustering as the online
-labeler's, :func:`mocaplabel.core.online.train_bodies`), the pair statistics ``D`` (Eq. 1) and
+labeler's, :func:`mocaplabel.core.structure.train_bodies`), the pair statistics ``D`` (Eq. 1) and
 ``A`` (Eq. 2) of every marker pair within the subject, each marker's process noise for the
 motion model (Eq. 3), a template pose, and per-body template shapes that keep the body's
 handedness (distance matrices alone cannot tell a body from its mirror image).
@@ -24,8 +24,12 @@ import numpy as np
 import numpy.typing as npt
 
 from mocaplabel.core.motion import learn_process_noise
-from mocaplabel.core.online import train_bodies
-from mocaplabel.core.structure import ClusterParams, pair_distances, pair_stats_from_distances
+from mocaplabel.core.structure import (
+    ClusterParams,
+    pair_distances,
+    pair_stats_from_distances,
+    train_bodies,
+)
 from mocaplabel.errors import InputError, ModelError
 
 FloatArray = npt.NDArray[np.float64]
@@ -490,7 +494,7 @@ def fit_subject_model(
 
     ``positions`` is ``(T, M, 3)`` mm with NaN gaps (typically a whole recording, motion and
     all); ``markers`` the ``M`` names; ``rate`` Hz. Bodies come from
-    :func:`~mocaplabel.core.online.train_bodies` with ``params.cluster`` (the online labeler's
+    :func:`~mocaplabel.core.structure.train_bodies` with ``params.cluster`` (the online labeler's
     clustering), ``D``/``A`` from :func:`~mocaplabel.core.structure.pair_distance_stats`, the
     process noise from :func:`~mocaplabel.core.motion.learn_process_noise`. ``frames`` records
     which frames of ``source`` these were (default ``(0, T)``). Raises :class:`InputError` on bad

@@ -41,7 +41,7 @@ from mocaplabel.core.structure import (
     TrainingReport,
     cluster_rigid_bodies,
     pair_distance_stats,
-    pair_stats_from_distances,
+    train_bodies,
     validate_bodies,
 )
 from mocaplabel.core.types import (
@@ -52,7 +52,7 @@ from mocaplabel.core.types import (
 )
 from mocaplabel.errors import ConfigError, InputError, LabelingError, MocapLabelError
 
-if TYPE_CHECKING:  # model.py builds on train_bodies below: imported where used, not here
+if TYPE_CHECKING:  # identify.py and model.py build on this module's types: imported where used
     from mocaplabel.core.identify import IdentifyParams
     from mocaplabel.core.model import SubjectModel
 
@@ -2027,42 +2027,6 @@ class OnlineLabeler:
         confidence = np.where(measured, np.clip(fit.marker_score, 0.0, 1.0), rec_conf)
         estimates = np.where(recovered[:, None], positions, np.nan)
         return FrameResult.from_assignment(pts, assign, estimates, confidence)
-
-
-def train_bodies(
-    window: FloatArray,
-    subject_of: IntArray,
-    params: ClusterParams | None = None,
-    *,
-    min_frames: int = 3,
-    distances: FloatArray | None = None,
-) -> tuple[list[IntArray], IntArray]:
-    """Rigid bodies of every subject from labeled frames that may have gaps (Eq. 1-2, clustering).
-
-    ``window`` is ``(T, M, 3)``, ``subject_of`` ``(M,)`` the subject index of each marker.
-    Markers seen in fewer than ``min_frames`` frames are left out and returned as untracked.
-    ``distances``: the window's ``(T, M, M)`` pair distances if the caller has them already
-    (:func:`~mocaplabel.core.structure.pair_distances`). Returns the bodies (global marker
-    indices) and the untracked marker indices.
-    """
-    params = params or ClusterParams()
-    bodies: list[IntArray] = []
-    untracked: list[IntArray] = []
-    seen = np.all(np.isfinite(window), axis=2)
-    for s in np.unique(subject_of):
-        idx = np.flatnonzero(subject_of == s)
-        known = idx[seen[:, idx].sum(axis=0) >= min_frames]
-        untracked.append(np.setdiff1d(idx, known))
-        if known.size == 0:
-            continue
-        if distances is None:
-            mean, sd, count = pair_distance_stats(window[:, known])
-        else:
-            mean, sd, count = pair_stats_from_distances(distances[:, known][:, :, known])
-        for body in cluster_rigid_bodies(sd, count, params, mean):
-            bodies.append(known[body])
-    missing = np.concatenate(untracked) if untracked else np.zeros(0, dtype=np.intp)
-    return bodies, missing.astype(np.intp)
 
 
 def displacement_labeler(*, without: Sequence[str] = ()) -> OnlineLabeler:

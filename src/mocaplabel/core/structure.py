@@ -263,3 +263,39 @@ class SlidingPairStats:
             shift = self._sum / self._count
             var = np.maximum(self._sumsq / self._count - shift**2, 0.0)
         return self._ref + shift, np.sqrt(var), self._count.copy()
+
+
+def train_bodies(
+    window: FloatArray,
+    subject_of: IntArray,
+    params: ClusterParams | None = None,
+    *,
+    min_frames: int = 3,
+    distances: FloatArray | None = None,
+) -> tuple[list[IntArray], IntArray]:
+    """Rigid bodies of every subject from labeled frames that may have gaps (Eq. 1-2, clustering).
+
+    ``window`` is ``(T, M, 3)``, ``subject_of`` ``(M,)`` the subject index of each marker.
+    Markers seen in fewer than ``min_frames`` frames are left out and returned as untracked.
+    ``distances``: the window's ``(T, M, M)`` pair distances if the caller has them already
+    (:func:`~mocaplabel.core.structure.pair_distances`). Returns the bodies (global marker
+    indices) and the untracked marker indices.
+    """
+    params = params or ClusterParams()
+    bodies: list[IntArray] = []
+    untracked: list[IntArray] = []
+    seen = np.all(np.isfinite(window), axis=2)
+    for s in np.unique(subject_of):
+        idx = np.flatnonzero(subject_of == s)
+        known = idx[seen[:, idx].sum(axis=0) >= min_frames]
+        untracked.append(np.setdiff1d(idx, known))
+        if known.size == 0:
+            continue
+        if distances is None:
+            mean, sd, count = pair_distance_stats(window[:, known])
+        else:
+            mean, sd, count = pair_stats_from_distances(distances[:, known][:, :, known])
+        for body in cluster_rigid_bodies(sd, count, params, mean):
+            bodies.append(known[body])
+    missing = np.concatenate(untracked) if untracked else np.zeros(0, dtype=np.intp)
+    return bodies, missing.astype(np.intp)
