@@ -23,6 +23,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
 from mocaplabel import __version__
+from mocaplabel.argtypes import fraction as _fraction
+from mocaplabel.argtypes import frame_range as _frame_range
+from mocaplabel.argtypes import nonneg_float as _nonneg_float
+from mocaplabel.argtypes import positive_int as _positive_int
 from mocaplabel.errors import ConfigError, MocapLabelError
 
 if TYPE_CHECKING:
@@ -67,33 +71,6 @@ class _Parser(argparse.ArgumentParser):
         if message:
             sys.stderr.write(message)
         raise _Exit(status)
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def _nonneg_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
-    if not value >= 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return value
-
-
-def _fraction(text: str) -> float:
-    value = _nonneg_float(text)
-    if value >= 1:
-        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1), got {text!r}")
-    return value
 
 
 def _rates(text: str) -> list[float]:
@@ -552,20 +529,6 @@ def _label_with_models(args: argparse.Namespace) -> int:
 
 
 # --- train ---------------------------------------------------------------------------------
-def _frame_range(text: str) -> tuple[int | None, int | None]:
-    start, sep, stop = text.partition(":")
-    try:
-        a = int(start) if start.strip() else None
-        b = int(stop) if stop.strip() else None
-    except ValueError:
-        a = b = -1
-    if not sep or (a is not None and a < 0) or (b is not None and b < 1):
-        raise argparse.ArgumentTypeError(f"expected a frame range A:B such as 0:50, got {text!r}")
-    if a is not None and b is not None and b <= a:
-        raise argparse.ArgumentTypeError(f"the frame range {text!r} is empty (B must exceed A)")
-    return a, b
-
-
 def _size(text: str) -> int:
     value = _positive_int(text)
     if not 2 <= value <= 8:

@@ -8,9 +8,10 @@ import contextlib
 import signal
 import sys
 from collections.abc import Awaitable, Callable, Iterator
-from typing import Any, TypeVar
+from typing import TypeVar
 from urllib.parse import urlsplit
 
+from mocaplabel.argtypes import fraction, frame_range, nonneg_float, positive_float, positive_int
 from mocaplabel.errors import ConfigError
 
 from .session import DEFAULT_UDP_PORT, DEFAULT_WS_URL
@@ -19,22 +20,6 @@ REPLAY_HELP = "stream a C3D, TRC or stream file to a server (labels stripped); -
 RECORD_HELP = "write a session's labeled frames to a C3D or stream file"
 WS_PORT = 7601
 T = TypeVar("T")
-
-
-def _cli_types() -> Any:
-    from mocaplabel import cli
-
-    return cli
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
 
 
 def targets(to: str, ws: str | None) -> tuple[str, str | None]:
@@ -58,7 +43,6 @@ def targets(to: str, ws: str | None) -> tuple[str, str | None]:
 
 
 def configure_replay(p: argparse.ArgumentParser) -> None:
-    cli = _cli_types()
     p.description = (
         f"{REPLAY_HELP}. Paced at the recording's rate (x --speed), or --fast: lossless, as fast "
         "as the server labels. The session opens from the file's own labeled first frame "
@@ -92,10 +76,10 @@ def configure_replay(p: argparse.ArgumentParser) -> None:
         metavar="M.json",
         help="open from subject model files instead (repeatable)",
     )
-    p.add_argument("--count", type=cli._positive_int, default=1, metavar="N",
+    p.add_argument("--count", type=positive_int, default=1, metavar="N",
                    help="people per --model (default: 1)")  # fmt: skip
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--speed", type=_positive_float, default=1.0, metavar="X",
+    pace.add_argument("--speed", type=positive_float, default=1.0, metavar="X",
                       help="play X times the recording's rate (default: 1)")  # fmt: skip
     pace.add_argument("--fast", action="store_true",
                       help="lossless mode, as fast as the server labels")  # fmt: skip
@@ -103,18 +87,18 @@ def configure_replay(p: argparse.ArgumentParser) -> None:
                    help="lossless session (label every frame) at the recording's pace")  # fmt: skip
     p.add_argument("--loop", action="store_true",
                    help="start again at the end, until Ctrl-C (tracking is reset)")  # fmt: skip
-    p.add_argument("--frames", type=cli._frame_range, metavar="A:B",
+    p.add_argument("--frames", type=frame_range, metavar="A:B",
                    help="replay only frames A..B-1 of a C3D/TRC file")  # fmt: skip
-    p.add_argument("--noise", type=cli._nonneg_float, default=0.0, metavar="MM",
+    p.add_argument("--noise", type=nonneg_float, default=0.0, metavar="MM",
                    help="add Gaussian jitter, mm sd per axis (default: 0)")  # fmt: skip
-    p.add_argument("--occlude", type=cli._fraction, default=0.0, metavar="FRACTION",
+    p.add_argument("--occlude", type=fraction, default=0.0, metavar="FRACTION",
                    help="hide this fraction of marker samples in bursts (default: 0)")  # fmt: skip
-    p.add_argument("--ghosts", type=cli._nonneg_float, default=0.0, metavar="RATE",
+    p.add_argument("--ghosts", type=nonneg_float, default=0.0, metavar="RATE",
                    help="mean ghost points added per frame (default: 0)")  # fmt: skip
-    p.add_argument("--downsample", type=cli._positive_int, default=1, metavar="K",
+    p.add_argument("--downsample", type=positive_int, default=1, metavar="K",
                    help="keep every K-th frame (default: 1)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="seed of the shuffling and degradations")
-    p.add_argument("--train-frames", type=cli._positive_int, default=50, metavar="N",
+    p.add_argument("--train-frames", type=positive_int, default=50, metavar="N",
                    help="the labeler's training window (default: 50)")  # fmt: skip
     p.add_argument("--labeler", default="online", metavar="NAME",
                    help="labeling algorithm on the server (default: online)")  # fmt: skip
@@ -224,7 +208,6 @@ def run_replay_command(args: argparse.Namespace) -> int:
 
 
 def configure_record(p: argparse.ArgumentParser) -> None:
-    cli = _cli_types()
     p.description = (
         f"{RECORD_HELP}: C3D with one channel per marker (residual > 0 measured, 0 recovered, "
         "-1 missing) and *ID channels for unlabeled points, or a stream file of labeled_frame "
@@ -236,9 +219,9 @@ def configure_record(p: argparse.ArgumentParser) -> None:
     p.add_argument("--server", default=DEFAULT_WS_URL, metavar="URL",
                    help=f"the server's WebSocket (default: {DEFAULT_WS_URL})")  # fmt: skip
     until = p.add_mutually_exclusive_group()
-    until.add_argument("--frames", type=cli._positive_int, metavar="N",
+    until.add_argument("--frames", type=positive_int, metavar="N",
                        help="stop after N labeled frames")  # fmt: skip
-    until.add_argument("--duration", type=_positive_float, metavar="S",
+    until.add_argument("--duration", type=positive_float, metavar="S",
                        help="stop after S seconds")  # fmt: skip
 
 
