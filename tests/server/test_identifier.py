@@ -26,8 +26,8 @@ from mocaplabel.protocol.messages import (
     Subscribe,
     Subscribed,
 )
+from mocaplabel.server.children import WorkerError
 from mocaplabel.server.identifier import ProcessIdentifier
-from mocaplabel.server.worker import WorkerError
 from mocaplabel.sim.presets import synthetic_scene
 from mocaplabel.sim.scene import Scene
 from tests.server.conftest import client, frame_msg, make_config, running

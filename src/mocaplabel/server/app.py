@@ -74,13 +74,13 @@ from mocaplabel.protocol.messages import (
     Subscribed,
     Unsubscribe,
 )
+from mocaplabel.server.children import WorkerError
 from mocaplabel.server.config import ServerConfig
 from mocaplabel.server.fanout import Payload, Subscriber, encode_for, publish
 from mocaplabel.server.logs import RateLimitedLog
 from mocaplabel.server.osc_out import OscPublisher
 from mocaplabel.server.recorder import IngestRecorder, ingest_path
 from mocaplabel.server.session import Session, SessionClosed, now_us, subject_infos
-from mocaplabel.server.worker import WorkerError
 
 log = logging.getLogger("mocaplabel.server")
 

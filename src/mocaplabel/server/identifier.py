@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import TYPE_CHECKING, Any
 
-from mocaplabel.server.worker import START_METHOD, WorkerError
+from mocaplabel.server.children import START_METHOD, WorkerError
 
 if TYPE_CHECKING:
     from mocaplabel.core.background import IdentifyJob
@@ -171,7 +171,7 @@ class IdentifyProcess:
 class ProcessIdentifier:
     """The labeler's end of an identification process: an
     :class:`~mocaplabel.core.background.Identifier` (use as a context manager, or
-    :meth:`close`). :meth:`poll` raises :class:`~mocaplabel.server.worker.WorkerError` when a
+    :meth:`close`). :meth:`poll` raises :class:`~mocaplabel.server.children.WorkerError` when a
     job failed or the process is gone."""
 
     def __init__(self, handles: IdentifierHandles, *, owner: IdentifyProcess | None = None) -> None:

@@ -33,9 +33,10 @@ from mocaplabel.protocol.messages import (
     SubjectInfo,
     split_label,
 )
+from mocaplabel.server.children import WorkerError
 from mocaplabel.server.fanout import Subscriber
 from mocaplabel.server.recorder import IngestRecorder
-from mocaplabel.server.worker import WorkerError, WorkerHandle, WorkerSpec
+from mocaplabel.server.worker import WorkerHandle, WorkerSpec
 
 log = logging.getLogger("mocaplabel.server.session")
 

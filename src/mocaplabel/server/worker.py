@@ -37,19 +37,14 @@ import numpy.typing as npt
 
 from mocaplabel.errors import MocapLabelError
 from mocaplabel.protocol.messages import FLAG_MEASURED, FLAG_RECOVERED
+from mocaplabel.server.children import START_METHOD, WorkerError
 
 log = logging.getLogger("mocaplabel.server.worker")
 
-#: The start method, stated explicitly (design: no fork of an asyncio process).
-START_METHOD = "spawn"
 #: How long a labeling worker waits for its identification process to start.
 IDENTIFY_START_TIMEOUT_S = 60.0
 #: Millimetres per session unit.
 UNIT_SCALE = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
-
-
-class WorkerError(MocapLabelError):
-    """A labeling worker could not start, or stopped unexpectedly."""
 
 
 @dataclass(frozen=True, eq=False)
