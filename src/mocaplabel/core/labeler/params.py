@@ -120,10 +120,11 @@ class AssignParams:
 
 @dataclass(frozen=True)
 class VerifyParams:
-    """Each label against its neighbourhood's pair distances (Eq. 1-2).
+    """Each label against its neighbourhood's pair distances (Eq. 1-2) and its body's pose.
 
-    A label is released when most of its measured links (at least two) are off their mean
-    distance by more than ``link_z`` sds and more than ``link_mm`` (> 0 each).
+    A label is contradicted, and competes again, when most of its measured links (at least two)
+    are off their mean distance by more than ``link_z`` sds and more than ``link_mm`` (> 0
+    each), or when its point is as far off where its body's pose puts it (per-axis sds).
     """
 
     link_z: float = 3.0
