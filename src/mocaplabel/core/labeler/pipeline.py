@@ -12,7 +12,8 @@ recover → update.
    body overrules a motion model that followed the wrong point) and leaves ghosts that fit no
    body unlabeled.
 6. **verify** (:mod:`.verify`): markers whose labels break most of their neighbourhoods'
-   distances compete again for the points they hold and the free points near them.
+   distances, or their bodies' poses, compete again for the points they hold and the free
+   points near them.
 7. **acquire** (:mod:`.acquire`): a marker never placed takes a point nobody explains that
    moves with its subject's body.
 8. **recover** (:mod:`.recover`): hidden markers placed by their neighbourhoods' poses.
@@ -20,9 +21,8 @@ recover → update.
 
 Started from a labeled first frame, the neighbourhoods come from that frame's shape, each pair
 held rigid by the prior on its variance until motion shows otherwise; they are refined from
-then on. Started
-from subject models, the neighbourhoods and shapes come from the models and every subject is
-found by identification.
+then on. Started from subject models, the neighbourhoods and shapes come from the models and
+every subject is found by identification.
 """
 
 from __future__ import annotations
