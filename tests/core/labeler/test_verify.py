@@ -24,14 +24,14 @@ P = VerifyParams()
 ALL = np.ones(5, dtype=bool)
 
 
-def structure() -> Structure:
+def structure(true: FloatArray = TRUE) -> Structure:
     """A and B each linked to 2, 3, 4 at their true distances (sd 1 mm, 100 frames)."""
     s = Structure.empty(5, 3, 100.0)
     for m in (0, 1):
         s.cand[m, :3] = [2, 3, 4]
         s.partners[m] = [2, 3, 4]
         s.link[m] = [0, 1, 2]
-        s.mean[m, :3] = np.linalg.norm(TRUE[2:] - TRUE[m], axis=1)
+        s.mean[m, :3] = np.linalg.norm(true[2:] - true[m], axis=1)
         s.var[m, :3] = 1.0
         s.n[m, :3] = 100.0
     s.built = True
@@ -159,15 +159,7 @@ def _mirror_pair() -> tuple[Structure, FloatArray, FloatArray]:
             [20.0, 130.0, 1000.0],
         ]
     )
-    s = Structure.empty(5, 3, 100.0)
-    for m in (0, 1):
-        s.cand[m, :3] = [2, 3, 4]
-        s.partners[m] = [2, 3, 4]
-        s.link[m] = [0, 1, 2]
-        s.mean[m, :3] = np.linalg.norm(pts[2:] - pts[m], axis=1)
-        s.var[m, :3] = 1.0
-        s.n[m, :3] = 100.0
-    s.built = True
+    s = structure(pts)
     return s, pts, pts[[1, 0, 2, 3, 4]]
 
 
