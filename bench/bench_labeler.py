@@ -6,7 +6,10 @@ and 10 people at 120 Hz, the preset's degradation: 0.5 mm noise, 3 % occlusion, 
 frame), each labeler started from the scene's labeled first frame, every ``label()`` call timed
 with :func:`time.perf_counter` on one thread (a child process whose BLAS/OpenMP pools are
 limited to one thread before numpy loads, as in ``bench_online``). Every call counts for
-``online-v2`` and the baseline, the refits of its subject models included; ``online`` is timed
+``online-v2`` and the baseline, the fits of its subject models and its identification searches
+included; ``online-v2 bg`` runs those two in a process of its own, as the realtime server does
+(:class:`mocaplabel.server.identifier.ProcessIdentifier`, on the other core), with the frames
+paced at the capture rate; ``online`` is timed
 after its bootstrap (closest-point tracking of its first frames, then training), as in
 ``bench_online``. Reported: median, p99 and max per call, the median over the baseline's, and the
 accuracy over all frames.
@@ -31,7 +34,11 @@ from bench.bench_online import THREAD_VARS, _one_thread, _table
 SUBJECTS = (1, 5, 10)
 N_FRAMES = 1200
 RATE = 120.0
-LABELERS = ("online-v2", "online", "closest-point")
+#: ``online-v2 bg``: identification searches and model fits in a process of their own (as the
+#: realtime server runs them), the frames paced at the capture rate so that results come back
+#: after as many frames as they would live
+LABELERS = ("online-v2", "online-v2 bg", "online", "closest-point")
+BACKGROUND = " bg"
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "mocap"
 CHILD_TIMEOUT_S = 1800
 #: issue 24's targets for 10 people (ms): median, p99, max; and 1 person's p99
@@ -45,17 +52,31 @@ def _time_run(scene: Any, name: str) -> dict[str, Any]:
 
     from mocaplabel.core.registry import make_labeler
     from mocaplabel.eval.metrics import labeler_body_scale, score
+    from mocaplabel.server.identifier import ProcessIdentifier
 
-    labeler = make_labeler(name)
+    paced = name.endswith(BACKGROUND)
+    labeler = make_labeler(name.removesuffix(BACKGROUND))
+    identifier = ProcessIdentifier.start() if paced else None
+    if identifier is not None:
+        labeler.use_identifier(identifier)  # type: ignore[attr-defined]
     labeler.start(scene.labels, scene.first_frame(), scene.rate)
     clock = time.perf_counter
     results, times, tracking = [], [], []
-    for t in range(1, scene.n_frames):
-        points = scene.frame(t).copy()
-        tracking.append(bool(getattr(labeler, "trained", True)))
-        t0 = clock()
-        results.append(labeler.label(points))
-        times.append((clock() - t0) * 1e3)
+    try:
+        begin = clock()
+        for t in range(1, scene.n_frames):
+            if paced:  # the frame arrives at its capture time
+                wait = begin + (t - 1) / scene.rate - clock()
+                if wait > 0:
+                    time.sleep(wait)
+            points = scene.frame(t).copy()
+            tracking.append(bool(getattr(labeler, "trained", True)))
+            t0 = clock()
+            results.append(labeler.label(points))
+            times.append((clock() - t0) * 1e3)
+    finally:
+        if identifier is not None:
+            identifier.close()
     ms = np.asarray(times)[np.asarray(tracking)]
     metrics = score(
         scene,

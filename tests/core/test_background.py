@@ -7,7 +7,7 @@ import logging
 import numpy as np
 import pytest
 
-from mocaplabel.core.background import IdentifyJob, LaggedIdentifier, follow_points
+from mocaplabel.core.background import FitJob, Fitted, IdentifyJob, LaggedIdentifier, follow_points
 from mocaplabel.core.identify import Identification, IdentifyParams
 from mocaplabel.core.model import SubjectModel
 from mocaplabel.core.online import OnlineLabeler, OnlineParams
@@ -170,6 +170,12 @@ class FailingIdentifier:
         self.sent += 1
 
     def poll(self) -> tuple[int, Identification] | None:
+        raise MocapLabelError("worker gone")
+
+    def fit(self, job: FitJob) -> None:
+        pass
+
+    def fitted(self) -> Fitted | None:
         raise MocapLabelError("worker gone")
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mocaplabel.core.background import IdentifyJob
+from mocaplabel.core.background import FitJob, Fitted, IdentifyJob
 from mocaplabel.core.identify import Identification
 from mocaplabel.core.model import SubjectModel
 from mocaplabel.core.online import OnlineLabeler
@@ -125,6 +125,38 @@ def test_a_failing_job_is_reported_and_the_worker_goes_on(three: Scene) -> None:
                 time.sleep(0.005)
         ident.submit(job_for(models, pts, 6))
         assert wait_result(ident)[0] == 6
+
+
+def wait_fitted(ident: ProcessIdentifier) -> Fitted:
+    deadline = time.monotonic() + WAIT_S
+    while time.monotonic() < deadline:
+        back = ident.fitted()
+        if back is not None:
+            return back
+        time.sleep(0.005)
+    raise AssertionError("no fit within the deadline")
+
+
+def test_a_model_fitted_in_the_worker_is_the_one_fitted_here(three: Scene) -> None:
+    """A FitJob comes back as the model it gives in process, beside an identification job
+    whose result still reaches poll(); a fit that cannot be made comes back with its reason."""
+    models = tuple(models_from_truth(three))
+    cols = [i for i, x in enumerate(three.labels) if x.startswith(models[0].name + ":")]
+    window = three.truth[:120, cols]
+    job = FitJob(7, 0, window, tuple(models[0].markers), models[0].name, three.rate)
+    with ProcessIdentifier.start() as ident:
+        ident.submit(job_for(models, three.frame(3), 8))
+        ident.fit(job)
+        got = wait_fitted(ident)
+        assert wait_result(ident)[0] == 8
+        assert (got.tag, got.subject, got.reason) == (7, 0, "")
+        assert got.model is not None
+        here = job.run().model
+        assert here is not None
+        np.testing.assert_allclose(got.model.mean, here.mean, rtol=1e-9)
+        ident.fit(FitJob(9, 1, window[:2], tuple(models[0].markers), "X", three.rate))
+        bad = wait_fitted(ident)
+        assert bad.model is None and "at least 3 frames" in bad.reason
 
 
 def test_a_dead_worker_is_reported_and_a_closed_one_refuses_jobs(three: Scene) -> None:

@@ -1,5 +1,9 @@
 """Identification off the labeling path: jobs, the identifier interface, and catching up.
 
+Two kinds of job leave the labeling path: identification searches (:class:`IdentifyJob`) and
+the fits of the subject models they search with (:class:`FitJob`, tens of milliseconds per
+subject, as long as several frames at 120 Hz).
+
 Identification from nothing costs tens of milliseconds per subject, several frames of a
 120 Hz budget. :class:`~mocaplabel.core.online.OnlineLabeler` given an :class:`Identifier`
 does not wait for it: it hands an :class:`IdentifyJob` (the frame's points, what to look for)
@@ -72,6 +76,42 @@ def run_job(models: Sequence[SubjectModel], job: IdentifyJob) -> Identification:
     )
 
 
+@dataclass(frozen=True, eq=False)
+class FitJob:
+    """One subject model to fit: :meth:`run` is
+    ``fit_subject_model(positions, markers, name, rate)``; ``subject`` is the labeler's index of
+    the subject, ``tag`` names the job."""
+
+    tag: int
+    subject: int
+    positions: FloatArray
+    markers: tuple[str, ...]
+    name: str
+    rate: float
+
+    def run(self) -> Fitted:
+        """The fitted model, or why there is none (too few frames of a marker: not an error
+        of the labeler, the subject is then not re-found by a model)."""
+        from mocaplabel.core.model import fit_subject_model
+        from mocaplabel.errors import MocapLabelError
+
+        try:
+            model = fit_subject_model(self.positions, list(self.markers), self.name, self.rate)
+        except MocapLabelError as exc:
+            return Fitted(self.tag, self.subject, None, str(exc))
+        return Fitted(self.tag, self.subject, model, "")
+
+
+@dataclass(frozen=True)
+class Fitted:
+    """The result of a :class:`FitJob`: its model, or ``None`` and the reason."""
+
+    tag: int
+    subject: int
+    model: SubjectModel | None
+    reason: str
+
+
 class Identifier(Protocol):
     """Where an :class:`~mocaplabel.core.online.OnlineLabeler` sends its identification jobs.
 
@@ -90,6 +130,12 @@ class Identifier(Protocol):
 
     def poll(self) -> tuple[int, Identification] | None: ...
 
+    def fit(self, job: FitJob) -> None:
+        """Fit a subject model (must not wait either)."""
+
+    def fitted(self) -> Fitted | None:
+        """A finished fit, or ``None``; raises like :meth:`poll`."""
+
 
 class LaggedIdentifier:
     """Runs each job at once and hands its result back ``lag`` polls (labeled frames) later.
@@ -103,7 +149,9 @@ class LaggedIdentifier:
             raise InputError(f"lag must be a whole number of frames >= 0, got {lag!r}")
         self.lag = int(lag)
         self._queue: deque[tuple[int, int, Identification]] = deque()
+        self._fits: deque[tuple[int, Fitted]] = deque()
         self._polls = 0
+        self._fit_polls = 0
         self.jobs = 0  #: jobs run so far
 
     def prepare(self, models: tuple[SubjectModel, ...], params: IdentifyParams | None) -> None:
@@ -120,6 +168,15 @@ class LaggedIdentifier:
         if self._queue and self._queue[0][0] < self._polls:
             _, tag, result = self._queue.popleft()
             return tag, result
+        return None
+
+    def fit(self, job: FitJob) -> None:
+        self._fits.append((self._fit_polls + self.lag, job.run()))
+
+    def fitted(self) -> Fitted | None:
+        self._fit_polls += 1
+        if self._fits and self._fits[0][0] < self._fit_polls:
+            return self._fits.popleft()[1]
         return None
 
 

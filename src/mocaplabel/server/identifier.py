@@ -11,7 +11,8 @@ holds the interpreter lock most of that time (measured: five synthetic subjects 
 beside each realtime session's labeling worker (a daemonic worker may not start processes) and
 hands the worker its end (:meth:`IdentifyProcess.handles`).
 
-The labeler sends one job at a time (:class:`~mocaplabel.core.background.IdentifyJob`); the
+The labeler sends one job at a time (:class:`~mocaplabel.core.background.IdentifyJob`), and
+one subject model fit at a time (:class:`~mocaplabel.core.background.FitJob`); the
 subject models go to the worker only when they change (a new tuple), not with every job, and
 as soon as the labeler knows them (:meth:`ProcessIdentifier.prepare`), so the worker builds
 their tables before the first job comes. Both queues are :class:`multiprocessing.Queue`:
@@ -30,6 +31,7 @@ import multiprocessing
 import queue
 import signal
 import time
+from collections import deque
 from dataclasses import dataclass
 from types import TracebackType
 from typing import TYPE_CHECKING, Any
@@ -37,7 +39,7 @@ from typing import TYPE_CHECKING, Any
 from mocaplabel.server.children import START_METHOD, WorkerError
 
 if TYPE_CHECKING:
-    from mocaplabel.core.background import IdentifyJob
+    from mocaplabel.core.background import FitJob, Fitted, IdentifyJob
     from mocaplabel.core.identify import Identification, IdentifyParams
     from mocaplabel.core.model import SubjectModel
 
@@ -56,8 +58,9 @@ def _identify_main(jobs: Any, results: Any, link: Any) -> None:
     (:func:`~mocaplabel.core.identify.prepare`; the relaxed pass's once no job is waiting);
     ``("job", job)`` runs one job against them and replies ``("result", tag,
     identification)`` or ``("failed", tag, message)``; ``None``, or the end of ``link`` (its
-    labeler is gone), ends it."""
-    from mocaplabel.core.background import run_job
+    labeler is gone), ends it; ``("fit", job)`` fits a subject model
+    (:class:`~mocaplabel.core.background.FitJob`) and replies ``("fitted", fitted)``."""
+    from mocaplabel.core.background import Fitted, run_job
     from mocaplabel.core.identify import prepare  # (imported before ready: ~0.5 s)
 
     def build(models: tuple[SubjectModel, ...], params: Any, relaxed: bool) -> None:
@@ -89,6 +92,14 @@ def _identify_main(jobs: Any, results: Any, link: Any) -> None:
             models = tuple(models[m] if isinstance(m, int) else m for m in msg[1])
             build(models, msg[2], relaxed=False)
             later = (models, msg[2])
+            continue
+        if msg[0] == "fit":
+            fit = msg[1]
+            try:
+                fitted = fit.run()
+            except Exception as exc:  # a bad job must not end the worker
+                fitted = Fitted(fit.tag, fit.subject, None, f"{type(exc).__name__}: {exc}")
+            results.put(("fitted", fitted))
             continue
         job = msg[1]
         try:
@@ -181,6 +192,9 @@ class ProcessIdentifier:
         self._owner = owner
         self._sent: tuple[SubjectModel, ...] | None = None
         self._closed = False
+        # results read from the one queue, by kind, until their poll takes them
+        self._identified: deque[tuple[Any, ...]] = deque()
+        self._fitted: deque[Fitted] = deque()
 
     @classmethod
     def start(cls, start_timeout_s: float = 60.0) -> ProcessIdentifier:
@@ -240,17 +254,41 @@ class ProcessIdentifier:
         self._sent = models
 
     def poll(self) -> tuple[int, Identification] | None:
-        if self._closed:
-            raise WorkerError("the identification process was closed")
-        try:
-            msg = self._results.get_nowait()
-        except queue.Empty:
-            if self._link.poll():  # nobody writes on it: readable means end-of-file
-                raise WorkerError("the identification process exited") from None
+        self._pump()
+        if not self._identified:
             return None
+        msg = self._identified.popleft()
         if msg[0] == "failed":
             raise WorkerError(f"identification job {msg[1]} failed: {msg[2]}")
         return msg[1], msg[2]
+
+    def fit(self, job: FitJob) -> None:
+        if self._closed:
+            raise WorkerError("the identification process was closed")
+        self._jobs.put(("fit", job))
+
+    def fitted(self) -> Fitted | None:
+        self._pump()
+        return self._fitted.popleft() if self._fitted else None
+
+    def _pump(self) -> None:
+        """Move every result that came back to its kind's queue; raises
+        :class:`~mocaplabel.server.children.WorkerError` when closed, or when the process is
+        gone and nothing it sent is left."""
+        if self._closed:
+            raise WorkerError("the identification process was closed")
+        while True:
+            try:
+                msg = self._results.get_nowait()
+            except queue.Empty:
+                break
+            if msg[0] == "fitted":
+                self._fitted.append(msg[1])
+            else:
+                self._identified.append(msg)
+        if not (self._identified or self._fitted) and self._link.poll():
+            # nobody writes on the link: readable means end-of-file
+            raise WorkerError("the identification process exited")
 
     def close(self) -> None:
         """Stop using the process; its owner's end stops it, a labeler's end lets it go (the

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
-import numpy as np
+import logging
 
+import numpy as np
+import pytest
+
+from mocaplabel.core.background import Fitted, LaggedIdentifier
 from mocaplabel.core.labeler.find import FOUND_SD_MM, Finder, by_distances
 from mocaplabel.core.labeler.params import IdentifyStepParams
 from mocaplabel.core.labeler.state import Structure
 from mocaplabel.core.types import FloatArray
+from mocaplabel.errors import MocapLabelError
 
 #: Marker 0 and its four rigid partners 1-4 (mm); marker 5 is a second lost marker.
 TRUE = np.array(
@@ -139,3 +144,85 @@ def test_finder_without_models_finds_nothing() -> None:
     assert not finder.has_models()
     got = finder.find(0, TRUE.copy(), lost_mask(0), np.zeros(6, dtype=bool), measured())
     assert got is None
+
+
+def walking(n_frames: int = 60) -> FloatArray:
+    """Two subjects' rigid markers moving along x: ``(T, 12, 3)``."""
+    steps = np.arange(n_frames)[:, None, None] * np.array([2.0, 0.0, 0.0])
+    both = np.concatenate([TRUE, TRUE + np.array([1000.0, 0.0, 0.0])])
+    return both[None] + steps
+
+
+def two_subjects() -> Finder:
+    subject_of = np.repeat(np.arange(2, dtype=np.intp), 6)
+    return Finder(subject_of, ["A", "B"], 100.0, IdentifyStepParams())
+
+
+NAMES = [[f"M{i}" for i in range(6)]] * 2
+
+
+def test_refit_fits_one_subject_per_frame_inline() -> None:
+    """Without an identifier, each step_fits() fits the next subject's model (a frame never
+    pays for both); the models name their subject's markers."""
+    finder = two_subjects()
+    finder.refit(walking(), NAMES)
+    finder.step_fits()
+    assert finder.models[0] is not None and finder.models[1] is None
+    finder.step_fits()
+    assert finder.models[1] is not None
+    assert finder.models[1].name == "B" and list(finder.models[1].markers) == NAMES[1]
+
+
+def test_fits_off_the_labeling_path_arrive_when_they_come_back() -> None:
+    """With an identifier whose results take 3 frames, one fit is in flight at a time and each
+    model is used from the frame it comes back; the models are those fitted inline."""
+    finder = two_subjects()
+    finder.identifier = LaggedIdentifier(3)
+    finder.refit(walking(), NAMES)
+    got = []
+    for _ in range(10):
+        finder.step_fits()
+        got.append([m is not None for m in finder.models])
+    assert got[:4] == [[False, False]] * 4
+    assert got[4] == [True, False] and got[8] == [True, True]
+    inline = two_subjects()
+    inline.refit(walking(), NAMES)
+    inline.step_fits()
+    inline.step_fits()
+    for a, b in zip(finder.models, inline.models, strict=True):
+        assert a is not None and b is not None
+        np.testing.assert_array_equal(a.mean, b.mean)
+
+
+def test_a_subject_that_cannot_be_fitted_keeps_no_model() -> None:
+    """A fit that fails (too few frames seen of every marker) leaves that subject without a
+    model and goes on with the next."""
+    window = walking(5)
+    window[:, :6] = np.nan
+    finder = two_subjects()
+    finder.refit(window, NAMES)
+    finder.step_fits()
+    finder.step_fits()
+    assert finder.models[0] is None and finder.models[1] is not None
+
+
+class GoneIdentifier(LaggedIdentifier):
+    """An identifier whose process died: every call for results fails."""
+
+    def fitted(self) -> Fitted | None:
+        raise MocapLabelError("the identification process exited")
+
+
+def test_fits_go_inline_when_the_identifier_fails(caplog: pytest.LogCaptureFixture) -> None:
+    """The failure is logged with its reason; the identifier is dropped and the fits are made
+    inside the labeler from then on."""
+    finder = two_subjects()
+    finder.identifier = GoneIdentifier(0)
+    finder.refit(walking(), NAMES)
+    with caplog.at_level(logging.WARNING, logger="mocaplabel.core.labeler"):
+        finder.step_fits()
+    assert finder.identifier is None
+    assert "process exited" in caplog.text
+    finder.step_fits()
+    finder.step_fits()
+    assert all(m is not None for m in finder.models)

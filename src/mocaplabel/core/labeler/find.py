@@ -17,11 +17,12 @@ everything else. A subject whose search finds nothing is looked for half as ofte
 down to once per :data:`SLOWEST_S` (a marker that never comes back must not cost a search
 every few frames).
 
-The models are given (a model start) or fitted once to the labeler's own first ``window_s`` of
-tracking (:func:`~mocaplabel.core.model.fit_subject_model`). With an
-:class:`~mocaplabel.core.background.Identifier`, searches run off the labeling path: a result
-comes back frames later and its points are followed to the current frame
-(:func:`~mocaplabel.core.background.follow_points`).
+The models are given (a model start) or fitted to a sample of the labeler's own tracking
+(:func:`~mocaplabel.core.model.fit_subject_model`) after 1, 2, 4... ``window_s``. With an
+:class:`~mocaplabel.core.background.Identifier`, the searches and the fits run off the labeling
+path: a search's result comes back frames later and its points are followed to the current
+frame (:func:`~mocaplabel.core.background.follow_points`); a fitted model is used from the
+frame it comes back.
 """
 
 from __future__ import annotations
@@ -30,20 +31,17 @@ import logging
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from mocaplabel.core.background import Identifier, IdentifyJob, follow_points
+from mocaplabel.core.background import FitJob, Fitted, Identifier, IdentifyJob, follow_points
+from mocaplabel.core.identify import IdentifyParams
 from mocaplabel.core.labeler.params import IdentifyStepParams
 from mocaplabel.core.labeler.state import BoolArray, Prediction, Structure
-from mocaplabel.core.model import SubjectModel, fit_subject_model
+from mocaplabel.core.model import SubjectModel
 from mocaplabel.core.types import FloatArray, IntArray
 from mocaplabel.errors import MocapLabelError
-
-if TYPE_CHECKING:
-    from mocaplabel.core.identify import IdentifyParams
 
 log = logging.getLogger("mocaplabel.core.labeler")
 
@@ -144,26 +142,61 @@ class Finder:
         self._tag = 0
         self._sent: tuple[SubjectModel, ...] | None = None
         self.frame = 0
+        self._fit_window: FloatArray | None = None
+        self._fit_markers: list[tuple[str, ...]] = []
+        self._fit_due: list[int] = []
+        self._fit_sent: int | None = None
 
     # --- models ----------------------------------------------------------------------------
-    def fit_window(
-        self,
-        window: FloatArray,
-        markers: Sequence[Sequence[str]],
-        subjects: Sequence[int] | None = None,
-    ) -> None:
-        """Each subject (of ``subjects``; default all) without a given model gets one fitted
-        to ``window`` ``(T, M, 3)`` (again at each window: the models follow the motion the
-        labeler has seen)."""
-        for s, cols in enumerate(self.cols):
-            if self.given[s] or (subjects is not None and s not in subjects):
-                continue
-            try:
-                self.models[s] = fit_subject_model(
-                    window[:, cols], list(markers[s]), self.names[s], self.rate
-                )
-            except MocapLabelError as exc:
-                log.info("no model for re-finding %s: %s", self.names[s], exc)
+    def refit(self, window: FloatArray, markers: Sequence[Sequence[str]]) -> None:
+        """Every subject without a given model is due a model fitted to ``window``
+        ``(T, M, 3)`` (again at each window: the models follow the motion the labeler has
+        seen); ``markers``: each subject's marker names. The fits are made by
+        :meth:`step_fits`, one at a time."""
+        self._fit_window = window
+        self._fit_markers = [tuple(names) for names in markers]
+        self._fit_due = [s for s in range(len(self.cols)) if not self.given[s]]
+
+    def step_fits(self) -> None:
+        """Once per frame: without an identifier, the next subject's fit due (one per frame:
+        a frame never pays for every subject's); with one, a fit that came back taken and
+        the next one sent (one in flight at a time, so the searches are not held up)."""
+        if self.identifier is None:
+            if self._fit_due:
+                self._take(self._fit_job(self._fit_due.pop(0)).run())
+            return
+        try:
+            got = self.identifier.fitted()
+            if got is not None and self._fit_sent is not None and got.tag == self._fit_sent:
+                self._fit_sent = None
+                self._take(got)
+            if self._fit_sent is None and self._fit_due:
+                job = self._fit_job(self._fit_due.pop(0))
+                self.identifier.fit(job)
+                self._fit_sent = job.tag
+        except MocapLabelError as exc:  # the identifier failed: fit inline from now on
+            log.warning("model fits off the labeling path failed (%s); fitting inline", exc)
+            self.identifier = None
+            self._job = None
+            self._fit_sent = None
+
+    def _fit_job(self, s: int) -> FitJob:
+        assert self._fit_window is not None
+        self._tag += 1
+        return FitJob(
+            self._tag,
+            s,
+            self._fit_window[:, self.cols[s]],
+            self._fit_markers[s],
+            self.names[s],
+            self.rate,
+        )
+
+    def _take(self, fitted: Fitted) -> None:
+        if fitted.model is None:
+            log.info("no model for re-finding %s: %s", self.names[fitted.subject], fitted.reason)
+            return
+        self.models[fitted.subject] = fitted.model
         self._sent = None
 
     def has_models(self) -> bool:
@@ -231,8 +264,6 @@ class Finder:
         ranges they saw are narrower than the motion to come."""
         if all(self.given[s] for s in due):
             return None
-        from mocaplabel.core.identify import IdentifyParams
-
         return IdentifyParams(chain_ranges=True)
 
     def _send(self, job: IdentifyJob) -> None:

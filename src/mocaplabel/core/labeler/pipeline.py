@@ -115,7 +115,6 @@ class Labeler:
         self._window: list[FloatArray] | None = [first]
         self._rng = np.random.default_rng(0)
         self._next_fit = self.window_frames
-        self._refits: tuple[FloatArray, list[int]] | None = None
         self._from_models = False
 
     def start_models(self, models: Sequence[SubjectModel], rate: float) -> None:
@@ -353,20 +352,9 @@ class Labeler:
             if self.frame_no >= self._next_fit:
                 # at 1, 2, 4, 8... windows: the models change most while the motion is new
                 self._next_fit = 2 * self.frame_no
-                self._refits = (np.stack(self._window), list(range(len(self.finder.cols))))
-            self._refit_one()
-
-    def _refit_one(self) -> None:
-        """Refit the next subject's re-finding model due (one per frame: a frame never pays
-        for every subject's fit)."""
-        if self._refits is None:
-            return
-        window, due = self._refits
-        s = due.pop(0)
-        if not due:
-            self._refits = None
-        markers = [[self.marker_names[i] for i in cols] for cols in self.finder.cols]
-        self.finder.fit_window(window, markers, [s])
+                markers = [[self.marker_names[i] for i in cols] for cols in self.finder.cols]
+                self.finder.refit(np.stack(self._window), markers)
+        self.finder.step_fits()
 
     def _keep_frame(self, positions: FloatArray) -> None:
         """Keep a uniform sample of every frame labeled so far, at most :data:`SAMPLE_FRAMES`
