@@ -181,6 +181,37 @@ def test_partner_that_stops_being_rigid_leaves() -> None:
     assert sorted(s.partners[0][s.partners[0] >= 0].tolist()) == [1, 2, 3]
 
 
+def test_drop_loose_removes_a_partner_the_frame_it_stops_being_rigid() -> None:
+    """Once its distance's posterior sd passes ``rigid_sd_mm``, a partner leaves at once with
+    its reference row, and drop_loose names the markers that lost one; choosing again gives
+    the marker the partners that stayed rigid."""
+    calm = moving_body(30)
+    s = fresh(calm[0])
+    learn(s, calm)
+    p = StructureParams(partners=5, rigid_sd_mm=RIGID_SD)
+    st.choose_partners(s, calm, p)
+    assert st.drop_loose(s, RIGID_SD).size == 0  # all rigid: nothing leaves
+    before = s.partners.copy()
+    bent = moving_body(90)[30:]
+    bent[:, 4] += np.array([0.0, 0.0, 80.0]) * ((-1.0) ** np.arange(60))[:, None]
+    frames = 0
+    for pos in bent:
+        frames += 1
+        st.update_statistics(s, pos, np.ones(6, dtype=bool), 0.0)
+        sd = np.sqrt(s.posterior_var()[0, slot(s, 0, 4)])
+        lost = st.drop_loose(s, RIGID_SD)
+        if sd > RIGID_SD:
+            break
+        assert 0 not in lost  # rigid enough still: it stays
+    assert frames > 1 and 0 in lost and 4 not in s.partners[0]
+    row = 1 + int(np.flatnonzero(before[0] == 4)[0])
+    assert not s.ref_ok[0, row]
+    keep = before != 4
+    assert (s.partners[:4][keep[:4]] == before[:4][keep[:4]]).all()  # only 4 left the others
+    st.choose_partners(s, bent, p)
+    assert sorted(s.partners[0][s.partners[0] >= 0].tolist()) == [1, 2, 3]
+
+
 def test_no_new_neighbourhood_without_a_frame_measuring_it() -> None:
     """Rigid candidates but no history frame with the marker and three partners measured: the
     neighbourhood is not changed (no reference shape can be made). A neighbour measured with

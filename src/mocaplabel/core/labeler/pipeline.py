@@ -336,6 +336,7 @@ class Labeler:
         alpha = min(1.0, frame.dt / p.structure.memory_s)
         beta = min(1.0, frame.dt / p.structure.shape_s)
         st.update_statistics(s, frame.positions, measured, alpha)
+        loose = st.drop_loose(s, p.structure.rigid_sd_mm)
         if s.built:
             st.update_shapes(s, poses.r, poses.t, poses.full, frame.positions, measured, beta)
             remember(s, poses, frame.dt)
@@ -345,7 +346,9 @@ class Labeler:
             window = self.history.ordered()[-self.params.acquire.frames :].copy()
             window[:, m] = self.acquirer.paths_of[m]
             st.add_marker(s, m, window, self.subject_of)
-        if self.frame_no % self.refresh_frames == 0 or acquired or not s.built:
+        # chosen again when a neighbourhood lost a partner: the motion that showed it loose
+        # shows which pairs stayed rigid, for every marker
+        if self.frame_no % self.refresh_frames == 0 or acquired or loose.size or not s.built:
             st.choose_partners(s, self.history.ordered(), p.structure)
         if self._window is not None:
             self._keep_frame(frame.positions)

@@ -167,13 +167,7 @@ def choose_partners(s: Structure, history: FloatArray, p: StructureParams) -> No
     # compare as sets: the same partners in another order keep their reference rows
     changed = (np.sort(new, axis=1) != np.sort(s.partners, axis=1)).any(axis=1)
     # partners no longer rigid leave at once, whether or not a new shape can be made now
-    rows_all = rows[:, None]
-    old_sd = sd[rows_all, np.maximum(s.link, 0)]
-    gone = (s.partners >= 0) & ~((s.link >= 0) & (old_sd <= p.rigid_sd_mm))
-    if gone.any():
-        s.partners[gone] = -1
-        s.link[gone] = -1
-        s.ref_ok[:, 1:][gone] = False
+    drop_loose(s, p.rigid_sd_mm)
     idx = np.flatnonzero(changed)
     if idx.size == 0:
         return
@@ -193,6 +187,22 @@ def choose_partners(s: Structure, history: FloatArray, p: StructureParams) -> No
     s.ref_ok[idx] = have
     s.pose_age[idx] = np.inf  # a new reference: the remembered rotation no longer applies
     s.built = True
+
+
+def drop_loose(s: Structure, rigid_sd_mm: float) -> IntArray:
+    """Partners whose distance to their marker is no longer rigid (posterior sd over
+    ``rigid_sd_mm``) leave its neighbourhood; the markers that lost one. Run every frame: a
+    neighbourhood chosen on the first frame's prior alone spans a joint the moment the joint
+    bends, long before the next choice of partners."""
+    rows = np.arange(s.partners.shape[0])[:, None]
+    var = s.posterior_var()[rows, np.maximum(s.link, 0)]
+    gone = (s.partners >= 0) & ~((s.link >= 0) & (var <= rigid_sd_mm**2))
+    lost: IntArray = np.flatnonzero(gone.any(axis=1))
+    if lost.size:
+        s.partners[gone] = -1
+        s.link[gone] = -1
+        s.ref_ok[:, 1:][gone] = False
+    return lost
 
 
 def update_shapes(
