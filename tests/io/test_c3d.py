@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from mocaplabel.errors import FileFormatError, InputError
 from mocaplabel.io import Recording, read, read_c3d, write_c3d
+from mocaplabel.io.c3d import C3DWriter
 
 from ._make import make_recording, same_to_float32
 
@@ -81,6 +82,51 @@ def test_more_than_65535_frames_round_trip(tmp_path: Path) -> None:
     back = read_c3d(path)
     assert back.n_frames == 70_000
     same_to_float32(rec, back)
+
+
+def test_writer_appends_blocks_in_bounded_memory(tmp_path: Path) -> None:
+    """C3DWriter: frames given in blocks of any size read back as the whole recording, past
+    65,535 frames too; the frame counts are set in the header and parameters."""
+    rec = make_recording(n_frames=66_000, n_points=3, seed=5)
+    path = tmp_path / "blocks.c3d"
+    with C3DWriter(path, rec.labels, rec.rate, rec.n_frames, residual_scale=0.25) as w:
+        for a, b in ((0, 1), (1, 40_000), (40_000, 65_535), (65_535, 66_000)):
+            w.write(rec.positions[a:b], rec.residuals[a:b])
+    back = read_c3d(path)
+    assert back.n_frames == 66_000
+    same_to_float32(rec, back)
+    short = make_recording(n_frames=30, n_points=4, seed=6)
+    with C3DWriter(tmp_path / "s.c3d", short.labels, short.rate, 30, residual_scale=0.25) as w:
+        for t in range(30):
+            w.write(short.positions[t : t + 1], short.residuals[t : t + 1])
+    assert ezc3d.c3d(str(tmp_path / "s.c3d"))["header"]["points"]["last_frame"] == 29
+    same_to_float32(short, read_c3d(tmp_path / "s.c3d"))
+
+
+def test_writer_never_leaves_a_partial_file(tmp_path: Path) -> None:
+    """A C3DWriter given too few or too many frames, or bad data, says what was wrong; the file
+    already at the target stays as it was and no temporary file is left."""
+    rec = make_recording(n_frames=10, n_points=2)
+    target = tmp_path / "keep.c3d"
+    target.write_bytes(b"old content")
+    w = C3DWriter(target, rec.labels, rec.rate, 10)
+    w.write(rec.positions[:4], rec.residuals[:4])
+    with pytest.raises(InputError, match="11 frames would exceed the 10 declared"):
+        w.write(rec.positions[:7], rec.residuals[:7])
+    with pytest.raises(InputError, match="shape"):
+        w.write(rec.positions[:1, :1], rec.residuals[:1, :1])
+    bad = rec.positions[:1].copy()
+    bad[0, 0, 0] = np.inf
+    with pytest.raises(InputError, match="infinities"):
+        w.write(bad, rec.residuals[:1])
+    with pytest.raises(InputError, match="4 frames written of the 10 declared"):
+        w.close()
+    with pytest.raises(ValueError, match="boom"), C3DWriter(target, rec.labels, rec.rate, 10):
+        raise ValueError("boom")
+    with pytest.raises(InputError, match="at least 1"):
+        C3DWriter(target, rec.labels, rec.rate, 0)
+    assert target.read_bytes() == b"old content"
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.c3d"]
 
 
 def test_long_file_without_parameters_uses_file_size(tmp_path: Path) -> None:

@@ -39,11 +39,13 @@ MAX_HEADER_FRAME = 0xFFFF
 
 @dataclass(frozen=True)
 class RawParameter:
-    """One parameter record as stored: its type code, dimensions and value bytes."""
+    """One parameter record as stored: its type code, dimensions and value bytes; ``offset`` is
+    the byte offset of the value bytes in the file (-1 when unknown)."""
 
     type: int
     dims: tuple[int, ...]
     data: bytes
+    offset: int = -1
 
 
 @dataclass(frozen=True)
@@ -231,7 +233,7 @@ def inspect(path: Path) -> Layout:
     scale = float(decode_floats(head[12:16], processor)[0])
     rate = float(decode_floats(head[20:24], processor)[0])
 
-    parameters = _walk_parameters(path, section, processor)
+    parameters = _walk_parameters(path, section, processor, start)
 
     # POINT:DATA_START and POINT:USED are authoritative when present (the readers follow them).
     used = _first_int(parameters, ("POINT", "USED"), processor)
@@ -318,9 +320,10 @@ def _s8(byte: int) -> int:
 
 
 def _walk_parameters(
-    path: Path, section: bytes, processor: int
+    path: Path, section: bytes, processor: int, base: int = 0
 ) -> dict[tuple[str, str], RawParameter]:
-    """Follow the chain of group and parameter records, checking every size against the section."""
+    """Follow the chain of group and parameter records, checking every size against the section
+    (which starts at byte ``base`` of the file)."""
     i16 = _int_dtype(processor)
     end = len(section)
     pos = 4
@@ -367,7 +370,8 @@ def _walk_parameters(
             if data_end + 1 > end or data_end + 1 + section[data_end] > end:
                 raise _fail(path, f"parameter section: parameter {name} runs past its end")
             record_end = data_end + 1 + section[data_end]
-            pending.append((ident, name, RawParameter(ptype, dims, section[dims_end:data_end])))
+            param = RawParameter(ptype, dims, section[dims_end:data_end], base + dims_end)
+            pending.append((ident, name, param))
         else:
             raise _fail(path, f"parameter section: record {name} at byte {pos} has group id 0")
         seen += 1

@@ -22,7 +22,8 @@ def _current_umask() -> int:
     return mask
 
 
-_FILE_MODE = 0o666 & ~_current_umask()
+#: Mode of the files written (0o666 less the umask).
+FILE_MODE = 0o666 & ~_current_umask()
 
 
 def clean_labels(raw: Sequence[str], source: object) -> tuple[str, ...]:
@@ -79,7 +80,7 @@ def atomic_target(path: Path, suffix: str) -> Iterator[Path]:
     tmp = Path(name)
     try:
         yield tmp
-        os.chmod(tmp, _FILE_MODE)
+        os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)

@@ -15,16 +15,20 @@ point word relative to the C3D standard (residual in the low byte, camera mask i
 from __future__ import annotations
 
 import os
+import struct
+import tempfile
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from types import TracebackType
+from typing import Any, BinaryIO
 
 import numpy as np
 import numpy.typing as npt
 
 from mocaplabel.errors import FileFormatError, InputError
 from mocaplabel.io import _c3dbin
-from mocaplabel.io._common import atomic_target, check_labels_writable, clean_labels, logger
-from mocaplabel.io.recording import Recording, is_unlabeled
+from mocaplabel.io._common import FILE_MODE, check_labels_writable, clean_labels, logger
+from mocaplabel.io.recording import Recording, is_unlabeled, split_label
 
 #: Millimetres per unit of POINT:UNITS. Empty units mean mm (Clouthier files leave it empty).
 UNIT_TO_MM = {"": 1.0, "mm": 1.0, "millimeter": 1.0, "millimeters": 1.0, "millimetre": 1.0,
@@ -184,73 +188,260 @@ def write_c3d(
     More than 255 points go to POINT:LABELS2, ... and more than 65,535 frames set
     TRIAL:ACTUAL_START_FIELD / ACTUAL_END_FIELD and POINT:LONG_FRAMES.
 
-    The file appears at ``path`` only when complete (temporary file + ``os.replace``).
+    The file appears at ``path`` only when complete (temporary file + ``os.replace``); it is
+    written through :class:`C3DWriter`, :data:`WRITE_CHUNK_FRAMES` frames at a time.
     """
-    p = Path(path)
-    check_labels_writable(recording.labels, "C3D")
     n, t = recording.n_points, recording.n_frames
     if n == 0 or t == 0:
         raise InputError(f"cannot write an empty recording ({t} frames, {n} points) to C3D")
-    pos = recording.positions
-    res = recording.residuals
-    finite = np.isfinite(pos)
-    if (~finite & ~np.isnan(pos)).any():
-        raise InputError("positions contain infinities")
-    missing = ~finite.all(axis=2) | ~(res >= 0)
-    measured = ~missing & (res > 0)
-    scale = _residual_scale(res[measured]) if residual_scale is None else float(residual_scale)
-    if not np.isfinite(scale) or scale <= 0:
-        raise InputError(f"residual_scale must be a positive number, got {residual_scale!r}")
-    scale32 = np.float64(np.float32(scale))
+    pos, res = recording.positions, recording.residuals
+    if residual_scale is None:
+        measured = np.all(np.isfinite(pos), axis=2) & (res > 0)
+        scale = _residual_scale(res[measured])
+    else:
+        scale = float(residual_scale)
+    with C3DWriter(path, recording.labels, recording.rate, t, residual_scale=scale) as writer:
+        for a in range(0, t, WRITE_CHUNK_FRAMES):
+            writer.write(pos[a : a + WRITE_CHUNK_FRAMES], res[a : a + WRITE_CHUNK_FRAMES])
 
-    # The standard's fourth word, as a float: camera mask (0) << 8 | residual byte; -1 missing.
-    residual_byte = np.clip(np.rint(np.where(measured, res, 0.0) / scale32), 1, 255)
-    word = np.where(missing, -1.0, np.where(measured, residual_byte, 0.0))
-    block = np.empty((t, n, 4), dtype=np.float32)
-    block[:, :, :3] = np.where(missing[:, :, None], 0.0, pos)
-    block[:, :, 3] = word
 
-    c = _ezc3d().c3d()
-    point = c["parameters"]["POINT"]
-    point["RATE"]["value"] = [float(recording.rate)]
-    point["UNITS"]["value"] = ["mm"]
-    point["SCALE"]["value"] = [-float(np.float32(scale))]
-    point["LABELS"]["value"] = list(recording.labels)
-    if t > _c3dbin.MAX_HEADER_FRAME:
-        point["LONG_FRAMES"] = _ez_param(_TYPE_FLOAT, np.array([float(t)]))
-        c["parameters"]["TRIAL"] = {
-            "__METADATA__": {"DESCRIPTION": "Extended frame range", "IS_LOCKED": False},
-            "ACTUAL_START_FIELD": _ez_param(_TYPE_INT, _int16_words(1)),
-            "ACTUAL_END_FIELD": _ez_param(_TYPE_INT, _int16_words(t)),
-        }
-    subjects = [s for s in dict.fromkeys(recording.subject_names()) if s]
-    if subjects:
-        c["parameters"]["SUBJECTS"] = {
-            "__METADATA__": {"DESCRIPTION": "Subjects (Vicon layout)", "IS_LOCKED": False},
-            "USED": _ez_param(_TYPE_INT, np.array([len(subjects)])),
-            "NAMES": _ez_param(_TYPE_CHAR, subjects),
-            "LABEL_PREFIXES": _ez_param(_TYPE_CHAR, [f"{s}:" for s in subjects]),
-            "USES_PREFIXES": _ez_param(_TYPE_INT, np.array([1])),
-            "IS_STATIC": _ez_param(_TYPE_INT, np.array([0])),
-        }
-    # ezc3d lays out header and parameters; the point block is then overwritten with ours.
-    points = np.ones((4, n, t))
-    points[:3] = np.transpose(block[:, :, :3], (2, 1, 0))
-    c["data"]["points"] = points
-    c["data"]["meta_points"] = {
-        "residuals": np.where(missing.T, -1.0, 0.0)[None],
-        "camera_masks": np.zeros((7, n, t), dtype=bool),
-    }
-    with atomic_target(p, ".tmp.c3d") as tmp:
+#: Frames :func:`write_c3d` hands to :class:`C3DWriter` at a time (bounds its working memory).
+WRITE_CHUNK_FRAMES = 4096
+
+
+class C3DWriter:
+    """Write a float C3D file (Intel, millimetres) a block of frames at a time.
+
+    The channels (``labels``), the frame ``rate`` (Hz) and the number of frames ``n_frames`` are
+    fixed when it is created; :meth:`write` then appends frames, holding nothing but the block it
+    is given, so a file of any length is written in the memory of one block. Point words follow
+    :func:`write_c3d`; ``residual_scale`` is |POINT:SCALE| (mm per residual byte, positive; 1.0
+    by default). ezc3d lays out the header and the parameter section (for one frame; the frame
+    counts are then set in place: header last frame, POINT:FRAMES, ROTATION:DATA_START, and
+    TRIAL / POINT:LONG_FRAMES past 65,535 frames); the point block is ours.
+
+    The data goes to a temporary file beside ``path`` (``.NAME.XXXX.tmp.c3d``); :meth:`close`
+    checks that ``n_frames`` frames were written and renames it to ``path`` (replacing any file
+    there atomically), :meth:`abort` deletes it and leaves ``path`` as it was. Used as a context
+    manager it closes on success and aborts on an exception. Errors: :class:`InputError` for
+    data or arguments that cannot be written, :class:`FileFormatError` (naming ``path``) when
+    the file cannot be written.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        labels: Sequence[str],
+        rate: float,
+        n_frames: int,
+        *,
+        residual_scale: float = 1.0,
+    ) -> None:
+        self.path = Path(path)
+        self.labels = tuple(str(x) for x in labels)
+        check_labels_writable(self.labels, "C3D")
+        n = len(self.labels)
+        if not 1 <= n <= _c3dbin.MAX_HEADER_FRAME:
+            raise InputError(f"a C3D file holds 1 to 65,535 point channels, got {n}")
+        if int(n_frames) != n_frames or n_frames < 1:
+            raise InputError(f"cannot write {n_frames!r} frames to C3D (at least 1)")
+        if not np.isfinite(rate) or rate <= 0:
+            raise InputError(f"frame rate must be a positive number, got {rate!r}")
+        if not np.isfinite(residual_scale) or residual_scale <= 0:
+            raise InputError(f"residual_scale must be a positive number, got {residual_scale!r}")
+        self.n_frames = int(n_frames)
+        self.rate = float(rate)
+        self.frames_written = 0
+        self._scale = np.float64(np.float32(residual_scale))
+        self._fh: BinaryIO | None = None
         try:
-            c.write(str(tmp))
+            fd, name = tempfile.mkstemp(
+                dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp.c3d"
+            )
+            os.close(fd)
+        except OSError as exc:
+            raise FileFormatError(self.path, f"cannot write file: {exc.strerror or exc}") from exc
+        self.temp_path = Path(name)
+        try:
+            self._layout = self._write_head()
+            self._fh = open(self.temp_path, "r+b")  # noqa: SIM115 - closed by close/abort
+            self._fh.truncate(self._layout.data_offset)
+            self._fh.seek(self._layout.data_offset)
+        except OSError as exc:
+            self.abort()
+            raise FileFormatError(self.path, f"cannot write file: {exc.strerror or exc}") from exc
+        except BaseException:
+            self.abort()
+            raise
+
+    @property
+    def closed(self) -> bool:
+        return self._fh is None
+
+    def _write_head(self) -> _c3dbin.Layout:
+        """Header and parameter section (ezc3d, one frame), with the frame counts set."""
+        n, t = len(self.labels), self.n_frames
+        scale = -float(np.float32(self._scale))
+        c = _ezc3d().c3d()
+        point = c["parameters"]["POINT"]
+        point["RATE"]["value"] = [self.rate]
+        point["UNITS"]["value"] = ["mm"]
+        point["SCALE"]["value"] = [scale]
+        point["LABELS"]["value"] = list(self.labels)
+        if t > _c3dbin.MAX_HEADER_FRAME:
+            point["LONG_FRAMES"] = _ez_param(_TYPE_FLOAT, np.array([float(t)]))
+            c["parameters"]["TRIAL"] = {
+                "__METADATA__": {"DESCRIPTION": "Extended frame range", "IS_LOCKED": False},
+                "ACTUAL_START_FIELD": _ez_param(_TYPE_INT, _int16_words(1)),
+                "ACTUAL_END_FIELD": _ez_param(_TYPE_INT, _int16_words(t)),
+            }
+        subjects = [s for s in dict.fromkeys(_subject_names(self.labels)) if s]
+        if subjects:
+            c["parameters"]["SUBJECTS"] = {
+                "__METADATA__": {"DESCRIPTION": "Subjects (Vicon layout)", "IS_LOCKED": False},
+                "USED": _ez_param(_TYPE_INT, np.array([len(subjects)])),
+                "NAMES": _ez_param(_TYPE_CHAR, subjects),
+                "LABEL_PREFIXES": _ez_param(_TYPE_CHAR, [f"{s}:" for s in subjects]),
+                "USES_PREFIXES": _ez_param(_TYPE_INT, np.array([1])),
+                "IS_STATIC": _ez_param(_TYPE_INT, np.array([0])),
+            }
+        c["data"]["points"] = np.zeros((4, n, 1))
+        c["data"]["meta_points"] = {
+            "residuals": np.full((1, n, 1), -1.0),
+            "camera_masks": np.zeros((7, n, 1), dtype=bool),
+        }
+        try:
+            c.write(str(self.temp_path))
         except Exception as exc:
-            raise FileFormatError(p, f"cannot write C3D ({exc})") from exc
-        layout = _c3dbin.inspect(tmp)
-        if layout.n_points != n or layout.n_frames() != t or layout.scale >= 0:
-            raise FileFormatError(p, "ezc3d wrote an unexpected layout")  # pragma: no cover
-        _write_point_block(tmp, layout, block, scale=-float(np.float32(scale)))
-    logger.debug("%s: wrote %d frames x %d points", p, t, n)
+            raise FileFormatError(self.path, f"cannot write C3D ({exc})") from exc
+        layout = _c3dbin.inspect(self.temp_path)
+        if (
+            layout.n_points != n
+            or layout.processor != _c3dbin.INTEL
+            or layout.first_frame != 1
+            or layout.analog_words
+        ):
+            raise FileFormatError(self.path, "ezc3d wrote an unexpected layout")  # pragma: no cover
+        frames16 = min(t, _c3dbin.MAX_HEADER_FRAME)
+        data_blocks = -(-t * layout.frame_bytes // _c3dbin.BLOCK)
+        with open(self.temp_path, "r+b") as fh:
+            # header words: 4-5 last frame (1-based word 5 at byte 8), 7-8 POINT:SCALE (which
+            # ezc3d leaves at -1; readers such as py-c3d reject the mismatch)
+            fh.seek(8)
+            fh.write(struct.pack("<H", frames16))
+            fh.seek(12)
+            fh.write(struct.pack("<f", scale))
+            _patch_int16(fh, layout, ("POINT", "FRAMES"), frames16)
+            _patch_int16(
+                fh,
+                layout,
+                ("ROTATION", "DATA_START"),
+                min(layout.data_start + data_blocks, _c3dbin.MAX_HEADER_FRAME),
+            )
+        return layout
+
+    def write(self, positions: npt.ArrayLike, residuals: npt.ArrayLike) -> None:
+        """Append frames: ``positions`` ``(K, N, 3)`` mm (NaN missing) and ``residuals``
+        ``(K, N)`` (``> 0`` measured, ``0`` recovered, ``-1`` missing). Nothing is appended when
+        they are of the wrong shape, hold infinities, or would exceed ``n_frames``."""
+        if self._fh is None:
+            raise InputError(f"{self.path}: the C3D writer is closed")
+        pos = np.asarray(positions, dtype=np.float64)
+        res = np.asarray(residuals, dtype=np.float64)
+        n = len(self.labels)
+        if pos.ndim != 3 or pos.shape[1:] != (n, 3):
+            raise InputError(f"positions must have shape (K, {n}, 3), got {pos.shape}")
+        if res.shape != pos.shape[:2]:
+            raise InputError(f"residuals must have shape {pos.shape[:2]}, got {res.shape}")
+        k = pos.shape[0]
+        if self.frames_written + k > self.n_frames:
+            raise InputError(
+                f"{self.path}: {self.frames_written + k} frames would exceed the "
+                f"{self.n_frames} declared"
+            )
+        finite = np.isfinite(pos)
+        if (~finite & ~np.isnan(pos)).any():
+            raise InputError("positions contain infinities")
+        missing = ~finite.all(axis=2) | ~(res >= 0)
+        measured = ~missing & (res > 0)
+        # The standard's fourth word, as a float: camera mask (0) << 8 | residual byte; -1 missing.
+        residual_byte = np.clip(np.rint(np.where(measured, res, 0.0) / self._scale), 1, 255)
+        block = np.empty((k, n, 4), dtype="<f4")
+        block[:, :, :3] = np.where(missing[:, :, None], 0.0, pos)
+        block[:, :, 3] = np.where(missing, -1.0, np.where(measured, residual_byte, 0.0))
+        try:
+            self._fh.write(block.tobytes())
+        except OSError as exc:
+            self.abort()
+            raise FileFormatError(self.path, f"cannot write file: {exc.strerror or exc}") from exc
+        self.frames_written += k
+
+    def close(self) -> None:
+        """Finish the file and rename it to :attr:`path`. :class:`InputError` (and the file
+        discarded) when fewer than ``n_frames`` frames were written. Idempotent."""
+        fh, self._fh = self._fh, None
+        if fh is None:
+            return
+        try:
+            if self.frames_written != self.n_frames:
+                raise InputError(
+                    f"{self.path}: {self.frames_written} frames written of the {self.n_frames} "
+                    "declared; file discarded"
+                )
+            end = fh.tell()
+            fh.write(bytes(-end % _c3dbin.BLOCK))  # the last block, zero-padded
+            fh.flush()
+            os.fsync(fh.fileno())
+            fh.close()
+            layout = _c3dbin.inspect(self.temp_path)
+            if layout.n_frames() != self.n_frames:  # pragma: no cover - our own layout
+                raise FileFormatError(self.path, "the written frame count does not read back")
+            os.chmod(self.temp_path, FILE_MODE)
+            os.replace(self.temp_path, self.path)
+        except OSError as exc:
+            fh.close()
+            self.temp_path.unlink(missing_ok=True)
+            raise FileFormatError(self.path, f"cannot write file: {exc.strerror or exc}") from exc
+        except BaseException:
+            fh.close()
+            self.temp_path.unlink(missing_ok=True)
+            raise
+        logger.debug("%s: wrote %d frames x %d points", self.path, self.n_frames, len(self.labels))
+
+    def abort(self) -> None:
+        """Discard what was written; the file at :attr:`path` (if any) is left as it was."""
+        fh, self._fh = self._fh, None
+        if fh is not None:
+            fh.close()
+        self.temp_path.unlink(missing_ok=True)
+
+    def __enter__(self) -> C3DWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def _subject_names(labels: Sequence[str]) -> list[str]:
+    return [split_label(x)[0] for x in labels if not is_unlabeled(x)]
+
+
+def _patch_int16(fh: BinaryIO, layout: _c3dbin.Layout, key: tuple[str, str], value: int) -> None:
+    """Set the first value of an integer parameter in place (as ezc3d stores frame counts:
+    unsigned 16-bit). Absent parameters are left alone."""
+    param = layout.parameters.get(key)
+    if param is None or param.type != _c3dbin.INT or param.offset < 0 or len(param.data) < 2:
+        return
+    fh.seek(param.offset)
+    fh.write(struct.pack("<H", value))
 
 
 def _ez_param(ptype: int, value: Any) -> dict[str, Any]:
@@ -261,24 +452,6 @@ def _int16_words(frame: int) -> npt.NDArray[np.int64]:
     """A 32-bit frame number as two signed 16-bit words, low word first (TRIAL convention)."""
     lo, hi = frame & 0xFFFF, frame >> 16
     return np.array([(lo + 0x8000) % 0x10000 - 0x8000, hi])
-
-
-def _write_point_block(
-    path: Path, layout: _c3dbin.Layout, block: npt.NDArray[np.float32], scale: float
-) -> None:
-    """Overwrite the point block with ours, and the header's copy of POINT:SCALE (words 7-8),
-    which ezc3d leaves at -1 (readers such as py-c3d reject the mismatch)."""
-    t, n, _ = block.shape
-    header = np.memmap(path, dtype="<f4", mode="r+", offset=12, shape=(1,))
-    header[0] = scale
-    header.flush()
-    del header
-    data = np.memmap(
-        path, dtype="<f4", mode="r+", offset=layout.data_offset, shape=(t, layout.frame_words)
-    )
-    data[:, : 4 * n] = block.reshape(t, 4 * n)
-    data.flush()
-    del data
 
 
 def _residual_scale(measured: npt.NDArray[np.float64]) -> float:
