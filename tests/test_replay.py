@@ -28,6 +28,7 @@ from mocaplabel.io import Recording, read, read_stream, write_c3d
 from mocaplabel.protocol.messages import (
     FLAG_MEASURED,
     FLAG_RECOVERED,
+    Description,
     LabeledFrame,
     Opened,
     messages_equal,
@@ -164,7 +165,8 @@ async def test_ingest_recording_replays_exactly(tmp_path: Path) -> None:
     np.testing.assert_allclose(rec.positions[:, :n][measured], pos[measured], atol=1e-3)
     records = read_stream(labeled_stream)
     assert isinstance(records[0].message, Opened)
-    frames = [r.message for r in records[1:]]
+    assert isinstance(records[1].message, Description) and records[1].message.rate == scene.rate
+    frames = [r.message for r in records[2:]]
     assert all(isinstance(f, LabeledFrame) for f in frames)
     assert all(messages_equal(f, r.message) for f, r in zip(frames, original, strict=True))
 

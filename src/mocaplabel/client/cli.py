@@ -14,6 +14,7 @@ from urllib.parse import urlsplit
 from mocaplabel.argtypes import fraction, frame_range, nonneg_float, positive_float, positive_int
 from mocaplabel.errors import ConfigError
 
+from .labeled_c3d import DEFAULT_MAX_UNLABELED, MAX_UNLABELED_LIMIT
 from .session import DEFAULT_UDP_PORT, DEFAULT_WS_URL
 
 REPLAY_HELP = "stream a C3D, TRC or stream file to a server (labels stripped); --check scores it"
@@ -210,8 +211,12 @@ def run_replay_command(args: argparse.Namespace) -> int:
 def configure_record(p: argparse.ArgumentParser) -> None:
     p.description = (
         f"{RECORD_HELP}: C3D with one channel per marker (residual > 0 measured, 0 recovered, "
-        "-1 missing) and *ID channels for unlabeled points, or a stream file of labeled_frame "
-        "messages. Ends after --frames or --duration, when the session closes, or on Ctrl-C."
+        "-1 missing) and at most --max-unlabeled *N channels for unlabeled points, or a stream "
+        "file of labeled_frame messages. Frames are written to a stream file as they come (for "
+        "a C3D, FILE.c3d.stream until the C3D is written). Ends after --frames or --duration, "
+        "when the session closes, or on Ctrl-C (exit status 0). When the session fails or the "
+        "connection is lost the frames received are written all the same and the exit status "
+        "is 1; 2 means nothing was written."
     )
     p.add_argument("--session", required=True, metavar="NAME", help="the session to record")
     p.add_argument("-o", "--output", required=True, metavar="FILE.c3d|FILE.stream",
@@ -223,12 +228,23 @@ def configure_record(p: argparse.ArgumentParser) -> None:
                        help="stop after N labeled frames")  # fmt: skip
     until.add_argument("--duration", type=positive_float, metavar="S",
                        help="stop after S seconds")  # fmt: skip
+    p.add_argument(
+        "--max-unlabeled",
+        type=int,
+        default=DEFAULT_MAX_UNLABELED,
+        metavar="N",
+        help=f"C3D: unlabeled channels, reused as tracks come and go; points of new tracks "
+        f"beyond them are dropped and counted (0-{MAX_UNLABELED_LIMIT}, default: "
+        f"{DEFAULT_MAX_UNLABELED})",
+    )
 
 
 def run_record_command(args: argparse.Namespace) -> int:
+    from .labeled_c3d import check_max_unlabeled
     from .record import output_kind, record_session
 
     output_kind(args.output)
+    check_max_unlabeled(args.max_unlabeled)
     summary = run_until_interrupted(
         lambda stop: record_session(
             args.server,
@@ -237,7 +253,15 @@ def run_record_command(args: argparse.Namespace) -> int:
             frames=args.frames,
             duration=args.duration,
             stop=stop,
+            max_unlabeled=args.max_unlabeled,
         )
     )
     sys.stdout.write(summary.format() + "\n")
+    if summary.interrupted:
+        sys.stderr.write(
+            f"mocaplabel: error: the recording of session {summary.session!r} was cut short "
+            f"({summary.interrupted}); the {summary.frames} labeled frames received are in "
+            f"{summary.path}\n"
+        )
+        return 1
     return 0

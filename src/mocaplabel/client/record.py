@@ -1,11 +1,18 @@
 """Record a session's labeled output: a C3D file (residual convention) or a stream file.
 
-C3D: one channel per labeled marker (``Subject:Marker``, residual ``> 0`` measured, ``0``
-recovered, ``-1`` missing, as ``mocaplabel label`` writes) followed by ``*<id>`` channels, one
-per stable unlabeled track id in order of first appearance; one C3D frame per labeled frame
-received (frames the server skipped are not there), at the session's rate, positions in the
-session's units. Stream file: the session's ``opened`` message (its subjects and markers) then
-every ``labeled_frame`` with its arrival time here, written as they come.
+Every labeled frame received goes to a stream file as it arrives: the session's ``opened``
+message and ``description`` (its subjects, markers and rate), then every ``labeled_frame`` with
+its arrival time here. With ``-o FILE.stream`` that file is the output. With ``-o FILE.c3d`` it
+is a spool beside it (``FILE.c3d.stream``) while the C3D is built
+(:mod:`mocaplabel.client.labeled_c3d`: one channel per labeled marker, at most
+``max_unlabeled`` reusable ``*N`` channels for unlabeled points, one C3D frame per labeled frame
+received, at the session's rate, positions in the session's units, memory bounded whatever the
+length); the spool is removed once the C3D is written and kept if it cannot be.
+
+A take that the session's failure or a lost connection cuts short is written all the same, up
+to the last frame received: :attr:`RecordSummary.interrupted` then says why it stopped
+(``mocaplabel record`` exits with status 1). Ctrl-C, ``--frames``, ``--duration`` and the
+session closing end a take normally.
 """
 
 from __future__ import annotations
@@ -18,25 +25,30 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
+from mocaplabel.errors import (
+    ClientError,
+    ConfigError,
+    ConnectionLost,
+    InputError,
+    MocapLabelError,
+    ServerError,
+)
+from mocaplabel.io.stream import StreamWriter
+from mocaplabel.protocol.messages import Opened
 
-from mocaplabel.errors import ConfigError, InputError
-from mocaplabel.io.recording import Recording
-from mocaplabel.protocol.messages import FLAG_MEASURED, FLAG_RECOVERED, Opened
-
-from .results import LabeledResult
+from .labeled_c3d import DEFAULT_MAX_UNLABELED, LabeledC3DBuilder, check_max_unlabeled
 from .session import AsyncClient
 
 log = logging.getLogger("mocaplabel.client.record")
-
-#: Residual written for measured markers (``mocaplabel.jobs`` uses the same).
-MEASURED_RESIDUAL = 1.0
 
 
 @dataclass(frozen=True)
 class RecordSummary:
     """What :func:`record_session` wrote: ``frames`` labeled frames of ``session`` to ``path``,
-    with ``markers`` labeled channels and ``unlabeled_channels`` ``*<id>`` channels (C3D)."""
+    with ``markers`` labeled channels and ``unlabeled_channels`` ``*N`` channels (C3D; and
+    ``unlabeled_dropped`` unlabeled points that found no channel), in ``seconds``. ``ended``
+    says how the take ended; ``interrupted`` is why it was cut short (the session failed, the
+    connection was lost), empty when it ended normally."""
 
     session: str
     path: str
@@ -45,12 +57,19 @@ class RecordSummary:
     unlabeled_channels: int
     seconds: float
     ended: str
+    unlabeled_dropped: int = 0
+    interrupted: str = ""
 
     def format(self) -> str:
         extra = f" + {self.unlabeled_channels} unlabeled" if self.unlabeled_channels else ""
+        dropped = (
+            f"; {self.unlabeled_dropped} unlabeled points beyond --max-unlabeled not written"
+            if self.unlabeled_dropped
+            else ""
+        )
         return (
             f"recorded {self.frames} labeled frames of session {self.session!r} to {self.path} "
-            f"({self.markers} markers{extra}) in {self.seconds:.1f} s; {self.ended}"
+            f"({self.markers} markers{extra}) in {self.seconds:.1f} s; {self.ended}{dropped}"
         )
 
 
@@ -62,42 +81,10 @@ def output_kind(path: str | os.PathLike[str]) -> str:
     raise ConfigError(f"-o must end in .c3d or .stream, got {str(path)!r}")
 
 
-def results_to_recording(results: list[LabeledResult], rate: float, source: str = "") -> Recording:
-    """The labeled frames as a :class:`~mocaplabel.io.Recording` (see the module docstring)."""
-    if not results:
-        raise InputError("no labeled frame was received: nothing to write")
-    labels = results[0].labels
-    n, m = len(results), len(labels)
-    pos = np.full((n, m, 3), np.nan)
-    res = np.full((n, m), -1.0)
-    channel: dict[int, int] = {}
-    for r in results:
-        for i in r.unlabeled_ids.tolist():
-            channel.setdefault(int(i), len(channel))
-    upos = np.full((n, len(channel), 3), np.nan)
-    for t, r in enumerate(results):
-        if r.labels != labels:
-            raise InputError(f"frame {t} has other markers than the first one")
-        p = r.positions.astype(np.float64)
-        finite = np.all(np.isfinite(p), axis=1)
-        measured = ((r.flags & FLAG_MEASURED) != 0) & finite
-        recovered = ((r.flags & FLAG_RECOVERED) != 0) & finite & ~measured
-        keep = measured | recovered
-        pos[t, keep] = p[keep]
-        res[t, measured] = MEASURED_RESIDUAL
-        res[t, recovered] = 0.0
-        if r.unlabeled_ids.size:
-            cols = np.array([channel[int(i)] for i in r.unlabeled_ids.tolist()], dtype=np.intp)
-            upos[t, cols] = r.unlabeled.astype(np.float64)
-    ures = np.where(np.all(np.isfinite(upos), axis=2), MEASURED_RESIDUAL, -1.0)
-    extra = tuple(f"*{i}" for i in channel)
-    return Recording(
-        labels=labels + extra,
-        positions=np.concatenate([pos, upos], axis=1),
-        rate=rate,
-        residuals=np.concatenate([res, ures], axis=1),
-        source=source,
-    )
+def spool_path(output: str | os.PathLike[str]) -> Path:
+    """The stream file a C3D take is spooled to while it is recorded: ``OUTPUT.stream``."""
+    p = Path(output)
+    return p.with_name(p.name + ".stream")
 
 
 async def record_session(
@@ -109,31 +96,41 @@ async def record_session(
     duration: float | None = None,
     stop: asyncio.Event | None = None,
     progress: Callable[[int], None] | None = None,
+    max_unlabeled: int = DEFAULT_MAX_UNLABELED,
 ) -> RecordSummary:
     """Subscribe to ``session`` on the server at ``url`` and write its labeled frames to
     ``output`` (``.c3d`` or ``.stream``) until ``frames`` were received, ``duration`` seconds
-    passed, the session closed, or ``stop`` was set."""
-    from mocaplabel.io import write_c3d
-    from mocaplabel.io.stream import StreamWriter
+    passed, the session closed, ``stop`` was set, or the take was cut short (the session
+    failed or the connection was lost: what was received is written and
+    :attr:`RecordSummary.interrupted` says why). ``max_unlabeled``: unlabeled channels of a C3D
+    (:data:`~mocaplabel.client.labeled_c3d.DEFAULT_MAX_UNLABELED`).
 
+    Raises (nothing written) when the session cannot be subscribed to, and when a C3D take
+    has no frame. An error while writing keeps the frames received in the stream file (its
+    name is in the message)."""
     kind = output_kind(output)
     if frames is not None and frames < 1:
         raise ConfigError(f"--frames must be at least 1, got {frames}")
     if duration is not None and not duration > 0:
         raise ConfigError(f"--duration must be a positive number of seconds, got {duration}")
+    max_unlabeled = check_max_unlabeled(max_unlabeled)
     stop = stop or asyncio.Event()
     t0 = time.perf_counter()
     deadline = None if duration is None else t0 + duration
-    kept: list[LabeledResult] = []
     count = 0
     ended = "stopped"
-    writer = StreamWriter(output) if kind == "stream" else None
-    try:
-        async with await AsyncClient.connect(url) as client:
-            desc = await client.describe(session)
-            sub = await client.subscribe(session)
-            if writer is not None:
-                writer.write(Opened(session, desc.subjects))
+    interrupted = ""
+    stream_path = Path(output) if kind == "stream" else spool_path(output)
+    async with await AsyncClient.connect(url) as client:
+        desc = await client.describe(session)
+        sub = await client.subscribe(session)
+        writer = StreamWriter(stream_path)
+        builder = None
+        try:
+            writer.write(Opened(session, desc.subjects))
+            writer.write(desc)
+            if kind == "c3d":
+                builder = LabeledC3DBuilder(output, desc.rate, max_unlabeled=max_unlabeled)
             while not stop.is_set():
                 if frames is not None and count >= frames:
                     ended = f"{frames} frames"
@@ -152,27 +149,70 @@ async def record_session(
                 except StopAsyncIteration:
                     ended = f"session closed ({sub.closed_reason})"
                     break
+                except (ServerError, ConnectionLost) as exc:
+                    interrupted = str(exc)
+                    ended = f"cut short: {interrupted}"
+                    log.warning(
+                        "session %s: recording cut short after %d frames: %s",
+                        session,
+                        count,
+                        exc,
+                    )
+                    break
+                writer.write(result.message, result.arrival_time_us)
+                if builder is not None:
+                    builder.add(result)
                 count += 1
-                if writer is not None:
-                    writer.write(result.message, result.arrival_time_us)
-                else:
-                    kept.append(result)
                 if progress is not None:
                     progress(count)
-        if writer is not None:
-            writer.close()
-            markers = sum(len(s.markers) for s in desc.subjects)
-            return RecordSummary(
-                session, str(output), count, markers, 0, time.perf_counter() - t0, ended
-            )
-    except BaseException:
-        if writer is not None:
-            writer.abort()
+        except BaseException:
+            _keep(writer, count)
+            if builder is not None:
+                builder.discard()
+            raise
+    seconds = time.perf_counter() - t0
+    if builder is None:
+        writer.close()
+        markers = sum(len(s.markers) for s in desc.subjects)
+        return RecordSummary(
+            session, str(output), count, markers, 0, seconds, ended, interrupted=interrupted
+        )
+    if count == 0:
+        writer.abort()
+        builder.discard()
+        why = f" ({interrupted})" if interrupted else ""
+        raise InputError(f"no labeled frame was received{why}: nothing to write")
+    try:
+        written = builder.finish()
+    except BaseException as exc:
+        _keep(writer, count)
+        if isinstance(exc, MocapLabelError):
+            raise ClientError(
+                f"{output}: the C3D was not written ({exc}); the {count} labeled frames "
+                f"received are kept in {stream_path}"
+            ) from exc
         raise
-    rec = results_to_recording(kept, desc.rate, str(output))
-    write_c3d(output, rec)
-    markers = len(kept[0].labels)
-    n_unlabeled = len(rec.labels) - markers
+    writer.abort()  # the C3D holds the take: the spool goes
     return RecordSummary(
-        session, str(output), count, markers, n_unlabeled, time.perf_counter() - t0, ended
+        session,
+        str(output),
+        count,
+        written.markers,
+        written.unlabeled_channels,
+        seconds,
+        ended,
+        unlabeled_dropped=written.unlabeled_dropped,
+        interrupted=interrupted,
     )
+
+
+def _keep(writer: StreamWriter, count: int) -> None:
+    """Keep what the stream writer holds (an error happened): close it into place, quietly."""
+    if writer.closed:
+        return
+    try:
+        writer.close()
+    except MocapLabelError as exc:
+        log.error("%s: the %d frames received could not be kept: %s", writer.path, count, exc)
+    else:
+        log.warning("%s: the %d labeled frames received are kept there", writer.path, count)
