@@ -5,9 +5,10 @@ markers of the same subject: the mean ``D`` and variance ``A²`` of Eq. 1-2, as 
 at first and an exponential one with time constant ``memory_s`` once that many frames are in.
 Its neighbourhood is the ``partners`` candidates whose distance varies least (sd under
 ``rigid_sd_mm``; the labeled first frame is each pair's first observation, and the prior on
-its variance holds it rigid until motion says otherwise), chosen again every ``refresh_s``: a
-neighbourhood chosen while the subject barely moved is dropped once motion
-shows it spans a joint. Its reference shape (the marker and its partners) follows the body:
+its variance holds it rigid until motion says otherwise), chosen again every ``refresh_s`` and
+whenever a partner leaves: a partner leaves the frame motion shows it is no longer rigid
+(:func:`drop_loose`), so a neighbourhood chosen while the subject barely moved stops spanning a
+joint as soon as the joint bends. Its reference shape (the marker and its partners) follows the body:
 each frame the measured configuration is aligned to it (Kabsch) and blended in, row by row
 where a row lies within :data:`SHAPE_GATE_SD` sds of its place, so it stays current while the
 marker is hidden.
