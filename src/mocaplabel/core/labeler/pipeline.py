@@ -336,7 +336,8 @@ class Labeler:
         alpha = min(1.0, frame.dt / p.structure.memory_s)
         beta = min(1.0, frame.dt / p.structure.shape_s)
         st.update_statistics(s, frame.positions, measured, alpha)
-        loose = st.drop_loose(s, p.structure.rigid_sd_mm)
+        # clearly loose partners leave at once; those only a little loose, at the next choice
+        loose = st.drop_loose(s, st.MUTUAL_FACTOR * p.structure.rigid_sd_mm)
         if s.built:
             st.update_shapes(s, poses.r, poses.t, poses.full, frame.positions, measured, beta)
             remember(s, poses, frame.dt)

@@ -72,6 +72,7 @@ class Structure:
     pose_age: FloatArray
     prior_var: float = 100.0
     built: bool = False
+    _posterior: FloatArray | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def empty(cls, n_markers: int, k: int, prior_var: float) -> Structure:
@@ -94,10 +95,19 @@ class Structure:
         """``(M, C)`` each candidate pair's distance variance ``A²`` shrunk towards
         ``prior_var`` as though :data:`PRIOR_OBSERVATIONS` frames had shown that much: a
         pair seen in a few calm frames is not yet known to be rigid (inf: never seen)."""
-        n = self.n
-        var = np.where(np.isfinite(self.var), self.var, 0.0)
-        post = (n * var + PRIOR_OBSERVATIONS * self.prior_var) / (n + PRIOR_OBSERVATIONS)
-        return np.where((n > 0) & (self.cand >= 0), post, np.inf)
+        if self._posterior is None:
+            n = self.n
+            var = np.where(np.isfinite(self.var), self.var, 0.0)
+            post = (n * var + PRIOR_OBSERVATIONS * self.prior_var) / (n + PRIOR_OBSERVATIONS)
+            out = np.where((n > 0) & (self.cand >= 0), post, np.inf)
+            out.flags.writeable = False  # shared until the statistics change
+            self._posterior = out
+        return self._posterior
+
+    def statistics_changed(self) -> None:
+        """Say that ``cand``, ``n`` or ``var`` changed: :meth:`posterior_var` is computed
+        afresh (it is asked for several times a frame, the statistics change once)."""
+        self._posterior = None
 
     def link_var(self) -> FloatArray:
         """``(M, K)`` the posterior variance ``A²`` of each partner's distance to the marker

@@ -6,11 +6,12 @@ at first and an exponential one with time constant ``memory_s`` once that many f
 Its neighbourhood is the ``partners`` candidates whose distance varies least (sd under
 ``rigid_sd_mm``; the labeled first frame is each pair's first observation, and the prior on
 its variance holds it rigid until motion says otherwise), chosen again every ``refresh_s`` and
-whenever a partner leaves: a partner leaves the frame motion shows it is no longer rigid
-(:func:`drop_loose`), so a neighbourhood chosen while the subject barely moved stops spanning a
-joint as soon as the joint bends. Its reference shape (the marker and its partners) follows the body:
-each frame the measured configuration is aligned to it (Kabsch) and blended in, row by row
-where a row lies within :data:`SHAPE_GATE_SD` sds of its place, so it stays current while the
+whenever a partner leaves: a partner leaves the frame motion shows it is clearly loose
+(:func:`drop_loose`, at :data:`MUTUAL_FACTOR` times the rigid sd), so a neighbourhood chosen
+while the subject barely moved stops spanning a joint as soon as the joint bends. Its reference
+shape (the marker and its partners) follows the body: each frame the measured configuration is
+aligned to it (Kabsch) and blended in, row by row where a row lies within
+:data:`SHAPE_GATE_SD` sds of its place, so it stays current while the
 marker is hidden.
 """
 
@@ -61,6 +62,7 @@ def start_from_frame(s: Structure, first: FloatArray, subject_of: IntArray) -> N
     their distances there its first observation."""
     dist = np.linalg.norm(first[:, None, :] - first[None, :, :], axis=2)
     s.cand = _nearest(dist, subject_of[:, None] == subject_of[None, :])
+    s.statistics_changed()
     update_statistics(s, first, np.all(np.isfinite(first), axis=1), 1.0)
 
 
@@ -76,6 +78,7 @@ def start_from_models(
     s.mean = np.where(known, mean[rows, slot], np.nan)
     s.var = np.where(known, sd[rows, slot] ** 2, np.nan)
     s.n = np.where(known, MODEL_OBSERVATIONS, 0.0)
+    s.statistics_changed()
     s.built = True
 
 
@@ -90,6 +93,7 @@ def update_statistics(
     _update_pairs(
         s.cand, s.n, s.mean, s.var, positions, measured, alpha, s.prior_var, PRIOR_OBSERVATIONS
     )
+    s.statistics_changed()
 
 
 @njit(cache=True)
@@ -192,9 +196,10 @@ def choose_partners(s: Structure, history: FloatArray, p: StructureParams) -> No
 
 def drop_loose(s: Structure, rigid_sd_mm: float) -> IntArray:
     """Partners whose distance to their marker is no longer rigid (posterior sd over
-    ``rigid_sd_mm``) leave its neighbourhood; the markers that lost one. Run every frame: a
-    neighbourhood chosen on the first frame's prior alone spans a joint the moment the joint
-    bends, long before the next choice of partners."""
+    ``rigid_sd_mm``) leave its neighbourhood; the markers that lost one. The labeler runs it
+    every frame at :data:`MUTUAL_FACTOR` times its rigid sd (clearly loose: a neighbourhood
+    chosen on the first frame's prior alone spans a joint the moment the joint bends, long
+    before the next choice of partners), and each choice of partners at the rigid sd."""
     rows = np.arange(s.partners.shape[0])[:, None]
     var = s.posterior_var()[rows, np.maximum(s.link, 0)]
     gone = (s.partners >= 0) & ~((s.link >= 0) & (var <= rigid_sd_mm**2))
@@ -309,3 +314,4 @@ def add_marker(s: Structure, m: int, window: FloatArray, subject_of: IntArray) -
             if not var[j] < s.var[j, at]:
                 continue
         s.cand[j, at], s.mean[j, at], s.var[j, at], s.n[j, at] = m, mean[j], var[j], seen[j]
+    s.statistics_changed()
