@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import resource
+import signal
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -29,3 +32,15 @@ def manifest() -> dict[str, Any]:
     folder = require_shared()
     data: dict[str, Any] = json.loads((folder / "manifest.json").read_text())
     return data
+
+
+def file_size_limit(max_bytes: int) -> Callable[[], None]:
+    """A ``preexec_fn`` for a child process that may write no file beyond ``max_bytes``: the
+    kernel refuses the write past it (``RLIMIT_FSIZE``; ``SIGXFSZ`` ignored, so the write fails
+    with ``EFBIG`` instead of killing the process), as a full disk would."""
+
+    def limit() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (max_bytes, max_bytes))
+
+    return limit

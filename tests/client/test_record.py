@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import re
 import signal
 import sys
 from collections.abc import Callable
@@ -22,24 +21,10 @@ from mocaplabel.client.replay import plan_from_scene
 from mocaplabel.io import read_c3d, read_stream
 from mocaplabel.protocol.messages import Description, Frame, LabeledFrame, Opened
 from mocaplabel.sim.scene import Scene
-from tests.server.conftest import TIMEOUT, TRAIN, running, until
+from tests.conftest import file_size_limit
+from tests.server.conftest import TIMEOUT, TRAIN, running, start_serve, until
 
 N_FRAMES = 40
-
-
-async def _start_serve() -> tuple[asyncio.subprocess.Process, str]:
-    """``mocaplabel serve`` in a process group of its own (so its workers die with it)."""
-    env = dict(os.environ, MOCAPLABEL_UDP_PORT="0")
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "mocaplabel", "serve", "--ws-port", "0",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env=env,
-        start_new_session=True,
-    )  # fmt: skip
-    assert proc.stdout is not None
-    line = (await asyncio.wait_for(proc.stdout.readline(), TIMEOUT)).decode()
-    found = re.search(r"ws://127\.0\.0\.1:(\d+)", line)
-    assert found, line
-    return proc, f"ws://127.0.0.1:{found.group(1)}"
 
 
 async def test_a_killed_server_leaves_the_take_written(tmp_path: Path, scene: Scene) -> None:
@@ -47,7 +32,7 @@ async def test_a_killed_server_leaves_the_take_written(tmp_path: Path, scene: Sc
     received, a valid C3D and a valid stream file, and say that the connection was lost."""
     plan = plan_from_scene(scene, "take", mode="lossless", train_frames=TRAIN)
     c3d, stream = tmp_path / "take.c3d", tmp_path / "take.stream"
-    proc, url = await _start_serve()
+    proc, url = await start_serve()
     try:
         async with await AsyncClient.connect(url) as client:
             await client.open_message(plan.open)
@@ -131,6 +116,51 @@ async def test_record_command_keeps_the_take_when_the_session_fails(
     seen = np.isfinite(pos).all(axis=2)
     np.testing.assert_array_equal(rec.positions[:, :n][seen], pos[seen])
     assert not spool_path(out).exists() and [p.name for p in tmp_path.iterdir()] == [out.name]
+
+
+async def test_record_command_keeps_the_take_the_disk_took(tmp_path: Path, scene: Scene) -> None:
+    """`mocaplabel record -o FILE.stream` in a process that may write no file beyond 20 kB (the
+    kernel refuses the write, as a full disk would): exit status 1, a message saying why and
+    how many frames were not written, and a valid stream file of the frames written before."""
+    plan = plan_from_scene(scene, "full", mode="lossless", train_frames=TRAIN)
+    out = tmp_path / "full.stream"
+    limit, n = 20_000, 100
+    async with (
+        running() as server,
+        await AsyncClient.connect(f"ws://127.0.0.1:{server.ws_port}") as client,
+    ):
+        await client.open_message(plan.open)
+        sub = await client.subscribe("full")
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "mocaplabel", "record", "--session", "full", "-o", str(out),
+            "--server", f"ws://127.0.0.1:{server.ws_port}",
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+            preexec_fn=file_size_limit(limit),
+        )  # fmt: skip
+        try:
+            while (await client.stats("full"))["subscribers"] < 2:
+                await asyncio.sleep(0.02)
+            for frame in plan.frames[:n]:
+                await client.send_frame(frame)
+            got: list[LabeledResult] = [await sub.next(timeout=TIMEOUT) for _ in range(n)]
+            stdout, stderr = await asyncio.wait_for(proc.communicate(), TIMEOUT)
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+                await proc.wait()
+    err = stderr.decode()
+    assert proc.returncode == 1, err
+    records = read_stream(out)  # valid as it is: no truncated record to skip
+    assert isinstance(records[0].message, Opened) and isinstance(records[1].message, Description)
+    frames = [r.message for r in records[2:]]
+    assert 0 < len(frames) < n and out.stat().st_size <= limit
+    assert [f.seq for f in frames if isinstance(f, LabeledFrame)] == [
+        r.seq for r in got[: len(frames)]
+    ]
+    assert "cut short" in err and "File too large" in err and str(out) in err, err
+    assert f"{out} holds {len(frames)} labeled frames" in err, err
+    assert "could not be written" in err and f"recorded {len(frames)} labeled" in stdout.decode()
+    assert [p.name for p in tmp_path.iterdir()] == [out.name]
 
 
 async def test_unlabeled_channels_are_capped(tmp_path: Path, scene: Scene) -> None:

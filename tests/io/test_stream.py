@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -12,6 +16,7 @@ from mocaplabel.errors import FileFormatError, InputError
 from mocaplabel.io import StreamWriter, iter_stream, read_stream
 from mocaplabel.io.stream import HEADER_BYTES, MAGIC, RECORD_OVERHEAD, is_stream_file
 from mocaplabel.protocol import Frame, Message, Open, codec, messages_equal
+from tests.conftest import file_size_limit
 
 
 def _messages(n: int = 5) -> list[Message]:
@@ -147,3 +152,83 @@ def test_write_after_close_is_an_error(tmp_path: Path) -> None:
     assert w.closed
     with pytest.raises(InputError, match="closed"):
         w.write(_messages(1)[1])
+
+
+_LIMITED_WRITER = """
+import json, sys
+import numpy as np
+from mocaplabel.errors import FileFormatError
+from mocaplabel.io import StreamWriter
+from mocaplabel.protocol import Frame
+path, n, flush_every = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+try:
+    w = StreamWriter(path, flush_every=flush_every)
+except FileFormatError as exc:
+    print(json.dumps({"records": 0, "lost": 0, "error": str(exc), "why": ""}))
+    sys.exit(0)
+error = ""
+try:
+    for t in range(n):
+        w.write(Frame("s1", t, np.full((20, 3), t, np.float32), source_frame=t), 1000 + t)
+    w.close()
+except FileFormatError as exc:
+    error = str(exc)
+print(json.dumps({"records": w.records, "lost": w.lost, "error": error, "why": w.error}))
+"""
+
+
+def _write_limited(path: Path, n: int, limit: int, flush_every: int = 64) -> dict[str, Any]:
+    """Write ``n`` frames to ``path`` in a process that may write no file beyond ``limit``
+    bytes (a real refusal by the kernel); what the writer said, as a dict."""
+    done = subprocess.run(
+        [sys.executable, "-c", _LIMITED_WRITER, str(path), str(n), str(flush_every)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        preexec_fn=file_size_limit(limit),
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    out: dict[str, Any] = json.loads(done.stdout)
+    return out
+
+
+@pytest.mark.parametrize("flush_every", [64, 1])
+def test_a_refused_write_keeps_every_complete_record(tmp_path: Path, flush_every: int) -> None:
+    """The file size limit is reached mid-take: the file holds the frames written before it,
+    cut after the last complete record, at its own name, readable without allow_truncated."""
+    path = tmp_path / "take.stream"
+    path.write_bytes(b"an older take")
+    limit = 20_000
+    said = _write_limited(path, 1000, limit, flush_every)
+    assert "File too large" in said["error"] and str(path) in said["error"]
+    assert f"the {said['records']} complete records" in said["error"]
+    assert said["why"] and said["records"] > 0
+    assert said["lost"] >= 1 and (flush_every > 1 or said["lost"] == 1)  # those still buffered
+    records = read_stream(path)
+    assert len(records) == said["records"]
+    frames = [r.message for r in records]
+    assert [f.seq for f in frames if isinstance(f, Frame)] == list(range(len(records)))
+    assert [r.receive_time_us for r in records] == [1000 + t for t in range(len(records))]
+    size = path.stat().st_size
+    assert size <= limit and size == records[-1].offset + RECORD_OVERHEAD + len(
+        codec.encode(records[-1].message)
+    )
+    assert limit - size < RECORD_OVERHEAD + len(codec.encode(records[-1].message))
+    assert os.listdir(tmp_path) == ["take.stream"]
+
+
+def test_a_refused_write_on_close_keeps_the_records(tmp_path: Path) -> None:
+    """The last records are refused when the writer closes: the ones the kernel took stay."""
+    path = tmp_path / "take.stream"
+    said = _write_limited(path, 40, 5_000)  # all 40 buffered until close, about 10 fit
+    assert said["error"] and 0 < said["records"] < 40 and said["lost"] == 40 - said["records"]
+    assert len(read_stream(path)) == said["records"]
+
+
+def test_nothing_written_leaves_no_file(tmp_path: Path) -> None:
+    """Not even the header fits: an error and no file (nor a temporary one)."""
+    path = tmp_path / "take.stream"
+    said = _write_limited(path, 3, 8)
+    assert "File too large" in said["error"] and said["records"] == 0
+    assert os.listdir(tmp_path) == []

@@ -7,7 +7,9 @@ import asyncio
 import contextlib
 import functools
 import os
+import re
 import signal
+import sys
 from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any
 
@@ -91,6 +93,27 @@ class Client:
 async def client(server: Server, json: bool = False, **kw: Any) -> AsyncIterator[Client]:
     async with connect(f"ws://127.0.0.1:{server.ws_port}", max_size=None, **kw) as ws:
         yield Client(ws, json)
+
+
+async def start_serve(
+    *args: str,
+    stderr: int = asyncio.subprocess.DEVNULL,
+    preexec_fn: Callable[[], None] | None = None,
+) -> tuple[asyncio.subprocess.Process, str]:
+    """``mocaplabel serve ARGS`` (any free ports) in a process group of its own, so its workers
+    die with it; returns the process and its WebSocket URL. ``preexec_fn`` runs in the child
+    before it starts (e.g. resource limits)."""
+    env = dict(os.environ, MOCAPLABEL_UDP_PORT="0")
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "mocaplabel", "serve", "--ws-port", "0", *args,
+        stdout=asyncio.subprocess.PIPE, stderr=stderr, env=env, start_new_session=True,
+        preexec_fn=preexec_fn,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    line = (await asyncio.wait_for(proc.stdout.readline(), TIMEOUT)).decode()
+    found = re.search(r"ws://127\.0\.0\.1:(\d+)", line)
+    assert found, line
+    return proc, f"ws://127.0.0.1:{found.group(1)}"
 
 
 @contextlib.contextmanager

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
+import os
+import signal
 from pathlib import Path
+
+from websockets.asyncio.client import connect
 
 from mocaplabel.io import read_stream
 from mocaplabel.protocol.limits import ErrorCode
@@ -19,7 +24,17 @@ from mocaplabel.protocol.messages import (
     messages_equal,
 )
 from mocaplabel.sim.scene import Scene
-from tests.server.conftest import client, frame_msg, make_config, open_msg, running
+from tests.conftest import file_size_limit
+from tests.server.conftest import (
+    TIMEOUT,
+    Client,
+    client,
+    frame_msg,
+    make_config,
+    open_msg,
+    running,
+    start_serve,
+)
 
 
 async def test_server_records_the_ingest_of_a_session(tmp_path: Path, scene: Scene) -> None:
@@ -47,3 +62,51 @@ async def test_server_records_the_ingest_of_a_session(tmp_path: Path, scene: Sce
     assert all(isinstance(f, Frame) for f in frames)
     assert all(messages_equal(f, frame_msg(scene, "rec", t)) for t, f in enumerate(frames, 1))
     assert [r.receive_time_us for r in records[1:]] == [f.receive_time_us for f in got]
+
+
+async def test_a_refused_write_keeps_the_recording_and_the_session(
+    tmp_path: Path, scene: Scene
+) -> None:
+    """A server process that may write no file beyond 30 kB (the kernel refuses the write, as
+    a full disk would): the long session's recording keeps its open and every frame written
+    before, readable as it is, and the log says so; the session labels every frame, and a
+    short session recorded beside it is whole."""
+    limit = 30_000
+    proc, url = await start_serve(
+        "--record-dir", str(tmp_path), "--stats-interval", "0",
+        stderr=asyncio.subprocess.PIPE, preexec_fn=file_size_limit(limit),
+    )  # fmt: skip
+    assert proc.stderr is not None
+    log_text = asyncio.create_task(proc.stderr.read())
+    n_long, n_short = 100, 5
+    try:
+        async with connect(url, max_size=None) as ws1, connect(url, max_size=None) as ws2:
+            long, short = Client(ws1), Client(ws2)
+            for c, name, n in ((long, "long", n_long), (short, "short", n_short)):
+                await c.send(open_msg(scene, name))
+                await c.send(Subscribe(name))
+                for t in range(1, n + 1):
+                    await c.send(frame_msg(scene, name, t))
+            for c, n in ((long, n_long), (short, n_short)):
+                await c.expect(Opened)
+                await c.expect(Subscribed)
+                got = [await c.expect(LabeledFrame) for _ in range(n)]
+                assert [f.seq for f in got] == list(range(1, n + 1))  # nothing disturbed
+            for c, name in ((long, "long"), (short, "short")):
+                await c.send(Close(name))
+                await c.expect(Closed)
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        await asyncio.wait_for(proc.wait(), TIMEOUT)
+    text = (await log_text).decode()
+    (long_path,) = tmp_path.glob("long-*.stream")
+    records = read_stream(long_path)  # valid as it is: no truncated record to skip
+    assert messages_equal(records[0].message, open_msg(scene, "long"))
+    kept = [r.message for r in records[1:]]
+    assert 0 < len(kept) < n_long and long_path.stat().st_size <= limit
+    assert all(messages_equal(f, frame_msg(scene, "long", t)) for t, f in enumerate(kept, 1))
+    assert "session long: ingest recording stopped" in text, text
+    assert f"{long_path} keeps its open and first {len(kept)} frames" in text, text
+    (short_path,) = tmp_path.glob("short-*.stream")
+    assert len(read_stream(short_path)) == 1 + n_short
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([long_path.name, short_path.name])

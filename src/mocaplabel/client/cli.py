@@ -260,8 +260,13 @@ def run_record_command(args: argparse.Namespace) -> int:
     if summary.interrupted:
         sys.stderr.write(
             f"mocaplabel: error: the recording of session {summary.session!r} was cut short "
-            f"({summary.interrupted}); the {summary.frames} labeled frames received are in "
-            f"{summary.path}\n"
+            f"({summary.interrupted}); {summary.path} holds {summary.frames} labeled frames"
+            + (
+                f" ({summary.unwritten} more were received but could not be written)"
+                if summary.unwritten
+                else ""
+            )
+            + "\n"
         )
         return 1
     return 0

@@ -11,8 +11,11 @@ length); the spool is removed once the C3D is written and kept if it cannot be.
 
 A take that the session's failure or a lost connection cuts short is written all the same, up
 to the last frame received: :attr:`RecordSummary.interrupted` then says why it stopped
-(``mocaplabel record`` exits with status 1). Ctrl-C, ``--frames``, ``--duration`` and the
-session closing end a take normally.
+(``mocaplabel record`` exits with status 1). A stream file the disk refuses (full, a file size
+limit) also cuts the take short: the file keeps every frame the disk took whole
+(:class:`~mocaplabel.io.stream.StreamWriter`), the C3D is still built from every frame
+received when it can be, and :attr:`RecordSummary.unwritten` counts the frames received but in
+neither. Ctrl-C, ``--frames``, ``--duration`` and the session closing end a take normally.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from mocaplabel.errors import (
     ClientError,
     ConfigError,
     ConnectionLost,
+    FileFormatError,
     InputError,
     MocapLabelError,
     ServerError,
@@ -48,7 +52,9 @@ class RecordSummary:
     with ``markers`` labeled channels and ``unlabeled_channels`` ``*N`` channels (C3D; and
     ``unlabeled_dropped`` unlabeled points that found no channel), in ``seconds``. ``ended``
     says how the take ended; ``interrupted`` is why it was cut short (the session failed, the
-    connection was lost), empty when it ended normally."""
+    connection was lost, the file could not be written), empty when it ended normally.
+    ``unwritten``: labeled frames received that the file could not take (``frames`` counts
+    only those written)."""
 
     session: str
     path: str
@@ -59,6 +65,7 @@ class RecordSummary:
     ended: str
     unlabeled_dropped: int = 0
     interrupted: str = ""
+    unwritten: int = 0
 
     def format(self) -> str:
         extra = f" + {self.unlabeled_channels} unlabeled" if self.unlabeled_channels else ""
@@ -67,9 +74,15 @@ class RecordSummary:
             if self.unlabeled_dropped
             else ""
         )
+        unwritten = (
+            f"; {self.unwritten} labeled frames received could not be written"
+            if self.unwritten
+            else ""
+        )
         return (
             f"recorded {self.frames} labeled frames of session {self.session!r} to {self.path} "
             f"({self.markers} markers{extra}) in {self.seconds:.1f} s; {self.ended}{dropped}"
+            f"{unwritten}"
         )
 
 
@@ -106,8 +119,8 @@ async def record_session(
     (:data:`~mocaplabel.client.labeled_c3d.DEFAULT_MAX_UNLABELED`).
 
     Raises (nothing written) when the session cannot be subscribed to, and when a C3D take
-    has no frame. An error while writing keeps the frames received in the stream file (its
-    name is in the message)."""
+    has no frame. An error while writing the C3D keeps the frames received in the stream file
+    (its name is in the message)."""
     kind = output_kind(output)
     if frames is not None and frames < 1:
         raise ConfigError(f"--frames must be at least 1, got {frames}")
@@ -159,7 +172,15 @@ async def record_session(
                         exc,
                     )
                     break
-                writer.write(result.message, result.arrival_time_us)
+                try:
+                    writer.write(result.message, result.arrival_time_us)
+                except FileFormatError as exc:  # the file keeps the frames the disk took
+                    interrupted = str(exc)
+                    ended = f"cut short: {interrupted}"
+                    log.error(
+                        "session %s: recording cut short after %d frames: %s", session, count, exc
+                    )
+                    break
                 if builder is not None:
                     builder.add(result)
                 count += 1
@@ -172,12 +193,27 @@ async def record_session(
             raise
     seconds = time.perf_counter() - t0
     if builder is None:
-        writer.close()
+        try:
+            writer.close()
+        except FileFormatError as exc:  # the file keeps the frames the disk took
+            interrupted = interrupted or str(exc)
+            ended = f"cut short: {interrupted}"
         markers = sum(len(s.markers) for s in desc.subjects)
+        kept = _frames_kept(writer)
         return RecordSummary(
-            session, str(output), count, markers, 0, seconds, ended, interrupted=interrupted
+            session,
+            str(output),
+            kept,
+            markers,
+            0,
+            seconds,
+            ended,
+            interrupted=interrupted,
+            unwritten=count - kept,
         )
     if count == 0:
+        if writer.closed:  # it failed: what it kept holds no frame
+            stream_path.unlink(missing_ok=True)
         writer.abort()
         builder.discard()
         why = f" ({interrupted})" if interrupted else ""
@@ -188,11 +224,15 @@ async def record_session(
         _keep(writer, count)
         if isinstance(exc, MocapLabelError):
             raise ClientError(
-                f"{output}: the C3D was not written ({exc}); the {count} labeled frames "
-                f"received are kept in {stream_path}"
+                f"{output}: the C3D was not written ({exc}); {_frames_kept(writer)} of the "
+                f"{count} labeled frames received are kept in {stream_path}"
             ) from exc
         raise
-    writer.abort()  # the C3D holds the take: the spool goes
+    # The C3D holds the take (every frame received): the spool goes.
+    if writer.closed:  # it failed and kept what the disk took
+        stream_path.unlink(missing_ok=True)
+    else:
+        writer.abort()
     return RecordSummary(
         session,
         str(output),
@@ -206,6 +246,11 @@ async def record_session(
     )
 
 
+def _frames_kept(writer: StreamWriter) -> int:
+    """Labeled frames in the stream file (its records after ``opened`` and ``description``)."""
+    return max(writer.records - 2, 0)
+
+
 def _keep(writer: StreamWriter, count: int) -> None:
     """Keep what the stream writer holds (an error happened): close it into place, quietly."""
     if writer.closed:
@@ -215,4 +260,9 @@ def _keep(writer: StreamWriter, count: int) -> None:
     except MocapLabelError as exc:
         log.error("%s: the %d frames received could not be kept: %s", writer.path, count, exc)
     else:
-        log.warning("%s: the %d labeled frames received are kept there", writer.path, count)
+        log.warning(
+            "%s: %d of the %d labeled frames received are kept there",
+            writer.path,
+            _frames_kept(writer),
+            count,
+        )

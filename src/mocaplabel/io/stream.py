@@ -13,9 +13,12 @@ session's *ingest* recording holds its ``open`` then every ``frame``; a *labeled
 :class:`StreamWriter` writes to a temporary file beside the target and renames it into place
 on :meth:`~StreamWriter.close`, so an existing file is never left half-overwritten; if the
 process dies the temporary file is a valid stream file with at most a truncated last record,
-which :func:`iter_stream` can skip with ``allow_truncated=True``. Its size is bounded by
-``max_bytes``. :func:`iter_stream` / :func:`read_stream` raise only
-:class:`~mocaplabel.errors.FileFormatError` naming the file and what is wrong.
+which :func:`iter_stream` can skip with ``allow_truncated=True``. A write the operating system
+refuses (disk full, a file size limit, an I/O error) loses only what it did not take: the file
+is cut after its last complete record and renamed into place, and the error says how many
+records it holds. Its size is bounded by ``max_bytes``. :func:`iter_stream` /
+:func:`read_stream` raise only :class:`~mocaplabel.errors.FileFormatError` naming the file and
+what is wrong.
 
 >>> with StreamWriter("take.stream") as w:                           # doctest: +SKIP
 ...     w.write(open_msg, receive_time_us)
@@ -25,6 +28,8 @@ which :func:`iter_stream` can skip with ``allow_truncated=True``. Its size is bo
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import logging
 import os
 import struct
@@ -34,7 +39,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import BinaryIO
+from typing import BinaryIO, NoReturn
 
 from mocaplabel.errors import FileFormatError, InputError, ProtocolError
 from mocaplabel.protocol import codec
@@ -55,6 +60,9 @@ RECORD_OVERHEAD = _RECORD.size + _CRC.size
 #: Default bound on a stream file's size: 4 GiB (about 3 hours of 10 people at 120 Hz).
 DEFAULT_MAX_BYTES = 4 * 1024**3
 _FILE_MODE = 0o666
+#: Bytes buffered at most before they are handed to the operating system (besides
+#: ``flush_every`` records): 1 MiB.
+FLUSH_BYTES = 1024 * 1024
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,8 +82,14 @@ class StreamWriter:
     ``path`` by :meth:`close` (replacing any file there atomically); :meth:`abort` deletes it
     instead. Used as a context manager it closes on success and aborts on an exception.
     ``max_bytes`` bounds the file: :meth:`write` refuses (returns False, counts
-    :attr:`refused`) a record that would exceed it. ``flush_every`` records are buffered at most
-    before a flush to the operating system.
+    :attr:`refused`) a record that would exceed it. At most ``flush_every`` records (and
+    :data:`FLUSH_BYTES` bytes) are buffered before they are handed to the operating system.
+
+    When the operating system refuses the data (disk full, file size limit, I/O error), what it
+    took is kept: the file is cut after its last complete record and renamed to ``path`` as by
+    :meth:`close`, and :class:`FileFormatError` says so (how many records, where). The writer
+    is then closed: :attr:`records` counts the records kept, :attr:`lost` those accepted but not
+    kept (they were still buffered), :attr:`error` says what failed (empty while all is well).
     """
 
     def __init__(
@@ -93,9 +107,14 @@ class StreamWriter:
         self.max_bytes = int(max_bytes)
         self.records = 0
         self.refused = 0
+        self.lost = 0
+        self.error = ""
         self.bytes_written = 0
         self._flush_every = int(flush_every)
-        self._since_flush = 0
+        self._buffer = bytearray()
+        self._ends: list[int] = []  # byte offset where each buffered record ends
+        self._on_disk = 0  # bytes the operating system took (a prefix of what was written)
+        self._complete = 0  # where the header or the last record known wholly on disk ends
         try:
             fd, name = tempfile.mkstemp(
                 dir=self.path.parent or Path("."), prefix=f".{self.path.name}.", suffix=".partial"
@@ -103,26 +122,22 @@ class StreamWriter:
         except OSError as exc:
             raise FileFormatError(self.path, f"cannot write file: {exc.strerror or exc}") from exc
         self.temp_path = Path(name)
-        self._fh: BinaryIO | None = os.fdopen(fd, "wb")
-        self._put(_HEADER.pack(MAGIC, FORMAT_VERSION, PROTOCOL_VERSION))
+        self._fh: BinaryIO | None = os.fdopen(fd, "wb", buffering=0)
+        self._buffer += _HEADER.pack(MAGIC, FORMAT_VERSION, PROTOCOL_VERSION)
+        self.bytes_written = HEADER_BYTES
+        self.flush()
 
     @property
     def closed(self) -> bool:
         return self._fh is None
 
-    def _put(self, data: bytes) -> None:
-        if self._fh is None:
-            raise InputError(f"{self.path}: the stream writer is closed")
-        try:
-            self._fh.write(data)
-        except OSError as exc:
-            self.abort()
-            raise FileFormatError(self.path, f"cannot write file: {exc.strerror or exc}") from exc
-        self.bytes_written += len(data)
-
     def write(self, message: Message, receive_time_us: int = -1) -> bool:
         """Append ``message`` received at ``receive_time_us`` (µs since the Unix epoch, -1 =
-        unknown). False (and nothing written) when the file would exceed ``max_bytes``."""
+        unknown). False (and nothing written) when the file would exceed ``max_bytes``;
+        :class:`FileFormatError` when the operating system refuses the data (what it took is
+        kept, see the class docstring)."""
+        if self._fh is None:
+            raise InputError(f"{self.path}: the stream writer is closed")
         payload = codec.encode(message)
         if len(payload) > MAX_MESSAGE_BYTES:  # pragma: no cover - the codec bounds messages
             raise InputError(f"a message of {len(payload)} bytes is too large to record")
@@ -133,45 +148,111 @@ class StreamWriter:
             return False
         head = _RECORD.pack(len(payload), int(receive_time_us))
         crc = zlib.crc32(payload, zlib.crc32(head))
-        self._put(head + payload + _CRC.pack(crc))
+        self._buffer += head
+        self._buffer += payload
+        self._buffer += _CRC.pack(crc)
+        self.bytes_written += len(payload) + RECORD_OVERHEAD
+        self._ends.append(self.bytes_written)
         self.records += 1
-        self._since_flush += 1
-        if self._since_flush >= self._flush_every:
+        if len(self._ends) >= self._flush_every or len(self._buffer) >= FLUSH_BYTES:
             self.flush()
         return True
 
     def flush(self) -> None:
-        """Hand buffered records to the operating system (the temporary file stays valid)."""
-        if self._fh is not None:
+        """Hand the buffered records to the operating system (the temporary file stays a valid
+        stream file). :class:`FileFormatError` when it refuses them (see the class docstring)."""
+        fh = self._fh
+        if fh is None or not self._buffer:
+            return
+        done = 0
+        with memoryview(self._buffer) as view:
             try:
-                self._fh.flush()
+                while done < len(view):
+                    n = fh.write(view[done:])
+                    if not n:  # pragma: no cover - a regular file takes something or raises
+                        raise OSError(errno.EIO, "the file took no data")
+                    done += n
             except OSError as exc:
-                self.abort()
-                raise FileFormatError(self.path, f"cannot write: {exc.strerror or exc}") from exc
-            self._since_flush = 0
+                self._on_disk += done
+                failure: OSError | None = exc
+            else:
+                self._on_disk += done
+                failure = None
+        if failure is not None:
+            self._keep(f"cannot write file: {failure.strerror or failure}", failure)
+        self._complete = self._on_disk
+        self._buffer.clear()
+        self._ends.clear()
 
     def close(self) -> None:
-        """Finish the file: flush, fsync, and rename it to :attr:`path`. Idempotent."""
-        fh, self._fh = self._fh, None
-        if fh is None:
+        """Finish the file: flush, fsync, and rename it to :attr:`path`. Idempotent.
+        :class:`FileFormatError` when the data cannot all be written (what the operating
+        system took is kept, see the class docstring)."""
+        if self._fh is None:
             return
+        self.flush()
+        fh = self._fh
         try:
-            fh.flush()
             os.fsync(fh.fileno())
-            fh.close()
+        except OSError as exc:
+            self._keep(f"cannot write file to disk: {exc.strerror or exc}", exc)
+        self._fh = None
+        fh.close()
+        self._rename()
+        log.debug("%s: %d records, %d bytes", self.path, self.records, self.bytes_written)
+
+    def _rename(self, problem: str = "") -> None:
+        """Move the temporary file to :attr:`path` (``problem``: why it was cut short)."""
+        try:
             os.chmod(self.temp_path, _FILE_MODE & ~_umask())
             os.replace(self.temp_path, self.path)
         except OSError as exc:
+            why = f"cannot rename the file into place: {exc.strerror or exc}"
+            self.error = f"{problem}; {why}" if problem else why
+            raise FileFormatError(
+                self.path,
+                f"{self.error}; its {self.records} complete records are kept in {self.temp_path}",
+            ) from exc
+
+    def _keep(self, problem: str, cause: OSError) -> NoReturn:
+        """The operating system refused data: keep the records it took whole (cut the file
+        after the last of them and rename it into place), close, and raise saying so."""
+        fh, self._fh = self._fh, None
+        assert fh is not None
+        complete = [e for e in self._ends if e <= self._on_disk]
+        end = complete[-1] if complete else self._complete
+        kept = self.records - len(self._ends) + len(complete)
+        self.lost = self.records - kept
+        self.records = kept
+        self.bytes_written = end
+        self.error = problem
+        self._buffer.clear()
+        self._ends.clear()
+        try:
+            os.ftruncate(fh.fileno(), end)
+        except OSError as exc:  # its last record may be cut: readers can skip it
+            log.error("%s: cannot cut the file after its last record: %s", self.path, exc)
+        with contextlib.suppress(OSError):
             fh.close()
+        if end < HEADER_BYTES:  # not even the header was written: nothing to keep
             self.temp_path.unlink(missing_ok=True)
-            raise FileFormatError(self.path, f"cannot write file: {exc.strerror or exc}") from exc
-        log.debug("%s: %d records, %d bytes", self.path, self.records, self.bytes_written)
+            raise FileFormatError(self.path, problem) from cause
+        self._rename(problem)
+        lost = f"; the {self.lost} records after them are lost" if self.lost else ""
+        message = (
+            f"{problem}; the {kept} complete records written before are kept there "
+            f"({end} bytes, a valid stream file){lost}"
+        )
+        log.error("%s: %s", self.path, message)
+        raise FileFormatError(self.path, message) from cause
 
     def abort(self) -> None:
-        """Discard what was written; the file at :attr:`path` (if any) is left as it was."""
+        """Discard what was written; the file at :attr:`path` (if any) is left as it was. A
+        writer already closed (or that kept its records after a failed write) is left so."""
         fh, self._fh = self._fh, None
-        if fh is not None:
-            fh.close()
+        if fh is None:
+            return
+        fh.close()
         self.temp_path.unlink(missing_ok=True)
 
     def __enter__(self) -> StreamWriter:

@@ -4,7 +4,9 @@ An :class:`IngestRecorder` writes the session's ``open`` message and then every 
 session accepted, each with the server's receive time. ``mocaplabel replay FILE.stream`` sends
 exactly those frames again, so a lossless session replayed from its recording labels exactly
 as the original did. Recording never disturbs the session: a write error (disk full, size
-limit) is logged once and recording stops, the session goes on.
+limit) is logged once and recording stops, the session goes on; the file keeps the ``open``
+and every frame the disk took whole (:class:`~mocaplabel.io.stream.StreamWriter`), at its
+name, and the log line says how many.
 
 The server calls, for a session with recording on::
 
@@ -40,9 +42,10 @@ def ingest_path(record_dir: str | os.PathLike[str], session: str, time_us: int) 
 class IngestRecorder:
     """Writes one session's ingest to a stream file (see the module docstring).
 
-    :attr:`frames` counts frames written, :attr:`failed` says whether recording stopped on an
-    error. The file appears at :attr:`path` when :meth:`close` is called (until then it is a
-    hidden ``.partial`` file beside it).
+    :attr:`frames` counts frames written (after a failed write: those the file kept),
+    :attr:`failed` says whether recording stopped on an error. The file appears at
+    :attr:`path` when :meth:`close` is called (until then it is a hidden ``.partial`` file
+    beside it), or when a write fails (with what it kept).
     """
 
     def __init__(self, writer: StreamWriter, session: str) -> None:
@@ -90,9 +93,19 @@ class IngestRecorder:
                     self.frames,
                 )
         except (FileFormatError, InputError) as exc:
-            self.failed = True
-            self._writer = None
-            log.error("session %s: ingest recording stopped: %s", self.session, exc)
+            self._stopped(writer, exc)
+
+    def _stopped(self, writer: StreamWriter, exc: Exception) -> None:
+        """A write failed: the writer kept what the disk took (its ``open`` and first frames)."""
+        self.failed = True
+        self._writer = None
+        self.frames = max(writer.records - 1, 0)
+        kept = (
+            f"{self.path} keeps its open and first {self.frames} frames"
+            if writer.records
+            else "nothing was kept"
+        )
+        log.error("session %s: ingest recording stopped (%s); %s", self.session, exc, kept)
 
     def discard(self) -> None:
         """Delete what was written (the session never opened). Never raises."""
@@ -120,5 +133,4 @@ class IngestRecorder:
                 self.frames,
             )
         except FileFormatError as exc:
-            self.failed = True
-            log.error("session %s: ingest recording lost: %s", self.session, exc)
+            self._stopped(writer, exc)
