@@ -65,6 +65,8 @@ def test_precedence_flags_over_env_over_toml_over_defaults(tmp_path: Path) -> No
         ("", {}, {"osc_targets": "nohostport"}, "host:port"),
         ("", {}, {"osc_preset": "blender"}, "osc_preset"),
         ("", {}, {"max_sessions": "0"}, "max_sessions"),
+        ("", {"MOCAPLABEL_UDP_RECEIVE_BUFFER": "100"}, {}, r"udp_receive_buffer must be 4096\.\."),
+        ("udp_receive_buffer = 2147483648\n", {}, {}, "1 GiB"),
     ],
 )
 def test_bad_configuration_says_what_is_wrong(

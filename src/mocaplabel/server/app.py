@@ -42,7 +42,6 @@ import contextlib
 import itertools
 import logging
 import signal
-import socket
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -81,14 +80,13 @@ from mocaplabel.server.logs import RateLimitedLog
 from mocaplabel.server.osc_out import OscPublisher
 from mocaplabel.server.recorder import IngestRecorder, ingest_path
 from mocaplabel.server.session import Session, SessionClosed, now_us, subject_infos
+from mocaplabel.server.udp_socket import kernel_drops, set_receive_buffer
 
 log = logging.getLogger("mocaplabel.server")
 
 #: Close code and reason sent to WebSocket clients when the server stops.
 SHUTDOWN_CODE = 1001
 SHUTDOWN_REASON = "server shutting down"
-#: Receive buffer asked for the UDP socket (the kernel may cap it at net.core.rmem_max).
-UDP_RECEIVE_BUFFER = 4 * 1024 * 1024
 #: Markers of each subject that must be visible in an ``open``'s first frame: a subject is
 #: learned from rigid bodies (2 to 8 markers) of the markers tracked from that frame.
 MIN_VISIBLE_MARKERS = 2
@@ -140,6 +138,9 @@ class Server:
             logging.getLogger("mocaplabel.server.udp"), self.config.error_log_interval
         )
         self._udp: asyncio.DatagramTransport | None = None
+        self._udp_socket: Any = None
+        self._udp_buffer = 0  # bytes, as the kernel reports it
+        self._udp_drops_at_close: int | None = None
         self._ws: Any = None
         self._tasks: set[asyncio.Task[Any]] = set()
         self._stats_task: asyncio.Task[None] | None = None
@@ -192,9 +193,14 @@ class Server:
             lambda: _UdpProtocol(self), local_addr=(cfg.host, cfg.udp_port)
         )
         self._udp = transport
-        with contextlib.suppress(OSError, AttributeError):  # best effort: absorb bursts
-            transport.get_extra_info("socket").setsockopt(
-                socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER
+        self._udp_socket = transport.get_extra_info("socket")
+        self._udp_buffer = set_receive_buffer(self._udp_socket, cfg.udp_receive_buffer)
+        if self._udp_buffer < cfg.udp_receive_buffer:
+            log.warning(
+                "UDP receive buffer: asked for %d bytes, the kernel granted %d (on Linux raise "
+                "net.core.rmem_max): a burst beyond it is dropped, counted in udp_kernel_drops",
+                cfg.udp_receive_buffer,
+                self._udp_buffer,
             )
         self._ws = await serve(
             self._handle,
@@ -218,6 +224,8 @@ class Server:
         cfg = self.config
         log.info("shutting down: %s", reason)
         if self._udp is not None:
+            if self._udp_socket is not None:
+                self._udp_drops_at_close = kernel_drops(self._udp_socket)
             self._udp.close()
         if self._stats_task is not None:
             self._stats_task.cancel()
@@ -269,6 +277,10 @@ class Server:
         values: dict[str, int | float] = dict(self.counters)
         values["datagrams_rejected"] = self.counters["udp_rejected"]  # its name before revision 1
         values["protocol_revision"] = PROTOCOL_REVISION
+        values["udp_receive_buffer"] = self._udp_buffer
+        drops = self._kernel_drops()
+        if drops is not None:
+            values["udp_kernel_drops"] = drops
         totals = dict.fromkeys(
             (
                 "frames_in",
@@ -277,6 +289,7 @@ class Server:
                 "frames_dropped",
                 "frames_rejected",
                 "frames_failed",
+                "frames_missing",
             ),
             0,
         )
@@ -302,6 +315,12 @@ class Server:
             values["latency_p50_ms"] = values["latency_p99_ms"] = float("nan")
         values["uptime_s"] = time.monotonic() - self._started_mono
         return values
+
+    def _kernel_drops(self) -> int | None:
+        """Datagrams the kernel dropped on the UDP socket (None where the OS does not say)."""
+        if self._udp_drops_at_close is not None or self._udp_socket is None:
+            return self._udp_drops_at_close
+        return kernel_drops(self._udp_socket)
 
     async def _log_stats_forever(self) -> None:
         while True:

@@ -30,6 +30,9 @@ OSC_PROFILES = {"default": 1472, "oscjack": 4096}
 OSC_PRESETS = ("unity", "unreal", "raw")
 #: Largest UDP payload (IPv4).
 _UDP_MAX = 65507
+#: Bounds of ``udp_receive_buffer`` (bytes): 4 KiB (about one datagram) to 1 GiB.
+MIN_UDP_RECEIVE_BUFFER = 4096
+MAX_UDP_RECEIVE_BUFFER = 1024**3
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,12 @@ class ServerConfig:
     ``close_timeout``: how long a ``close`` waits for the frames the session accepted to be
     labeled and published (a lossless queue can hold ``lossless_queue`` of them).
     ``error_log_interval``: at most one log line per this period for bad UDP input.
+    ``udp_receive_buffer``: receive buffer asked for the UDP ingest socket, bytes
+    (:data:`MIN_UDP_RECEIVE_BUFFER`..:data:`MAX_UDP_RECEIVE_BUFFER`; default 4 MiB): datagrams
+    arriving while it is full are dropped by the kernel (``udp_kernel_drops``). The
+    kernel may grant less (Linux caps it at ``net.core.rmem_max``): the server logs a warning
+    and reports what was granted in the stats (``udp_receive_buffer``,
+    :mod:`mocaplabel.server.udp_socket`).
     ``record_dir``: when not empty, each session's ingest (its open message and every frame it
     accepted) is written to a stream file there (:mod:`mocaplabel.server.recorder`).
     ``background_identify``: in ``realtime`` sessions, identification of what is missing runs
@@ -79,6 +88,7 @@ class ServerConfig:
     shutdown_timeout: float = 5.0
     close_timeout: float = 60.0
     error_log_interval: float = 5.0
+    udp_receive_buffer: int = 4 * 1024 * 1024
     record_dir: str = ""
     background_identify: bool = True
 
@@ -119,6 +129,11 @@ class ServerConfig:
         if not 64 <= self.max_datagram_bytes <= _UDP_MAX:
             raise ConfigError(
                 f"max_datagram_bytes must be 64..{_UDP_MAX}, got {self.max_datagram_bytes}"
+            )
+        if not MIN_UDP_RECEIVE_BUFFER <= self.udp_receive_buffer <= MAX_UDP_RECEIVE_BUFFER:
+            raise ConfigError(
+                f"udp_receive_buffer must be {MIN_UDP_RECEIVE_BUFFER}..{MAX_UDP_RECEIVE_BUFFER} "
+                f"bytes (4 KiB..1 GiB), got {self.udp_receive_buffer}"
             )
         for name in ("stats_interval", "error_log_interval"):
             if getattr(self, name) < 0:
@@ -194,6 +209,11 @@ _HELP: dict[str, tuple[str, str]] = {
     "shutdown_timeout": ("seconds shutdown waits for in-flight work (default 5)", "S"),
     "close_timeout": ("seconds a close waits for the session's queued frames (default 60)", "S"),
     "error_log_interval": ("seconds between log lines about bad UDP input (default 5)", "S"),
+    "udp_receive_buffer": (
+        "UDP receive buffer to ask the kernel for, 4 KiB..1 GiB (default 4 MiB; it may grant "
+        "less, see stats udp_receive_buffer)",
+        "BYTES",
+    ),
     "record_dir": ("record each session's ingest to a stream file in DIR (default: off)", "DIR"),
     "background_identify": (
         "realtime sessions identify in a process of their own: true/false (default true)",

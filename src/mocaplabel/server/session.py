@@ -5,6 +5,8 @@ worker at a time. In ``realtime`` mode one more waits in a one-slot "latest" buf
 replaces it and the replaced one is counted in ``frames_skipped`` (the published frame carries
 how many were skipped before it). In ``lossless`` mode frames wait in a bounded queue:
 WebSocket ingest waits for room (backpressure), UDP ingest counts ``frames_dropped`` when full.
+Sequence numbers (:mod:`mocaplabel.server.sequence`): numbers that never arrived count in
+``frames_missing``.
 
 Life (``state``): ``opening`` from the ``open`` until the worker is ready and the server has
 answered what waited for it, then ``open``; ``closing`` while a ``close`` waits for the frames
@@ -36,6 +38,7 @@ from mocaplabel.protocol.messages import (
 from mocaplabel.server.children import WorkerError
 from mocaplabel.server.fanout import Subscriber
 from mocaplabel.server.recorder import IngestRecorder
+from mocaplabel.server.sequence import SequenceTracker
 from mocaplabel.server.worker import WorkerHandle, WorkerSpec
 
 log = logging.getLogger("mocaplabel.server.session")
@@ -147,6 +150,8 @@ class Session:
         self.frames_dropped = 0
         self.frames_rejected = 0
         self.frames_failed = 0
+        #: The frames' sequence numbers: the gaps in them (``frames_missing``).
+        self.sequence = SequenceTracker()
         self.started_us = now_us()
         #: Writes the accepted frames to a stream file when the server records ingest.
         self.recorder: IngestRecorder | None = None
@@ -255,6 +260,7 @@ class Session:
         """Accept a frame without waiting. Returns False if a lossless queue is full (counted in
         ``frames_dropped``)."""
         self.frames_in += 1
+        self.sequence.observe(frame.seq)
         if self.mode == "lossless":
             if len(self._queue) >= self._queue_size:
                 self.frames_dropped += 1
@@ -282,6 +288,7 @@ class Session:
             if not self.accepting:
                 raise SessionClosed(f"session {self.name!r} closed while the frame waited")
         self.frames_in += 1
+        self.sequence.observe(frame.seq)
         self._enqueue(frame, receive_us)
 
     def _new_pending(self, frame: Frame, receive_us: int) -> _Pending:
@@ -416,6 +423,7 @@ class Session:
             "frames_dropped": self.frames_dropped,
             "frames_rejected": self.frames_rejected,
             "frames_failed": self.frames_failed,
+            "frames_missing": self.sequence.missing,
             "queued": self.queued,
             "subscribers": len(self.subscribers),
             "latency_p50_ms": p50,
