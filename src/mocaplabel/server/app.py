@@ -290,6 +290,8 @@ class Server:
                 "frames_rejected",
                 "frames_failed",
                 "frames_missing",
+                "frames_late",
+                "frames_duplicate",
             ),
             0,
         )

@@ -6,7 +6,10 @@ replaces it and the replaced one is counted in ``frames_skipped`` (the published
 how many were skipped before it). In ``lossless`` mode frames wait in a bounded queue:
 WebSocket ingest waits for room (backpressure), UDP ingest counts ``frames_dropped`` when full.
 Sequence numbers (:mod:`mocaplabel.server.sequence`): numbers that never arrived count in
-``frames_missing``.
+``frames_missing``. A realtime session drops a frame older than the newest one it has seen, or
+seen before (it would move the tracker back in time), counted in ``frames_late`` /
+``frames_duplicate``; a lossless one labels every frame in the order received, reordered and
+duplicated ones included (a replay gets exactly what was sent), and counts them the same way.
 
 Life (``state``): ``opening`` from the ``open`` until the worker is ready and the server has
 answered what waited for it, then ``open``; ``closing`` while a ``close`` waits for the frames
@@ -150,7 +153,8 @@ class Session:
         self.frames_dropped = 0
         self.frames_rejected = 0
         self.frames_failed = 0
-        #: The frames' sequence numbers: the gaps in them (``frames_missing``).
+        #: The frames' sequence numbers: gaps, late and duplicate frames (counted in both
+        #: modes; realtime sessions drop late and duplicate frames).
         self.sequence = SequenceTracker()
         self.started_us = now_us()
         #: Writes the accepted frames to a stream file when the server records ingest.
@@ -258,9 +262,14 @@ class Session:
 
     def submit(self, frame: Frame, receive_us: int) -> bool:
         """Accept a frame without waiting. Returns False if a lossless queue is full (counted in
-        ``frames_dropped``)."""
+        ``frames_dropped``). A realtime session drops a frame older than the newest one it has
+        seen (late) or seen already (duplicate), counted in ``frames_late`` and
+        ``frames_duplicate``; a lossless one takes every frame in the order received."""
         self.frames_in += 1
-        self.sequence.observe(frame.seq)
+        verdict = self.sequence.observe(frame.seq)
+        if verdict != "new" and self.mode == "realtime":
+            self._log.debug("session %s: %s frame %d dropped", self.name, verdict, frame.seq)
+            return True
         if self.mode == "lossless":
             if len(self._queue) >= self._queue_size:
                 self.frames_dropped += 1
@@ -424,6 +433,9 @@ class Session:
             "frames_rejected": self.frames_rejected,
             "frames_failed": self.frames_failed,
             "frames_missing": self.sequence.missing,
+            "frames_late": self.sequence.late,
+            "frames_duplicate": self.sequence.duplicate,
+            "seq_restarts": self.sequence.restarts,
             "queued": self.queued,
             "subscribers": len(self.subscribers),
             "latency_p50_ms": p50,
