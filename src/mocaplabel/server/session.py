@@ -5,6 +5,11 @@ worker at a time. In ``realtime`` mode one more waits in a one-slot "latest" buf
 replaces it and the replaced one is counted in ``frames_skipped`` (the published frame carries
 how many were skipped before it). In ``lossless`` mode frames wait in a bounded queue:
 WebSocket ingest waits for room (backpressure), UDP ingest counts ``frames_dropped`` when full.
+Sequence numbers (:mod:`mocaplabel.server.sequence`): numbers that never arrived count in
+``frames_missing``. A realtime session drops a frame older than the newest one it has seen, or
+seen before (it would move the tracker back in time), counted in ``frames_late`` /
+``frames_duplicate``; a lossless one labels every frame in the order received, reordered and
+duplicated ones included (a replay gets exactly what was sent), and counts them the same way.
 
 Life (``state``): ``opening`` from the ``open`` until the worker is ready and the server has
 answered what waited for it, then ``open``; ``closing`` while a ``close`` waits for the frames
@@ -36,6 +41,7 @@ from mocaplabel.protocol.messages import (
 from mocaplabel.server.children import WorkerError
 from mocaplabel.server.fanout import Subscriber
 from mocaplabel.server.recorder import IngestRecorder
+from mocaplabel.server.sequence import SequenceTracker
 from mocaplabel.server.worker import WorkerHandle, WorkerSpec
 
 log = logging.getLogger("mocaplabel.server.session")
@@ -147,6 +153,9 @@ class Session:
         self.frames_dropped = 0
         self.frames_rejected = 0
         self.frames_failed = 0
+        #: The frames' sequence numbers: gaps, late and duplicate frames (counted in both
+        #: modes; realtime sessions drop late and duplicate frames).
+        self.sequence = SequenceTracker()
         self.started_us = now_us()
         #: Writes the accepted frames to a stream file when the server records ingest.
         self.recorder: IngestRecorder | None = None
@@ -253,8 +262,14 @@ class Session:
 
     def submit(self, frame: Frame, receive_us: int) -> bool:
         """Accept a frame without waiting. Returns False if a lossless queue is full (counted in
-        ``frames_dropped``)."""
+        ``frames_dropped``). A realtime session drops a frame older than the newest one it has
+        seen (late) or seen already (duplicate), counted in ``frames_late`` and
+        ``frames_duplicate``; a lossless one takes every frame in the order received."""
         self.frames_in += 1
+        verdict = self.sequence.observe(frame.seq)
+        if verdict != "new" and self.mode == "realtime":
+            self._log.debug("session %s: %s frame %d dropped", self.name, verdict, frame.seq)
+            return True
         if self.mode == "lossless":
             if len(self._queue) >= self._queue_size:
                 self.frames_dropped += 1
@@ -282,6 +297,7 @@ class Session:
             if not self.accepting:
                 raise SessionClosed(f"session {self.name!r} closed while the frame waited")
         self.frames_in += 1
+        self.sequence.observe(frame.seq)
         self._enqueue(frame, receive_us)
 
     def _new_pending(self, frame: Frame, receive_us: int) -> _Pending:
@@ -416,6 +432,10 @@ class Session:
             "frames_dropped": self.frames_dropped,
             "frames_rejected": self.frames_rejected,
             "frames_failed": self.frames_failed,
+            "frames_missing": self.sequence.missing,
+            "frames_late": self.sequence.late,
+            "frames_duplicate": self.sequence.duplicate,
+            "seq_restarts": self.sequence.restarts,
             "queued": self.queued,
             "subscribers": len(self.subscribers),
             "latency_p50_ms": p50,
