@@ -7,7 +7,7 @@ from scipy.spatial import cKDTree
 
 from mocaplabel.core.labeler.params import VerifyParams
 from mocaplabel.core.labeler.state import Prediction, Structure
-from mocaplabel.core.labeler.verify import compete, contradicted
+from mocaplabel.core.labeler.verify import compete, contradicted, traded
 from mocaplabel.core.types import FloatArray, IntArray
 
 #: Markers A (0) and B (1), 80 mm apart, each with the rigid partners 2, 3, 4 (mm).
@@ -196,3 +196,55 @@ def test_a_mirror_swap_is_undone_by_the_bodies_against_the_motion() -> None:
         s, points, assign, bad, cKDTree(points), motion_mu, motion_var, ALL, _body_at(true)
     )
     assert out.tolist() == [0, 1, 2, 3, 4]
+
+
+#: A (0) and B (1), 30 mm apart and partners of each other, alike towards partners 2 and 3
+#: (equidistant) and told apart only by partner 4: a toe and a metatarsal towards heel and ankle.
+ALIKE = np.array(
+    [
+        [0.0, 0.0, 1000.0],
+        [30.0, 0.0, 1000.0],
+        [15.0, 200.0, 1000.0],
+        [15.0, -150.0, 1050.0],
+        [-40.0, 20.0, 1000.0],
+    ]
+)
+
+
+def alike_structure() -> Structure:
+    """A linked to B, 2, 3, 4 and B to A, 2, 3, 4 at their true distances (sd 1 mm)."""
+    s = Structure.empty(5, 4, 100.0)
+    for m, others in ((0, [1, 2, 3, 4]), (1, [0, 2, 3, 4])):
+        s.cand[m, :4] = others
+        s.partners[m] = others
+        s.link[m] = [0, 1, 2, 3]
+        s.mean[m, :4] = np.linalg.norm(ALIKE[others] - ALIKE[m], axis=1)
+        s.var[m, :4] = 1.0
+        s.n[m, :4] = 100.0
+    s.built = True
+    return s
+
+
+def test_a_trade_between_alike_neighbours_is_seen_where_a_vote_of_links_is_not() -> None:
+    """A and B on each other's points break one link each of four: no vote condemns them,
+    but each fits all its links better on the other's point, so both are marked."""
+    s = alike_structure()
+    pos = ALIKE[[1, 0, 2, 3, 4]]
+    assert not contradicted(s, pos, ALL, P).any()
+    bad = traded(s, pos, ALL, P)
+    assert bad.tolist() == [True, True, False, False, False]
+    assign = np.array([1, 0, 2, 3, 4])  # the competition gives them their points back
+    out = compete(s, ALIKE.copy(), assign, bad, cKDTree(ALIKE), *no_motion())
+    assert out.tolist() == [0, 1, 2, 3, 4]
+
+
+def test_true_labels_and_small_offsets_are_not_trades() -> None:
+    """On their own points, or A 5 mm off, or B hidden: nothing is marked."""
+    s = alike_structure()
+    assert not traded(s, ALIKE.copy(), ALL, P).any()
+    pos = ALIKE.copy()
+    pos[0] += [0.0, 0.0, 5.0]
+    assert not traded(s, pos, ALL, P).any()
+    pos = ALIKE[[1, 0, 2, 3, 4]]
+    measured = np.array([True, False, True, True, True])
+    assert not traded(s, pos, measured, P).any()

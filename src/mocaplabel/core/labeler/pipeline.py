@@ -12,8 +12,8 @@ recover → update.
    body overrules a motion model that followed the wrong point) and leaves ghosts that fit no
    body unlabeled.
 6. **verify** (:mod:`.verify`): markers whose labels break most of their neighbourhoods'
-   distances, or their bodies' poses, compete again for the points they hold and the free
-   points near them.
+   distances, or their bodies' poses, and neighbours that traded points, compete again for
+   the points they hold and the free points near them.
 7. **acquire** (:mod:`.acquire`): a marker never placed takes a point nobody explains that
    moves with its subject's body.
 8. **recover** (:mod:`.recover`): hidden markers placed by their neighbourhoods' poses.
@@ -44,7 +44,7 @@ from mocaplabel.core.labeler.pose import Poses, body_prediction, fit_poses, reme
 from mocaplabel.core.labeler.predict import adapt_noise, predict
 from mocaplabel.core.labeler.recover import recover
 from mocaplabel.core.labeler.state import Frame, History, Structure, Tracks
-from mocaplabel.core.labeler.verify import compete, contradicted
+from mocaplabel.core.labeler.verify import compete, contradicted, traded
 from mocaplabel.core.model import ModelStack, SubjectModel
 from mocaplabel.core.types import FloatArray, FrameResult, IntArray, check_points
 from mocaplabel.errors import InputError, LabelingError
@@ -261,6 +261,7 @@ class Labeler:
             return
         s, body = self.structure, frame.body
         bad = contradicted(s, frame.positions, frame.measured, self.params.verify, body)
+        bad |= traded(s, frame.positions, frame.measured, self.params.verify)
         if bad.any():
             assign = compete(
                 s,

@@ -4,7 +4,9 @@ contradicted labels compete again.
 A measured marker whose links to its measured partners (at least two) are mostly off their mean
 distance ``D`` by more than ``link_z`` sds ``A`` and more than ``link_mm``, or whose point is that
 far from where its body's pose puts it, is contradicted (distances cannot see a mirror image; a
-pose can). The contradicted markers then compete again for the points they hold and the free
+pose can). Two neighbours each of which fits its other links better on the other's point are
+traded (a vote misses a trade between markers that sit alike towards most partners). The
+contradicted and traded markers then compete again for the points they hold and the free
 points near them (within :data:`NEAR_MM`), by how well each point fits their links to the
 partners that are not contradicted (mean ``min(z², Z2_CAP)``), their bodies' poses and, as a
 tie-breaker, their own motion: one optimal assignment, each marker taking a point. Two markers
@@ -62,6 +64,45 @@ def contradicted(
             far = (miss2 > p.link_mm**2) & (miss2 > 3.0 * p.link_z**2 * body.var)
         out |= measured & body.ok & far
     return out
+
+
+def traded(s: Structure, positions: FloatArray, measured: BoolArray, p: VerifyParams) -> BoolArray:
+    """``(M,)`` measured markers that fit their links better on a partner's point, and the
+    partner on theirs, than each on its own: two neighbours that traded points.
+
+    A vote of links cannot see such a trade when the two markers sit nearly alike towards
+    their other partners (a toe and the first metatarsal towards heel and ankle): only one or
+    two links break. The test weighs all of them instead: for each marker ``i`` and partner
+    ``j``, both measured, the summed squared z (each capped at :data:`Z2_CAP`) of their links to
+    their other measured partners (Eq. 1-2) on their own points and on each other's. A trade
+    whose sum is lower by more than ``2 link_z²`` (each marker off by ``link_z`` sds on one
+    link) marks both; the competition then decides where they go."""
+    slot, mean, var = _links(s)
+    n, k = s.partners.shape
+    ok = (s.partners >= 0) & (s.link >= 0) & measured[:, None] & measured[slot]  # (M, K)
+    # (M, K, K): distance from marker i's own point (current) and from its k-th partner's
+    # point (traded) to each of i's partners
+    part = positions[slot]  # (M, K, 3)
+    own = np.linalg.norm(part - positions[:, None, :], axis=2)  # (M, K)
+    other = np.linalg.norm(part[:, None, :, :] - part[:, :, None, :], axis=3)  # (M, Kj, K)
+    with np.errstate(invalid="ignore"):
+        z_own = np.minimum((own - mean) ** 2 / var, Z2_CAP)
+        z_other = np.minimum((other - mean[:, None, :]) ** 2 / var[:, None, :], Z2_CAP)
+    # links of i that count when it trades with partner j: measured, not the link to j
+    use = ok[:, None, :] & ~np.eye(k, dtype=bool)[None]  # (M, Kj, K)
+    stay = np.where(use, z_own[:, None, :], 0.0).sum(axis=2)  # (M, Kj)
+    move = np.where(use, z_other, 0.0).sum(axis=2)
+    gain_i = np.where(ok, stay - move, -np.inf)  # (M, Kj): what i gains on its j-th partner's point
+    # what the partner gains on i's point: i among the partner's own partners
+    j = slot
+    where = s.partners[j] == np.arange(n)[:, None, None]  # (M, Kj, Kpartner)
+    has = where.any(axis=2) & ok
+    back = np.where(has, np.argmax(where, axis=2), 0)
+    gain_j = np.where(has, gain_i[j, back], -np.inf)
+    pair = has & (gain_i + gain_j > 2.0 * p.link_z**2)
+    out = pair.any(axis=1)
+    out[j[pair]] = True
+    return out & measured
 
 
 def compete(
