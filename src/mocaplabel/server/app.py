@@ -21,7 +21,9 @@ A session's life (docs/protocol.md §1): while it opens (its worker starts, seco
 exists: a second ``Open`` gets ``SESSION_EXISTS``; frames are accepted and wait (lossless: in
 the bounded queue; realtime: the newest); any other request naming it waits until the ``open``
 is answered, and the connection reads nothing else meanwhile, so the replies about a session
-come in the order of its requests. Once ``opened`` is sent, the waiting requests are answered,
+come in the order of its requests — except ``Close``, which ends it at once (the start of its
+worker is cancelled, the ``open`` answered ``BAD_OPEN``, then the ``close`` ``Closed``, and the
+worker stopped). Once ``opened`` is sent, the waiting requests are answered,
 and only then do frames go to the worker, so a ``subscribe`` sent before ``opened`` misses no
 frame. ``Close`` stops taking frames, waits until every frame the session accepted is labeled
 and published (up to ``close_timeout``), then answers ``Closed``: it is the last message of the
@@ -69,6 +71,7 @@ from mocaplabel.protocol.messages import (
     Opened,
     Reset,
     Stats,
+    SubjectInfo,
     Subscribe,
     Subscribed,
     Unsubscribe,
@@ -143,6 +146,8 @@ class Server:
         self._udp_drops_at_close: int | None = None
         self._ws: Any = None
         self._tasks: set[asyncio.Task[Any]] = set()
+        # The worker start of each session still opening: a close cancels it (_close_opening).
+        self._starting: dict[Session, asyncio.Task[tuple[SubjectInfo, ...]]] = {}
         self._stats_task: asyncio.Task[None] | None = None
         self._started = False
         self._stopping = False
@@ -231,6 +236,11 @@ class Server:
             self._stats_task.cancel()
         for task in list(self._tasks):
             task.cancel()
+        starting = list(self._starting.values())
+        for task in starting:  # before the workers stop: no start goes on after its stop
+            task.cancel()
+        if starting:
+            await asyncio.wait(starting)
         sessions = list(self.sessions.values())
         for session in sessions:
             session.answered.set()  # requests waiting for an open are refused: shutting down
@@ -572,7 +582,9 @@ class Server:
         self._gone.pop(msg.session, None)
         if cfg.record_dir:
             self._start_recording(session, receive_us)
-        self._spawn(self._open_session(conn, session, as_json))
+        start = asyncio.ensure_future(session.start(cfg.worker_start_timeout))
+        self._starting[session] = start  # at once: a close read next must find it
+        self._spawn(self._open_session(conn, session, start, as_json))
 
     def _check_open(self, msg: Open) -> Error | None:
         """The error reply for an Open that cannot start, or None."""
@@ -619,16 +631,37 @@ class Server:
                 )
         return None
 
-    async def _open_session(self, conn: _Connection, session: Session, as_json: bool) -> None:
-        """Start the worker, answer the ``open``, let the requests that waited for it go, then
-        let the frames go to the worker."""
+    async def _open_session(
+        self,
+        conn: _Connection,
+        session: Session,
+        start: asyncio.Task[tuple[SubjectInfo, ...]],
+        as_json: bool,
+    ) -> None:
+        """Wait for the worker's ``start``, answer the ``open``, let the requests that waited
+        for it go, then let the frames go to the worker. A ``close`` while the worker starts
+        cancels ``start`` (:meth:`_close_opening`, which then stops the worker): the ``open``
+        is answered that the session was closed."""
         cfg = self.config
         name = session.name
         request: Open = session.open_msg
         try:
             try:
-                subjects = await session.start(cfg.worker_start_timeout)
-            except MocapLabelError as exc:  # the worker failed, or its labels are no names
+                subjects = await start
+            except asyncio.CancelledError:
+                # By a close (_close_opening), or the server stops (this task is cancelled).
+                code, why = ErrorCode.BAD_OPEN, "it was closed while it started"
+                if self._stopping:
+                    code, why = ErrorCode.NOT_ALLOWED, SHUTDOWN_REASON
+                await self._refuse(
+                    conn, request, as_json, code, f"cannot start session {name!r}: {why}"
+                )
+                if self._stopping:
+                    raise
+                return
+            except Exception as exc:  # the worker failed, its labels are no names, no process
+                if not isinstance(exc, MocapLabelError):
+                    log.error("session %s: the labeling worker could not start", name, exc_info=exc)
                 self.counters["sessions_failed"] += 1
                 why = f"it could not open: {exc}"
                 session.state = "closed"  # frames waiting for room are refused now
@@ -649,8 +682,12 @@ class Server:
                 session.answered.set()
                 await session.close(cfg.shutdown_timeout)
                 return
+            finally:
+                self._starting.pop(session, None)
             if self.sessions.get(name) is not session or session.state != "opening":
-                session.answered.set()  # the worker died as it became ready, or the server stops
+                # the worker died as it became ready, the session was closed as it became
+                # ready (_close_opening stops the worker), or the server stops
+                session.answered.set()
                 code = ErrorCode.NOT_ALLOWED if self._stopping else ErrorCode.BAD_OPEN
                 why = SHUTDOWN_REASON if self._stopping else self._gone.get(name, "it failed")
                 await self._refuse(
@@ -765,6 +802,12 @@ class Server:
     async def _ws_close(self, conn: _Connection, msg: Any, as_json: bool, receive_us: int) -> None:
         request: Close = msg
         name = request.session
+        opening = self.sessions.get(name)
+        if opening is not None and not self._stopping:
+            start = self._starting.get(opening)
+            if start is not None and not start.done():  # its worker is still starting
+                await self._close_opening(conn, opening, start, request, as_json)
+                return
         session = await self._session_for(conn, request, as_json)
         if session is None:
             return
@@ -797,6 +840,37 @@ class Server:
         # meanwhile, so later replies cannot overtake it.
         if own is None or not await own.finish(self.config.shutdown_timeout):
             await self._reply(conn, reply, as_json)
+        await session.close(self.config.shutdown_timeout)
+
+    async def _close_opening(
+        self,
+        conn: _Connection,
+        session: Session,
+        start: asyncio.Task[Any],
+        request: Close,
+        as_json: bool,
+    ) -> None:
+        """``close`` of a session whose worker is still starting: at once, without waiting for
+        the worker. The start is cancelled, the frames that waited are discarded, the ``open``
+        is answered that the session was closed (before this reply: the replies about a
+        session keep the order of its requests), then the worker is stopped."""
+        name = session.name
+        session.state = "closing"  # frames are refused from now on
+        discarded = session.discard_waiting()
+        session.frames_rejected += discarded
+        reason = f"closed by connection {conn.id} before it opened"
+        if discarded:
+            many = discarded != 1
+            reason += (
+                f"; {discarded} frame{'s' if many else ''} that waited for it "
+                f"{'were' if many else 'was'} discarded"
+            )
+        self._forget(session, f"it was closed ({reason})")
+        start.cancel()
+        await asyncio.wait([start])  # cancelled (or, at the last moment, started)
+        await session.answered.wait()  # _open_session answers the open
+        self._log_session_stats(session)
+        await self._reply(conn, Closed(name, reason, request.id), as_json)
         await session.close(self.config.shutdown_timeout)
 
     async def _ws_stats(self, conn: _Connection, msg: Any, as_json: bool, receive_us: int) -> None:
