@@ -95,6 +95,9 @@ SHUTDOWN_REASON = "server shutting down"
 MIN_VISIBLE_MARKERS = 2
 #: Closed session names remembered, so a request naming one says why it is gone.
 CLOSED_NAMES_KEPT = 64
+#: Seconds shutdown waits for the handlers of the connections it dropped at its deadline (they
+#: return at once: their sockets are gone).
+ABORT_GRACE_S = 1.0
 
 
 class _Connection:
@@ -220,13 +223,22 @@ class Server:
         log.info("serving on %s: UDP %d, WebSocket %d", cfg.host, self.udp_port, self.ws_port)
 
     async def stop(self, reason: str = SHUTDOWN_REASON) -> None:
-        """Graceful shutdown: stop ingest, finish in-flight frames, close subscribers with
-        ``reason``, stop the workers. Idempotent."""
+        """Graceful shutdown within ``shutdown_timeout`` (one deadline for all of it): stop
+        ingest, finish in-flight frames, close subscribers with ``reason``, stop the workers,
+        close the connections. What is not done at the deadline is cut off: a subscriber that
+        does not read, a connection that does not answer the close, has its connection
+        dropped. Idempotent."""
         if self._stopping:
             await self._stopped.wait()
             return
         self._stopping = True
         cfg = self.config
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + cfg.shutdown_timeout
+
+        def left() -> float:
+            return max(deadline - loop.time(), 0.0)
+
         log.info("shutting down: %s", reason)
         if self._udp is not None:
             if self._udp_socket is not None:
@@ -244,21 +256,78 @@ class Server:
         sessions = list(self.sessions.values())
         for session in sessions:
             session.answered.set()  # requests waiting for an open are refused: shutting down
-        await asyncio.gather(*(s.drain(cfg.shutdown_timeout) for s in sessions))
+        await asyncio.gather(*(s.drain(left()) for s in sessions))
         subs = [sub for s in sessions for sub in s.subscribers.values()]
+        mine = {
+            conn: [sub for sub in subs if conn.subscriptions.get(sub.session) is sub]
+            for conn in self._connections.values()
+        }
+        owned = {id(sub) for conn_subs in mine.values() for sub in conn_subs}
         for session in sessions:
             self._log_session_stats(session)
             self._notify_closed(session, reason)
-        await asyncio.gather(*(sub.finish(cfg.shutdown_timeout) for sub in subs))
-        if self._ws is not None:
-            self._ws.close(close_connections=True, code=SHUTDOWN_CODE, reason=reason)
-        await asyncio.gather(*(self._drop_session(s, reason) for s in sessions))
-        if self._ws is not None:
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(self._ws.wait_closed(), cfg.shutdown_timeout)
+        # The workers are done (every frame is labeled, or the time is up): they stop while
+        # the connections get their last frames and close, each on its own.
+        workers = [asyncio.ensure_future(self._drop_session(s, reason, left())) for s in sessions]
+        await asyncio.gather(
+            *(
+                self._close_connection(conn, conn_subs, reason, left)
+                for conn, conn_subs in mine.items()
+            ),
+            *(sub.finish(left()) for sub in subs if id(sub) not in owned),
+        )
+        await self._close_server(reason, left())
+        if workers:
+            await asyncio.wait(workers)
         self._osc.close()
         self._stopped.set()
         log.info("stopped")
+
+    async def _close_connection(
+        self, conn: _Connection, subs: list[Subscriber], reason: str, left: Callable[[], float]
+    ) -> None:
+        """At shutdown: send ``subs`` (the connection's subscribers) their last frames, then
+        close the connection (code 1001, ``reason``), each within the time ``left()``; a
+        connection that does not take them or does not answer the close in time is dropped."""
+        timeout = self.config.shutdown_timeout
+        sent = await asyncio.gather(*(sub.finish(left()) for sub in subs))
+        if all(sent):
+            try:
+                await asyncio.wait_for(conn.ws.close(SHUTDOWN_CODE, reason), left())
+                return
+            except TimeoutError:
+                why = f"did not answer the close within {timeout:g} s"
+        else:
+            slow = ", ".join(
+                f"{sub.id} of session {sub.session}"
+                for sub, ok in zip(subs, sent, strict=True)
+                if not ok
+            )
+            why = f"did not take its last frames within {timeout:g} s (subscriber {slow})"
+        log.warning("shutting down: connection %d %s: dropped", conn.id, why)
+        conn.ws.transport.abort()
+
+    async def _close_server(self, reason: str, timeout: float) -> None:
+        """Stop the WebSocket server: close what connections are left (code 1001, ``reason``),
+        wait up to ``timeout`` s for them and their handlers, then drop those still open."""
+        ws = self._ws
+        if ws is None:
+            return
+        ws.close(close_connections=True, code=SHUTDOWN_CODE, reason=reason)
+        try:
+            await asyncio.wait_for(ws.wait_closed(), timeout)
+        except TimeoutError:
+            stuck = [c for c in ws.all_connections if not c.transport.is_closing()]
+            if stuck:
+                log.warning(
+                    "shutting down: %d WebSocket connections did not close within %g s: dropped",
+                    len(stuck),
+                    self.config.shutdown_timeout,
+                )
+            for c in stuck:
+                c.transport.abort()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(ws.wait_closed(), ABORT_GRACE_S)
 
     async def serve_forever(
         self, stop_signals: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM)
@@ -400,9 +469,9 @@ class Server:
         while len(self._gone) > CLOSED_NAMES_KEPT:
             self._gone.popitem(last=False)
 
-    async def _drop_session(self, session: Session, reason: str) -> None:
+    async def _drop_session(self, session: Session, reason: str, timeout: float) -> None:
         self._forget(session, f"it was closed ({reason})")
-        await session.close(self.config.shutdown_timeout)
+        await session.close(timeout)
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.get_running_loop().create_task(coro)

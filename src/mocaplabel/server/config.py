@@ -50,7 +50,9 @@ class ServerConfig:
     message / UDP datagram accepted. ``stats_interval``: period of the stats log lines
     (0 = never). ``latency_window``: frames kept for the latency percentiles.
     ``worker_start_timeout``: how long a labeling worker may take to start.
-    ``shutdown_timeout``: how long shutdown waits for in-flight frames and subscribers.
+    ``shutdown_timeout``: the bound of a whole shutdown, seconds (> 0): in-flight frames
+    labeled, each subscriber's last frames sent, each connection closed, within this one
+    deadline; a subscriber or connection not done by then has its connection dropped.
     ``close_timeout``: how long a ``close`` waits for the frames the session accepted to be
     labeled and published (a lossless queue can hold ``lossless_queue`` of them).
     ``error_log_interval``: at most one log line per this period for bad UDP input.
@@ -206,7 +208,7 @@ _HELP: dict[str, tuple[str, str]] = {
     "stats_interval": ("seconds between stats log lines, 0 = never (default 30)", "S"),
     "latency_window": ("frames kept per session for latency p50/p99 (default 4096)", "N"),
     "worker_start_timeout": ("seconds a labeling worker may take to start (default 60)", "S"),
-    "shutdown_timeout": ("seconds shutdown waits for in-flight work (default 5)", "S"),
+    "shutdown_timeout": ("seconds a shutdown takes at most; then it cuts off (default 5)", "S"),
     "close_timeout": ("seconds a close waits for the session's queued frames (default 60)", "S"),
     "error_log_interval": ("seconds between log lines about bad UDP input (default 5)", "S"),
     "udp_receive_buffer": (
