@@ -13,12 +13,15 @@ session's *ingest* recording holds its ``open`` then every ``frame``; a *labeled
 :class:`StreamWriter` writes to a temporary file beside the target and renames it into place
 on :meth:`~StreamWriter.close`, so an existing file is never left half-overwritten; if the
 process dies the temporary file is a valid stream file with at most a truncated last record,
-which :func:`iter_stream` can skip with ``allow_truncated=True``. A write the operating system
+which :func:`iter_stream` can skip with ``allow_truncated=True`` (and
+:mod:`mocaplabel.io.recover` turns into a finished file). While a writer is open it holds a lock
+on its temporary file (``flock``, where the system has it), so a file still being written is
+told from one left behind (:func:`is_locked`). A write the operating system
 refuses (disk full, a file size limit, an I/O error) loses only what it did not take: the file
 is cut after its last complete record and renamed into place, and the error says how many
 records it holds. Its size is bounded by ``max_bytes``. :func:`iter_stream` /
 :func:`read_stream` raise only :class:`~mocaplabel.errors.FileFormatError` naming the file and
-what is wrong.
+what is wrong; :func:`check_stream` says how much of a file is whole, and what follows.
 
 >>> with StreamWriter("take.stream") as w:                           # doctest: +SKIP
 ...     w.write(open_msg, receive_time_us)
@@ -35,6 +38,7 @@ import os
 import struct
 import tempfile
 import zlib
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +49,11 @@ from mocaplabel.errors import FileFormatError, InputError, ProtocolError
 from mocaplabel.protocol import codec
 from mocaplabel.protocol.limits import MAX_MESSAGE_BYTES, PROTOCOL_VERSION
 from mocaplabel.protocol.messages import Message
+
+try:  # POSIX: a writer locks its temporary file (a file left behind is not locked)
+    import fcntl
+except ImportError:  # pragma: no cover - Windows has no flock: files are never seen locked
+    fcntl = None  # type: ignore[assignment]
 
 log = logging.getLogger("mocaplabel.io.stream")
 
@@ -122,6 +131,7 @@ class StreamWriter:
         except OSError as exc:
             raise FileFormatError(self.path, f"cannot write file: {exc.strerror or exc}") from exc
         self.temp_path = Path(name)
+        _lock(fd)
         self._fh: BinaryIO | None = os.fdopen(fd, "wb", buffering=0)
         self._buffer += _HEADER.pack(MAGIC, FORMAT_VERSION, PROTOCOL_VERSION)
         self.bytes_written = HEADER_BYTES
@@ -270,6 +280,35 @@ class StreamWriter:
             self.abort()
 
 
+def _lock(fd: int) -> None:
+    """Hold an exclusive lock on the open file ``fd`` until it is closed (best effort: a file
+    system without locks is left unlocked)."""
+    if fcntl is not None:
+        with contextlib.suppress(OSError):
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def is_locked(path: str | os.PathLike[str]) -> bool:
+    """True when a :class:`StreamWriter` (of any process) holds ``path`` open: its temporary
+    file is being written. False for a file left behind by a writer that died (the system
+    drops the lock with the process), and where the system has no file locks."""
+    if fcntl is None:  # pragma: no cover - Windows
+        return False
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:  # no locks on this file system
+        return False
+    finally:
+        os.close(fd)  # drops the lock taken here too
+    return False
+
+
 def _umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
@@ -279,6 +318,70 @@ def _umask() -> int:
 def _read_exact(fh: BinaryIO, n: int) -> bytes:
     data = fh.read(n)
     return data if isinstance(data, bytes) else b""
+
+
+class _Stop(Exception):
+    """Where the records of a file stop being whole: ``problem`` says why; ``truncated`` when
+    the file only ends inside a record (what a writer killed mid-record leaves)."""
+
+    def __init__(self, problem: str, *, truncated: bool) -> None:
+        super().__init__(problem)
+        self.problem = problem
+        self.truncated = truncated
+
+
+def _read_header(fh: BinaryIO, p: Path) -> None:
+    head = _read_exact(fh, HEADER_BYTES)
+    if len(head) < HEADER_BYTES or head[:8] != MAGIC:
+        raise FileFormatError(p, "not a mocaplabel stream file (bad magic bytes)")
+    _, version, protocol = _HEADER.unpack(head)
+    if version != FORMAT_VERSION:
+        raise FileFormatError(
+            p, f"stream format version {version} is not supported (only {FORMAT_VERSION})"
+        )
+    if protocol != PROTOCOL_VERSION:
+        raise FileFormatError(
+            p, f"recorded with protocol version {protocol}; this reader speaks only "
+            f"{PROTOCOL_VERSION}",
+        )  # fmt: skip
+
+
+def _walk(fh: BinaryIO) -> Iterator[tuple[StreamRecord, int]]:
+    """The records after the header, each with the byte offset where it ends; :class:`_Stop`
+    where they stop being whole (a clean end of file just ends the iteration)."""
+    offset = HEADER_BYTES
+    index = 0
+    while True:
+        rhead = _read_exact(fh, _RECORD.size)
+        if not rhead:
+            return
+        if len(rhead) < _RECORD.size:
+            raise _Stop(f"truncated record {index} at byte {offset}", truncated=True)
+        length, receive_us = _RECORD.unpack(rhead)
+        if length > MAX_MESSAGE_BYTES:
+            raise _Stop(
+                f"record {index} at byte {offset} claims {length} bytes (damaged file)",
+                truncated=False,
+            )
+        body = _read_exact(fh, length + _CRC.size)
+        if len(body) < length + _CRC.size:
+            raise _Stop(f"truncated record {index} at byte {offset}", truncated=True)
+        payload = body[:length]
+        (crc,) = _CRC.unpack(body[length:])
+        if zlib.crc32(payload, zlib.crc32(rhead)) != crc:
+            raise _Stop(
+                f"record {index} at byte {offset} is damaged (checksum mismatch)", truncated=False
+            )
+        try:
+            message = codec.decode(payload)
+        except ProtocolError as exc:
+            raise _Stop(
+                f"record {index} at byte {offset} is not a valid message: {exc}", truncated=False
+            ) from exc
+        end = offset + _RECORD.size + length + _CRC.size
+        yield StreamRecord(int(receive_us), message, offset), end
+        offset = end
+        index += 1
 
 
 def iter_stream(
@@ -297,60 +400,68 @@ def iter_stream(
     except OSError as exc:
         raise FileFormatError(p, f"cannot read file: {exc.strerror or exc}") from exc
     try:
-        head = _read_exact(fh, HEADER_BYTES)
-        if len(head) < HEADER_BYTES or head[:8] != MAGIC:
-            raise FileFormatError(p, "not a mocaplabel stream file (bad magic bytes)")
-        _, version, protocol = _HEADER.unpack(head)
-        if version != FORMAT_VERSION:
-            raise FileFormatError(
-                p, f"stream format version {version} is not supported (only {FORMAT_VERSION})"
-            )
-        if protocol != PROTOCOL_VERSION:
-            raise FileFormatError(
-                p, f"recorded with protocol version {protocol}; this reader speaks only "
-                f"{PROTOCOL_VERSION}",
-            )  # fmt: skip
-        offset = HEADER_BYTES
-        index = 0
-        while True:
-            rhead = _read_exact(fh, _RECORD.size)
-            if not rhead:
-                return
-            if len(rhead) < _RECORD.size:
-                if allow_truncated:
-                    log.warning("%s: truncated record %d at byte %d skipped", p, index, offset)
-                    return
-                raise FileFormatError(p, f"truncated record {index} at byte {offset}")
-            length, receive_us = _RECORD.unpack(rhead)
-            if length > MAX_MESSAGE_BYTES:
-                raise FileFormatError(
-                    p, f"record {index} at byte {offset} claims {length} bytes (damaged file)"
-                )
-            body = _read_exact(fh, length + _CRC.size)
-            if len(body) < length + _CRC.size:
-                if allow_truncated:
-                    log.warning("%s: truncated record %d at byte %d skipped", p, index, offset)
-                    return
-                raise FileFormatError(p, f"truncated record {index} at byte {offset}")
-            payload = body[:length]
-            (crc,) = _CRC.unpack(body[length:])
-            if zlib.crc32(payload, zlib.crc32(rhead)) != crc:
-                raise FileFormatError(
-                    p, f"record {index} at byte {offset} is damaged (checksum mismatch)"
-                )
-            try:
-                message = codec.decode(payload)
-            except ProtocolError as exc:
-                raise FileFormatError(
-                    p, f"record {index} at byte {offset} is not a valid message: {exc}"
-                ) from exc
-            yield StreamRecord(int(receive_us), message, offset)
-            offset += _RECORD.size + length + _CRC.size
-            index += 1
+        _read_header(fh, p)
+        try:
+            for record, _ in _walk(fh):
+                yield record
+        except _Stop as stop:
+            if not (stop.truncated and allow_truncated):
+                raise FileFormatError(p, stop.problem) from stop.__cause__
+            log.warning("%s: %s skipped", p, stop.problem)
     except OSError as exc:
         raise FileFormatError(p, f"cannot read file: {exc.strerror or exc}") from exc
     finally:
         fh.close()
+
+
+@dataclass(frozen=True)
+class StreamCheck:
+    """What :func:`check_stream` found in the file at ``path`` (``size`` bytes): its first
+    ``records`` records are whole and valid, and end at byte ``end``. ``problem`` says what
+    comes at ``end`` instead of another record (empty when the file ends there);
+    ``truncated``: that is only a record cut short, as a writer killed mid-record leaves (else
+    damage: a bad checksum, an impossible length, a payload that is no message). ``types``
+    counts the whole records by message type (``{"open": 1, "frame": 120}``), ``first`` is the
+    first one's message (None without records)."""
+
+    path: Path
+    size: int
+    records: int
+    end: int
+    problem: str
+    truncated: bool
+    types: dict[str, int]
+    first: Message | None
+
+    @property
+    def complete(self) -> bool:
+        """The file ends after its last whole record: nothing to cut."""
+        return not self.problem and self.end == self.size
+
+
+def check_stream(path: str | os.PathLike[str]) -> StreamCheck:
+    """How much of the stream file at ``path`` is whole (reading every record, as
+    :func:`iter_stream` does), and what follows. :class:`FileFormatError` only when the file
+    cannot be read or is not a stream file of this version (its header is wrong)."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
+            _read_header(fh, p)
+            types: Counter[str] = Counter()
+            first: Message | None = None
+            end, problem, truncated = HEADER_BYTES, "", False
+            try:
+                for record, record_end in _walk(fh):
+                    end = record_end
+                    types[codec.TYPE_NAMES[type(record.message)]] += 1
+                    if first is None:
+                        first = record.message
+            except _Stop as stop:
+                problem, truncated = stop.problem, stop.truncated
+    except OSError as exc:
+        raise FileFormatError(p, f"cannot read file: {exc.strerror or exc}") from exc
+    return StreamCheck(p, size, types.total(), end, problem, truncated, dict(types), first)
 
 
 def read_stream(
