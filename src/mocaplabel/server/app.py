@@ -81,7 +81,7 @@ from mocaplabel.server.config import ServerConfig
 from mocaplabel.server.fanout import Payload, Subscriber, encode_for, publish
 from mocaplabel.server.logs import RateLimitedLog
 from mocaplabel.server.osc_out import OscPublisher
-from mocaplabel.server.recorder import IngestRecorder, ingest_path
+from mocaplabel.server.recorder import IngestRecorder, ingest_path, recover_unfinished
 from mocaplabel.server.session import Session, SessionClosed, now_us, subject_infos
 from mocaplabel.server.udp_socket import kernel_drops, set_receive_buffer
 
@@ -190,12 +190,16 @@ class Server:
         return int(next(iter(self._ws.sockets)).getsockname()[1])
 
     async def start(self) -> None:
-        """Bind the UDP and WebSocket sockets, open the OSC output, start the stats log."""
+        """Finish the recordings a killed server left in ``record_dir``
+        (:func:`~mocaplabel.server.recorder.recover_unfinished`), bind the UDP and WebSocket
+        sockets, open the OSC output, start the stats log."""
         if self._started:
             raise RuntimeError("the server is already started")
         self._started = True
         cfg = self.config
         loop = asyncio.get_running_loop()
+        if cfg.record_dir:  # what a server killed before left unfinished there
+            await loop.run_in_executor(None, recover_unfinished, cfg.record_dir)
         await self._osc.start()
         transport, _ = await loop.create_datagram_endpoint(
             lambda: _UdpProtocol(self), local_addr=(cfg.host, cfg.udp_port)

@@ -63,7 +63,9 @@ class ServerConfig:
     and reports what was granted in the stats (``udp_receive_buffer``,
     :mod:`mocaplabel.server.udp_socket`).
     ``record_dir``: when not empty, each session's ingest (its open message and every frame it
-    accepted) is written to a stream file there (:mod:`mocaplabel.server.recorder`).
+    accepted) is written to a stream file there (:mod:`mocaplabel.server.recorder`), each frame
+    handed to the operating system as it comes; a server starting with it first finishes the
+    recordings a killed server left there (hidden ``.partial`` files), logging each one.
     ``background_identify``: in ``realtime`` sessions, identification of what is missing runs
     in a process of its own beside each labeling worker, off the frame path
     (:mod:`mocaplabel.server.identifier`); ``lossless`` sessions identify inside each frame, so

@@ -8,12 +8,18 @@ limit) is logged once and recording stops, the session goes on; the file keeps t
 and every frame the disk took whole (:class:`~mocaplabel.io.stream.StreamWriter`), at its
 name, and the log line says how many.
 
+Each record is handed to the operating system as it is written, so a server that is killed
+(SIGKILL, the out-of-memory killer) loses none of the frames it accepted: its recordings stay
+behind as hidden ``.partial`` files, and :func:`recover_unfinished` (run by the server when it
+starts) makes each one a finished stream file at the name it was to have.
+
 The server calls, for a session with recording on::
 
     rec = IngestRecorder.open(ingest_path(record_dir, name, now_us), open_msg, receive_us)
     rec.frame(frame, receive_us)   # for each frame the session accepted (also while it opens)
     rec.close()                    # when the session closes (or the server stops)
     rec.discard()                  # instead, when the session could not open
+    recover_unfinished(record_dir) # at start: finish what a killed server left
 """
 
 from __future__ import annotations
@@ -25,10 +31,15 @@ import re
 from pathlib import Path
 
 from mocaplabel.errors import FileFormatError, InputError
-from mocaplabel.io.stream import DEFAULT_MAX_BYTES, StreamWriter
+from mocaplabel.io.recover import Recovery, find_partials, recover_stream
+from mocaplabel.io.stream import DEFAULT_MAX_BYTES, StreamWriter, is_locked
 from mocaplabel.protocol.messages import Frame, Open
 
 log = logging.getLogger("mocaplabel.server.recorder")
+
+#: Records an ingest recording buffers before it hands them to the operating system: 1, each
+#: frame as it is accepted (about 20 µs a frame), so a killed server loses none.
+FLUSH_EVERY = 1
 
 
 def ingest_path(record_dir: str | os.PathLike[str], session: str, time_us: int) -> Path:
@@ -69,7 +80,7 @@ class IngestRecorder:
         that refuses the session or only logs)."""
         if not isinstance(open_msg, Open):
             raise InputError(f"an ingest recording starts with an Open, got {open_msg!r}")
-        writer = StreamWriter(path, max_bytes=max_bytes)
+        writer = StreamWriter(path, max_bytes=max_bytes, flush_every=FLUSH_EVERY)
         writer.write(open_msg, receive_us)
         log.info("session %s: recording ingest to %s", open_msg.session, writer.path)
         return cls(writer, open_msg.session)
@@ -134,3 +145,26 @@ class IngestRecorder:
             )
         except FileFormatError as exc:
             self._stopped(writer, exc)
+
+
+def recover_unfinished(record_dir: str | os.PathLike[str]) -> list[Recovery]:
+    """Finish the recordings a server that was killed left in ``record_dir`` (hidden
+    ``.NAME.XXXXXXXX.partial`` files): each becomes a valid stream file at the name it was to
+    have, cut after its last whole record (another name beside it when that one is taken: an
+    existing file is never replaced). One log line per file names it and says how many frames
+    it holds, or why it could not be recovered (it is then left as it is). Files still being
+    written (another server recording into the same folder) are left alone. Never raises."""
+    done: list[Recovery] = []
+    for partial in find_partials(record_dir):
+        if is_locked(partial):
+            log.info("%s: being written by another running process: left alone", partial)
+            continue
+        try:
+            recovery = recover_stream(partial, exists="rename")
+        except FileFormatError as exc:
+            log.error("%s: a recording left unfinished could not be recovered: %s", partial, exc)
+            continue
+        log.warning("a recording was left unfinished (its server stopped without closing it): %s",
+                    recovery.format())  # fmt: skip
+        done.append(recovery)
+    return done
