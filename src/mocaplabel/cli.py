@@ -682,6 +682,11 @@ COMMANDS: dict[str, Command] = {
         lambda p: importlib.import_module("mocaplabel.client.cli").configure_record(p),
         lambda args: importlib.import_module("mocaplabel.client.cli").run_record_command(args),
     ),
+    "recover": Command(
+        "finish the stream files a killed record or server left (.partial), and their C3D",
+        lambda p: importlib.import_module("mocaplabel.client.cli").configure_recover(p),
+        lambda args: importlib.import_module("mocaplabel.client.cli").run_recover_command(args),
+    ),
 }
 
 

@@ -8,6 +8,7 @@ import contextlib
 import signal
 import sys
 from collections.abc import Awaitable, Callable, Iterator
+from pathlib import Path
 from typing import TypeVar
 from urllib.parse import urlsplit
 
@@ -19,6 +20,7 @@ from .session import DEFAULT_UDP_PORT, DEFAULT_WS_URL
 
 REPLAY_HELP = "stream a C3D, TRC or stream file to a server (labels stripped); --check scores it"
 RECORD_HELP = "write a session's labeled frames to a C3D or stream file"
+RECOVER_HELP = "finish the stream files a killed record or server left (.partial), and their C3D"
 WS_PORT = 7601
 T = TypeVar("T")
 
@@ -270,3 +272,84 @@ def run_record_command(args: argparse.Namespace) -> int:
         )
         return 1
     return 0
+
+
+def configure_recover(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        f"{RECOVER_HELP}. A recorder or server that is killed leaves its stream file as a "
+        "hidden .NAME.XXXXXXXX.partial file beside its output (for record -o take.c3d: "
+        ".take.c3d.stream.XXXXXXXX.partial, and no C3D). recover cuts it after its last whole "
+        "record and gives it its name (NAME: take.c3d.stream), and with --c3d writes the C3D "
+        "of its labeled frames (take.c3d). An existing file is never replaced without --force. "
+        "Exit status 0: all recovered; 1: some file or C3D could not be (each one says why); "
+        "2: bad arguments or input."
+    )
+    p.add_argument(
+        "paths",
+        nargs="+",
+        metavar="PATH",
+        help="a .partial file, a stream file, or a folder (every .partial file in it)",
+    )
+    p.add_argument(
+        "-o",
+        "--output",
+        metavar="FILE.stream",
+        help="where the recovered stream file goes (one PATH only; default: the name it was "
+        "to have)",
+    )
+    p.add_argument(
+        "--c3d",
+        nargs="?",
+        const=True,
+        default=False,
+        metavar="FILE.c3d",
+        help="also write the C3D of a labeled recording (default FILE: take.c3d for the spool "
+        "take.c3d.stream, else the stream file's name with .c3d)",
+    )
+    p.add_argument(
+        "--force", action="store_true", help="replace files already at the outputs (said so)"
+    )
+    p.add_argument(
+        "--max-unlabeled",
+        type=int,
+        default=DEFAULT_MAX_UNLABELED,
+        metavar="N",
+        help=f"C3D: unlabeled channels (0-{MAX_UNLABELED_LIMIT}, default: "
+        f"{DEFAULT_MAX_UNLABELED}), as in record",
+    )
+
+
+def run_recover_command(args: argparse.Namespace) -> int:
+    from mocaplabel.errors import MocapLabelError
+
+    from .labeled_c3d import check_max_unlabeled
+    from .recover import recover, targets
+
+    check_max_unlabeled(args.max_unlabeled)
+    files = targets(args.paths)
+    single = len(args.paths) == 1 and len(files) == 1 and not Path(args.paths[0]).is_dir()
+    if not single and (args.output is not None or isinstance(args.c3d, str)):
+        raise ConfigError("-o and --c3d FILE name the outputs of a single file: give one PATH")
+    failed = 0
+    for path in files:
+        try:
+            done = recover(
+                path,
+                args.output,
+                c3d=args.c3d,
+                force=args.force,
+                max_unlabeled=args.max_unlabeled,
+            )
+        except MocapLabelError as exc:
+            if single:
+                raise
+            sys.stderr.write(f"mocaplabel: error: {exc}\n")
+            failed += 1
+            continue
+        sys.stdout.write(done.format() + "\n")
+        if done.problem:
+            sys.stderr.write(
+                f"mocaplabel: error: {path}: the C3D was not written: {done.problem}\n"
+            )
+            failed += 1
+    return 1 if failed else 0

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -299,6 +300,19 @@ class LabeledC3DBuilder:
                 fh.close()
             finally:
                 path.unlink(missing_ok=True)
+
+
+def builder_leftovers(path: str | os.PathLike[str]) -> list[Path]:
+    """The temporary files that a :class:`LabeledC3DBuilder` writing ``path`` left beside it
+    (``.NAME.XXXXXXXX.labeled`` / ``.unlabeled``: a builder that was killed before
+    :meth:`~LabeledC3DBuilder.finish` or :meth:`~LabeledC3DBuilder.discard`), sorted."""
+    p = Path(path)
+    pattern = re.compile(re.escape(f".{p.name}.") + r"[A-Za-z0-9_]{8}\.(labeled|unlabeled)")
+    try:
+        entries = list(p.parent.iterdir())
+    except OSError:
+        return []
+    return sorted(e for e in entries if pattern.fullmatch(e.name) and e.is_file())
 
 
 def stream_to_c3d(

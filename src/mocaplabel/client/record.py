@@ -16,6 +16,10 @@ limit) also cuts the take short: the file keeps every frame the disk took whole
 (:class:`~mocaplabel.io.stream.StreamWriter`), the C3D is still built from every frame
 received when it can be, and :attr:`RecordSummary.unwritten` counts the frames received but in
 neither. Ctrl-C, ``--frames``, ``--duration`` and the session closing end a take normally.
+
+Each frame is handed to the operating system as it arrives, so a recorder that is killed
+(SIGKILL, a power cut) loses none: it leaves its stream file as a hidden ``.partial`` file, which
+``mocaplabel recover`` (:mod:`mocaplabel.client.recover`) finishes, and writes the C3D of.
 """
 
 from __future__ import annotations
@@ -44,6 +48,11 @@ from .labeled_c3d import DEFAULT_MAX_UNLABELED, LabeledC3DBuilder, check_max_unl
 from .session import AsyncClient
 
 log = logging.getLogger("mocaplabel.client.record")
+
+#: Records the stream file buffers before it hands them to the operating system: 1, each
+#: labeled frame as it arrives (about 20 µs a frame), so a recorder that is killed loses none
+#: (``mocaplabel recover`` finishes the file it leaves).
+FLUSH_EVERY = 1
 
 
 @dataclass(frozen=True)
@@ -137,7 +146,7 @@ async def record_session(
     async with await AsyncClient.connect(url) as client:
         desc = await client.describe(session)
         sub = await client.subscribe(session)
-        writer = StreamWriter(stream_path)
+        writer = StreamWriter(stream_path, flush_every=FLUSH_EVERY)
         builder = None
         try:
             writer.write(Opened(session, desc.subjects))
@@ -180,6 +189,9 @@ async def record_session(
                     log.error(
                         "session %s: recording cut short after %d frames: %s", session, count, exc
                     )
+                    if builder is not None:  # the C3D still gets it: it was received
+                        builder.add(result)
+                    count += 1
                     break
                 if builder is not None:
                     builder.add(result)
