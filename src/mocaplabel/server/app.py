@@ -21,7 +21,9 @@ A session's life (docs/protocol.md §1): while it opens (its worker starts, seco
 exists: a second ``Open`` gets ``SESSION_EXISTS``; frames are accepted and wait (lossless: in
 the bounded queue; realtime: the newest); any other request naming it waits until the ``open``
 is answered, and the connection reads nothing else meanwhile, so the replies about a session
-come in the order of its requests. Once ``opened`` is sent, the waiting requests are answered,
+come in the order of its requests — except ``Close``, which ends it at once (the start of its
+worker is cancelled, the ``open`` answered ``BAD_OPEN``, then the ``close`` ``Closed``, and the
+worker stopped). Once ``opened`` is sent, the waiting requests are answered,
 and only then do frames go to the worker, so a ``subscribe`` sent before ``opened`` misses no
 frame. ``Close`` stops taking frames, waits until every frame the session accepted is labeled
 and published (up to ``close_timeout``), then answers ``Closed``: it is the last message of the
@@ -69,6 +71,7 @@ from mocaplabel.protocol.messages import (
     Opened,
     Reset,
     Stats,
+    SubjectInfo,
     Subscribe,
     Subscribed,
     Unsubscribe,
@@ -78,7 +81,7 @@ from mocaplabel.server.config import ServerConfig
 from mocaplabel.server.fanout import Payload, Subscriber, encode_for, publish
 from mocaplabel.server.logs import RateLimitedLog
 from mocaplabel.server.osc_out import OscPublisher
-from mocaplabel.server.recorder import IngestRecorder, ingest_path
+from mocaplabel.server.recorder import IngestRecorder, ingest_path, recover_unfinished
 from mocaplabel.server.session import Session, SessionClosed, now_us, subject_infos
 from mocaplabel.server.udp_socket import kernel_drops, set_receive_buffer
 
@@ -92,6 +95,9 @@ SHUTDOWN_REASON = "server shutting down"
 MIN_VISIBLE_MARKERS = 2
 #: Closed session names remembered, so a request naming one says why it is gone.
 CLOSED_NAMES_KEPT = 64
+#: Seconds shutdown waits for the handlers of the connections it dropped at its deadline (they
+#: return at once: their sockets are gone).
+ABORT_GRACE_S = 1.0
 
 
 class _Connection:
@@ -143,6 +149,8 @@ class Server:
         self._udp_drops_at_close: int | None = None
         self._ws: Any = None
         self._tasks: set[asyncio.Task[Any]] = set()
+        # The worker start of each session still opening: a close cancels it (_close_opening).
+        self._starting: dict[Session, asyncio.Task[tuple[SubjectInfo, ...]]] = {}
         self._stats_task: asyncio.Task[None] | None = None
         self._started = False
         self._stopping = False
@@ -182,12 +190,16 @@ class Server:
         return int(next(iter(self._ws.sockets)).getsockname()[1])
 
     async def start(self) -> None:
-        """Bind the UDP and WebSocket sockets, open the OSC output, start the stats log."""
+        """Finish the recordings a killed server left in ``record_dir``
+        (:func:`~mocaplabel.server.recorder.recover_unfinished`), bind the UDP and WebSocket
+        sockets, open the OSC output, start the stats log."""
         if self._started:
             raise RuntimeError("the server is already started")
         self._started = True
         cfg = self.config
         loop = asyncio.get_running_loop()
+        if cfg.record_dir:  # what a server killed before left unfinished there
+            await loop.run_in_executor(None, recover_unfinished, cfg.record_dir)
         await self._osc.start()
         transport, _ = await loop.create_datagram_endpoint(
             lambda: _UdpProtocol(self), local_addr=(cfg.host, cfg.udp_port)
@@ -215,13 +227,22 @@ class Server:
         log.info("serving on %s: UDP %d, WebSocket %d", cfg.host, self.udp_port, self.ws_port)
 
     async def stop(self, reason: str = SHUTDOWN_REASON) -> None:
-        """Graceful shutdown: stop ingest, finish in-flight frames, close subscribers with
-        ``reason``, stop the workers. Idempotent."""
+        """Graceful shutdown within ``shutdown_timeout`` (one deadline for all of it): stop
+        ingest, finish in-flight frames, close subscribers with ``reason``, stop the workers,
+        close the connections. What is not done at the deadline is cut off: a subscriber that
+        does not read, a connection that does not answer the close, has its connection
+        dropped. Idempotent."""
         if self._stopping:
             await self._stopped.wait()
             return
         self._stopping = True
         cfg = self.config
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + cfg.shutdown_timeout
+
+        def left() -> float:
+            return max(deadline - loop.time(), 0.0)
+
         log.info("shutting down: %s", reason)
         if self._udp is not None:
             if self._udp_socket is not None:
@@ -231,24 +252,86 @@ class Server:
             self._stats_task.cancel()
         for task in list(self._tasks):
             task.cancel()
+        starting = list(self._starting.values())
+        for task in starting:  # before the workers stop: no start goes on after its stop
+            task.cancel()
+        if starting:
+            await asyncio.wait(starting)
         sessions = list(self.sessions.values())
         for session in sessions:
             session.answered.set()  # requests waiting for an open are refused: shutting down
-        await asyncio.gather(*(s.drain(cfg.shutdown_timeout) for s in sessions))
+        await asyncio.gather(*(s.drain(left()) for s in sessions))
         subs = [sub for s in sessions for sub in s.subscribers.values()]
+        mine = {
+            conn: [sub for sub in subs if conn.subscriptions.get(sub.session) is sub]
+            for conn in self._connections.values()
+        }
+        owned = {id(sub) for conn_subs in mine.values() for sub in conn_subs}
         for session in sessions:
             self._log_session_stats(session)
             self._notify_closed(session, reason)
-        await asyncio.gather(*(sub.finish(cfg.shutdown_timeout) for sub in subs))
-        if self._ws is not None:
-            self._ws.close(close_connections=True, code=SHUTDOWN_CODE, reason=reason)
-        await asyncio.gather(*(self._drop_session(s, reason) for s in sessions))
-        if self._ws is not None:
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(self._ws.wait_closed(), cfg.shutdown_timeout)
+        # The workers are done (every frame is labeled, or the time is up): they stop while
+        # the connections get their last frames and close, each on its own.
+        workers = [asyncio.ensure_future(self._drop_session(s, reason, left())) for s in sessions]
+        await asyncio.gather(
+            *(
+                self._close_connection(conn, conn_subs, reason, left)
+                for conn, conn_subs in mine.items()
+            ),
+            *(sub.finish(left()) for sub in subs if id(sub) not in owned),
+        )
+        await self._close_server(reason, left())
+        if workers:
+            await asyncio.wait(workers)
         self._osc.close()
         self._stopped.set()
         log.info("stopped")
+
+    async def _close_connection(
+        self, conn: _Connection, subs: list[Subscriber], reason: str, left: Callable[[], float]
+    ) -> None:
+        """At shutdown: send ``subs`` (the connection's subscribers) their last frames, then
+        close the connection (code 1001, ``reason``), each within the time ``left()``; a
+        connection that does not take them or does not answer the close in time is dropped."""
+        timeout = self.config.shutdown_timeout
+        sent = await asyncio.gather(*(sub.finish(left()) for sub in subs))
+        if all(sent):
+            try:
+                await asyncio.wait_for(conn.ws.close(SHUTDOWN_CODE, reason), left())
+                return
+            except TimeoutError:
+                why = f"did not answer the close within {timeout:g} s"
+        else:
+            slow = ", ".join(
+                f"{sub.id} of session {sub.session}"
+                for sub, ok in zip(subs, sent, strict=True)
+                if not ok
+            )
+            why = f"did not take its last frames within {timeout:g} s (subscriber {slow})"
+        log.warning("shutting down: connection %d %s: dropped", conn.id, why)
+        conn.ws.transport.abort()
+
+    async def _close_server(self, reason: str, timeout: float) -> None:
+        """Stop the WebSocket server: close what connections are left (code 1001, ``reason``),
+        wait up to ``timeout`` s for them and their handlers, then drop those still open."""
+        ws = self._ws
+        if ws is None:
+            return
+        ws.close(close_connections=True, code=SHUTDOWN_CODE, reason=reason)
+        try:
+            await asyncio.wait_for(ws.wait_closed(), timeout)
+        except TimeoutError:
+            stuck = [c for c in ws.all_connections if not c.transport.is_closing()]
+            if stuck:
+                log.warning(
+                    "shutting down: %d WebSocket connections did not close within %g s: dropped",
+                    len(stuck),
+                    self.config.shutdown_timeout,
+                )
+            for c in stuck:
+                c.transport.abort()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(ws.wait_closed(), ABORT_GRACE_S)
 
     async def serve_forever(
         self, stop_signals: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM)
@@ -390,9 +473,9 @@ class Server:
         while len(self._gone) > CLOSED_NAMES_KEPT:
             self._gone.popitem(last=False)
 
-    async def _drop_session(self, session: Session, reason: str) -> None:
+    async def _drop_session(self, session: Session, reason: str, timeout: float) -> None:
         self._forget(session, f"it was closed ({reason})")
-        await session.close(self.config.shutdown_timeout)
+        await session.close(timeout)
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.get_running_loop().create_task(coro)
@@ -572,7 +655,9 @@ class Server:
         self._gone.pop(msg.session, None)
         if cfg.record_dir:
             self._start_recording(session, receive_us)
-        self._spawn(self._open_session(conn, session, as_json))
+        start = asyncio.ensure_future(session.start(cfg.worker_start_timeout))
+        self._starting[session] = start  # at once: a close read next must find it
+        self._spawn(self._open_session(conn, session, start, as_json))
 
     def _check_open(self, msg: Open) -> Error | None:
         """The error reply for an Open that cannot start, or None."""
@@ -619,16 +704,37 @@ class Server:
                 )
         return None
 
-    async def _open_session(self, conn: _Connection, session: Session, as_json: bool) -> None:
-        """Start the worker, answer the ``open``, let the requests that waited for it go, then
-        let the frames go to the worker."""
+    async def _open_session(
+        self,
+        conn: _Connection,
+        session: Session,
+        start: asyncio.Task[tuple[SubjectInfo, ...]],
+        as_json: bool,
+    ) -> None:
+        """Wait for the worker's ``start``, answer the ``open``, let the requests that waited
+        for it go, then let the frames go to the worker. A ``close`` while the worker starts
+        cancels ``start`` (:meth:`_close_opening`, which then stops the worker): the ``open``
+        is answered that the session was closed."""
         cfg = self.config
         name = session.name
         request: Open = session.open_msg
         try:
             try:
-                subjects = await session.start(cfg.worker_start_timeout)
-            except MocapLabelError as exc:  # the worker failed, or its labels are no names
+                subjects = await start
+            except asyncio.CancelledError:
+                # By a close (_close_opening), or the server stops (this task is cancelled).
+                code, why = ErrorCode.BAD_OPEN, "it was closed while it started"
+                if self._stopping:
+                    code, why = ErrorCode.NOT_ALLOWED, SHUTDOWN_REASON
+                await self._refuse(
+                    conn, request, as_json, code, f"cannot start session {name!r}: {why}"
+                )
+                if self._stopping:
+                    raise
+                return
+            except Exception as exc:  # the worker failed, its labels are no names, no process
+                if not isinstance(exc, MocapLabelError):
+                    log.error("session %s: the labeling worker could not start", name, exc_info=exc)
                 self.counters["sessions_failed"] += 1
                 why = f"it could not open: {exc}"
                 session.state = "closed"  # frames waiting for room are refused now
@@ -649,8 +755,12 @@ class Server:
                 session.answered.set()
                 await session.close(cfg.shutdown_timeout)
                 return
+            finally:
+                self._starting.pop(session, None)
             if self.sessions.get(name) is not session or session.state != "opening":
-                session.answered.set()  # the worker died as it became ready, or the server stops
+                # the worker died as it became ready, the session was closed as it became
+                # ready (_close_opening stops the worker), or the server stops
+                session.answered.set()
                 code = ErrorCode.NOT_ALLOWED if self._stopping else ErrorCode.BAD_OPEN
                 why = SHUTDOWN_REASON if self._stopping else self._gone.get(name, "it failed")
                 await self._refuse(
@@ -765,6 +875,12 @@ class Server:
     async def _ws_close(self, conn: _Connection, msg: Any, as_json: bool, receive_us: int) -> None:
         request: Close = msg
         name = request.session
+        opening = self.sessions.get(name)
+        if opening is not None and not self._stopping:
+            start = self._starting.get(opening)
+            if start is not None and not start.done():  # its worker is still starting
+                await self._close_opening(conn, opening, start, request, as_json)
+                return
         session = await self._session_for(conn, request, as_json)
         if session is None:
             return
@@ -797,6 +913,37 @@ class Server:
         # meanwhile, so later replies cannot overtake it.
         if own is None or not await own.finish(self.config.shutdown_timeout):
             await self._reply(conn, reply, as_json)
+        await session.close(self.config.shutdown_timeout)
+
+    async def _close_opening(
+        self,
+        conn: _Connection,
+        session: Session,
+        start: asyncio.Task[Any],
+        request: Close,
+        as_json: bool,
+    ) -> None:
+        """``close`` of a session whose worker is still starting: at once, without waiting for
+        the worker. The start is cancelled, the frames that waited are discarded, the ``open``
+        is answered that the session was closed (before this reply: the replies about a
+        session keep the order of its requests), then the worker is stopped."""
+        name = session.name
+        session.state = "closing"  # frames are refused from now on
+        discarded = session.discard_waiting()
+        session.frames_rejected += discarded
+        reason = f"closed by connection {conn.id} before it opened"
+        if discarded:
+            many = discarded != 1
+            reason += (
+                f"; {discarded} frame{'s' if many else ''} that waited for it "
+                f"{'were' if many else 'was'} discarded"
+            )
+        self._forget(session, f"it was closed ({reason})")
+        start.cancel()
+        await asyncio.wait([start])  # cancelled (or, at the last moment, started)
+        await session.answered.wait()  # _open_session answers the open
+        self._log_session_stats(session)
+        await self._reply(conn, Closed(name, reason, request.id), as_json)
         await session.close(self.config.shutdown_timeout)
 
     async def _ws_stats(self, conn: _Connection, msg: Any, as_json: bool, receive_us: int) -> None:
