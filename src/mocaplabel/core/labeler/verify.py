@@ -78,21 +78,24 @@ def traded(s: Structure, positions: FloatArray, measured: BoolArray, p: VerifyPa
     whose sum is lower by more than ``2 link_z²`` (each marker off by ``link_z`` sds on one
     link) marks both; the competition then decides where they go."""
     slot, mean, var = _links(s)
-    n, k = s.partners.shape
+    n = s.partners.shape[0]
     ok = (s.partners >= 0) & (s.link >= 0) & measured[:, None] & measured[slot]  # (M, K)
-    # (M, K, K): distance from marker i's own point (current) and from its k-th partner's
-    # point (traded) to each of i's partners
-    part = positions[slot]  # (M, K, 3)
-    own = np.linalg.norm(part - positions[:, None, :], axis=2)  # (M, K)
-    other = np.linalg.norm(part[:, None, :, :] - part[:, :, None, :], axis=3)  # (M, Kj, K)
-    with np.errstate(invalid="ignore"):
-        z_own = np.minimum((own - mean) ** 2 / var, Z2_CAP)
-        z_other = np.minimum((other - mean[:, None, :]) ** 2 / var[:, None, :], Z2_CAP)
-    # links of i that count when it trades with partner j: measured, not the link to j
-    use = ok[:, None, :] & ~np.eye(k, dtype=bool)[None]  # (M, Kj, K)
-    stay = np.where(use, z_own[:, None, :], 0.0).sum(axis=2)  # (M, Kj)
-    move = np.where(use, z_other, 0.0).sum(axis=2)
-    gain_i = np.where(ok, stay - move, -np.inf)  # (M, Kj): what i gains on its j-th partner's point
+    # distance from marker i's own point and from its j-th partner's point to each of i's
+    # partners k: (M, K) and (M, Kj, K)
+    part = np.where(ok[:, :, None], positions[slot], 0.0)  # (M, K, 3)
+    own_d = part - np.where(measured[:, None], positions, 0.0)[:, None, :]
+    own = np.sqrt(np.einsum("mkc,mkc->mk", own_d, own_d))
+    other_d = part[:, None, :, :] - part[:, :, None, :]
+    other = np.sqrt(np.einsum("mjkc,mjkc->mjk", other_d, other_d))
+    z_own = np.where(ok, np.minimum((own - mean) ** 2 / var, Z2_CAP), 0.0)
+    z_other = np.where(
+        ok[:, None, :], np.minimum((other - mean[:, None, :]) ** 2 / var[:, None, :], Z2_CAP), 0.0
+    )
+    # i's links that count when it trades with partner j: the measured ones but the one to j
+    # (z_other's diagonal is the partner's distance to itself, 0 against its mean)
+    stay = z_own.sum(axis=1)[:, None] - z_own  # (M, Kj)
+    move = z_other.sum(axis=2) - np.einsum("mjj->mj", z_other)
+    gain_i = np.where(ok, stay - move, -np.inf)  # what i gains on its j-th partner's point
     # what the partner gains on i's point: i among the partner's own partners
     j = slot
     where = s.partners[j] == np.arange(n)[:, None, None]  # (M, Kj, Kpartner)
