@@ -6,7 +6,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mocaplabel.core.labeler.params import VerifyParams
-from mocaplabel.core.labeler.state import Prediction, Structure
+from mocaplabel.core.labeler.state import PRIOR_OBSERVATIONS, Prediction, Structure
 from mocaplabel.core.labeler.verify import compete, contradicted, traded
 from mocaplabel.core.types import FloatArray, IntArray
 
@@ -181,6 +181,19 @@ def test_a_mirror_swap_keeps_every_distance_but_not_its_pose() -> None:
         False,
     ]
     assert not contradicted(s, true, ALL, P, _body_at(true)).any()
+
+
+def test_a_pose_seen_in_a_few_frames_only_does_not_overrule_a_label() -> None:
+    """The same swap, the neighbourhoods seen in 5 frames (fewer than the prior counts as):
+    they are not yet known to be rigid, so their poses condemn nothing; from 20 frames on they
+    do."""
+    s, true, swapped = _mirror_pair()
+    s.n[:2, :3] = 5.0
+    s.statistics_changed()
+    assert not contradicted(s, swapped, ALL, P, _body_at(true)).any()
+    s.n[:2, :3] = PRIOR_OBSERVATIONS
+    s.statistics_changed()
+    assert contradicted(s, swapped, ALL, P, _body_at(true))[:2].all()
 
 
 def test_a_mirror_swap_is_undone_by_the_bodies_against_the_motion() -> None:

@@ -4,15 +4,15 @@ contradicted labels compete again.
 A measured marker whose links to its measured partners (at least two) are mostly off their mean
 distance ``D`` by more than ``link_z`` sds ``A`` and more than ``link_mm``, or whose point is that
 far from where its body's pose puts it, is contradicted (distances cannot see a mirror image; a
-pose can). Two neighbours each of which fits its other links better on the other's point are
-traded (a vote misses a trade between markers that sit alike towards most partners). The
-contradicted and traded markers then compete again for the points they hold and the free
-points near them (within :data:`NEAR_MM`), by how well each point fits their links to the
-partners that are not contradicted (mean ``min(z², Z2_CAP)``), their bodies' poses and, as a
-tie-breaker, their own motion: one optimal assignment, each marker taking a point. Two markers
-that traded points get them back; a marker on a ghost beside its own point moves to it; a marker
-whose links merely changed (a joint that had not bent for seconds) keeps its point, since no
-other fits better.
+pose can, once its neighbourhood has been seen in as many frames as its prior counts as). Two
+neighbours each of which fits its other links better on the other's point are traded (a vote
+misses a trade between markers that sit alike towards most partners). The contradicted and
+traded markers then compete again for the points they hold and the free points near them
+(within :data:`NEAR_MM`), by how well each point fits their links to the partners that are not
+contradicted (mean ``min(z², Z2_CAP)``), their bodies' poses and, as a tie-breaker, their own
+motion: one optimal assignment, each marker taking a point. Two markers that traded points get
+them back; a marker on a ghost beside its own point moves to it; a marker whose links merely
+changed (a joint that had not bent for seconds) keeps its point, since no other fits better.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from mocaplabel.core.labeler.params import VerifyParams
-from mocaplabel.core.labeler.state import BoolArray, Prediction, Structure
+from mocaplabel.core.labeler.state import PRIOR_OBSERVATIONS, BoolArray, Prediction, Structure
 from mocaplabel.core.types import FloatArray, IntArray
 
 #: Free points this close (mm) to a contradicted marker's point compete for it too.
@@ -62,7 +62,11 @@ def contradicted(
         with np.errstate(invalid="ignore"):
             miss2 = ((positions - body.mu) ** 2).sum(axis=1)
             far = (miss2 > p.link_mm**2) & (miss2 > 3.0 * p.link_z**2 * body.var)
-        out |= measured & body.ok & far
+        # a neighbourhood seen in fewer frames than its prior counts as is not yet known to
+        # be rigid: its pose may not overrule the label
+        rows = np.arange(s.partners.shape[0])[:, None]
+        seen = np.where(s.partners >= 0, s.n[rows, np.maximum(s.link, 0)], np.inf).min(axis=1)
+        out |= measured & body.ok & far & (seen >= PRIOR_OBSERVATIONS)
     return out
 
 
