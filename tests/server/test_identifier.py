@@ -253,7 +253,7 @@ async def test_realtime_sessions_identify_in_a_process_of_their_own(three: Scene
         assert rt.pid is not None
         os.kill(rt.pid, 9)
         err = await ctl.expect(Error)
-        assert err.session == "rt" and "stopped unexpectedly" in err.message
+        assert err.session == "rt" and "killed by SIGKILL" in err.message
         assert (await ctl.expect(Closed)).session == "rt"
         assert wait_gone(pid)
         await ctl.send(Open("rt2", three.rate, mode="realtime", models=texts))

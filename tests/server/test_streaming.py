@@ -143,7 +143,7 @@ async def test_worker_crash_is_reported_and_other_sessions_carry_on(scene: Scene
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
         error = await ctl.expect(Error)
-        assert error.session == "doomed" and "stopped unexpectedly" in error.message
+        assert error.session == "doomed" and "killed by SIGKILL" in error.message
         assert (await ctl.expect(Closed)).session == "doomed"
         for t in range(1, 6):
             await ctl.send(frame_msg(scene, "fine", t))

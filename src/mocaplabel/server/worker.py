@@ -37,7 +37,7 @@ import numpy.typing as npt
 
 from mocaplabel.errors import MocapLabelError
 from mocaplabel.protocol.messages import FLAG_MEASURED, FLAG_RECOVERED
-from mocaplabel.server.children import START_METHOD, WorkerError
+from mocaplabel.server.children import START_METHOD, WorkerError, describe_exit, reap
 
 log = logging.getLogger("mocaplabel.server.worker")
 
@@ -296,6 +296,7 @@ class WorkerHandle:
         self._stopping = False
         self._exited = False
         self._identify: Any = None  # the identification process beside it, if any
+        self._reaping: asyncio.Task[None] | None = None  # learning how the process ended
         # Process starts run in a thread; stop() waits for them (a start cancelled half-way
         # still ends in the thread, and its process must be stopped too).
         self._spawning: asyncio.Future[Any] | None = None
@@ -365,7 +366,7 @@ class WorkerHandle:
         try:
             self._conn.send(msg)
         except (OSError, ValueError) as exc:
-            self._gone(f"cannot reach the labeling worker: {exc}")
+            self._lost()
             raise WorkerError("the labeling worker is not running") from exc
 
     def _readable(self) -> None:
@@ -379,12 +380,23 @@ class WorkerHandle:
                 if self._conn is None:
                     return
         except (EOFError, OSError):
-            code = None if self._process is None else self._process.exitcode
-            self._gone(
-                "the labeling worker stopped"
-                if self._stopping
-                else f"the labeling worker stopped unexpectedly (exit code {code})"
-            )
+            self._lost()
+
+    def _lost(self) -> None:
+        """The pipe closed: unless the server stops the worker, learn how the process ended
+        (it may not be reaped yet: the exit code is waited for off the loop), then report it."""
+        self._detach()
+        proc = self._process
+        if self._stopping or proc is None or self._loop is None or self._reaping is not None:
+            self._gone("the labeling worker stopped")
+            return
+
+        async def report() -> None:
+            assert self._loop is not None
+            code = await self._loop.run_in_executor(None, reap, proc)
+            self._gone(f"the labeling worker (pid {proc.pid}) {describe_exit(code)}")
+
+        self._reaping = self._loop.create_task(report())
 
     def _dispatch(self, msg: tuple[Any, ...]) -> None:
         kind = msg[0]
@@ -430,6 +442,10 @@ class WorkerHandle:
                 self._conn.send(("stop",))
         self._exited = True
         self._detach()
+        reaping, self._reaping = self._reaping, None
+        if reaping is not None:  # it ends within REAP_TIMEOUT_S; its report is not wanted now
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(asyncio.shield(reaping), timeout)
         spawning, self._spawning = self._spawning, None
         if spawning is not None:
             with contextlib.suppress(Exception):
