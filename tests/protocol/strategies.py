@@ -22,6 +22,7 @@ from mocaplabel.protocol import (
     Open,
     Opened,
     Reset,
+    Restarted,
     Stats,
     SubjectFrame,
     SubjectInfo,
@@ -66,6 +67,7 @@ def opens(draw: st.DrawFn) -> Open:
         "labeler": draw(names),
         "train_frames": draw(st.integers(1, 1000)),
         "id": draw(request_ids),
+        "events": draw(st.one_of(st.none(), st.booleans())),
     }
     if draw(st.booleans()):
         subjects = draw(st.lists(names, min_size=1, max_size=3, unique=True))
@@ -111,6 +113,24 @@ def labeled_frames(draw: st.DrawFn) -> LabeledFrame:
     )
 
 
+@st.composite
+def restarteds(draw: st.DrawFn) -> Restarted:
+    relabeled = draw(st.integers(0, 300))
+    lost = draw(st.integers(0, 3))
+    first = draw(uint32) if relabeled + lost else None
+    last = draw(uint32) if first is not None else None
+    return Restarted(
+        draw(sessions),
+        draw(st.text(max_size=40)),
+        first,
+        last,
+        relabeled,
+        lost,
+        draw(st.integers(0, 10_000)),
+        draw(st.integers(1, 100)),
+    )
+
+
 stat_keys = st.from_regex(r"[a-z][a-z0-9_]{0,20}(-[0-9]{1,3})?", fullmatch=True)
 stat_values = st.one_of(
     st.integers(-(2**63), 2**63 - 1), st.floats(allow_infinity=False, allow_nan=True)
@@ -119,7 +139,13 @@ stat_values = st.one_of(
 messages: st.SearchStrategy[Message] = st.one_of(
     opens(),
     frames(),
-    st.builds(Subscribe, sessions, st.sampled_from(["msgpack", "json"]), request_ids),
+    st.builds(
+        Subscribe,
+        sessions,
+        st.sampled_from(["msgpack", "json"]),
+        request_ids,
+        st.one_of(st.none(), st.booleans()),
+    ),
     st.builds(Unsubscribe, sessions, request_ids),
     st.builds(Describe, sessions, request_ids),
     st.builds(Reset, sessions, request_ids),
@@ -137,6 +163,7 @@ messages: st.SearchStrategy[Message] = st.one_of(
     ),
     st.builds(Closed, sessions, st.text(max_size=30), request_ids),
     labeled_frames(),
+    restarteds(),
     st.builds(
         Stats,
         st.one_of(st.none(), sessions),

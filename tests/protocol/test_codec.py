@@ -31,6 +31,7 @@ from mocaplabel.protocol import (
     Open,
     Opened,
     Reset,
+    Restarted,
     Stats,
     Subscribe,
     Subscribed,
@@ -131,6 +132,8 @@ ONE_OF_EACH: list[Any] = [
     Stats(None, {}),
     doc_examples.EXAMPLES["error"](),
     Error(ErrorCode.INTERNAL, "boom"),
+    doc_examples.EXAMPLES["restarted"](),
+    Restarted("s", "the labeling worker exited with code 1", restarts=2),
 ]
 
 
@@ -314,6 +317,37 @@ def test_error_and_stats_fields() -> None:
     rejects(pack({"v": 1, "type": "stats", "values": {"A B": 1}}), ErrorCode.BAD_FIELD)
     rejects(pack({"v": 1, "type": "stats", "values": {"a": None}}), ErrorCode.BAD_FIELD)
     rejects(pack({"v": 1, "type": "stats", "values": [1]}), ErrorCode.BAD_FIELD)
+
+
+def test_events_opt_in_and_restarted_fields() -> None:
+    """Revision 2: ``events`` is an optional boolean of open and subscribe, absent unless set;
+    a restarted event names a seq range exactly when frames were affected."""
+    assert "events" not in wire(Subscribe("s")) and "events" not in wire(
+        Open("s", 60.0, models=("{}",))
+    )
+    assert wire(Subscribe("s", events=True))["events"] is True
+    assert json.loads(encode_json(Subscribe("s", events=False)))["events"] is False
+    back = decode_json('{"v":1,"type":"subscribe","session":"s","events":true}')
+    assert isinstance(back, Subscribe) and back.events is True
+    for bad in (1, 0, "true", [True]):
+        rejects(pack(wire(Subscribe("s"), events=bad)), ErrorCode.BAD_FIELD)
+        rejects(pack(wire(Open("s", 60.0, models=("{}",)), events=bad)), ErrorCode.BAD_FIELD)
+    with pytest.raises(ProtocolError, match="boolean"):
+        Subscribe("s", events=1)  # type: ignore[arg-type]
+    ok = wire(Restarted("s", "why", 3, 9, relabeled=7))
+    assert (ok["first_seq"], ok["last_seq"], ok["relabeled"], ok["lost"]) == (3, 9, 7, 0)
+    assert "first_seq" not in wire(Restarted("s", "idle"))
+    for changes in (
+        {"first_seq": ...},  # a range needs both ends
+        {"relabeled": 0},  # a range with no frame affected
+        {"relabeled": -1},
+        {"restarts": 0},
+        {"last_seq": 2**32},
+    ):
+        rejects(
+            pack(wire(Restarted("s", "why", 3, 9, relabeled=7), **changes)), ErrorCode.BAD_FIELD
+        )
+    rejects(pack(wire(Restarted("s", "idle"), lost=1)), ErrorCode.BAD_FIELD)  # frames, no range
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), float("-inf")])

@@ -48,6 +48,7 @@ from mocaplabel.protocol.messages import (
     Open,
     Opened,
     Reset,
+    Restarted,
     Stats,
     SubjectFrame,
     SubjectInfo,
@@ -69,6 +70,7 @@ _UNPACK_LIMITS: dict[str, int] = {
 # A kind says how one field travels. Binary and JSON forms differ only for arrays.
 
 _STR = "str"  # msgpack str / JSON string
+_BOOL = "bool"  # msgpack true/false / JSON true/false
 _INT = "int"  # integer
 _FLOAT = "float"  # msgpack float 64 (int accepted) / JSON number
 _STRS = "strs"  # array of str
@@ -105,6 +107,8 @@ def _f(name: str, kind: str, required: bool = True, nullable: bool = False) -> _
 
 # The optional request id: on every request but frame, and on every reply to one.
 _ID = _f("id", _INT, False, True)
+# Revision 2: ask for a session's events (open: as its opener; subscribe: with its frames).
+_EVENTS = _f("events", _BOOL, False, True)
 
 
 _SPECS: tuple[_Spec, ...] = (
@@ -123,6 +127,7 @@ _SPECS: tuple[_Spec, ...] = (
             _f("labeler", _STR, False),
             _f("train_frames", _INT, False),
             _ID,
+            _EVENTS,
         ),
     ),
     _Spec(
@@ -137,7 +142,11 @@ _SPECS: tuple[_Spec, ...] = (
             _f("track_ids", _I32, False, True),
         ),
     ),
-    _Spec("subscribe", Subscribe, (_f("session", _STR), _f("format", _STR, False), _ID)),
+    _Spec(
+        "subscribe",
+        Subscribe,
+        (_f("session", _STR), _f("format", _STR, False), _ID, _EVENTS),
+    ),
     _Spec("unsubscribe", Unsubscribe, (_f("session", _STR), _ID)),
     _Spec("describe", Describe, (_f("session", _STR), _ID)),
     _Spec("reset", Reset, (_f("session", _STR), _ID)),
@@ -172,6 +181,20 @@ _SPECS: tuple[_Spec, ...] = (
             _f("unlabeled_ids", _I32),
             _f("unlabeled_index", _I32),
             _f("skipped", _INT, False),
+        ),
+    ),
+    _Spec(
+        "restarted",
+        Restarted,
+        (
+            _f("session", _STR),
+            _f("reason", _STR, False),
+            _f("first_seq", _INT, False, True),
+            _f("last_seq", _INT, False, True),
+            _f("relabeled", _INT, False),
+            _f("lost", _INT, False),
+            _f("replayed", _INT, False),
+            _f("restarts", _INT, False),
         ),
     ),
     _Spec("stats", Stats, (_f("session", _STR, False, True), _f("values", _VALUES), _ID)),
@@ -240,6 +263,8 @@ def _encode_value(value: Any, kind: str, binary: bool) -> Any:
         return float(value)
     if kind == _INT:
         return int(value)
+    if kind == _BOOL:
+        return bool(value)
     return value
 
 
@@ -376,6 +401,10 @@ def _decode_value(value: object, kind: str, what: str, binary: bool) -> Any:
         return value
     if kind == _INT:
         _expect(value, int, what, "an integer")
+        return value
+    if kind == _BOOL:
+        if not isinstance(value, bool):
+            raise _bad(f"{what} must be a boolean, got {_wire_type(value)}")
         return value
     if kind == _FLOAT:
         _expect(value, int | float, what, "a number")

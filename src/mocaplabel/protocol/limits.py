@@ -10,9 +10,10 @@ from enum import IntEnum
 PROTOCOL_VERSION = 1
 """Major protocol version carried in every message's ``v`` field."""
 
-PROTOCOL_REVISION = 1
+PROTOCOL_REVISION = 2
 """Revision of version 1 this code speaks (docs/protocol.md §5): 0 = the first text,
-1 = request ``id`` fields. A server reports it in its ``stats`` (``protocol_revision``)."""
+1 = request ``id`` fields, 2 = session events (``restarted``) for who asks (``events``). A
+server reports it in its ``stats`` (``protocol_revision``)."""
 
 MAX_POINTS_PER_FRAME = 4096
 """Most points one ``frame`` (or the unlabeled part of a ``labeled_frame``) may carry."""

@@ -133,6 +133,15 @@ def _request_id(value: object) -> int | None:
     return None if value is None else _int(value, "id", 0, UINT32_MAX)
 
 
+def _flag(value: object, what: str) -> bool | None:
+    """An optional boolean: None, True or False (not an integer)."""
+    if value is None or isinstance(value, bool):
+        return value
+    if isinstance(value, np.bool_):
+        return bool(value)
+    raise _bad(f"{what} must be a boolean, got {type(value).__name__}")
+
+
 def _float(value: object, what: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
         raise _bad(f"{what} must be a number, got {type(value).__name__}")
@@ -253,7 +262,9 @@ class Open:
     or ``models`` (model-file JSON texts, each at most MAX_MODEL_BYTES), never both.
     ``rate`` is the capture rate in Hz; ``count`` how many copies of each model to look for;
     ``labeler`` the labeling algorithm's name; ``train_frames`` the training-window length;
-    ``id`` the optional request id repeated in the reply.
+    ``id`` the optional request id repeated in the reply; ``events`` (revision 2): this
+    connection also gets the session's events (``Restarted``) and, should the session fail, the
+    ``Error`` saying so, without subscribing (None, the default, is left out of the wire form).
     """
 
     session: str
@@ -267,9 +278,11 @@ class Open:
     labeler: str = "online"
     train_frames: int = 50
     id: int | None = None
+    events: bool | None = None
 
     def __post_init__(self) -> None:
         _set(self, "id", _request_id(self.id))
+        _set(self, "events", _flag(self.events, "events"))
         check_name(self.session, "session")
         rate = _float(self.rate, "rate")
         if not (math.isfinite(rate) and 0.0 < rate <= MAX_RATE_HZ):
@@ -363,14 +376,17 @@ class Frame:
 
 @dataclass(frozen=True)
 class Subscribe:
-    """Subscribe this connection to a session's labeled frames, as msgpack or JSON messages."""
+    """Subscribe this connection to a session's labeled frames, as msgpack or JSON messages;
+    with ``events`` (revision 2) also to its events (``Restarted``), in order with the frames."""
 
     session: str
     format: SubscribeFormat = "msgpack"
     id: int | None = None
+    events: bool | None = None
 
     def __post_init__(self) -> None:
         _set(self, "id", _request_id(self.id))
+        _set(self, "events", _flag(self.events, "events"))
         check_name(self.session, "session")
         _choice(self.format, "format", FORMATS)
 
@@ -531,6 +547,51 @@ class Closed:
         _set(self, "id", _request_id(self.id))
         check_name(self.session, "session")
         _set(self, "reason", _text(self.reason, "reason", truncate=True))
+
+
+@dataclass(frozen=True)
+class Restarted:
+    """A session's labeling worker stopped and a new one took over (server → client, revision
+    2; sent to the subscribers and the opener that asked for ``events``).
+
+    ``reason``: why the worker stopped (free text, truncated to MAX_TEXT_BYTES). The frames
+    affected are those the session had accepted and not yet published when it stopped (the
+    one in the worker, and those waiting): ``first_seq`` and ``last_seq`` are the ``seq`` of
+    the first and the last of them in the order received (None, both, when there were none);
+    ``relabeled`` of them are labeled by the new worker (their labeled frames follow this
+    message), ``lost`` are not (realtime: a newer frame came; or a frame that was in the worker
+    at two crashes in a row, given up). ``replayed``: frames since the last snapshot of the
+    labeler's state that the new worker labeled again to rebuild it (not published again);
+    ``restarts``: how many times this session's worker has been restarted, this one included.
+    """
+
+    session: str
+    reason: str = ""
+    first_seq: int | None = None
+    last_seq: int | None = None
+    relabeled: int = 0
+    lost: int = 0
+    replayed: int = 0
+    restarts: int = 1
+
+    def __post_init__(self) -> None:
+        check_name(self.session, "session")
+        _set(self, "reason", _text(self.reason, "reason", truncate=True))
+        for name in ("first_seq", "last_seq"):
+            value = getattr(self, name)
+            if value is not None:
+                _set(self, name, _int(value, name, 0, UINT32_MAX))
+        for name in ("relabeled", "lost", "replayed", "restarts"):
+            _set(self, name, _int(getattr(self, name), name, 0, UINT32_MAX))
+        if (self.first_seq is None) != (self.last_seq is None):
+            raise _bad("first_seq and last_seq are given together, or neither")
+        if (self.first_seq is None) != (self.relabeled + self.lost == 0):
+            raise _bad(
+                "first_seq and last_seq are given exactly when frames were affected "
+                "(relabeled + lost > 0)"
+            )
+        if self.restarts < 1:
+            raise _bad(f"restarts = {self.restarts} must be at least 1")
 
 
 @dataclass(frozen=True, eq=False)
@@ -770,6 +831,7 @@ Message: TypeAlias = Union[  # noqa: UP007 - a runtime alias used with isinstanc
     LabeledFrame,
     Stats,
     Error,
+    Restarted,
 ]
 
 CLIENT_MESSAGES: tuple[type, ...] = (
@@ -792,6 +854,7 @@ SERVER_MESSAGES: tuple[type, ...] = (
     LabeledFrame,
     Stats,
     Error,
+    Restarted,
 )
 """Message types a server sends to clients."""
 
