@@ -54,6 +54,7 @@ def frame_msg(scene: Scene, name: str, t: int) -> Frame:
 
 def make_config(**kw: Any) -> ServerConfig:
     values: dict[str, Any] = {"udp_port": 0, "ws_port": 0, "stats_interval": 0.0}
+    values.setdefault("standby_worker", False)  # a process each test would start for nothing
     values.update(kw)
     return ServerConfig(**values)
 

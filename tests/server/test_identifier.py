@@ -18,8 +18,6 @@ from mocaplabel.core.model import SubjectModel
 from mocaplabel.core.online import OnlineLabeler
 from mocaplabel.eval.run import models_from_truth
 from mocaplabel.protocol.messages import (
-    Closed,
-    Error,
     LabeledFrame,
     Open,
     Opened,
@@ -30,7 +28,7 @@ from mocaplabel.server.children import WorkerError
 from mocaplabel.server.identifier import ProcessIdentifier
 from mocaplabel.sim.presets import synthetic_scene
 from mocaplabel.sim.scene import Scene
-from tests.server.conftest import client, frame_msg, make_config, running
+from tests.server.conftest import client, frame_msg, make_config, running, until
 
 WAIT_S = 60.0  #: how long a test waits for a result (a deadline, not a timed assertion)
 
@@ -225,7 +223,8 @@ def wait_gone(pid: int | None) -> bool:
 async def test_realtime_sessions_identify_in_a_process_of_their_own(three: Scene) -> None:
     """A realtime session from models gets an identification process beside its labeling
     worker and labels right; a lossless one, and any session with background_identify off,
-    does not; the process ends with its session, and by itself when its worker dies."""
+    does not; the process ends with its session, and by itself when its worker dies (the
+    worker that replaces it gets one of its own)."""
     texts = tuple(json.dumps(m.to_dict()) for m in models_from_truth(three))
     async with running() as server, client(server) as ctl:
         await ctl.send(Open("rt", three.rate, mode="realtime", models=texts))
@@ -248,14 +247,15 @@ async def test_realtime_sessions_identify_in_a_process_of_their_own(three: Scene
         assert acc[0] == 0.0  # frame 1 only sent the job to the process
         assert np.mean(acc[-40:]) > 0.98
         assert running_pid(rt.identify_pid)  # the worker still holds its end (it uses it)
-        # the labeling worker killed: its identification process sees the link end and stops
+        # the labeling worker killed: its identification process sees the link end and stops;
+        # the worker that replaces it has a new one
         pid = rt.identify_pid
         assert rt.pid is not None
         os.kill(rt.pid, 9)
-        err = await ctl.expect(Error)
-        assert err.session == "rt" and "killed by SIGKILL" in err.message
-        assert (await ctl.expect(Closed)).session == "rt"
+        session = server.sessions["rt"]
+        await until(lambda: session.worker_restarts == 1 and not session.restarting, "restarted")
         assert wait_gone(pid)
+        assert running_pid(session.identify_pid) and session.identify_pid != pid
         await ctl.send(Open("rt2", three.rate, mode="realtime", models=texts))
         await ctl.expect(Opened)
         pid = server.sessions["rt2"]._worker.identify_pid

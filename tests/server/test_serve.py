@@ -67,6 +67,11 @@ def test_precedence_flags_over_env_over_toml_over_defaults(tmp_path: Path) -> No
         ("", {}, {"max_sessions": "0"}, "max_sessions"),
         ("", {"MOCAPLABEL_UDP_RECEIVE_BUFFER": "100"}, {}, r"udp_receive_buffer must be 4096\.\."),
         ("udp_receive_buffer = 2147483648\n", {}, {}, "1 GiB"),
+        ("", {}, {"worker_restarts": "-1"}, r"worker_restarts must be 0\.\.1000"),
+        ("worker_restart_window = 0\n", {}, {}, "worker_restart_window must be > 0"),
+        ("", {"MOCAPLABEL_SNAPSHOT_INTERVAL": "0"}, {}, r"snapshot_interval must be 1\.\.10000"),
+        ("", {"MOCAPLABEL_SNAPSHOT_INTERVAL": "many"}, {}, "snapshot_interval"),
+        ("", {}, {"standby_worker": "perhaps"}, "standby_worker"),
     ],
 )
 def test_bad_configuration_says_what_is_wrong(
@@ -94,6 +99,9 @@ def test_serve_help_lists_every_setting(capsys: pytest.CaptureFixture[str]) -> N
         "--osc-preset",
         "--osc-profile",
         "--subscriber-queue",
+        "--worker-restarts",
+        "--snapshot-interval",
+        "--standby-worker",
         "MOCAPLABEL_WS_PORT",
     ):
         assert flag in out

@@ -128,10 +128,12 @@ async def test_realtime_mode_skips_and_counts_when_frames_come_too_fast(scene: S
 
 
 async def test_worker_crash_is_reported_and_other_sessions_carry_on(scene: Scene) -> None:
+    """Without restarts (tests/server/test_restart.py has them) a dead worker fails its session
+    at once, saying how it died; the other sessions carry on."""
     import os
     import signal
 
-    async with running() as server, client(server) as ctl:
+    async with running(make_config(worker_restarts=0)) as server, client(server) as ctl:
         await ctl.send(open_msg(scene, "doomed"))
         await ctl.send(open_msg(scene, "fine"))
         await ctl.send(Subscribe("doomed"))
@@ -144,6 +146,7 @@ async def test_worker_crash_is_reported_and_other_sessions_carry_on(scene: Scene
         os.kill(pid, signal.SIGKILL)
         error = await ctl.expect(Error)
         assert error.session == "doomed" and "killed by SIGKILL" in error.message
+        assert "worker_restarts is 0" in error.message
         assert (await ctl.expect(Closed)).session == "doomed"
         for t in range(1, 6):
             await ctl.send(frame_msg(scene, "fine", t))

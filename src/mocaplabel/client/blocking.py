@@ -21,7 +21,7 @@ from typing import Any, Literal, TypeVar
 import numpy.typing as npt
 
 from mocaplabel.errors import ClientError
-from mocaplabel.protocol.messages import Closed, Description, Frame, Open, Opened
+from mocaplabel.protocol.messages import Closed, Description, Frame, Open, Opened, Restarted
 
 from .results import LabeledResult
 from .session import (
@@ -91,6 +91,11 @@ class BlockingSubscription:
     def closed_reason(self) -> str | None:
         return self.subscription.closed_reason
 
+    @property
+    def restarts(self) -> list[Restarted]:
+        """The session's ``Restarted`` events so far (:attr:`Subscription.restarts`)."""
+        return list(self.subscription.restarts)
+
     def __iter__(self) -> Iterator[LabeledResult]:
         return self
 
@@ -150,6 +155,11 @@ class Client:
     @property
     def connected(self) -> bool:
         return self.aio.connected
+
+    @property
+    def restarts(self) -> list[Restarted]:
+        """Every ``Restarted`` event this connection received (:attr:`AsyncClient.restarts`)."""
+        return list(self.aio.restarts)
 
     def open(
         self,

@@ -62,6 +62,7 @@ from mocaplabel.protocol.messages import (
     Open,
     Opened,
     Reset,
+    Restarted,
     Stats,
     SubjectInfo,
     Subscribe,
@@ -127,7 +128,9 @@ class Subscription:
     Iteration ends when the session closes (:attr:`closed_reason` says why) or after
     :meth:`AsyncClient.unsubscribe`; it raises :class:`ConnectionLost` if the connection drops
     and :class:`ServerError` if the session fails on the server. Up to ``maxsize`` frames are
-    buffered; beyond, the oldest is dropped and counted in :attr:`dropped`.
+    buffered; beyond, the oldest is dropped and counted in :attr:`dropped`. :attr:`restarts`
+    lists the ``Restarted`` events of the session (its labeling worker died and was replaced),
+    in the order received: the labeled frames they announce follow them.
     """
 
     session: str
@@ -137,6 +140,7 @@ class Subscription:
     received: int = 0
     dropped: int = 0
     closed_reason: str | None = None
+    restarts: list[Restarted] = field(default_factory=list)
     _items: deque[LabeledResult] = field(default_factory=deque)
     _end: BaseException | None = None
     _done: bool = False
@@ -219,6 +223,9 @@ class AsyncClient:
         self.timeout = timeout
         self.sessions: dict[str, tuple[SubjectInfo, ...]] = {}
         self.frames_sent = 0
+        #: every ``Restarted`` event received on this connection (as a subscriber, or as the
+        #: opener of the session), oldest first, at most the last 1,024
+        self.restarts: deque[Restarted] = deque(maxlen=1024)
         self._ws = ws
         self._udp: asyncio.DatagramTransport | None = None
         self._waiters: list[_Waiter] = []
@@ -363,6 +370,19 @@ class AsyncClient:
         if isinstance(msg, Error):
             self._on_error(msg)
             return
+        if isinstance(msg, Restarted):
+            log.warning(
+                "session %s: its labeling worker was restarted (%s): %d frames relabeled, %d lost",
+                msg.session,
+                msg.reason,
+                msg.relabeled,
+                msg.lost,
+            )
+            self.restarts.append(msg)
+            sub = self._subs.get(msg.session)
+            if sub is not None:
+                sub.restarts.append(msg)
+            return
         session = getattr(msg, "session", None)
         if isinstance(msg, Closed):
             sub = self._subs.pop(msg.session, None)
@@ -443,14 +463,18 @@ class AsyncClient:
         labeler: str = "online",
         train_frames: int = 50,
         timeout: float | None = None,
+        events: bool = True,
     ) -> Opened:
         """Open a labeling session and wait until the server is ready for its frames.
 
         Either from a labeled first frame, ``labels`` (``Subject:Marker``) with
         ``first_points`` (L, 3) in ``units`` (NaN = absent), or from subject ``models``: model
         file paths or their JSON texts (``docs/model-format.md``), each standing for ``count``
-        people. ``rate`` in Hz. Returns the server's ``Opened`` (the subjects and their markers,
-        the order of every labeled frame). Raises :class:`OpenRefused` when the server refuses.
+        people. ``rate`` in Hz. ``events``: this connection gets the session's events
+        (:attr:`restarts`) and, should the session fail, the error (raised by the next
+        :meth:`send`), subscribed or not. Returns the server's ``Opened`` (the subjects and
+        their markers, the order of every labeled frame). Raises :class:`OpenRefused` when the
+        server refuses.
         """
         texts = tuple(_model_text(m) for m in models)
         first = None if first_points is None else np.asarray(first_points, dtype=np.float32)
@@ -465,6 +489,7 @@ class AsyncClient:
             count=count,
             labeler=labeler,
             train_frames=train_frames,
+            events=True if events else None,
         )
         opened: Opened = await self._request(msg, Opened, session, timeout)
         self.sessions[session] = opened.subjects
@@ -561,14 +586,18 @@ class AsyncClient:
         format: Literal["msgpack", "json"] = "msgpack",
         *,
         maxsize: int = DEFAULT_QUEUE,
+        events: bool = True,
     ) -> Subscription:
-        """Subscribe to a session's labeled frames (default: the last one opened)."""
+        """Subscribe to a session's labeled frames (default: the last one opened), and with
+        ``events`` to its events (:attr:`Subscription.restarts`)."""
         name = self._session(session)
         sub = Subscription(name, format, self.sessions.get(name, ()), maxsize=maxsize)
         old = self._subs.get(name)
         self._subs[name] = sub
         try:
-            await self._request(Subscribe(name, format), Subscribed, name)
+            await self._request(
+                Subscribe(name, format, events=True if events else None), Subscribed, name
+            )
         except BaseException:
             if self._subs.get(name) is sub:
                 if old is not None:

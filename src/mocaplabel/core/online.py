@@ -24,7 +24,7 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -545,6 +545,16 @@ class OnlineLabeler:
         self._job = None
         if self._from_models:
             self._prepare_identify()
+
+    def __getstate__(self) -> dict[str, Any]:
+        """What pickling keeps (a snapshot of the labeler, e.g. to restart it in another
+        process): everything but its identifier, whose end of a process cannot travel, and the
+        job out with it; unpickled, the labeler identifies inside :meth:`label` until it is
+        given one (:meth:`use_identifier`)."""
+        state = self.__dict__.copy()
+        state["_identifier"] = None
+        state["_job"] = None
+        return state
 
     @property
     def identifier(self) -> Identifier | None:

@@ -68,6 +68,7 @@ from mocaplabel.protocol.messages import (
     Open,
     Opened,
     Reset,
+    Restarted,
     Stats,
     Subscribe,
     Subscribed,
@@ -79,8 +80,15 @@ from mocaplabel.server.fanout import Payload, Subscriber, encode_for, publish
 from mocaplabel.server.logs import RateLimitedLog
 from mocaplabel.server.osc_out import OscPublisher
 from mocaplabel.server.recorder import IngestRecorder, ingest_path
-from mocaplabel.server.session import Session, SessionClosed, now_us, subject_infos
+from mocaplabel.server.session import (
+    RestartPolicy,
+    Session,
+    SessionClosed,
+    now_us,
+    subject_infos,
+)
 from mocaplabel.server.udp_socket import kernel_drops, set_receive_buffer
+from mocaplabel.server.worker import Standby
 
 log = logging.getLogger("mocaplabel.server")
 
@@ -92,6 +100,22 @@ SHUTDOWN_REASON = "server shutting down"
 MIN_VISIBLE_MARKERS = 2
 #: Closed session names remembered, so a request naming one says why it is gone.
 CLOSED_NAMES_KEPT = 64
+#: Session counters the server's stats add up over its sessions, closed ones included.
+SUMMED = (
+    "frames_in",
+    "frames_labeled",
+    "frames_skipped",
+    "frames_dropped",
+    "frames_rejected",
+    "frames_failed",
+    "frames_missing",
+    "frames_late",
+    "frames_duplicate",
+    "frames_relabeled",
+    "frames_replayed",
+    "worker_restarts",
+    "identify_restarts",
+)
 
 
 class _Connection:
@@ -160,6 +184,10 @@ class Server:
                 "sessions_failed",
             ),
             0,
+        )
+        #: one labeling worker started ahead, for restarts (started with the first session)
+        self._standby: Standby | None = (
+            Standby() if self.config.standby_worker and self.config.worker_restarts > 0 else None
         )
         # Counters of sessions already closed, so server totals do not go backwards.
         self._closed_totals: dict[str, int] = {}
@@ -243,6 +271,8 @@ class Server:
         if self._ws is not None:
             self._ws.close(close_connections=True, code=SHUTDOWN_CODE, reason=reason)
         await asyncio.gather(*(self._drop_session(s, reason) for s in sessions))
+        if self._standby is not None:
+            await self._standby.close()
         if self._ws is not None:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self._ws.wait_closed(), cfg.shutdown_timeout)
@@ -281,20 +311,7 @@ class Server:
         drops = self._kernel_drops()
         if drops is not None:
             values["udp_kernel_drops"] = drops
-        totals = dict.fromkeys(
-            (
-                "frames_in",
-                "frames_labeled",
-                "frames_skipped",
-                "frames_dropped",
-                "frames_rejected",
-                "frames_failed",
-                "frames_missing",
-                "frames_late",
-                "frames_duplicate",
-            ),
-            0,
-        )
+        totals = dict.fromkeys(SUMMED, 0)
         for key, value in self._closed_totals.items():
             totals[key] = totals.get(key, 0) + value
         samples: list[float] = []
@@ -342,6 +359,24 @@ class Server:
             publish(frame, session.subscribers.values())
         self._osc.publish(frame, session.units, session.subjects)
 
+    def _on_restarted(self, session: Session, event: Restarted) -> None:
+        """Tell who asked for the session's events that its worker was replaced."""
+        publish(event, [s for s in session.subscribers.values() if s.events])
+        self._tell_owner(session, event)
+
+    def _tell_owner(self, session: Session, msg: Message) -> None:
+        """Send ``msg`` to the connection that opened ``session`` when its ``open`` asked for
+        the session's events and it does not get them as a subscriber."""
+        if not session.owner_events or session.owner is None:
+            return
+        conn = self._connections.get(session.owner)
+        if conn is None:
+            return
+        sub = conn.subscriptions.get(session.name)
+        if sub is not None and sub.events:
+            return
+        self._spawn(self._reply(conn, msg, session.owner_json))
+
     def _on_failed(self, session: Session, reason: str) -> None:
         if self.sessions.get(session.name) is not session:  # already closed: its end is told
             return
@@ -350,6 +385,7 @@ class Server:
             ErrorCode.INTERNAL, f"session {session.name!r} failed: {reason}", session=session.name
         )
         publish(error, session.subscribers.values())
+        self._tell_owner(session, error)
         self._notify_closed(session, f"session failed: {reason}")
         self._forget(session, f"it failed: {reason}")
         self._spawn(session.close(self.config.shutdown_timeout))
@@ -382,9 +418,9 @@ class Server:
         if self.sessions.get(session.name) is session:
             del self.sessions[session.name]
             self._osc.forget(session.name)
-            for key, value in session.stats().items():
-                if key.startswith("frames_") and isinstance(value, int):
-                    self._closed_totals[key] = self._closed_totals.get(key, 0) + value
+            values = session.stats()
+            for key in SUMMED:
+                self._closed_totals[key] = self._closed_totals.get(key, 0) + int(values[key])
         self._gone[session.name] = why
         self._gone.move_to_end(session.name)
         while len(self._gone) > CLOSED_NAMES_KEPT:
@@ -564,6 +600,16 @@ class Server:
             background_identify=cfg.background_identify,
             publish=self._on_labeled,
             failed=self._on_failed,
+            restart=RestartPolicy(
+                cfg.worker_restarts,
+                cfg.worker_restart_window,
+                cfg.snapshot_interval,
+                cfg.worker_start_timeout,
+                self._standby,
+            ),
+            restarted=self._on_restarted,
+            owner=conn.id,
+            owner_json=as_json,
         )
         # Registered at once (state "opening"): a second Open gets SESSION_EXISTS, frames wait,
         # other requests naming it wait for the reply. Opening takes seconds (a worker process
@@ -664,6 +710,8 @@ class Server:
             session.answered.set()
             await session.waiters_resumed()
             session.activate()
+            if self._standby is not None:
+                self._standby.fill()
         finally:
             session.answered.set()
 
@@ -686,6 +734,7 @@ class Server:
         reply = Subscribed(name, sub_msg.id)
         old = conn.subscriptions.get(name)
         if old is not None and old.format == sub_msg.format:
+            old.events = bool(sub_msg.events)
             await self._reply(conn, reply, as_json)
             return
         if old is None and len(session.subscribers) >= self.config.max_subscribers:
@@ -706,6 +755,7 @@ class Server:
             sub_msg.format,
             conn.ws.send,
             self.config.subscriber_queue,
+            events=bool(sub_msg.events),
         )
         # Registered before any await, so frames published from now on are queued for it; it
         # starts sending them once the reply is out: `subscribed` comes first.

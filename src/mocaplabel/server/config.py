@@ -33,6 +33,11 @@ _UDP_MAX = 65507
 #: Bounds of ``udp_receive_buffer`` (bytes): 4 KiB (about one datagram) to 1 GiB.
 MIN_UDP_RECEIVE_BUFFER = 4096
 MAX_UDP_RECEIVE_BUFFER = 1024**3
+#: Upper bounds of ``worker_restarts``, ``worker_restart_window`` (s) and
+#: ``snapshot_interval`` (frames).
+MAX_WORKER_RESTARTS = 1000
+MAX_RESTART_WINDOW_S = 86400.0
+MAX_SNAPSHOT_INTERVAL = 10_000
 
 
 @dataclass(frozen=True)
@@ -66,6 +71,18 @@ class ServerConfig:
     in a process of its own beside each labeling worker, off the frame path
     (:mod:`mocaplabel.server.identifier`); ``lossless`` sessions identify inside each frame, so
     they label a recording as ``mocaplabel label`` does.
+    ``worker_restarts``: a session's labeling worker (or its identification process) that dies
+    is replaced at most this many times within ``worker_restart_window`` seconds; one more
+    death fails the session (0..:data:`MAX_WORKER_RESTARTS`; 0 = never replaced, the session
+    fails at once). ``worker_restart_window``: that window, seconds
+    (0 < s <= :data:`MAX_RESTART_WINDOW_S`). ``snapshot_interval``: frames between snapshots
+    of the labeler's state sent by each worker to the server, which keeps the last one and the
+    frames labeled since (1..:data:`MAX_SNAPSHOT_INTERVAL`): a replacement labels those frames
+    again before it goes on, so a larger interval costs fewer snapshots and a longer restart
+    (and more memory: up to that many frames of points per session).
+    ``standby_worker``: keep one labeling worker process started ahead (its imports done), so
+    a session whose worker died is labeling again without waiting for a process to start
+    (about a second); it starts once the first session is open.
     """
 
     host: str = "127.0.0.1"
@@ -91,6 +108,10 @@ class ServerConfig:
     udp_receive_buffer: int = 4 * 1024 * 1024
     record_dir: str = ""
     background_identify: bool = True
+    worker_restarts: int = 3
+    worker_restart_window: float = 60.0
+    snapshot_interval: int = 60
+    standby_worker: bool = True
 
     def __post_init__(self) -> None:
         try:
@@ -138,6 +159,21 @@ class ServerConfig:
         for name in ("stats_interval", "error_log_interval"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0 seconds, got {getattr(self, name)}")
+        if not 0 <= self.worker_restarts <= MAX_WORKER_RESTARTS:
+            raise ConfigError(
+                f"worker_restarts must be 0..{MAX_WORKER_RESTARTS} (0 = never restart a "
+                f"worker), got {self.worker_restarts}"
+            )
+        if not 0 < self.worker_restart_window <= MAX_RESTART_WINDOW_S:
+            raise ConfigError(
+                f"worker_restart_window must be > 0 and <= {MAX_RESTART_WINDOW_S:g} seconds, "
+                f"got {self.worker_restart_window}"
+            )
+        if not 1 <= self.snapshot_interval <= MAX_SNAPSHOT_INTERVAL:
+            raise ConfigError(
+                f"snapshot_interval must be 1..{MAX_SNAPSHOT_INTERVAL} frames, got "
+                f"{self.snapshot_interval}"
+            )
         for name in ("worker_start_timeout", "shutdown_timeout", "close_timeout"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be > 0 seconds, got {getattr(self, name)}")
@@ -217,6 +253,24 @@ _HELP: dict[str, tuple[str, str]] = {
     "record_dir": ("record each session's ingest to a stream file in DIR (default: off)", "DIR"),
     "background_identify": (
         "realtime sessions identify in a process of their own: true/false (default true)",
+        "BOOL",
+    ),
+    "worker_restarts": (
+        "times a dead labeling worker is replaced within the window, 0..1000, 0 = never "
+        "(default 3)",
+        "N",
+    ),
+    "worker_restart_window": (
+        "seconds over which worker_restarts counts, up to 86400 (default 60)",
+        "S",
+    ),
+    "snapshot_interval": (
+        "frames between snapshots of a labeler's state, 1..10000; a replacement worker labels "
+        "the frames since again (default 60)",
+        "N",
+    ),
+    "standby_worker": (
+        "keep one labeling worker started ahead for restarts: true/false (default true)",
         "BOOL",
     ),
 }

@@ -34,12 +34,24 @@ class Subscriber:
 
     ``queue_size`` bounds the frames waiting to be sent; beyond it the oldest is dropped and
     counted in :attr:`dropped`. :attr:`sent` counts messages handed to the connection.
+    ``events``: it also gets the session's events (revision 2), queued with its frames.
     """
 
-    def __init__(self, sub_id: str, session: str, fmt: str, send: SendFn, queue_size: int) -> None:
+    def __init__(
+        self,
+        sub_id: str,
+        session: str,
+        fmt: str,
+        send: SendFn,
+        queue_size: int,
+        *,
+        events: bool = False,
+    ) -> None:
         self.id = sub_id
         self.session = session
         self.format = fmt
+        #: the subscriber asked for the session's events (``restarted``) too
+        self.events = events
         self.dropped = 0
         self.sent = 0
         self._send = send

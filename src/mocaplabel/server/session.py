@@ -11,6 +11,16 @@ seen before (it would move the tracker back in time), counted in ``frames_late``
 ``frames_duplicate``; a lossless one labels every frame in the order received, reordered and
 duplicated ones included (a replay gets exactly what was sent), and counts them the same way.
 
+A worker that dies is replaced (:class:`RestartPolicy`): every ``snapshot_interval`` frames
+the worker sends the pickled state of its labeler (after the frame's result, so no frame waits
+for it but the next), and the session keeps the latest snapshot and the frames labeled since
+(at most ``snapshot_interval``: points and ``elapsed``). A new worker (the standby when one is
+ready) starts from that snapshot and labels those frames again, unpublished, to reach the state
+of the dead one; then the session publishes a ``Restarted`` event and sends the frames that
+were in the worker or waiting when it died, which are so labeled, not lost (realtime: the
+newest of them). A frame that was in the worker at two crashes in a row is given up (counted
+in ``frames_failed``); more than ``limit`` restarts within ``window_s`` fail the session.
+
 Life (``state``): ``opening`` from the ``open`` until the worker is ready and the server has
 answered what waited for it, then ``open``; ``closing`` while a ``close`` waits for the frames
 already accepted; ``closed``. Frames are accepted while ``opening`` (they wait, scheduled as
@@ -20,6 +30,7 @@ above) and sent to the worker only once the server calls :meth:`Session.activate
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 from collections import deque
@@ -34,6 +45,7 @@ from mocaplabel.protocol.messages import (
     Frame,
     LabeledFrame,
     Open,
+    Restarted,
     SubjectFrame,
     SubjectInfo,
     split_label,
@@ -42,7 +54,13 @@ from mocaplabel.server.children import WorkerError
 from mocaplabel.server.fanout import Subscriber
 from mocaplabel.server.recorder import IngestRecorder
 from mocaplabel.server.sequence import SequenceTracker
-from mocaplabel.server.worker import WorkerHandle, WorkerSpec
+from mocaplabel.server.worker import (
+    RestartBudget,
+    Restore,
+    Standby,
+    WorkerHandle,
+    WorkerSpec,
+)
 
 log = logging.getLogger("mocaplabel.server.session")
 
@@ -56,12 +74,46 @@ class SessionClosed(MocapLabelError):
     """The session stopped while a frame waited for room."""
 
 
+#: A frame in the worker when it died this many times in a row is given up, not sent again.
+POISON_CRASHES = 2
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    """How a session's dead worker is replaced: at most ``limit`` restarts within
+    ``window_s`` seconds (then the session fails), from snapshots of the labeler's state taken
+    every ``snapshot_interval`` frames; a new worker may take ``start_timeout`` s to start;
+    ``standby``: the server's worker started ahead, used when ready."""
+
+    limit: int
+    window_s: float
+    snapshot_interval: int
+    start_timeout: float
+    standby: Standby | None = None
+
+
 @dataclass
 class _Pending:
     token: int
     frame: Frame
     receive_us: int
     skipped: int
+    crashes: int = 0  # times the worker died with this frame in it
+
+
+@dataclass(frozen=True, eq=False)
+class _Done:
+    """A frame the worker labeled since the last snapshot, as it was sent."""
+
+    token: int
+    points: np.ndarray
+    elapsed: int
+
+
+def _seq_range(items: list[_Pending]) -> str:
+    if not items:
+        return ""
+    return f" (seq {items[0].frame.seq}..{items[-1].frame.seq})"
 
 
 def subject_infos(labels: tuple[str, ...]) -> tuple[tuple[SubjectInfo, ...], list[np.ndarray]]:
@@ -94,6 +146,10 @@ class Session:
         publish: Callable[[Session, LabeledFrame], None],
         failed: Callable[[Session, str], None],
         background_identify: bool = False,
+        restart: RestartPolicy | None = None,
+        restarted: Callable[[Session, Restarted], None] | None = None,
+        owner: int | None = None,
+        owner_json: bool = False,
     ) -> None:
         self.open_msg = open_msg
         self.name = open_msg.session
@@ -111,23 +167,48 @@ class Session:
         first = open_msg.first_points
         if first is None:  # a session from subject models
             first = np.zeros((0, 3), dtype=np.float32)
-        self._worker = WorkerHandle(
-            WorkerSpec(
-                session=self.name,
-                labeler=open_msg.labeler,
-                labels=open_msg.labels,
-                first_points=np.asarray(first),
-                rate=open_msg.rate,
-                units=open_msg.units,
-                train_frames=open_msg.train_frames,
-                log_level=log.getEffectiveLevel(),
-                models=open_msg.models,
-                count=open_msg.count,
-                background_identify=background_identify and open_msg.mode == "realtime",
-            ),
-            self._on_worker,
-            self._on_worker_exit,
+        #: the id of the connection that opened the session (told of its events when the
+        #: ``open`` asked for them: :attr:`owner_events`)
+        self.owner = owner
+        self.owner_events = bool(open_msg.events)
+        self.owner_json = owner_json  # the opener spoke JSON: its notices go as JSON
+        self._restart = restart if restart is not None and restart.limit > 0 else None
+        self._restarted = restarted
+        self._spec = WorkerSpec(
+            session=self.name,
+            labeler=open_msg.labeler,
+            labels=open_msg.labels,
+            first_points=np.asarray(first),
+            rate=open_msg.rate,
+            units=open_msg.units,
+            train_frames=open_msg.train_frames,
+            log_level=log.getEffectiveLevel(),
+            models=open_msg.models,
+            count=open_msg.count,
+            background_identify=background_identify and open_msg.mode == "realtime",
+            snapshot_interval=0 if self._restart is None else self._restart.snapshot_interval,
         )
+        policy = self._restart
+        self._budget = RestartBudget(
+            0 if policy is None else policy.limit, 0.0 if policy is None else policy.window_s
+        )
+        self._identify_budget = RestartBudget(self._budget.limit, self._budget.window_s)
+        self._worker = self._new_worker()
+        # The state a new worker starts from: the last snapshot (None: the spec's start) and
+        # the frames labeled since; ``_history_lost`` when they cannot rebuild it.
+        self._snapshot: bytes | None = None
+        self._history: deque[_Done] = deque()
+        self._history_lost = False
+        self._restarting: asyncio.Task[None] | None = None
+        self._retired: set[asyncio.Task[None]] = set()  # dead workers' handles being stopped
+        self.worker_restarts = 0
+        self.identify_restarts = 0
+        #: the labeler identifies in its identification process now (not in its own)
+        self.identify_in_process = False
+        self.frames_relabeled = 0
+        self.frames_replayed = 0
+        self.snapshot_bytes = 0
+        self.snapshot_ms = float("nan")
         self._active = False  # frames go to the worker (after activate())
         #: Set once the server answered the ``open`` (``opened`` or an error): requests naming
         #: the session wait for it (:meth:`wait_answered`).
@@ -172,6 +253,33 @@ class Session:
         )
         return self.subjects
 
+    def _new_worker(self) -> WorkerHandle:
+        return WorkerHandle(
+            self._spec,
+            self._on_worker,
+            self._on_worker_exit,
+            identify_budget=self._identify_budget if self._restart is not None else None,
+            on_identify_restart=self._on_identify_restart,
+        )
+
+    def _on_identify_restart(self, reason: str) -> None:
+        self.identify_restarts += 1
+
+    @property
+    def worker_pid(self) -> int | None:
+        """The labeling worker's process id (a restart changes it)."""
+        return self._worker.pid
+
+    @property
+    def identify_pid(self) -> int | None:
+        """The identification process's id, when the session has one."""
+        return self._worker.identify_pid
+
+    @property
+    def restarting(self) -> bool:
+        """A new worker is starting in place of one that died."""
+        return self._restarting is not None
+
     async def wait_answered(self) -> None:
         """Wait until the ``open`` is answered (counted, see :meth:`waiters_resumed`)."""
         self._waiting += 1
@@ -200,7 +308,7 @@ class Session:
         session still opening is not waited for: all its frames count)."""
         if self.state == "opening":
             return self.queued
-        if self._worker.alive:
+        if self._worker.alive or self._restarting is not None:
             self.activate()
             try:
                 await asyncio.wait_for(self._idle.wait(), timeout)
@@ -237,7 +345,16 @@ class Session:
         self._idle.set()
         if self.recorder is not None:
             self.recorder.close()
+        restarting, self._restarting = self._restarting, None
+        if restarting is not None and restarting is not asyncio.current_task():
+            restarting.cancel()
+            with contextlib.suppress(BaseException):
+                await restarting
+        self._history.clear()
+        self._snapshot = None
         await self._worker.stop(timeout)
+        if self._retired:
+            await asyncio.gather(*self._retired, return_exceptions=True)
 
     async def reset(self, timeout: float) -> None:
         """Restart the labeler from the session's labeled first frame (frames waiting are
@@ -245,6 +362,8 @@ class Session:
         if self._resetting is not None:
             await asyncio.wait_for(asyncio.shield(self._resetting), timeout)
             return
+        if self._restarting is not None:  # the new worker resets once it is up
+            await asyncio.wait_for(asyncio.shield(self._restarting), timeout)
         self.discard_waiting()
         self._resetting = asyncio.get_running_loop().create_future()
         try:
@@ -316,6 +435,7 @@ class Session:
             not self._active
             or self._inflight is not None
             or self._resetting is not None
+            or self._restarting is not None
             or not self._worker.alive
         ):
             return
@@ -339,21 +459,55 @@ class Session:
         try:
             # frames since the one labeled before (those skipped in between, plus this one)
             self._worker.send(("frame", item.token, item.frame.points, item.skipped + 1))
-        except WorkerError:
+        except WorkerError:  # it died: the frame waits for the next worker (or the end)
             self._inflight = None
+            self._requeue(item)
+
+    def _requeue(self, item: _Pending) -> bool:
+        """Put back a frame that was in the worker, to be sent again: first in a lossless
+        queue; in realtime the waiting frame unless a newer one waits (then it is skipped).
+        Returns False when it is not sent again."""
+        if self.mode == "lossless":
+            self._queue.appendleft(item)
+            return True
+        if self._latest is None:
+            self._skipped_since_publish += item.skipped
+            self._latest = item
+            return True
+        self.frames_skipped += 1
+        self._skipped_since_publish += item.skipped + 1
+        return False
 
     # ------------------------------------------------------------------ worker replies ----------
     def _on_worker(self, msg: tuple[Any, ...]) -> None:
         kind = msg[0]
         if kind == "result":
             self._on_result(msg)
+        elif kind == "snapshot":
+            self._on_snapshot(int(msg[1]), msg[2], float(msg[3]))
+        elif kind == "identify":
+            self.identify_in_process = bool(msg[1])
+        elif kind == "snapshot_failed":
+            self._log.warning(
+                "session %s: the labeler's state cannot be saved (%s): a restarted worker "
+                "starts again from the session's start",
+                self.name,
+                msg[1],
+            )
+            self._lose_history()
         elif kind == "frame_failed":
             item, self._inflight = self._inflight, None
+            if item is not None:
+                self._remember(item)
             self.frames_failed += 1
             seq = item.frame.seq if item is not None else None
             self._log.warning("session %s: labeling failed on frame %s: %s", self.name, seq, msg[2])
             self._dispatch()
         elif kind in ("reset_done", "reset_failed"):
+            if kind == "reset_done":  # a new worker would start where this one starts again
+                self._snapshot = None
+                self._history.clear()
+                self._history_lost = False
             fut = self._resetting
             if fut is not None and not fut.done():
                 if kind == "reset_done":
@@ -369,6 +523,7 @@ class Session:
             self._log.error("session %s: unexpected result %s from the worker", self.name, token)
             self._dispatch()
             return
+        self._remember(item)
         frame = item.frame
         try:
             subjects = tuple(
@@ -402,10 +557,151 @@ class Session:
         self._dispatch()
         self._publish(self, labeled)
 
+    # ------------------------------------------------------------------ restarts --------------
+    def _remember(self, item: _Pending) -> None:
+        """Keep a frame the worker labeled, until a snapshot covers it."""
+        if self._restart is None or self._history_lost:
+            return
+        if len(self._history) >= self._restart.snapshot_interval:  # no snapshot came
+            self._lose_history()
+            return
+        self._history.append(_Done(item.token, item.frame.points, item.skipped + 1))
+
+    def _lose_history(self) -> None:
+        self._history.clear()
+        self._snapshot = None
+        self._history_lost = True
+
+    def _on_snapshot(self, token: int, blob: bytes, ms: float) -> None:
+        self._snapshot = blob
+        self.snapshot_bytes = len(blob)
+        self.snapshot_ms = ms
+        self._history_lost = False
+        while self._history and self._history[0].token <= token:
+            self._history.popleft()
+
+    def _restore(self) -> Restore:
+        if self._history_lost:
+            return Restore(None)
+        return Restore(self._snapshot, tuple((h.points, h.elapsed) for h in self._history))
+
     def _on_worker_exit(self, reason: str) -> None:
+        if self.state not in ("opening", "open", "closing"):
+            return
+        if self._restart is None or not self._budget.spend(time.monotonic()):
+            refusal = self._budget.refusal("the labeling worker")
+            self._fail(f"{reason}; {refusal}")
+            return
+        self.worker_restarts += 1
+        # the frames accepted and not published: the one in the worker, then those waiting
+        item, self._inflight = self._inflight, None
+        affected = [item] if item is not None else []
+        affected.extend(self._queue)
+        if self._latest is not None:
+            affected.append(self._latest)
+        if item is not None:
+            item.crashes += 1
+            if item.crashes >= POISON_CRASHES:
+                self.frames_failed += 1
+                self._log.error(
+                    "session %s: frame %d was in the labeling worker at %d crashes in a row: "
+                    "given up",
+                    self.name,
+                    item.frame.seq,
+                    item.crashes,
+                )
+            else:
+                self._requeue(item)
+        self._restarting = asyncio.get_running_loop().create_task(
+            self._restart_worker(reason, affected)
+        )
+
+    async def _restart_worker(self, reason: str, affected: list[_Pending]) -> None:
+        """Start a new worker from the last good state, tell the subscribers, go on."""
+        policy = self._restart
+        assert policy is not None
+        started = time.monotonic()
+        why = reason
+        while True:
+            restore = self._restore()
+            standby = policy.standby.take() if policy.standby is not None else None
+            self._retire(self._worker)
+            self._worker = self._new_worker()
+            self.identify_in_process = False
+            try:
+                await self._worker.start(policy.start_timeout, restore=restore, standby=standby)
+                break
+            except WorkerError as exc:
+                why = f"{reason}; its replacement failed too: {exc}"
+                if not self._budget.spend(time.monotonic()):
+                    self._restarting = None
+                    self._fail(f"{why}; {self._budget.refusal('the labeling worker')}")
+                    return
+                self.worker_restarts += 1
+                self._log.error("session %s: %s; trying again", self.name, why)
+            finally:
+                if policy.standby is not None:
+                    policy.standby.fill()
+        self._restarting = None
+        replayed = self._worker.replayed
+        self.frames_replayed += replayed
+        waiting = {p.token for p in self._queue}
+        if self._latest is not None:
+            waiting.add(self._latest.token)
+        relabeled = sum(p.token in waiting for p in affected)
+        lost = len(affected) - relabeled
+        self.frames_relabeled += relabeled
+        ms = (time.monotonic() - started) * 1e3
+        frames = (
+            f"{relabeled} frames relabeled, {lost} lost{_seq_range(affected)}"
+            if affected
+            else "no frame was waiting"
+        )
+        self._log.warning(
+            "session %s: %s; restarted in %.0f ms (restart %d), %s; %s",
+            self.name,
+            why,
+            ms,
+            self.worker_restarts,
+            f"{replayed} frames replayed since the last snapshot"
+            if restore.snapshot is not None or replayed
+            else "from the session's start",
+            frames,
+        )
+        event = Restarted(
+            self.name,
+            why,
+            affected[0].frame.seq if affected else None,
+            affected[-1].frame.seq if affected else None,
+            relabeled,
+            lost,
+            replayed,
+            self.worker_restarts,
+        )
+        if self._restarted is not None:
+            self._restarted(self, event)
+        self._dispatch()
+
+    def _retire(self, worker: WorkerHandle) -> None:
+        """Let a dead worker's handle go: its process and identification process are
+        reaped in the background."""
+        task = asyncio.get_running_loop().create_task(worker.stop(5.0))
+        self._retired.add(task)
+        task.add_done_callback(self._retired.discard)
+
+    def _fail(self, reason: str) -> None:
+        """The session cannot go on: say which accepted frames are not labeled, and end it."""
+        self._restarting = None
+        pending = ([self._inflight] if self._inflight is not None else []) + list(self._queue)
+        if self._latest is not None:
+            pending.append(self._latest)
+        if pending:
+            reason += f"; {len(pending)} accepted frames were not labeled{_seq_range(pending)}"
         self._inflight = None
         self._queue.clear()
         self._latest = None
+        self._history.clear()
+        self._snapshot = None
         self._space.set()
         self._idle.set()
         if self.state in ("opening", "open", "closing"):
@@ -436,6 +732,14 @@ class Session:
             "frames_late": self.sequence.late,
             "frames_duplicate": self.sequence.duplicate,
             "seq_restarts": self.sequence.restarts,
+            "worker_restarts": self.worker_restarts,
+            "identify_restarts": self.identify_restarts,
+            "identify_in_process": int(self.identify_in_process),
+            "frames_relabeled": self.frames_relabeled,
+            "frames_replayed": self.frames_replayed,
+            "snapshot_bytes": self.snapshot_bytes,
+            "snapshot_ms": self.snapshot_ms,
+            "frames_since_snapshot": len(self._history),
             "queued": self.queued,
             "subscribers": len(self.subscribers),
             "latency_p50_ms": p50,

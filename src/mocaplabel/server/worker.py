@@ -3,14 +3,22 @@
 The worker is started with the ``spawn`` method (explicitly: no inherited sockets, loops or
 threads) and talks to the server over a :func:`multiprocessing.Pipe` of small tuples:
 
-server → worker: ``("frame", token, points_f32 (N, 3) in session units)``, ``("reset",)``,
-``("stop",)``.
+server → worker: ``("frame", token, points_f32 (N, 3) in session units, elapsed)``,
+``("reset",)``, ``("identifier", handles)`` (the end of a new identification process, when the
+one before died), ``("stop",)``; to a standby, ``("adopt", spec, identify, restore)`` first.
 
-worker → server: ``("ready", labels)`` or ``("start_failed", message)`` once at start;
-``("result", token, positions_f32 (M, 3), flags_u8 (M,), point_index_i32 (M,),
-confidence_f32 (M,), unlabeled_index_i32 (U,), unlabeled_ids_i32 (U,), label_ms)`` or
-``("frame_failed", token, message)`` per frame; ``("reset_done",)`` or
-``("reset_failed", message)``.
+worker → server: ``("ready", labels, replayed)`` or ``("start_failed", message)`` once at
+start (a standby says ``("standby",)`` before); ``("result", token, positions_f32 (M, 3),
+flags_u8 (M,), point_index_i32 (M,), confidence_f32 (M,), unlabeled_index_i32 (U,),
+unlabeled_ids_i32 (U,), label_ms)`` or ``("frame_failed", token, message)`` per frame;
+``("reset_done",)`` or ``("reset_failed", message)``; every ``snapshot_interval`` frames, after
+the frame's reply, ``("snapshot", token, pickled (labeler, tracker), ms)`` or once
+``("snapshot_failed", message)``; ``("identify", in_use)`` when the labeler starts or stops
+identifying in its identification process.
+
+A worker that dies is replaced from the last snapshot and the frames since (:class:`Restore`,
+:mod:`mocaplabel.server.session`), in a :class:`Standby` process when one is ready; the
+identification process beside it is replaced when it dies, and the worker given its end.
 
 :class:`WorkerHandle` is the server side: :meth:`WorkerHandle.start` spawns the process and
 waits (without blocking the loop) for ``ready``; replies arrive through ``loop.add_reader`` on the
@@ -26,8 +34,10 @@ import dataclasses
 import logging
 import multiprocessing
 import multiprocessing.connection
+import pickle
 import signal
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -68,20 +78,26 @@ class WorkerSpec:
     count: int = 1
     #: an online labeler identifies in a process of its own (:mod:`mocaplabel.server.identifier`)
     background_identify: bool = False
+    #: frames between snapshots of the labeler's state sent to the server (0: none)
+    snapshot_interval: int = 0
 
 
 # ------------------------------------------------------------------ the worker process ----------
-def build_labeler(spec: WorkerSpec) -> Any:
-    """The labeler of ``spec``: a registered name; ``train_frames`` applies to the online ones."""
+def build_labeler(spec: WorkerSpec, identifier: Any = None) -> Any:
+    """The labeler of ``spec``: a registered name; ``train_frames`` applies to the online ones;
+    ``identifier``: where an online labeler sends its identification jobs (None: inside
+    ``label()``), given before it starts (it may build tables for it)."""
     from mocaplabel.core.online import OnlineLabeler
     from mocaplabel.core.registry import make_labeler
 
     labeler = make_labeler(spec.labeler)
+    if identifier is not None and _online_of(labeler) is not None:
+        _online_of(labeler).use_identifier(identifier)
     if spec.models:
         return _start_from_models(labeler, spec)
     if isinstance(labeler, OnlineLabeler) and labeler.params.train_frames != spec.train_frames:
         params = dataclasses.replace(labeler.params, train_frames=spec.train_frames)
-        labeler = OnlineLabeler(params, name=labeler.name)
+        labeler = OnlineLabeler(params, name=labeler.name, identifier=identifier)
     scale = UNIT_SCALE[spec.units]
     first = np.asarray(spec.first_points, dtype=np.float64) * scale
     labeler.start(spec.labels, first, spec.rate)
@@ -139,17 +155,61 @@ def result_problem(
     return None
 
 
+@dataclass(frozen=True, eq=False)
+class Restore:
+    """Where a restarted worker's labeler starts (picklable): ``snapshot``, the pickled
+    ``(labeler, unlabeled tracker)`` the previous worker sent (None: built from the spec, as at
+    open), then ``replay``, the frames that worker labeled since, in order, each
+    ``(points_f32 (N, 3) in session units, elapsed)``: labeled again to rebuild the state, not
+    replied."""
+
+    snapshot: bytes | None
+    replay: tuple[tuple[npt.NDArray[np.float32], int], ...] = ()
+
+
+#: Modules a standby worker imports before it waits for its session (about a second here).
+PRELOAD = (
+    "scipy.optimize",
+    "scipy.spatial",
+    "mocaplabel.core.online",
+    "mocaplabel.core.labeler",
+    "mocaplabel.core.identify",
+    "mocaplabel.core.model",
+    "mocaplabel.core.tracks",
+    "mocaplabel.server.identifier",
+)
+
+
 def worker_main(
-    conn: multiprocessing.connection.Connection, spec: WorkerSpec, identify: Any = None
+    conn: multiprocessing.connection.Connection,
+    spec: WorkerSpec | None,
+    identify: Any = None,
+    restore: Restore | None = None,
 ) -> None:
     """Entry point of the worker process: start the labeler, then label frames until told to stop.
 
     ``identify``: the labeler's end of an identification process
     (:class:`~mocaplabel.server.identifier.IdentifierHandles`) the server started beside this
-    one, with ``background_identify``. Errors are replied, never raised: the process ends only
-    on ``stop`` or when the pipe closes.
+    one, with ``background_identify``. ``restore``: the state to start from, for a worker that
+    replaces one that died. ``spec`` None makes a standby: it imports what labeling needs, says
+    ``("standby",)`` and waits for ``("adopt", spec, identify, restore)``. Errors are replied,
+    never raised: the process ends only on ``stop`` or when the pipe closes.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server stops its workers itself
+    if spec is None:
+        import importlib
+
+        for name in PRELOAD:
+            importlib.import_module(name)
+        try:
+            conn.send(("standby",))
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg[0] != "adopt":
+            return
+        _, spec, identify, restore = msg
+    assert spec is not None
     root = logging.getLogger("mocaplabel")
     if not root.handlers:  # a spawned process starts with no logging set up
         handler = logging.StreamHandler()
@@ -157,43 +217,21 @@ def worker_main(
         root.addHandler(handler)
         root.setLevel(spec.log_level)
 
-    identifier = None
+    worker = _Worker(conn, spec)
     try:
-        labeler = build_labeler(spec)
-        identifier = _identifier_for(labeler, identify)
+        replayed = worker.start(identify, restore)
     except Exception as exc:  # anything the labeler raises is a bad Open for the client
+        worker.close()
         conn.send(("start_failed", f"{type(exc).__name__}: {exc}"))
         conn.close()
         return
     try:
-        _serve(conn, spec, labeler, identifier)
+        conn.send(("ready", tuple(worker.labeler.labels), replayed))
+        worker.serve()
     except (EOFError, OSError):  # BrokenPipeError included: the server closed the pipe
         return
     finally:
-        if identifier is not None:
-            identifier.close()
-
-
-def _identifier_for(labeler: Any, identify: Any) -> Any:
-    """The labeler's end of its identification process (``identify``: its handles, or None),
-    ready and given to an online ``labeler``; ``None`` without one (a labeler that does not
-    identify lets the process go: it stops when its end closes)."""
-    from mocaplabel.server.identifier import ProcessIdentifier
-
-    if identify is None:
-        return None
-    identifier = ProcessIdentifier(identify)
-    online = _online_of(labeler)
-    if online is None:
-        identifier.close()
-        return None
-    try:
-        identifier.wait_ready(IDENTIFY_START_TIMEOUT_S)
-    except BaseException:
-        identifier.close()
-        raise
-    online.use_identifier(identifier)
-    return identifier
+        worker.close()
 
 
 def _online_of(labeler: Any) -> Any:
@@ -206,97 +244,389 @@ def _online_of(labeler: Any) -> Any:
     return labeler if hasattr(labeler, "use_identifier") else None
 
 
-def _serve(
-    conn: multiprocessing.connection.Connection,
-    spec: WorkerSpec,
-    labeler: Any,
-    identifier: Any = None,
-) -> None:
-    """Label frames from the pipe until ``stop`` or the pipe closes (``identifier``: the
-    labeler's identification process, given to the labeler built again on ``reset``)."""
-    from mocaplabel.core.labeler import Labeler
-    from mocaplabel.core.online import OnlineLabeler
-    from mocaplabel.core.tracks import UnlabeledTracker
+class _Deferred:
+    """An identifier that takes jobs and never answers. A restarted worker's labeler uses it
+    while it replays frames that were identified in the background, and until its new
+    identification process is ready (about a second), so that no identification runs inside
+    ``label()`` meanwhile (tens of milliseconds a frame: a realtime session would skip frames);
+    the job out is forgotten when the real one takes over (``use_identifier``)."""
 
-    tracker = UnlabeledTracker()
-    scale = UNIT_SCALE[spec.units]
-    conn.send(("ready", tuple(labeler.labels)))
-    while True:
-        try:
-            msg = conn.recv()
-        except (EOFError, OSError):
+    def prepare(self, models: Any, params: Any) -> None:
+        pass
+
+    def submit(self, job: Any) -> None:
+        pass
+
+    def poll(self) -> None:
+        return None
+
+    def fit(self, job: Any) -> None:
+        pass
+
+    def fitted(self) -> None:
+        return None
+
+
+class _Worker:
+    """What lives in the worker process: the labeler, the tracker of unlabeled points, the
+    identification process's end, and when the next snapshot of them is due."""
+
+    def __init__(self, conn: multiprocessing.connection.Connection, spec: WorkerSpec) -> None:
+        self.conn = conn
+        self.spec = spec
+        self.scale = UNIT_SCALE[spec.units]
+        self.labeler: Any = None
+        self.tracker: Any = None
+        self.identifier: Any = None  # the identification process's end the labeler uses
+        self.pending: Any = None  # a new one, given to the labeler once its process is ready
+        self.since_snapshot = 0  # frames labeled since the state the server holds
+        self.snapshots = spec.snapshot_interval > 0
+
+    def start(self, identify: Any, restore: Restore | None) -> int:
+        """Build the labeler (from the spec, or from ``restore``) and its identifier; returns
+        how many frames were replayed."""
+        from mocaplabel.core.tracks import UnlabeledTracker
+
+        # With an identification process, none runs inside label() until it is ready: not
+        # while frames identified in the background are replayed, nor its tables built here.
+        deferred = _Deferred() if identify is not None else None
+        if restore is not None and restore.snapshot is not None:
+            self.labeler, self.tracker = pickle.loads(restore.snapshot)
+            online = _online_of(self.labeler)
+            if deferred is not None and online is not None:
+                online.use_identifier(deferred)
+        else:
+            self.labeler = build_labeler(self.spec, deferred)
+            self.tracker = UnlabeledTracker()
+        replay = () if restore is None else restore.replay
+        for points, elapsed in replay:
+            # a frame that failed the first time fails again, leaving the state as it did
+            with contextlib.suppress(Exception):
+                self._label(points, elapsed)
+        self.since_snapshot = len(replay)
+        if identify is not None:
+            self._attach(identify, wait=restore is None)
+        return len(replay)
+
+    def _attach(self, identify: Any, *, wait: bool) -> None:
+        """Use the identification process whose end is ``identify``: at once when ``wait``
+        (the first job is then not late), else once it says it is ready (a restart does not
+        wait for its imports; the labeler identifies in this process meanwhile). A labeler
+        that does not identify lets the process go: it stops when its end closes."""
+        from mocaplabel.server.identifier import ProcessIdentifier
+
+        identifier = ProcessIdentifier(identify)
+        online = _online_of(self.labeler)
+        if online is None:
+            identifier.close()
             return
-        kind = msg[0]
-        if kind == "stop":
-            conn.close()
-            return
-        if kind == "reset":
+        if self.pending is not None:
+            self.pending.close()
+        self.pending = identifier
+        if online.identifier is not None and not isinstance(online.identifier, _Deferred):
+            online.use_identifier(_Deferred())  # not inside label() until it is ready
+        if wait:
             try:
-                labeler = build_labeler(spec)
-                online = _online_of(labeler)
-                if identifier is not None and online is not None:
-                    online.use_identifier(identifier)
-                tracker.reset()
-            except Exception as exc:
-                conn.send(("reset_failed", f"{type(exc).__name__}: {exc}"))
-            else:
-                conn.send(("reset_done",))
-            continue
-        _, token, points, elapsed = msg
+                identifier.wait_ready(IDENTIFY_START_TIMEOUT_S)
+            except BaseException:
+                self.pending = None
+                identifier.close()
+                raise
+            self._adopt_identifier()
+
+    def _adopt_identifier(self) -> None:
+        """Give the labeler the pending identifier once its process is ready."""
+        pending = self.pending
+        if pending is None:
+            return
         try:
-            pts = np.asarray(points, dtype=np.float64) * scale
-            start = time.perf_counter()
-            if elapsed > 1 and isinstance(labeler, (OnlineLabeler, Labeler)):
-                result = labeler.label(pts, elapsed=elapsed)  # frames were skipped
-            else:
-                result = labeler.label(pts)
-            label_ms = (time.perf_counter() - start) * 1e3
-            unl = np.asarray(result.unlabeled, dtype=np.intp)
-            flags = np.asarray(result.flags, dtype=np.uint8)
-            point_index = np.asarray(result.point_index, dtype=np.intp)
-            problem = result_problem(point_index, unl, flags, pts.shape[0])
-            if problem is not None:
-                raise MocapLabelError(f"the labeler's result breaks the protocol: {problem}")
-            ids = tracker.update(pts[unl])
-            reply = (
-                "result",
-                token,
-                (np.asarray(result.positions) / scale).astype(np.float32),
-                flags,
-                point_index.astype(np.int32),
-                np.clip(np.nan_to_num(result.confidence), 0.0, 1.0).astype(np.float32),
-                unl.astype(np.int32),
-                ids,
-                label_ms,
-            )
-        except Exception as exc:  # a labeler bug must not kill the session
-            conn.send(("frame_failed", token, f"{type(exc).__name__}: {exc}"))
-            continue
-        conn.send(reply)
+            if not pending.ready_nowait():
+                return
+        except MocapLabelError as exc:
+            log.warning("%s: the new identification process is gone: %s", self.spec.session, exc)
+            pending.close()
+            self.pending = None
+            online = _online_of(self.labeler)
+            if isinstance(online.identifier, _Deferred):
+                online.use_identifier(None)  # identify inside label() then
+            return
+        self.pending = None
+        if self.identifier is not None:
+            self.identifier.close()
+        self.identifier = pending
+        _online_of(self.labeler).use_identifier(pending)
+        log.info("%s: identifying in a process of its own", self.spec.session)
+        self.conn.send(("identify", True))
+
+    def _check_identifier(self) -> None:
+        """Tell the server once the labeler stopped using its identifier (the process died:
+        it identifies inside label() now)."""
+        if self.identifier is None:
+            return
+        online = _online_of(self.labeler)
+        if online is not None and online.identifier is self.identifier:
+            return
+        self.identifier.close()
+        self.identifier = None
+        self.conn.send(("identify", False))
+
+    def close(self) -> None:
+        for identifier in (self.identifier, self.pending):
+            if identifier is not None:
+                identifier.close()
+        self.identifier = self.pending = None
+
+    def serve(self) -> None:
+        """Label frames from the pipe until ``stop`` or the pipe closes."""
+        conn = self.conn
+        while True:
+            msg = conn.recv()
+            kind = msg[0]
+            if kind == "stop":
+                conn.close()
+                return
+            if kind == "reset":
+                conn.send(self._reset())
+                continue
+            if kind == "identifier":
+                self._attach(msg[1], wait=False)
+                continue
+            _, token, points, elapsed = msg
+            self._adopt_identifier()
+            try:
+                reply = self._label(points, elapsed, token)
+            except Exception as exc:  # a labeler bug must not kill the session
+                reply = ("frame_failed", token, f"{type(exc).__name__}: {exc}")
+            conn.send(reply)
+            self._check_identifier()
+            self.since_snapshot += 1
+            if self.snapshots and self.since_snapshot >= self.spec.snapshot_interval:
+                self._snapshot(token)
+
+    def _reset(self) -> tuple[Any, ...]:
+        from mocaplabel.core.tracks import UnlabeledTracker
+
+        # the identifier in use (or the stand-in until a pending one is ready) goes on
+        old = _online_of(self.labeler)
+        try:
+            labeler = build_labeler(self.spec, None if old is None else old.identifier)
+        except Exception as exc:
+            return ("reset_failed", f"{type(exc).__name__}: {exc}")
+        self.labeler = labeler
+        self.tracker = UnlabeledTracker()
+        self.since_snapshot = 0  # the server forgets its snapshot: it restarts from the spec
+        return ("reset_done",)
+
+    def _snapshot(self, token: int) -> None:
+        """Send the server the state after frame ``token``: ``("snapshot", token, bytes,
+        ms)``; a state that cannot be pickled is said once (``("snapshot_failed", message)``)
+        and not tried again."""
+        self.since_snapshot = 0
+        start = time.perf_counter()
+        try:
+            blob = pickle.dumps((self.labeler, self.tracker), protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception as exc:
+            self.snapshots = False
+            self.conn.send(("snapshot_failed", f"{type(exc).__name__}: {exc}"))
+            return
+        self.conn.send(("snapshot", token, blob, (time.perf_counter() - start) * 1e3))
+
+    def _label(self, points: Any, elapsed: int, token: int = 0) -> tuple[Any, ...]:
+        """Label one frame; the ``result`` reply (raises what the labeler raises, or
+        :class:`MocapLabelError` for a result that breaks the protocol)."""
+        from mocaplabel.core.labeler import Labeler
+        from mocaplabel.core.online import OnlineLabeler
+
+        labeler, scale = self.labeler, self.scale
+        pts = np.asarray(points, dtype=np.float64) * scale
+        start = time.perf_counter()
+        if elapsed > 1 and isinstance(labeler, (OnlineLabeler, Labeler)):
+            result = labeler.label(pts, elapsed=elapsed)  # frames were skipped
+        else:
+            result = labeler.label(pts)
+        label_ms = (time.perf_counter() - start) * 1e3
+        unl = np.asarray(result.unlabeled, dtype=np.intp)
+        flags = np.asarray(result.flags, dtype=np.uint8)
+        point_index = np.asarray(result.point_index, dtype=np.intp)
+        problem = result_problem(point_index, unl, flags, pts.shape[0])
+        if problem is not None:
+            raise MocapLabelError(f"the labeler's result breaks the protocol: {problem}")
+        ids = self.tracker.update(pts[unl])
+        return (
+            "result",
+            token,
+            (np.asarray(result.positions) / scale).astype(np.float32),
+            flags,
+            point_index.astype(np.int32),
+            np.clip(np.nan_to_num(result.confidence), 0.0, 1.0).astype(np.float32),
+            unl.astype(np.int32),
+            ids,
+            label_ms,
+        )
 
 
 # ------------------------------------------------------------------ the server side -------------
+class RestartBudget:
+    """At most ``limit`` restarts within any ``window_s`` seconds (``limit`` 0: none), so a
+    child that dies again and again is given up, never restarted in an endless loop."""
+
+    def __init__(self, limit: int, window_s: float) -> None:
+        self.limit = limit
+        self.window_s = window_s
+        self._times: deque[float] = deque()
+
+    def spend(self, now: float) -> bool:
+        """Count one restart at ``now`` (monotonic seconds) if the budget allows it."""
+        while self._times and now - self._times[0] > self.window_s:
+            self._times.popleft()
+        if len(self._times) >= self.limit:
+            return False
+        self._times.append(now)
+        return True
+
+    def refusal(self, what: str) -> str:
+        """Why ``what`` is not restarted once :meth:`spend` said no."""
+        if self.limit == 0:
+            return f"{what} is not restarted (worker_restarts is 0)"
+        return (
+            f"{what} was restarted {self.limit} times within {self.window_s:g} s already: not again"
+        )
+
+
+StandbyProcess = tuple[Any, multiprocessing.connection.Connection]
+#: How long a standby worker may take to import what labeling needs.
+STANDBY_START_TIMEOUT_S = 120.0
+#: Standby workers that may fail to start before the server stops trying.
+STANDBY_FAILURES = 3
+
+
+def _standby_ready(conn: multiprocessing.connection.Connection, timeout_s: float) -> bool:
+    """Wait (blocking) for a standby worker's ``("standby",)``."""
+    try:
+        return bool(conn.poll(timeout_s)) and conn.recv() == ("standby",)
+    except (EOFError, OSError):
+        return False
+
+
+class Standby:
+    """One labeling worker process started ahead of need, its imports done (about a second
+    here), waiting for a session: a session whose worker died takes it (:meth:`take`) and is
+    labeling again in the time it takes to rebuild the state, not to start a process. Use from
+    the event loop thread; :meth:`fill` starts one in the background."""
+
+    def __init__(self) -> None:
+        self._ctx: Any = multiprocessing.get_context(START_METHOD)
+        self._ready: StandbyProcess | None = None
+        self._task: asyncio.Task[None] | None = None
+        self._failures = 0
+        self._closed = False
+
+    @property
+    def pid(self) -> int | None:
+        """The standby process ready now, if any."""
+        return None if self._ready is None else self._ready[0].pid
+
+    def fill(self) -> None:
+        """Start a standby in the background unless one is ready or starting."""
+        if self._closed or self._ready is not None or self._task is not None:
+            return
+        if self._failures >= STANDBY_FAILURES:
+            return
+        self._task = asyncio.get_running_loop().create_task(self._spawn())
+
+    async def _spawn(self) -> None:
+        loop = asyncio.get_running_loop()
+        parent, child = self._ctx.Pipe(duplex=True)
+        proc = self._ctx.Process(
+            target=worker_main, args=(child, None), name="mocaplabel-worker-standby", daemon=True
+        )
+        try:
+            await loop.run_in_executor(None, proc.start)
+            child.close()
+            ok = await loop.run_in_executor(None, _standby_ready, parent, STANDBY_START_TIMEOUT_S)
+        except BaseException:
+            _kill(proc, parent)
+            raise
+        finally:
+            self._task = None
+        if ok and not self._closed:
+            self._ready = (proc, parent)
+            return
+        _kill(proc, parent)
+        if not self._closed:
+            self._failures += 1
+            log.warning("a standby labeling worker did not start (%d failed)", self._failures)
+
+    def take(self) -> StandbyProcess | None:
+        """The standby ready now (the caller owns it), or None."""
+        ready, self._ready = self._ready, None
+        if ready is not None and not ready[0].is_alive():
+            _kill(*ready)
+            return None
+        return ready
+
+    async def close(self) -> None:
+        """Stop the standby (and one starting)."""
+        self._closed = True
+        task = self._task
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(BaseException):
+                await task
+        ready, self._ready = self._ready, None
+        if ready is not None:
+            proc, conn = ready
+            with contextlib.suppress(OSError, ValueError):
+                conn.send(("stop",))
+            await asyncio.get_running_loop().run_in_executor(None, reap, proc, 2.0)
+            _kill(proc, conn)
+
+
+def _kill(proc: Any, conn: multiprocessing.connection.Connection) -> None:
+    """Close ``conn`` and kill ``proc`` if it still runs (a standby's end)."""
+    with contextlib.suppress(OSError):
+        conn.close()
+    with contextlib.suppress(Exception):
+        if proc.pid is not None and proc.exitcode is None:
+            proc.kill()
+            proc.join(2.0)
+
+
 class WorkerHandle:
-    """The server's end of one worker process (use from the event loop thread only)."""
+    """The server's end of one worker process (use from the event loop thread only).
+
+    ``identify_budget`` bounds the restarts of the identification process beside the worker
+    (one that dies is replaced, and the worker given the new one's end; ``None``: never);
+    ``on_identify_restart(reason)`` is told of each.
+    """
 
     def __init__(
         self,
         spec: WorkerSpec,
         on_message: Callable[[tuple[Any, ...]], None],
         on_exit: Callable[[str], None],
+        *,
+        identify_budget: RestartBudget | None = None,
+        on_identify_restart: Callable[[str], None] | None = None,
     ) -> None:
         self.spec = spec
         self._on_message = on_message
         self._on_exit = on_exit
+        self._identify_budget = identify_budget
+        self._on_identify_restart = on_identify_restart
         self._ctx: Any = multiprocessing.get_context(START_METHOD)
         self._conn: multiprocessing.connection.Connection | None = None
         self._process: Any = None
-        self._ready: asyncio.Future[tuple[str, ...]] | None = None
+        self._ready: asyncio.Future[tuple[Any, ...]] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stopping = False
         self._exited = False
         self._identify: Any = None  # the identification process beside it, if any
+        self._watched: int | None = None  # the identification process's sentinel, watched
         self._reaping: asyncio.Task[None] | None = None  # learning how the process ended
+        self._replacing: asyncio.Task[None] | None = None  # a new identification process
+        #: frames the worker labeled again at start to rebuild its state (a restart)
+        self.replayed = 0
         # Process starts run in a thread; stop() waits for them (a start cancelled half-way
         # still ends in the thread, and its process must be stopped too).
         self._spawning: asyncio.Future[Any] | None = None
@@ -319,15 +649,22 @@ class WorkerHandle:
         """The worker stopped (or was stopped); False before and while it starts."""
         return self._exited
 
-    async def start(self, timeout: float) -> tuple[str, ...]:
-        """Spawn the worker and wait until its labeler started; returns the labeler's labels.
+    async def start(
+        self,
+        timeout: float,
+        *,
+        restore: Restore | None = None,
+        standby: StandbyProcess | None = None,
+    ) -> tuple[str, ...]:
+        """Start the worker and wait until its labeler started; returns the labeler's labels.
 
-        :class:`WorkerError` with the worker's message if the labeler cannot start.
+        ``restore``: the state it starts from (a restart; :attr:`replayed` then says how many
+        frames it labeled again). ``standby``: a process started ahead
+        (:class:`Standby`) to use instead of starting one. :class:`WorkerError` with the
+        worker's message if the labeler cannot start.
         """
         loop = asyncio.get_running_loop()
         self._loop = loop
-        parent, child = self._ctx.Pipe(duplex=True)
-        self._conn = parent
         self._ready = loop.create_future()
         handles = None
         if self.spec.background_identify:
@@ -337,26 +674,44 @@ class WorkerHandle:
             self._spawning = loop.run_in_executor(None, IdentifyProcess)
             self._identify = await asyncio.shield(self._spawning)
             handles = self._identify.handles()
-        self._process = self._ctx.Process(
-            target=worker_main,
-            args=(child, self.spec, handles),
-            name=f"mocaplabel-worker-{self.spec.session}",
-            daemon=True,
-        )
-        self._spawning = loop.run_in_executor(None, self._process.start)
-        await asyncio.shield(self._spawning)
-        child.close()
+        if standby is not None:
+            self._process, parent = standby
+            self._conn = parent
+            # a snapshot may be megabytes: sent off the loop (nothing else uses the pipe yet)
+            self._spawning = loop.run_in_executor(
+                None, parent.send, ("adopt", self.spec, handles, restore)
+            )
+        else:
+            parent, child = self._ctx.Pipe(duplex=True)
+            self._conn = parent
+            self._process = self._ctx.Process(
+                target=worker_main,
+                args=(child, self.spec, handles, restore),
+                name=f"mocaplabel-worker-{self.spec.session}",
+                daemon=True,
+            )
+            self._spawning = loop.run_in_executor(None, self._process.start)
+        try:
+            await asyncio.shield(self._spawning)
+        except (OSError, ValueError) as exc:  # the standby died meanwhile
+            await self.stop(1.0)
+            raise WorkerError(f"the labeling worker could not be given its session: {exc}") from exc
+        if standby is None:
+            child.close()
         if self._identify is not None:
             self._identify.release()  # the worker has its end: its exit is the process's too
+            self._watch_identify()
         loop.add_reader(parent.fileno(), self._readable)
         try:
-            return await asyncio.wait_for(asyncio.shield(self._ready), timeout)
+            ready = await asyncio.wait_for(asyncio.shield(self._ready), timeout)
         except TimeoutError:
             await self.stop(1.0)
             raise WorkerError(f"the labeling worker did not start within {timeout:g} s") from None
         except WorkerError:
             await self.stop(1.0)
             raise
+        labels, self.replayed = ready
+        return tuple(labels)
 
     def send(self, msg: tuple[Any, ...]) -> None:
         """Send one message to the worker (at most one frame is ever in the pipe, so this
@@ -402,7 +757,7 @@ class WorkerHandle:
         kind = msg[0]
         if kind == "ready":
             if self._ready is not None and not self._ready.done():
-                self._ready.set_result(tuple(msg[1]))
+                self._ready.set_result((tuple(msg[1]), int(msg[2])))
         elif kind == "start_failed":
             if self._ready is not None and not self._ready.done():
                 self._ready.set_exception(WorkerError(str(msg[1])))
@@ -426,6 +781,7 @@ class WorkerHandle:
 
     def _detach(self) -> None:
         conn, self._conn = self._conn, None
+        self._unwatch_identify()
         if conn is None:
             return
         if self._loop is not None:
@@ -433,6 +789,69 @@ class WorkerHandle:
                 self._loop.remove_reader(conn.fileno())
         with contextlib.suppress(OSError):
             conn.close()
+
+    # ------------------------------------------------------------------ identification -------
+    def _watch_identify(self) -> None:
+        if self._loop is None or self._identify is None:
+            return
+        self._watched = self._identify.sentinel
+        self._loop.add_reader(self._watched, self._identify_ended)
+
+    def _unwatch_identify(self) -> None:
+        watched, self._watched = self._watched, None
+        if watched is not None and self._loop is not None:
+            with contextlib.suppress(Exception):
+                self._loop.remove_reader(watched)
+
+    def _identify_ended(self) -> None:
+        """The identification process ended: one that stopped by itself (its labeler let it
+        go, or is gone) is left; one killed or crashed is replaced, within the budget."""
+        self._unwatch_identify()
+        ident = self._identify
+        if ident is None or self._stopping or not self.alive or self._loop is None:
+            return
+        code = ident.exitcode
+        if code == 0:
+            return
+        what = f"the identification process (pid {ident.pid})"
+        reason = f"{what} {describe_exit(code)}"
+        budget = self._identify_budget
+        if budget is None or not budget.spend(time.monotonic()):
+            refusal = "not restarted" if budget is None else budget.refusal(what)
+            log.error(
+                "session %s: %s; %s: the labeler identifies in its own process from now on",
+                self.spec.session,
+                reason,
+                refusal,
+            )
+            return
+        log.warning("session %s: %s; starting a new one", self.spec.session, reason)
+        self._replacing = self._loop.create_task(self._replace_identify(reason))
+
+    async def _replace_identify(self, reason: str) -> None:
+        from mocaplabel.server.identifier import IdentifyProcess
+
+        loop = asyncio.get_running_loop()
+        old, self._identify = self._identify, None
+        try:
+            if old is not None:
+                await loop.run_in_executor(None, old.close, 1.0)
+            new = await loop.run_in_executor(None, IdentifyProcess)
+        finally:
+            self._replacing = None
+        if self._stopping or not self.alive:
+            await loop.run_in_executor(None, new.close, 1.0)
+            return
+        self._identify = new
+        try:
+            self.send(("identifier", new.handles()))
+        except WorkerError:  # the worker died meanwhile: its own restart starts another
+            return
+        finally:
+            new.release()
+        self._watch_identify()
+        if self._on_identify_restart is not None:
+            self._on_identify_restart(reason)
 
     async def stop(self, timeout: float) -> None:
         """Ask the worker to stop, wait up to ``timeout`` s, then terminate it if needed."""
@@ -442,16 +861,17 @@ class WorkerHandle:
                 self._conn.send(("stop",))
         self._exited = True
         self._detach()
-        reaping, self._reaping = self._reaping, None
-        if reaping is not None:  # it ends within REAP_TIMEOUT_S; its report is not wanted now
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(asyncio.shield(reaping), timeout)
+        for task in (self._reaping, self._replacing):
+            if task is not None:  # it ends soon; what it would report is not wanted now
+                with contextlib.suppress(BaseException):
+                    await asyncio.wait_for(asyncio.shield(task), timeout)
+        self._reaping = self._replacing = None
         spawning, self._spawning = self._spawning, None
         if spawning is not None:
             with contextlib.suppress(Exception):
                 started = await spawning
-                if self._identify is None and started is not None:  # start cancelled after it
-                    self._identify = started
+                if self._identify is None and started is not None:
+                    self._identify = started  # start cancelled after it
         proc, self._process = self._process, None
         identify, self._identify = self._identify, None
         loop = asyncio.get_running_loop()
