@@ -560,7 +560,7 @@ class Restarted:
     the first and the last of them in the order received (None, both, when there were none);
     ``relabeled`` of them are labeled by the new worker (their labeled frames follow this
     message), ``lost`` are not (realtime: a newer frame came; or a frame that was in the worker
-    at two crashes in a row, given up). ``replayed``: frames since the last snapshot of the
+    at three of its deaths, given up). ``replayed``: frames since the last snapshot of the
     labeler's state that the new worker labeled again to rebuild it (not published again);
     ``restarts``: how many times this session's worker has been restarted, this one included.
     """

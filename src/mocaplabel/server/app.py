@@ -308,6 +308,7 @@ class Server:
         values["datagrams_rejected"] = self.counters["udp_rejected"]  # its name before revision 1
         values["protocol_revision"] = PROTOCOL_REVISION
         values["udp_receive_buffer"] = self._udp_buffer
+        values["standby_pid"] = 0 if self._standby is None else self._standby.pid or 0
         drops = self._kernel_drops()
         if drops is not None:
             values["udp_kernel_drops"] = drops

@@ -18,8 +18,10 @@ for it but the next), and the session keeps the latest snapshot and the frames l
 ready) starts from that snapshot and labels those frames again, unpublished, to reach the state
 of the dead one; then the session publishes a ``Restarted`` event and sends the frames that
 were in the worker or waiting when it died, which are so labeled, not lost (realtime: the
-newest of them). A frame that was in the worker at two crashes in a row is given up (counted
-in ``frames_failed``); more than ``limit`` restarts within ``window_s`` fail the session.
+newest of them). A frame that was in the worker at three of its deaths is given up (counted
+in ``frames_failed``: a frame the labeler dies on every time must not end the session; a frame
+merely slow, in the worker when it was killed from outside, is given up that late only); more
+than ``limit`` restarts within ``window_s`` fail the session.
 
 Life (``state``): ``opening`` from the ``open`` until the worker is ready and the server has
 answered what waited for it, then ``open``; ``closing`` while a ``close`` waits for the frames
@@ -74,8 +76,8 @@ class SessionClosed(MocapLabelError):
     """The session stopped while a frame waited for room."""
 
 
-#: A frame in the worker when it died this many times in a row is given up, not sent again.
-POISON_CRASHES = 2
+#: A frame in the worker when it died this many times is given up, not sent again.
+POISON_CRASHES = 3
 
 
 @dataclass(frozen=True)
@@ -604,7 +606,7 @@ class Session:
             if item.crashes >= POISON_CRASHES:
                 self.frames_failed += 1
                 self._log.error(
-                    "session %s: frame %d was in the labeling worker at %d crashes in a row: "
+                    "session %s: frame %d was in the labeling worker at %d of its deaths: "
                     "given up",
                     self.name,
                     item.frame.seq,
@@ -740,6 +742,8 @@ class Session:
             "snapshot_bytes": self.snapshot_bytes,
             "snapshot_ms": self.snapshot_ms,
             "frames_since_snapshot": len(self._history),
+            "worker_pid": self._worker.pid or 0,
+            "identify_pid": self._worker.identify_pid or 0,
             "queued": self.queued,
             "subscribers": len(self.subscribers),
             "latency_p50_ms": p50,
