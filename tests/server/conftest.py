@@ -101,10 +101,10 @@ async def start_serve(
     stderr: int = asyncio.subprocess.DEVNULL,
     preexec_fn: Callable[[], None] | None = None,
 ) -> tuple[asyncio.subprocess.Process, str]:
-    """``mocaplabel serve ARGS`` (any free ports) in a process group of its own, so its workers
-    die with it; returns the process and its WebSocket URL. ``preexec_fn`` runs in the child
-    before it starts (e.g. resource limits)."""
-    env = dict(os.environ, MOCAPLABEL_UDP_PORT="0")
+    """``mocaplabel serve ARGS`` (any free ports, no standby worker) in a process group of its
+    own, so its workers die with it; returns the process and its WebSocket URL.
+    ``preexec_fn`` runs in the child before it starts (e.g. resource limits)."""
+    env = dict(os.environ, MOCAPLABEL_UDP_PORT="0", MOCAPLABEL_STANDBY_WORKER="false")
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "mocaplabel", "serve", "--ws-port", "0", *args,
         stdout=asyncio.subprocess.PIPE, stderr=stderr, env=env, start_new_session=True,

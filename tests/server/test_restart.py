@@ -33,7 +33,7 @@ from tests.server.conftest import (
 )
 
 #: Frames between snapshots here: the kill comes some frames after the last one.
-INTERVAL = 25
+INTERVAL = 10
 
 
 def url(server: Server) -> str:
@@ -73,7 +73,7 @@ async def test_a_killed_lossless_worker_is_restarted_and_every_frame_is_labeled(
     frame arrives, as an uninterrupted run labels it; the subscriber and the UDP sender that
     opened the session get one ``restarted`` naming the frames that waited; the session
     beside it sees nothing; the stats count the restart."""
-    n_before, n_queued = 4 * INTERVAL + 10, 60
+    n_before, n_queued = 3 * INTERVAL + 7, 40
     total = n_before + n_queued
     config = make_config(standby_worker=True, snapshot_interval=INTERVAL)
     async with running(config) as server:
@@ -210,6 +210,31 @@ async def test_a_worker_that_dies_again_and_again_fails_its_session(scene: Scene
         finally:
             await owner.close()
             await watcher.close()
+
+
+async def test_a_close_during_a_restart_gets_every_frame_first(scene: Scene) -> None:
+    """``close`` sent while the new worker starts waits for it: every frame accepted is labeled
+    and published, then ``closed`` answers."""
+    async with running() as server:
+        client = await AsyncClient.connect(url(server))
+        try:
+            await client.open("last", rate=scene.rate, labels=scene.labels,
+                              first_points=scene.first_frame(), mode="lossless",
+                              train_frames=TRAIN)  # fmt: skip
+            sub = await client.subscribe("last")
+            session = server.sessions["last"]
+            with paused(server, "last"):
+                for t in range(1, 11):
+                    await client.send(scene.frame(t), seq=t)
+                await until(lambda: session.queued == 9, "the frames are queued")
+                kill(session.worker_pid)
+            await until(lambda: session.restarting, "the restart begins")
+            closed = await client.close_session("last")
+            assert "not labeled" not in closed.reason
+            assert [f.seq for f in sub.drain()] == list(range(1, 11))
+            assert sub.restarts[0].relabeled == 10
+        finally:
+            await client.close()
 
 
 @pytest.fixture(scope="module")

@@ -27,12 +27,15 @@ frame. ``Close`` stops taking frames, waits until every frame the session accept
 and published (up to ``close_timeout``), then answers ``Closed``: it is the last message of the
 session on every subscribed connection, and the closing connection gets it once (its reply).
 Sessions outlive the connection that opened them (UDP senders need no connection): they end
-with ``Close``, when their worker dies (subscribers get ``Error`` ``INTERNAL`` then ``Closed``)
-or with the server. Sizes are bounded by :class:`~mocaplabel.server.config.ServerConfig`:
-sessions, connections, subscribers per session, each subscriber's queue, each lossless queue,
-message and datagram bytes (a WebSocket message over ``max_message_bytes`` gets ``TOO_LARGE``;
-one over twice that is refused by the WebSocket layer, which closes the connection with code
-1009).
+with ``Close``, when their worker dies and cannot be replaced (subscribers get ``Error``
+``INTERNAL`` then ``Closed``) or with the server. A worker that dies is replaced from the last
+snapshot of its labeler (:mod:`mocaplabel.server.session`), in the standby worker the server
+keeps started once a session is open (:class:`~mocaplabel.server.worker.Standby`); who asked
+for the session's ``events`` gets ``Restarted``. Sizes are bounded by
+:class:`~mocaplabel.server.config.ServerConfig`: sessions, connections, subscribers per
+session, each subscriber's queue, each lossless queue, message and datagram bytes (a WebSocket
+message over ``max_message_bytes`` gets ``TOO_LARGE``; one over twice that is refused by the
+WebSocket layer, which closes the connection with code 1009).
 """
 
 from __future__ import annotations

@@ -79,7 +79,8 @@ class ServerConfig:
     of the labeler's state sent by each worker to the server, which keeps the last one and the
     frames labeled since (1..:data:`MAX_SNAPSHOT_INTERVAL`): a replacement labels those frames
     again before it goes on, so a larger interval costs fewer snapshots and a longer restart
-    (and more memory: up to that many frames of points per session).
+    (and more memory: up to that many frames of points per session, beside the snapshot,
+    about 1 MB per person for the online labelers; ``bench/bench_restart.py`` measures both).
     ``standby_worker``: keep one labeling worker process started ahead (its imports done), so
     a session whose worker died is labeling again without waiting for a process to start
     (about a second); it starts once the first session is open.

@@ -606,8 +606,7 @@ class Session:
             if item.crashes >= POISON_CRASHES:
                 self.frames_failed += 1
                 self._log.error(
-                    "session %s: frame %d was in the labeling worker at %d of its deaths: "
-                    "given up",
+                    "session %s: frame %d was in the labeling worker at %d of its deaths: given up",
                     self.name,
                     item.frame.seq,
                     item.crashes,
