@@ -22,7 +22,7 @@ from mocaplabel.io import read_c3d, read_stream
 from mocaplabel.protocol.messages import Description, Frame, LabeledFrame, Opened
 from mocaplabel.sim.scene import Scene
 from tests.conftest import file_size_limit
-from tests.server.conftest import TIMEOUT, TRAIN, running, start_serve, until
+from tests.server.conftest import TIMEOUT, TRAIN, make_config, running, start_serve, until
 
 N_FRAMES = 40
 
@@ -76,12 +76,13 @@ async def test_a_killed_server_leaves_the_take_written(tmp_path: Path, scene: Sc
 async def test_record_command_keeps_the_take_when_the_session_fails(
     tmp_path: Path, scene: Scene
 ) -> None:
-    """`mocaplabel record` (a real process) while the session's worker is killed: exit status
-    1, a message saying the session failed, and the C3D of every frame labeled before."""
+    """`mocaplabel record` (a real process) while the session's worker is killed (and not
+    replaced: restarts are off): exit status 1, a message saying the session failed, and the
+    C3D of every frame labeled before."""
     plan = plan_from_scene(scene, "fails", mode="lossless", train_frames=TRAIN)
     out = tmp_path / "fails.c3d"
     async with (
-        running() as server,
+        running(make_config(worker_restarts=0)) as server,
         await AsyncClient.connect(f"ws://127.0.0.1:{server.ws_port}") as client,
     ):
         await client.open_message(plan.open)
