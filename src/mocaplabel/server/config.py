@@ -83,7 +83,8 @@ class ServerConfig:
     about 1 MB per person for the online labelers; ``bench/bench_restart.py`` measures both).
     ``standby_worker``: keep one labeling worker process started ahead (its imports done), so
     a session whose worker died is labeling again without waiting for a process to start
-    (about a second); it starts once the first session is open.
+    (about a second and a half here); it starts once the first session is open, and again
+    after each use, and costs one idle process with the labeling modules imported.
     """
 
     host: str = "127.0.0.1"
