@@ -66,13 +66,14 @@ def assert_as_offline(got: list[LabeledResult], ref: list[tuple[np.ndarray, ...]
 
 
 async def test_a_killed_lossless_worker_is_restarted_and_every_frame_is_labeled(
-    scene: Scene,
+    scene: Scene, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Frames sent over UDP pile up while the worker is stopped; it is killed. A new worker
     (the standby) takes over from the snapshot and the frames since; every frame's labeled
     frame arrives, as an uninterrupted run labels it; the subscriber and the UDP sender that
     opened the session get one ``restarted`` naming the frames that waited; the session
     beside it sees nothing; the stats count the restart."""
+    monkeypatch.setattr("mocaplabel.server.worker.STANDBY_DELAY_S", 0.0)  # not 5 s later
     n_before, n_queued = 3 * INTERVAL + 7, 40
     total = n_before + n_queued
     config = make_config(standby_worker=True, snapshot_interval=INTERVAL)

@@ -83,8 +83,9 @@ class ServerConfig:
     about 1 MB per person for the online labelers; ``bench/bench_restart.py`` measures both).
     ``standby_worker``: keep one labeling worker process started ahead (its imports done), so
     a session whose worker died is labeling again without waiting for a process to start
-    (about a second and a half here); it starts once the first session is open, and again
-    after each use, and costs one idle process with the labeling modules imported.
+    (about a second and a half here); it starts 5 s after the first session is open, and
+    again after each use (at idle priority where the system lets it return to normal), and
+    costs one idle process with the labeling modules imported (about 190 MB here).
     """
 
     host: str = "127.0.0.1"

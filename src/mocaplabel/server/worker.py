@@ -34,6 +34,7 @@ import dataclasses
 import logging
 import multiprocessing
 import multiprocessing.connection
+import os
 import pickle
 import signal
 import time
@@ -199,6 +200,7 @@ def worker_main(
     if spec is None:
         import importlib
 
+        idle = _lower_priority_while_idle()
         for name in PRELOAD:
             importlib.import_module(name)
         try:
@@ -208,6 +210,8 @@ def worker_main(
             return
         if msg[0] != "adopt":
             return
+        if idle:
+            _normal_priority()
         _, spec, identify, restore = msg
     assert spec is not None
     root = logging.getLogger("mocaplabel")
@@ -498,6 +502,31 @@ StandbyProcess = tuple[Any, multiprocessing.connection.Connection]
 STANDBY_START_TIMEOUT_S = 120.0
 #: Standby workers that may fail to start before the server stops trying.
 STANDBY_FAILURES = 3
+#: Seconds a standby waits before it starts (after the first session opened, after a use): its
+#: imports (a core for about a second) do not compete with a session that is starting.
+STANDBY_DELAY_S = 5.0
+
+
+def _lower_priority_while_idle() -> bool:
+    """Run this process at idle priority (Linux ``SCHED_IDLE``) if it may return to normal
+    later (:func:`_normal_priority`: root, or an ``RLIMIT_NICE`` that allows nice 0), so a
+    standby's imports take only a core nobody else wants. Returns whether it did."""
+    if not hasattr(os, "sched_setscheduler") or not hasattr(os, "SCHED_IDLE"):
+        return False
+    try:
+        import resource
+
+        restorable = os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_NICE)[0] >= 20
+        if restorable:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return restorable
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _normal_priority() -> None:
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def _standby_ready(conn: multiprocessing.connection.Connection, timeout_s: float) -> bool:
@@ -527,7 +556,8 @@ class Standby:
         return None if self._ready is None else self._ready[0].pid
 
     def fill(self) -> None:
-        """Start a standby in the background unless one is ready or starting."""
+        """Start a standby in the background (in :data:`STANDBY_DELAY_S`) unless one is ready
+        or starting."""
         if self._closed or self._ready is not None or self._task is not None:
             return
         if self._failures >= STANDBY_FAILURES:
@@ -535,6 +565,11 @@ class Standby:
         self._task = asyncio.get_running_loop().create_task(self._spawn())
 
     async def _spawn(self) -> None:
+        try:
+            await asyncio.sleep(STANDBY_DELAY_S)
+        except asyncio.CancelledError:
+            self._task = None
+            raise
         loop = asyncio.get_running_loop()
         parent, child = self._ctx.Pipe(duplex=True)
         proc = self._ctx.Process(
