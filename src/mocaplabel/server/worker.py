@@ -285,12 +285,17 @@ class _Worker:
         self.pending: Any = None  # a new one, given to the labeler once its process is ready
         self.since_snapshot = 0  # frames labeled since the state the server holds
         self.snapshots = spec.snapshot_interval > 0
+        self.skips_known: tuple[type[Any], ...] = ()
 
     def start(self, identify: Any, restore: Restore | None) -> int:
         """Build the labeler (from the spec, or from ``restore``) and its identifier; returns
         how many frames were replayed."""
+        # imported before the first frame, which must not wait for them (about half a second)
+        from mocaplabel.core.labeler import Labeler
+        from mocaplabel.core.online import OnlineLabeler
         from mocaplabel.core.tracks import UnlabeledTracker
 
+        self.skips_known = (OnlineLabeler, Labeler)  # labelers told how many frames passed
         # With an identification process, none runs inside label() until it is ready: not
         # while frames identified in the background are replayed, nor its tables built here.
         deferred = _Deferred() if identify is not None else None
@@ -438,13 +443,11 @@ class _Worker:
     def _label(self, points: Any, elapsed: int, token: int = 0) -> tuple[Any, ...]:
         """Label one frame; the ``result`` reply (raises what the labeler raises, or
         :class:`MocapLabelError` for a result that breaks the protocol)."""
-        from mocaplabel.core.labeler import Labeler
-        from mocaplabel.core.online import OnlineLabeler
-
-        labeler, scale = self.labeler, self.scale
+        labeler: Any = self.labeler
+        scale = self.scale
         pts = np.asarray(points, dtype=np.float64) * scale
         start = time.perf_counter()
-        if elapsed > 1 and isinstance(labeler, (OnlineLabeler, Labeler)):
+        if elapsed > 1 and isinstance(labeler, self.skips_known):
             result = labeler.label(pts, elapsed=elapsed)  # frames were skipped
         else:
             result = labeler.label(pts)
