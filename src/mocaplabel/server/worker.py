@@ -283,6 +283,7 @@ class _Worker:
         self.tracker: Any = None
         self.identifier: Any = None  # the identification process's end the labeler uses
         self.pending: Any = None  # a new one, given to the labeler once its process is ready
+        self.pending_since = 0.0  # when it came (monotonic s)
         self.since_snapshot = 0  # frames labeled since the state the server holds
         self.snapshots = spec.snapshot_interval > 0
         self.skips_known: tuple[type[Any], ...] = ()
@@ -332,7 +333,8 @@ class _Worker:
         if self.pending is not None:
             self.pending.close()
         self.pending = identifier
-        if online.identifier is not None and not isinstance(online.identifier, _Deferred):
+        self.pending_since = time.monotonic()
+        if not wait and not isinstance(online.identifier, _Deferred):
             online.use_identifier(_Deferred())  # not inside label() until it is ready
         if wait:
             try:
@@ -350,7 +352,9 @@ class _Worker:
             return
         try:
             if not pending.ready_nowait():
-                return
+                if time.monotonic() - self.pending_since < IDENTIFY_START_TIMEOUT_S:
+                    return
+                raise WorkerError(f"it did not start within {IDENTIFY_START_TIMEOUT_S:g} s")
         except MocapLabelError as exc:
             log.warning("%s: the new identification process is gone: %s", self.spec.session, exc)
             pending.close()
