@@ -135,8 +135,10 @@ class Session:
     """One open session. Created by the server, started with :meth:`start`.
 
     ``publish(session, frame)`` is called with every labeled frame; ``failed(session, reason)``
-    once if the worker dies. ``state`` is ``opening``, ``open``, ``closing`` or ``closed``
-    (module docstring).
+    once if the worker dies and cannot be replaced (``restart``: how it is; None: never);
+    ``restarted(session, event)`` when it was, before the frames relabeled are published.
+    ``owner``: the id of the connection that opened it (``owner_json``: in JSON). ``state`` is
+    ``opening``, ``open``, ``closing`` or ``closed`` (module docstring).
     """
 
     def __init__(
