@@ -666,9 +666,11 @@ class Session:
             why,
             ms,
             self.worker_restarts,
-            f"{replayed} frames replayed since the last snapshot"
-            if restore.snapshot is not None or replayed
-            else "from the session's start",
+            f"from the last snapshot and the {replayed} frames since"
+            if restore.snapshot is not None
+            else f"from the session's start and the {replayed} frames since"
+            if replayed or not self._history_lost
+            else "from the session's start: the labeler's state was lost, subjects are found again",
             frames,
         )
         event = Restarted(
