@@ -29,12 +29,15 @@ frame. ``Close`` stops taking frames, waits until every frame the session accept
 and published (up to ``close_timeout``), then answers ``Closed``: it is the last message of the
 session on every subscribed connection, and the closing connection gets it once (its reply).
 Sessions outlive the connection that opened them (UDP senders need no connection): they end
-with ``Close``, when their worker dies (subscribers get ``Error`` ``INTERNAL`` then ``Closed``)
-or with the server. Sizes are bounded by :class:`~mocaplabel.server.config.ServerConfig`:
-sessions, connections, subscribers per session, each subscriber's queue, each lossless queue,
-message and datagram bytes (a WebSocket message over ``max_message_bytes`` gets ``TOO_LARGE``;
-one over twice that is refused by the WebSocket layer, which closes the connection with code
-1009).
+with ``Close``, when their worker dies and cannot be replaced (subscribers get ``Error``
+``INTERNAL`` then ``Closed``) or with the server. A worker that dies is replaced from the last
+snapshot of its labeler (:mod:`mocaplabel.server.session`), in the standby worker the server
+keeps started once a session is open (:class:`~mocaplabel.server.worker.Standby`); who asked
+for the session's ``events`` gets ``Restarted``. Sizes are bounded by
+:class:`~mocaplabel.server.config.ServerConfig`: sessions, connections, subscribers per
+session, each subscriber's queue, each lossless queue, message and datagram bytes (a WebSocket
+message over ``max_message_bytes`` gets ``TOO_LARGE``; one over twice that is refused by the
+WebSocket layer, which closes the connection with code 1009).
 """
 
 from __future__ import annotations
@@ -70,6 +73,7 @@ from mocaplabel.protocol.messages import (
     Open,
     Opened,
     Reset,
+    Restarted,
     Stats,
     SubjectInfo,
     Subscribe,
@@ -82,8 +86,15 @@ from mocaplabel.server.fanout import Payload, Subscriber, encode_for, publish
 from mocaplabel.server.logs import RateLimitedLog
 from mocaplabel.server.osc_out import OscPublisher
 from mocaplabel.server.recorder import IngestRecorder, ingest_path, recover_unfinished
-from mocaplabel.server.session import Session, SessionClosed, now_us, subject_infos
+from mocaplabel.server.session import (
+    RestartPolicy,
+    Session,
+    SessionClosed,
+    now_us,
+    subject_infos,
+)
 from mocaplabel.server.udp_socket import kernel_drops, set_receive_buffer
+from mocaplabel.server.worker import Standby
 
 log = logging.getLogger("mocaplabel.server")
 
@@ -98,6 +109,22 @@ CLOSED_NAMES_KEPT = 64
 #: Seconds shutdown waits for the handlers of the connections it dropped at its deadline (they
 #: return at once: their sockets are gone).
 ABORT_GRACE_S = 1.0
+#: Session counters the server's stats add up over its sessions, closed ones included.
+SUMMED = (
+    "frames_in",
+    "frames_labeled",
+    "frames_skipped",
+    "frames_dropped",
+    "frames_rejected",
+    "frames_failed",
+    "frames_missing",
+    "frames_late",
+    "frames_duplicate",
+    "frames_relabeled",
+    "frames_replayed",
+    "worker_restarts",
+    "identify_restarts",
+)
 
 
 class _Connection:
@@ -168,6 +195,10 @@ class Server:
                 "sessions_failed",
             ),
             0,
+        )
+        #: one labeling worker started ahead, for restarts (started with the first session)
+        self._standby: Standby | None = (
+            Standby() if self.config.standby_worker and self.config.worker_restarts > 0 else None
         )
         # Counters of sessions already closed, so server totals do not go backwards.
         self._closed_totals: dict[str, int] = {}
@@ -281,6 +312,8 @@ class Server:
             *(sub.finish(left()) for sub in subs if id(sub) not in owned),
         )
         await self._close_server(reason, left())
+        if self._standby is not None:
+            await self._standby.close()
         if workers:
             await asyncio.wait(workers)
         self._osc.close()
@@ -361,23 +394,11 @@ class Server:
         values["datagrams_rejected"] = self.counters["udp_rejected"]  # its name before revision 1
         values["protocol_revision"] = PROTOCOL_REVISION
         values["udp_receive_buffer"] = self._udp_buffer
+        values["standby_pid"] = 0 if self._standby is None else self._standby.pid or 0
         drops = self._kernel_drops()
         if drops is not None:
             values["udp_kernel_drops"] = drops
-        totals = dict.fromkeys(
-            (
-                "frames_in",
-                "frames_labeled",
-                "frames_skipped",
-                "frames_dropped",
-                "frames_rejected",
-                "frames_failed",
-                "frames_missing",
-                "frames_late",
-                "frames_duplicate",
-            ),
-            0,
-        )
+        totals = dict.fromkeys(SUMMED, 0)
         for key, value in self._closed_totals.items():
             totals[key] = totals.get(key, 0) + value
         samples: list[float] = []
@@ -425,6 +446,24 @@ class Server:
             publish(frame, session.subscribers.values())
         self._osc.publish(frame, session.units, session.subjects)
 
+    def _on_restarted(self, session: Session, event: Restarted) -> None:
+        """Tell who asked for the session's events that its worker was replaced."""
+        publish(event, [s for s in session.subscribers.values() if s.events])
+        self._tell_owner(session, event)
+
+    def _tell_owner(self, session: Session, msg: Message) -> None:
+        """Send ``msg`` to the connection that opened ``session`` when its ``open`` asked for
+        the session's events and it does not get them as a subscriber."""
+        if not session.owner_events or session.owner is None:
+            return
+        conn = self._connections.get(session.owner)
+        if conn is None:
+            return
+        sub = conn.subscriptions.get(session.name)
+        if sub is not None and sub.events:
+            return
+        self._spawn(self._reply(conn, msg, session.owner_json))
+
     def _on_failed(self, session: Session, reason: str) -> None:
         if self.sessions.get(session.name) is not session:  # already closed: its end is told
             return
@@ -433,6 +472,7 @@ class Server:
             ErrorCode.INTERNAL, f"session {session.name!r} failed: {reason}", session=session.name
         )
         publish(error, session.subscribers.values())
+        self._tell_owner(session, error)
         self._notify_closed(session, f"session failed: {reason}")
         self._forget(session, f"it failed: {reason}")
         self._spawn(session.close(self.config.shutdown_timeout))
@@ -465,9 +505,9 @@ class Server:
         if self.sessions.get(session.name) is session:
             del self.sessions[session.name]
             self._osc.forget(session.name)
-            for key, value in session.stats().items():
-                if key.startswith("frames_") and isinstance(value, int):
-                    self._closed_totals[key] = self._closed_totals.get(key, 0) + value
+            values = session.stats()
+            for key in SUMMED:
+                self._closed_totals[key] = self._closed_totals.get(key, 0) + int(values[key])
         self._gone[session.name] = why
         self._gone.move_to_end(session.name)
         while len(self._gone) > CLOSED_NAMES_KEPT:
@@ -647,6 +687,16 @@ class Server:
             background_identify=cfg.background_identify,
             publish=self._on_labeled,
             failed=self._on_failed,
+            restart=RestartPolicy(
+                cfg.worker_restarts,
+                cfg.worker_restart_window,
+                cfg.snapshot_interval,
+                cfg.worker_start_timeout,
+                self._standby,
+            ),
+            restarted=self._on_restarted,
+            owner=conn.id,
+            owner_json=as_json,
         )
         # Registered at once (state "opening"): a second Open gets SESSION_EXISTS, frames wait,
         # other requests naming it wait for the reply. Opening takes seconds (a worker process
@@ -774,6 +824,8 @@ class Server:
             session.answered.set()
             await session.waiters_resumed()
             session.activate()
+            if self._standby is not None:
+                self._standby.fill()
         finally:
             session.answered.set()
 
@@ -796,6 +848,7 @@ class Server:
         reply = Subscribed(name, sub_msg.id)
         old = conn.subscriptions.get(name)
         if old is not None and old.format == sub_msg.format:
+            old.events = bool(sub_msg.events)
             await self._reply(conn, reply, as_json)
             return
         if old is None and len(session.subscribers) >= self.config.max_subscribers:
@@ -816,6 +869,7 @@ class Server:
             sub_msg.format,
             conn.ws.send,
             self.config.subscriber_queue,
+            events=bool(sub_msg.events),
         )
         # Registered before any await, so frames published from now on are queued for it; it
         # starts sending them once the reply is out: `subscribed` comes first.
