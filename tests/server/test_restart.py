@@ -73,7 +73,7 @@ async def test_a_killed_lossless_worker_is_restarted_and_every_frame_is_labeled(
     frame arrives, as an uninterrupted run labels it; the subscriber and the UDP sender that
     opened the session get one ``restarted`` naming the frames that waited; the session
     beside it sees nothing; the stats count the restart."""
-    monkeypatch.setattr("mocaplabel.server.worker.STANDBY_DELAY_S", 0.0)  # not 5 s later
+    monkeypatch.setattr("mocaplabel.server.standby.STANDBY_DELAY_S", 0.0)  # not 5 s later
     n_before, n_queued = 3 * INTERVAL + 7, 40
     total = n_before + n_queued
     config = make_config(standby_worker=True, snapshot_interval=INTERVAL)

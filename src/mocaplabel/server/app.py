@@ -32,7 +32,7 @@ Sessions outlive the connection that opened them (UDP senders need no connection
 with ``Close``, when their worker dies and cannot be replaced (subscribers get ``Error``
 ``INTERNAL`` then ``Closed``) or with the server. A worker that dies is replaced from the last
 snapshot of its labeler (:mod:`mocaplabel.server.session`), in the standby worker the server
-keeps started once a session is open (:class:`~mocaplabel.server.worker.Standby`); who asked
+keeps started once a session is open (:class:`~mocaplabel.server.standby.Standby`); who asked
 for the session's ``events`` gets ``Restarted``. Sizes are bounded by
 :class:`~mocaplabel.server.config.ServerConfig`: sessions, connections, subscribers per
 session, each subscriber's queue, each lossless queue, message and datagram bytes (a WebSocket
@@ -93,8 +93,8 @@ from mocaplabel.server.session import (
     now_us,
     subject_infos,
 )
+from mocaplabel.server.standby import Standby
 from mocaplabel.server.udp_socket import kernel_drops, set_receive_buffer
-from mocaplabel.server.worker import Standby
 
 log = logging.getLogger("mocaplabel.server")
 

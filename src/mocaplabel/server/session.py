@@ -52,17 +52,12 @@ from mocaplabel.protocol.messages import (
     SubjectInfo,
     split_label,
 )
-from mocaplabel.server.children import WorkerError
+from mocaplabel.server.children import RestartBudget, WorkerError
 from mocaplabel.server.fanout import Subscriber
 from mocaplabel.server.recorder import IngestRecorder
 from mocaplabel.server.sequence import SequenceTracker
-from mocaplabel.server.worker import (
-    RestartBudget,
-    Restore,
-    Standby,
-    WorkerHandle,
-    WorkerSpec,
-)
+from mocaplabel.server.standby import Standby
+from mocaplabel.server.worker import Restore, WorkerHandle, WorkerSpec
 
 log = logging.getLogger("mocaplabel.server.session")
 

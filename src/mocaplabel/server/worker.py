@@ -17,8 +17,9 @@ the frame's reply, ``("snapshot", token, pickled (labeler, tracker), ms)`` or on
 identifying in its identification process.
 
 A worker that dies is replaced from the last snapshot and the frames since (:class:`Restore`,
-:mod:`mocaplabel.server.session`), in a :class:`Standby` process when one is ready; the
-identification process beside it is replaced when it dies, and the worker given its end.
+:mod:`mocaplabel.server.session`), in a :class:`~mocaplabel.server.standby.Standby` process
+when one is ready; the identification process beside it is replaced when it dies, and the
+worker given its end.
 
 :class:`WorkerHandle` is the server side: :meth:`WorkerHandle.start` spawns the process and
 waits (without blocking the loop) for ``ready``; replies arrive through ``loop.add_reader`` on the
@@ -38,7 +39,6 @@ import os
 import pickle
 import signal
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -48,7 +48,14 @@ import numpy.typing as npt
 
 from mocaplabel.errors import MocapLabelError
 from mocaplabel.protocol.messages import FLAG_MEASURED, FLAG_RECOVERED
-from mocaplabel.server.children import START_METHOD, WorkerError, describe_exit, reap
+from mocaplabel.server.children import (
+    START_METHOD,
+    RestartBudget,
+    StandbyProcess,
+    WorkerError,
+    describe_exit,
+    reap,
+)
 
 log = logging.getLogger("mocaplabel.server.worker")
 
@@ -169,6 +176,28 @@ class Restore:
 
 
 #: Modules a standby worker imports before it waits for its session (about a second here).
+def _lower_priority_while_idle() -> bool:
+    """Run this process at idle priority (Linux ``SCHED_IDLE``) if it may return to normal
+    later (:func:`_normal_priority`: root, or an ``RLIMIT_NICE`` that allows nice 0), so a
+    standby's imports take only a core nobody else wants. Returns whether it did."""
+    if not hasattr(os, "sched_setscheduler") or not hasattr(os, "SCHED_IDLE"):
+        return False
+    try:
+        import resource
+
+        restorable = os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_NICE)[0] >= 20
+        if restorable:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return restorable
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _normal_priority() -> None:
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 PRELOAD = (
     "scipy.optimize",
     "scipy.spatial",
@@ -477,163 +506,6 @@ class _Worker:
 
 
 # ------------------------------------------------------------------ the server side -------------
-class RestartBudget:
-    """At most ``limit`` restarts within any ``window_s`` seconds (``limit`` 0: none), so a
-    child that dies again and again is given up, never restarted in an endless loop."""
-
-    def __init__(self, limit: int, window_s: float) -> None:
-        self.limit = limit
-        self.window_s = window_s
-        self._times: deque[float] = deque()
-
-    def spend(self, now: float) -> bool:
-        """Count one restart at ``now`` (monotonic seconds) if the budget allows it."""
-        while self._times and now - self._times[0] > self.window_s:
-            self._times.popleft()
-        if len(self._times) >= self.limit:
-            return False
-        self._times.append(now)
-        return True
-
-    def refusal(self, what: str) -> str:
-        """Why ``what`` is not restarted once :meth:`spend` said no."""
-        if self.limit == 0:
-            return f"{what} is not restarted (worker_restarts is 0)"
-        return (
-            f"{what} was restarted {self.limit} times within {self.window_s:g} s already: not again"
-        )
-
-
-StandbyProcess = tuple[Any, multiprocessing.connection.Connection]
-#: How long a standby worker may take to import what labeling needs.
-STANDBY_START_TIMEOUT_S = 120.0
-#: Standby workers that may fail to start before the server stops trying.
-STANDBY_FAILURES = 3
-#: Seconds a standby waits before it starts (after the first session opened, after a use): its
-#: imports (a core for about a second) do not compete with a session that is starting.
-STANDBY_DELAY_S = 5.0
-
-
-def _lower_priority_while_idle() -> bool:
-    """Run this process at idle priority (Linux ``SCHED_IDLE``) if it may return to normal
-    later (:func:`_normal_priority`: root, or an ``RLIMIT_NICE`` that allows nice 0), so a
-    standby's imports take only a core nobody else wants. Returns whether it did."""
-    if not hasattr(os, "sched_setscheduler") or not hasattr(os, "SCHED_IDLE"):
-        return False
-    try:
-        import resource
-
-        restorable = os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_NICE)[0] >= 20
-        if restorable:
-            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-        return restorable
-    except (OSError, ValueError, AttributeError):
-        return False
-
-
-def _normal_priority() -> None:
-    with contextlib.suppress(OSError, AttributeError):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-
-
-def _standby_ready(conn: multiprocessing.connection.Connection, timeout_s: float) -> bool:
-    """Wait (blocking) for a standby worker's ``("standby",)``."""
-    try:
-        return bool(conn.poll(timeout_s)) and conn.recv() == ("standby",)
-    except (EOFError, OSError):
-        return False
-
-
-class Standby:
-    """One labeling worker process started ahead of need, its imports done (about a second
-    here), waiting for a session: a session whose worker died takes it (:meth:`take`) and is
-    labeling again in the time it takes to rebuild the state, not to start a process. Use from
-    the event loop thread; :meth:`fill` starts one in the background."""
-
-    def __init__(self) -> None:
-        self._ctx: Any = multiprocessing.get_context(START_METHOD)
-        self._ready: StandbyProcess | None = None
-        self._task: asyncio.Task[None] | None = None
-        self._failures = 0
-        self._closed = False
-
-    @property
-    def pid(self) -> int | None:
-        """The standby process ready now, if any."""
-        return None if self._ready is None else self._ready[0].pid
-
-    def fill(self) -> None:
-        """Start a standby in the background (in :data:`STANDBY_DELAY_S`) unless one is ready
-        or starting."""
-        if self._closed or self._ready is not None or self._task is not None:
-            return
-        if self._failures >= STANDBY_FAILURES:
-            return
-        self._task = asyncio.get_running_loop().create_task(self._spawn())
-
-    async def _spawn(self) -> None:
-        try:
-            await asyncio.sleep(STANDBY_DELAY_S)
-        except asyncio.CancelledError:
-            self._task = None
-            raise
-        loop = asyncio.get_running_loop()
-        parent, child = self._ctx.Pipe(duplex=True)
-        proc = self._ctx.Process(
-            target=worker_main, args=(child, None), name="mocaplabel-worker-standby", daemon=True
-        )
-        try:
-            await loop.run_in_executor(None, proc.start)
-            child.close()
-            ok = await loop.run_in_executor(None, _standby_ready, parent, STANDBY_START_TIMEOUT_S)
-        except BaseException:
-            _kill(proc, parent)
-            raise
-        finally:
-            self._task = None
-        if ok and not self._closed:
-            self._ready = (proc, parent)
-            return
-        _kill(proc, parent)
-        if not self._closed:
-            self._failures += 1
-            log.warning("a standby labeling worker did not start (%d failed)", self._failures)
-
-    def take(self) -> StandbyProcess | None:
-        """The standby ready now (the caller owns it), or None."""
-        ready, self._ready = self._ready, None
-        if ready is not None and not ready[0].is_alive():
-            _kill(*ready)
-            return None
-        return ready
-
-    async def close(self) -> None:
-        """Stop the standby (and one starting)."""
-        self._closed = True
-        task = self._task
-        if task is not None:
-            task.cancel()
-            with contextlib.suppress(BaseException):
-                await task
-        ready, self._ready = self._ready, None
-        if ready is not None:
-            proc, conn = ready
-            with contextlib.suppress(OSError, ValueError):
-                conn.send(("stop",))
-            await asyncio.get_running_loop().run_in_executor(None, reap, proc, 2.0)
-            _kill(proc, conn)
-
-
-def _kill(proc: Any, conn: multiprocessing.connection.Connection) -> None:
-    """Close ``conn`` and kill ``proc`` if it still runs (a standby's end)."""
-    with contextlib.suppress(OSError):
-        conn.close()
-    with contextlib.suppress(Exception):
-        if proc.pid is not None and proc.exitcode is None:
-            proc.kill()
-            proc.join(2.0)
-
-
 class WorkerHandle:
     """The server's end of one worker process (use from the event loop thread only).
 
@@ -702,8 +574,8 @@ class WorkerHandle:
 
         ``restore``: the state it starts from (a restart; :attr:`replayed` then says how many
         frames it labeled again). ``standby``: a process started ahead
-        (:class:`Standby`) to use instead of starting one. :class:`WorkerError` with the
-        worker's message if the labeler cannot start.
+        (:class:`~mocaplabel.server.standby.Standby`) to use instead of starting one.
+        :class:`WorkerError` with the worker's message if the labeler cannot start.
         """
         loop = asyncio.get_running_loop()
         self._loop = loop
