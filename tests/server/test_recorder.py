@@ -29,6 +29,17 @@ def test_ingest_path_is_a_safe_file_name(tmp_path: Path) -> None:
     assert path == tmp_path / "lab_1-20251214T224000.stream"
 
 
+def test_ingest_path_never_gives_a_name_taken_on_disk_or_given_out(tmp_path: Path) -> None:
+    """The same session and second again: a file there, or a path given out and not yet
+    closed, is skipped (-2, -3...)."""
+    first = ingest_path(tmp_path, "lab", 1_765_752_000_000_000)
+    first.write_bytes(b"")
+    second = ingest_path(tmp_path, "lab", 1_765_752_000_500_000)
+    assert second == tmp_path / "lab-20251214T224000-2.stream"
+    third = ingest_path(tmp_path, "lab", 1_765_752_000_900_000, taken={second})
+    assert third == tmp_path / "lab-20251214T224000-3.stream"
+
+
 def test_records_open_then_frames_with_receive_times(tmp_path: Path) -> None:
     path = tmp_path / "s.stream"
     rec = IngestRecorder.open(path, _open(), 100)

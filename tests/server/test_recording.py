@@ -198,3 +198,20 @@ async def test_a_killed_servers_recordings_are_finished_when_it_starts_again(
         in text
     )
     assert f"{clash_path.name} exists and was left as it is" in text, text
+
+
+async def test_a_session_opened_again_at_once_keeps_both_recordings(
+    tmp_path: Path, scene: Scene
+) -> None:
+    """A session closed and opened again under the same name (within the same second, most
+    likely): two recordings, each with its own frames; the second never replaces the first."""
+    async with running(make_config(record_dir=str(tmp_path))) as server, client(server) as c:
+        for frames in (3, 2):
+            await c.send(open_msg(scene, "again", labeler="closest-point"))
+            await c.expect(Opened)
+            for t in range(1, frames + 1):
+                await c.send(frame_msg(scene, "again", t))
+            await c.send(Close("again"))
+            await c.expect(Closed)
+    counts = sorted(len(read_stream(p)) - 1 for p in tmp_path.glob("again-*.stream"))
+    assert counts == [2, 3]

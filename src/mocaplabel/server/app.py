@@ -50,6 +50,7 @@ import signal
 import time
 from collections import OrderedDict
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
@@ -178,6 +179,8 @@ class Server:
         self._tasks: set[asyncio.Task[Any]] = set()
         # The worker start of each session still opening: a close cancels it (_close_opening).
         self._starting: dict[Session, asyncio.Task[tuple[SubjectInfo, ...]]] = {}
+        # Every ingest recording path given out: a recording is at its name only once closed.
+        self._recordings: set[Path] = set()
         self._stats_task: asyncio.Task[None] | None = None
         self._started = False
         self._stopping = False
@@ -831,7 +834,8 @@ class Server:
 
     def _start_recording(self, session: Session, receive_us: int) -> None:
         """Record the session's ingest; a file that cannot be created is logged, not fatal."""
-        path = ingest_path(self.config.record_dir, session.name, receive_us)
+        path = ingest_path(self.config.record_dir, session.name, receive_us, self._recordings)
+        self._recordings.add(path)
         try:
             session.recorder = IngestRecorder.open(path, session.open_msg, receive_us)
         except MocapLabelError as exc:

@@ -28,6 +28,7 @@ import datetime as _dt
 import logging
 import os
 import re
+from collections.abc import Container
 from pathlib import Path
 
 from mocaplabel.errors import FileFormatError, InputError
@@ -42,12 +43,26 @@ log = logging.getLogger("mocaplabel.server.recorder")
 FLUSH_EVERY = 1
 
 
-def ingest_path(record_dir: str | os.PathLike[str], session: str, time_us: int) -> Path:
+def ingest_path(
+    record_dir: str | os.PathLike[str],
+    session: str,
+    time_us: int,
+    taken: Container[Path] = (),
+) -> Path:
     """Where a session's ingest recording goes: ``<record_dir>/<session>-<UTC time>.stream``
-    (characters unsafe in file names replaced by ``_``; ``time_us`` µs since the Unix epoch)."""
+    (characters unsafe in file names replaced by ``_``; ``time_us`` µs since the Unix epoch).
+    A name already on disk or in ``taken`` (the paths this server has given out: a recording
+    is at its name only once it is closed) gets ``-2``, ``-3``... so that a session opened
+    again within the same second never replaces the recording of the one before."""
     stamp = _dt.datetime.fromtimestamp(time_us / 1e6, tz=_dt.UTC).strftime("%Y%m%dT%H%M%S")
     safe = re.sub(r"[^A-Za-z0-9._-]", "_", session)[:64] or "session"
-    return Path(record_dir) / f"{safe}-{stamp}.stream"
+    folder = Path(record_dir)
+    path = folder / f"{safe}-{stamp}.stream"
+    n = 1
+    while path in taken or path.exists():
+        n += 1
+        path = folder / f"{safe}-{stamp}-{n}.stream"
+    return path
 
 
 class IngestRecorder:
