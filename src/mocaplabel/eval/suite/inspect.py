@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -113,7 +114,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--models", action="store_true", help="start from subject models")
     parser.add_argument("--labeler", default="online-v2", help="labeler (default online-v2)")
     parser.add_argument("--test", action="store_true", help="allow a case of the test half")
-    parser.add_argument("--data", default="../shared/data/mocap", help="shared recordings")
+    parser.add_argument(
+        "--data",
+        default=os.environ.get("MOCAPLABEL_DATA", "../shared/data/mocap"),
+        help="the shared recordings (default: $MOCAPLABEL_DATA, else ../shared/data/mocap)",
+    )
     args = parser.parse_args(argv)
     halves = [TUNE, TEST] if args.test else [TUNE]
     cases = _cases(halves)
