@@ -45,6 +45,8 @@ DOC = Path(__file__).resolve().parents[2] / "docs" / "protocol.md"
 NAN = float("nan")
 
 SUBJECTS = (SubjectInfo("alice", ("head", "hand")),)
+#: A session token as a server makes them (32 URL-safe characters); not a real one.
+SESSION_TOKEN = "q6Vd0xG4Zb1nS8wTfK2mPjR7uL9yHc3A"
 
 EXAMPLES: dict[str, Callable[[], Message]] = {
     "open": lambda: Open(
@@ -99,6 +101,25 @@ EXAMPLES: dict[str, Callable[[], Message]] = {
     ),
     "close_with_id": lambda: Close("lab1", id=12),
     "closed_with_id": lambda: Closed("lab1", "closed by connection 3", id=12),
+    "opened_with_token": lambda: Opened("lab1", SUBJECTS, id=1, token=SESSION_TOKEN),
+    "frame_with_token": lambda: Frame(
+        "lab1", 8, np.array([[1.0, 2.0, 3.0]]), source_frame=1001, token=SESSION_TOKEN
+    ),
+    "close_with_token": lambda: Close("lab1", id=13, token=SESSION_TOKEN),
+    "error_forbidden": lambda: Error(
+        ErrorCode.FORBIDDEN,
+        "session 'lab1' belongs to the connection that opened it: a close from another "
+        "connection needs the session's token (the 'token' of its opened reply) in its "
+        "'token' field",
+        session="lab1",
+        id=13,
+    ),
+    "error_unauthorized": lambda: Error(
+        ErrorCode.UNAUTHORIZED,
+        "no token was given: this server requires its token, as 'Authorization: Bearer "
+        "TOKEN' in the WebSocket handshake or ?token=TOKEN in the URL (the Python client and "
+        "the mocaplabel commands: --token or MOCAPLABEL_TOKEN)",
+    ),
 }
 
 

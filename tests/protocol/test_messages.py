@@ -74,7 +74,7 @@ def test_protocol_error_attributes() -> None:
     err = ProtocolError(ErrorCode.BAD_POINTS, "points contain NaN", 12)
     assert (err.code, err.message, err.seq) == (ErrorCode.BAD_POINTS, "points contain NaN", 12)
     assert str(err) == "BAD_POINTS: points contain NaN (seq 12)"
-    assert [int(c) for c in ErrorCode] == list(range(1, 12))
+    assert [int(c) for c in ErrorCode] == list(range(1, 14))
 
 
 def test_arrays_are_converted_read_only_and_contiguous() -> None:

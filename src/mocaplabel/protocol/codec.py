@@ -109,6 +109,8 @@ def _f(name: str, kind: str, required: bool = True, nullable: bool = False) -> _
 _ID = _f("id", _INT, False, True)
 # Revision 2: ask for a session's events (open: as its opener; subscribe: with its frames).
 _EVENTS = _f("events", _BOOL, False, True)
+# Revision 3: the session's token (opened: given; frame, reset, close: presented).
+_TOKEN = _f("token", _STR, False, True)
 
 
 _SPECS: tuple[_Spec, ...] = (
@@ -140,6 +142,7 @@ _SPECS: tuple[_Spec, ...] = (
             _f("source_frame", _INT, False),
             _f("source_time_us", _INT, False),
             _f("track_ids", _I32, False, True),
+            _TOKEN,
         ),
     ),
     _Spec(
@@ -149,10 +152,10 @@ _SPECS: tuple[_Spec, ...] = (
     ),
     _Spec("unsubscribe", Unsubscribe, (_f("session", _STR), _ID)),
     _Spec("describe", Describe, (_f("session", _STR), _ID)),
-    _Spec("reset", Reset, (_f("session", _STR), _ID)),
-    _Spec("close", Close, (_f("session", _STR), _ID)),
+    _Spec("reset", Reset, (_f("session", _STR), _ID, _TOKEN)),
+    _Spec("close", Close, (_f("session", _STR), _ID, _TOKEN)),
     _Spec("get_stats", GetStats, (_f("session", _STR, False, True), _ID)),
-    _Spec("opened", Opened, (_f("session", _STR), _f("subjects", _SUBJECT_INFOS), _ID)),
+    _Spec("opened", Opened, (_f("session", _STR), _f("subjects", _SUBJECT_INFOS), _ID, _TOKEN)),
     _Spec("subscribed", Subscribed, (_f("session", _STR), _ID)),
     _Spec(
         "description",

@@ -10,9 +10,10 @@ from enum import IntEnum
 PROTOCOL_VERSION = 1
 """Major protocol version carried in every message's ``v`` field."""
 
-PROTOCOL_REVISION = 2
+PROTOCOL_REVISION = 3
 """Revision of version 1 this code speaks (docs/protocol.md §5): 0 = the first text,
-1 = request ``id`` fields, 2 = session events (``restarted``) for who asks (``events``). A
+1 = request ``id`` fields, 2 = session events (``restarted``) for who asks (``events``),
+3 = access control (the server token, session tokens, ``UNAUTHORIZED`` and ``FORBIDDEN``). A
 server reports it in its ``stats`` (``protocol_revision``)."""
 
 MAX_POINTS_PER_FRAME = 4096
@@ -45,6 +46,10 @@ MAX_TEXT_BYTES = 4096
 MAX_STATS_VALUES = 4096
 """Most entries in one ``stats`` message."""
 
+MAX_TOKEN_BYTES = 128
+"""Longest token (the server's, or a session's ``token`` field), in bytes: printable ASCII
+without spaces, so it travels unchanged in an HTTP header."""
+
 
 class ErrorCode(IntEnum):
     """Error codes carried by ``error`` messages and :class:`mocaplabel.errors.ProtocolError`."""
@@ -71,3 +76,8 @@ class ErrorCode(IntEnum):
     """Too many sessions or subscribers."""
     INTERNAL = 11
     """An unexpected server error."""
+    UNAUTHORIZED = 12
+    """The connection did not present the server's token (missing or wrong; revision 3)."""
+    FORBIDDEN = 13
+    """A frame, ``reset`` or ``close`` for a session this connection does not own, without
+    the session's token or with a wrong one (revision 3)."""

@@ -14,6 +14,11 @@ Every request but ``Frame`` (whose ``seq`` plays that part) has an optional ``id
 ``Subscribed``, ``Description``, ``Closed``, ``Stats``) or the ``Error`` that answers the
 request. None (the default) is left out of the wire form, so a client that never sets it sees
 exactly the messages it always saw.
+
+``Frame``, ``Reset`` and ``Close`` have an optional ``token`` (revision 3): the session's own
+token, which ``Opened`` carries when the server requires a token; a request with it may act on
+the session from any connection (docs/protocol.md §1.3). It is left out of the wire form when
+None, like ``id``.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from types import MappingProxyType
 from typing import Any, Literal, TypeAlias, Union
 
@@ -38,6 +43,7 @@ from mocaplabel.protocol.limits import (
     MAX_STATS_VALUES,
     MAX_SUBJECTS,
     MAX_TEXT_BYTES,
+    MAX_TOKEN_BYTES,
     ErrorCode,
 )
 
@@ -131,6 +137,20 @@ def _int(value: object, what: str, low: int, high: int) -> int:
 def _request_id(value: object) -> int | None:
     """An optional request ``id``: None, or an integer 0..UINT32_MAX."""
     return None if value is None else _int(value, "id", 0, UINT32_MAX)
+
+
+def _token(value: object) -> str | None:
+    """An optional session ``token``: None, or 1..MAX_TOKEN_BYTES printable ASCII characters
+    without spaces (it also travels in HTTP headers). The value is never quoted in an error."""
+    if value is None:
+        return None
+    if not isinstance(value, str):
+        raise _bad(f"token must be a string, got {type(value).__name__}")
+    if not value or len(value) > MAX_TOKEN_BYTES:
+        raise _bad(f"token must be 1..{MAX_TOKEN_BYTES} characters, got {len(value)}")
+    if not (value.isascii() and value.isprintable()) or " " in value:
+        raise _bad("token must be printable ASCII without spaces")
+    return value
 
 
 def _flag(value: object, what: str) -> bool | None:
@@ -342,6 +362,8 @@ class Frame:
     ``seq``: uint32 the sender increments per frame (wraps at 2**32).
     ``source_frame`` / ``source_time_us``: the capture system's frame number and time in
     microseconds, -1 = unknown. ``track_ids``: optional (N,) int32 ids from the source tracker.
+    ``token``: the session's token (revision 3), which a server requiring a token needs on
+    every UDP frame, and on a WebSocket frame from a connection that did not open the session.
     """
 
     session: str
@@ -350,6 +372,7 @@ class Frame:
     source_frame: int = -1
     source_time_us: int = -1
     track_ids: NDArray[np.int32] | None = None
+    token: str | None = field(default=None, repr=False)  # a secret: never in a repr
 
     def __post_init__(self) -> None:
         seq = _int(self.seq, "seq", 0, UINT32_MAX)
@@ -370,6 +393,7 @@ class Frame:
                     max_rows=MAX_POINTS_PER_FRAME,
                 )
                 _set(self, "track_ids", ids)
+            _set(self, "token", _token(self.token))
         except ProtocolError as exc:
             raise ProtocolError(exc.code, exc.message, seq) from None
 
@@ -417,26 +441,32 @@ class Describe:
 
 @dataclass(frozen=True)
 class Reset:
-    """Forget a session's tracking state (re-identify subjects from the next frame)."""
+    """Forget a session's tracking state (re-identify subjects from the next frame).
+    ``token``: the session's token (revision 3; see ``Frame``)."""
 
     session: str
     id: int | None = None
+    token: str | None = field(default=None, repr=False)  # a secret: never in a repr
 
     def __post_init__(self) -> None:
         _set(self, "id", _request_id(self.id))
         check_name(self.session, "session")
+        _set(self, "token", _token(self.token))
 
 
 @dataclass(frozen=True)
 class Close:
-    """Close a session (answered by ``Closed``, also sent to its subscribers)."""
+    """Close a session (answered by ``Closed``, also sent to its subscribers).
+    ``token``: the session's token (revision 3; see ``Frame``)."""
 
     session: str
     id: int | None = None
+    token: str | None = field(default=None, repr=False)  # a secret: never in a repr
 
     def __post_init__(self) -> None:
         _set(self, "id", _request_id(self.id))
         check_name(self.session, "session")
+        _set(self, "token", _token(self.token))
 
 
 @dataclass(frozen=True)
@@ -489,16 +519,20 @@ def _subject_infos(value: object, what: str) -> tuple[SubjectInfo, ...]:
 
 @dataclass(frozen=True)
 class Opened:
-    """Reply to ``Open``: the session's subjects and their markers (``id``: the request's)."""
+    """Reply to ``Open``: the session's subjects and their markers (``id``: the request's).
+    ``token`` (revision 3): the session's own token, sent only by a server that requires a
+    token; whoever holds it may send the session's frames, reset or close it."""
 
     session: str
     subjects: tuple[SubjectInfo, ...]
     id: int | None = None
+    token: str | None = field(default=None, repr=False)  # a secret: never in a repr
 
     def __post_init__(self) -> None:
         _set(self, "id", _request_id(self.id))
         check_name(self.session, "session")
         _set(self, "subjects", _subject_infos(self.subjects, "subjects"))
+        _set(self, "token", _token(self.token))
 
 
 @dataclass(frozen=True)
