@@ -1,7 +1,7 @@
 # mocaplabel streaming server.
 #   docker build -f docker/Dockerfile -t mocaplabel .        (from the repository root)
-#   docker run --rm -p 127.0.0.1:7600:7600/udp -p 127.0.0.1:7601:7601 mocaplabel
-# or `docker compose -f docker/compose.yaml up`. Settings: flags after the image name
+#   docker run --rm -e MOCAPLABEL_TOKEN=... -p 127.0.0.1:7600:7600/udp -p 127.0.0.1:7601:7601 mocaplabel
+# or `MOCAPLABEL_TOKEN=... docker compose -f docker/compose.yaml up`. Settings: flags after the image name
 # (`mocaplabel serve --help`), MOCAPLABEL_* variables, or a TOML file named by MOCAPLABEL_CONFIG.
 FROM python:3.11-slim
 
@@ -19,7 +19,8 @@ RUN pip install . \
 USER mocaplabel
 # Inside the container the server must listen on every interface to be reachable through the
 # published ports; publish them on the host's loopback (as compose.yaml does) to keep the
-# default "this machine only".
+# default "this machine only". Listening beyond loopback, the server refuses to start without a
+# token (MOCAPLABEL_TOKEN, which the health check presents too; docs/security.md).
 ENV MOCAPLABEL_HOST=0.0.0.0 \
     MOCAPLABEL_UDP_PORT=7600 \
     MOCAPLABEL_WS_PORT=7601

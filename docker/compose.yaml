@@ -11,6 +11,9 @@ services:
       - "127.0.0.1:7601:7601"
     environment:
       MOCAPLABEL_CONFIG: /etc/mocaplabel/server.toml
+      # The server listens on every interface inside the container: it needs a token, which
+      # every client presents too (docs/security.md). `MOCAPLABEL_TOKEN=... docker compose up`.
+      MOCAPLABEL_TOKEN: ${MOCAPLABEL_TOKEN:?set MOCAPLABEL_TOKEN, the server's token (docs/security.md)}
     volumes:
       - ./server.toml:/etc/mocaplabel/server.toml:ro
     extra_hosts:

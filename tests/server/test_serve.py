@@ -205,6 +205,7 @@ async def test_an_open_may_name_every_registered_labeler(scene: Scene) -> None:
 async def test_health_check_asks_a_running_server_for_stats() -> None:
     async with running() as server:
         stats = await check(f"ws://127.0.0.1:{server.ws_port}")
+    assert isinstance(stats, Stats)
     assert stats.session is None and stats.values["sessions"] == 0
 
 

@@ -37,7 +37,9 @@ for the session's ``events`` gets ``Restarted``. Sizes are bounded by
 :class:`~mocaplabel.server.config.ServerConfig`: sessions, connections, subscribers per
 session, each subscriber's queue, each lossless queue, message and datagram bytes (a WebSocket
 message over ``max_message_bytes`` gets ``TOO_LARGE``; one over twice that is refused by the
-WebSocket layer, which closes the connection with code 1009).
+WebSocket layer, which closes the connection with code 1009). Who may connect, and act on a
+session, is decided by :class:`~mocaplabel.server.auth.AccessControl` (the server token, the
+session's owner and token, the ``Origin`` allow-list).
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ from websockets.exceptions import ConnectionClosed
 from mocaplabel.core.registry import labeler_names
 from mocaplabel.errors import MocapLabelError, ProtocolError
 from mocaplabel.protocol import codec
+from mocaplabel.protocol.codec import TYPE_NAMES
 from mocaplabel.protocol.limits import PROTOCOL_REVISION, ErrorCode
 from mocaplabel.protocol.messages import (
     Close,
@@ -81,6 +84,7 @@ from mocaplabel.protocol.messages import (
     Subscribed,
     Unsubscribe,
 )
+from mocaplabel.server.auth import UNAUTHORIZED_CODE, UNAUTHORIZED_REASON, AccessControl
 from mocaplabel.server.children import WorkerError
 from mocaplabel.server.config import ServerConfig
 from mocaplabel.server.fanout import Payload, Subscriber, encode_for, publish
@@ -161,6 +165,7 @@ class Server:
         self._connections: dict[int, _Connection] = {}
         self._conn_ids = itertools.count(1)
         self._sub_ids = itertools.count(1)
+        self._access = AccessControl.from_config(self.config)
         self._osc = OscPublisher(
             self.config.osc_targets,
             preset=self.config.osc_preset,
@@ -210,6 +215,12 @@ class Server:
 
     # ------------------------------------------------------------------ life cycle --------------
     @property
+    def token(self) -> str | None:
+        """The server's token (the configured one, or the one made for ``token = "generate"``);
+        None when it has none."""
+        return self._access.token
+
+    @property
     def udp_port(self) -> int:
         """The bound UDP port (after :meth:`start`)."""
         if self._udp is None:
@@ -255,10 +266,18 @@ class Server:
             max_size=cfg.max_message_bytes * 2,
             max_queue=64,
             compression=None,
+            process_request=self._access.process_request,
         )
         if cfg.stats_interval > 0:
             self._stats_task = loop.create_task(self._log_stats_forever())
         log.info("serving on %s: UDP %d, WebSocket %d", cfg.host, self.udp_port, self.ws_port)
+        if not self._access.required:
+            log.log(
+                logging.WARNING if cfg.insecure else logging.INFO,
+                "no token: every process that can reach %s may open, feed, reset and close "
+                "any session (docs/security.md)",
+                cfg.host,
+            )
 
     async def stop(self, reason: str = SHUTDOWN_REASON) -> None:
         """Graceful shutdown within ``shutdown_timeout`` (one deadline for all of it): stop
@@ -392,6 +411,7 @@ class Server:
         if session is not None:
             one = self.sessions[session].stats()
             one["osc_targets"] = len(self.config.osc_targets)
+            one.update(self._access.session_stats(self.sessions[session]))
             return one
         values: dict[str, int | float] = dict(self.counters)
         values["datagrams_rejected"] = self.counters["udp_rejected"]  # its name before revision 1
@@ -423,6 +443,7 @@ class Server:
         else:
             values["latency_p50_ms"] = values["latency_p99_ms"] = float("nan")
         values["uptime_s"] = time.monotonic() - self._started_mono
+        values.update(self._access.stats())
         return values
 
     def _kernel_drops(self) -> int | None:
@@ -545,6 +566,9 @@ class Server:
             session = self.sessions.get(msg.session)
             if session is None:
                 raise ProtocolError(ErrorCode.UNKNOWN_SESSION, self._no_session(msg.session))
+            denied = self._access.check_datagram(session, msg.session, msg.token)
+            if denied is not None:
+                raise ProtocolError(ErrorCode.UNAUTHORIZED, denied, msg.seq)
             if not session.accepting:
                 session.frames_rejected += 1
                 raise ProtocolError(ErrorCode.NOT_ALLOWED, _not_accepting(session), msg.seq)
@@ -559,6 +583,12 @@ class Server:
 
     # ------------------------------------------------------------------ WebSocket ---------------
     async def _handle(self, ws: ServerConnection) -> None:
+        refusal = self._access.authenticate(ws)
+        if refusal is not None:  # nothing this connection sends is read
+            with contextlib.suppress(ConnectionClosed):
+                await ws.send(codec.encode(refusal))
+                await ws.close(UNAUTHORIZED_CODE, UNAUTHORIZED_REASON)
+            return
         if self._stopping or len(self._connections) >= self.config.max_connections:
             self.counters["ws_refused"] += 1
             with contextlib.suppress(ConnectionClosed):
@@ -657,6 +687,19 @@ class Server:
             )
         return session
 
+    async def _may_act(
+        self, conn: _Connection, session: Session, request: Frame | Reset | Close, as_json: bool
+    ) -> bool:
+        """True if ``conn`` may send ``request`` (a frame, reset or close) about ``session``:
+        it owns it, or the request carries the session's token; else it is refused
+        ``FORBIDDEN`` (and nothing else changes)."""
+        what = TYPE_NAMES[type(request)]
+        why = self._access.check_request(session, session.name, conn.id, request.token, what)
+        if why is None:
+            return True
+        await self._refuse(conn, request, as_json, ErrorCode.FORBIDDEN, why)
+        return False
+
     async def _ws_frame(self, conn: _Connection, msg: Any, as_json: bool, receive_us: int) -> None:
         frame: Frame = msg
         if self._stopping:
@@ -667,6 +710,8 @@ class Server:
             await self._refuse(
                 conn, frame, as_json, ErrorCode.UNKNOWN_SESSION, self._no_session(frame.session)
             )
+            return
+        if not await self._may_act(conn, session, frame, as_json):
             return
         if not session.accepting:
             session.frames_rejected += 1
@@ -705,6 +750,7 @@ class Server:
         # other requests naming it wait for the reply. Opening takes seconds (a worker process
         # starts): it runs apart so this connection keeps reading.
         self.sessions[msg.session] = session
+        self._access.register(session, conn.id)  # the opener owns it
         self._gone.pop(msg.session, None)
         if cfg.record_dir:
             self._start_recording(session, receive_us)
@@ -821,7 +867,8 @@ class Server:
                 )
                 return
             self.counters["sessions_opened"] += 1
-            await self._reply(conn, Opened(name, subjects, request.id), as_json)
+            token = self._access.session_token(session)
+            await self._reply(conn, Opened(name, subjects, request.id, token), as_json)
             if session.state == "opening":
                 session.state = "open"
             session.answered.set()
@@ -914,7 +961,7 @@ class Server:
 
     async def _ws_reset(self, conn: _Connection, msg: Any, as_json: bool, receive_us: int) -> None:
         session = await self._session_for(conn, msg, as_json)
-        if session is None:
+        if session is None or not await self._may_act(conn, session, msg, as_json):
             return
         if session.state != "open":
             await self._refuse(conn, msg, as_json, ErrorCode.NOT_ALLOWED, _not_accepting(session))
@@ -934,6 +981,8 @@ class Server:
         request: Close = msg
         name = request.session
         opening = self.sessions.get(name)
+        if opening is not None and not await self._may_act(conn, opening, request, as_json):
+            return
         if opening is not None and not self._stopping:
             start = self._starting.get(opening)
             if start is not None and not start.done():  # its worker is still starting

@@ -8,8 +8,9 @@ import asyncio
 import logging
 import os
 import sys
+from typing import Any
 
-from mocaplabel.server.config import ENV_CONFIG, SETTINGS, ServerConfig
+from mocaplabel.server.config import ENV_CONFIG, GENERATE_TOKEN, SETTINGS, ServerConfig
 
 HELP = "run the streaming server (UDP/WebSocket ingest, WebSocket and OSC output)"
 
@@ -35,11 +36,15 @@ def configure(p: argparse.ArgumentParser) -> None:
         help=f"TOML file with settings (default: ${ENV_CONFIG} if set)",
     )
     for setting in SETTINGS:
+        bare: dict[str, Any] = {}
+        if setting.name == "insecure":  # `--insecure` alone means true
+            bare = {"nargs": "?", "const": "true"}
         p.add_argument(
             setting.flag,
             dest=setting.name,
             metavar=setting.metavar,
             help=f"{setting.help} [{setting.env}]",
+            **bare,
         )
 
 
@@ -61,6 +66,11 @@ def run(args: argparse.Namespace) -> int:
             f"mocaplabel serve: UDP {config.host}:{server.udp_port}, "
             f"WebSocket ws://{config.host}:{server.ws_port}\n"
         )
+        if config.token == GENERATE_TOKEN:  # made now: the clients need it
+            sys.stdout.write(
+                f"mocaplabel serve: token {server.token} (clients: --token TOKEN or "
+                "MOCAPLABEL_TOKEN=TOKEN)\n"
+            )
         sys.stdout.flush()
         await server.serve_forever()
 

@@ -14,11 +14,13 @@ import ipaddress
 import os
 import tomllib
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 from mocaplabel.errors import ConfigError
+from mocaplabel.protocol.limits import MAX_TOKEN_BYTES
 
 #: Environment variable prefix: ``MOCAPLABEL_<SETTING NAME IN CAPITALS>``.
 ENV_PREFIX = "MOCAPLABEL_"
@@ -38,6 +40,10 @@ MAX_UDP_RECEIVE_BUFFER = 1024**3
 MAX_WORKER_RESTARTS = 1000
 MAX_RESTART_WINDOW_S = 86400.0
 MAX_SNAPSHOT_INTERVAL = 10_000
+#: The ``token`` value that asks the server to make a random token at start (and print it).
+GENERATE_TOKEN = "generate"
+#: Shortest server token accepted (characters): a guessable token protects nothing.
+MIN_TOKEN_LENGTH = 16
 
 
 @dataclass(frozen=True)
@@ -90,6 +96,18 @@ class ServerConfig:
     (about a second and a half here); it starts 5 s after the first session is open, and
     again after each use (at idle priority where the system lets it return to normal), and
     costs one idle process with the labeling modules imported (about 190 MB here).
+    ``token``: the server's shared token (docs/security.md). Empty (the default): none, and
+    every client on this machine may do anything; set (:data:`MIN_TOKEN_LENGTH` to
+    ``MAX_TOKEN_BYTES`` printable ASCII characters, no spaces): every WebSocket connection must
+    present it, the client that opens a session owns it, and UDP frames must carry the
+    session's token; :data:`GENERATE_TOKEN`: a random one is made at start and printed.
+    Never shown in a ``repr`` or a log line.
+    ``insecure``: allow serving without a token on a ``host`` beyond loopback (without it such
+    a server refuses to start).
+    ``allowed_origins``: the web pages (``scheme://host[:port]``, as browsers send them in the
+    ``Origin`` header) whose WebSocket connections are accepted; a handshake with any other
+    ``Origin`` is refused (HTTP 403). Default none: no browser page may connect; clients that
+    send no ``Origin`` (every non-browser client) are not affected.
     """
 
     host: str = "127.0.0.1"
@@ -119,6 +137,9 @@ class ServerConfig:
     worker_restart_window: float = 60.0
     snapshot_interval: int = 60
     standby_worker: bool = True
+    token: str = field(default="", repr=False)
+    insecure: bool = False
+    allowed_origins: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         try:
@@ -184,6 +205,68 @@ class ServerConfig:
         for name in ("worker_start_timeout", "shutdown_timeout", "close_timeout"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be > 0 seconds, got {getattr(self, name)}")
+        check_token(self.token)
+        if not self.token and not self.insecure and not is_loopback(self.host):
+            raise ConfigError(
+                f"host {self.host} is reachable from beyond this machine, and there is no "
+                "token: anyone who can reach it could open, feed, reset and close sessions. "
+                "Give a token (--token, MOCAPLABEL_TOKEN or token in the config file; "
+                f"--token {GENERATE_TOKEN} makes one and prints it), or --insecure to serve "
+                "without one (docs/security.md)"
+            )
+        for origin in self.allowed_origins:
+            parse_origin(origin)
+
+
+def is_loopback(host: str) -> bool:
+    """True if ``host`` is a loopback address (127.0.0.0/8, ::1) or ``localhost``: only
+    processes of this machine can reach a socket bound there. Any other name counts as beyond."""
+    if host.lower() in ("localhost", "localhost."):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def check_token(token: str) -> None:
+    """Raise :class:`ConfigError` unless ``token`` is empty, :data:`GENERATE_TOKEN` or a usable
+    token (the message never quotes it: it is a secret)."""
+    if not token or token == GENERATE_TOKEN:
+        return
+    if not all("!" <= ch <= "~" for ch in token):
+        raise ConfigError(
+            "token must be printable ASCII without spaces (it travels in an HTTP header)"
+        )
+    if not MIN_TOKEN_LENGTH <= len(token) <= MAX_TOKEN_BYTES:
+        raise ConfigError(
+            f"token must be {MIN_TOKEN_LENGTH}..{MAX_TOKEN_BYTES} characters, got {len(token)} "
+            f"(--token {GENERATE_TOKEN} makes a random one)"
+        )
+
+
+def parse_origin(text: str) -> str:
+    """A web origin ``scheme://host[:port]`` as browsers send it (lower case), or
+    :class:`ConfigError` saying what is wrong."""
+    parts = urlsplit(text.strip())
+    try:
+        port = parts.port
+    except ValueError:
+        port = -1
+    if (
+        parts.scheme not in ("http", "https")
+        or not parts.hostname
+        or port == -1
+        or parts.username is not None
+        or parts.path not in ("", "/")
+        or parts.query
+        or parts.fragment
+    ):
+        raise ConfigError(
+            f"an allowed origin is scheme://host[:port] (http or https, no path), as a browser "
+            f"sends it in the Origin header, e.g. http://localhost:8080; got {text!r}"
+        )
+    return text.strip().rstrip("/").lower()
 
 
 def parse_target(text: str) -> tuple[str, int]:
@@ -280,6 +363,22 @@ _HELP: dict[str, tuple[str, str]] = {
         "keep one labeling worker started ahead for restarts: true/false (default true)",
         "BOOL",
     ),
+    "token": (
+        "the server's token: every client must present it, sessions belong to who opens "
+        f"them ({MIN_TOKEN_LENGTH}..{MAX_TOKEN_BYTES} characters; '{GENERATE_TOKEN}': make one "
+        "and print it; default none, for a loopback host only; docs/security.md)",
+        "TOKEN",
+    ),
+    "insecure": (
+        "serve without a token on a host beyond loopback: true/false (default false: such a "
+        "server refuses to start)",
+        "BOOL",
+    ),
+    "allowed_origins": (
+        "web pages allowed to connect, comma-separated scheme://host[:port] (default none: a "
+        "WebSocket handshake with an Origin header is refused)",
+        "ORIGIN,...",
+    ),
 }
 
 
@@ -291,7 +390,7 @@ def _make_settings() -> tuple[Setting, ...]:
         kind: type
         if f.name == "osc_profile":
             kind, parse = int, _parse_profile
-        elif f.name == "osc_targets":
+        elif f.name in ("osc_targets", "allowed_origins"):
             kind, parse = tuple, _parse_targets
         elif isinstance(default, bool):
             kind, parse = bool, _parse_bool
@@ -383,6 +482,7 @@ def resolve(
             if isinstance(value, str) and (_BY_NAME[name].kind is not str)
             else value
         )
-    if isinstance(values.get("osc_targets"), list):
-        values["osc_targets"] = tuple(values["osc_targets"])
+    for name in ("osc_targets", "allowed_origins"):
+        if isinstance(values.get(name), list):
+            values[name] = tuple(values[name])
     return ServerConfig(**values)

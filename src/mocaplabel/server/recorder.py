@@ -1,12 +1,12 @@
 """Recording a session's ingest to a stream file (``docs/stream-format.md``).
 
 An :class:`IngestRecorder` writes the session's ``open`` message and then every frame the
-session accepted, each with the server's receive time. ``mocaplabel replay FILE.stream`` sends
-exactly those frames again, so a lossless session replayed from its recording labels exactly
-as the original did. Recording never disturbs the session: a write error (disk full, size
-limit) is logged once and recording stops, the session goes on; the file keeps the ``open``
-and every frame the disk took whole (:class:`~mocaplabel.io.stream.StreamWriter`), at its
-name, and the log line says how many.
+session accepted, each with the server's receive time (and without its session ``token``).
+``mocaplabel replay FILE.stream`` sends exactly those frames again, so a lossless session
+replayed from its recording labels exactly as the original did. Recording never disturbs the
+session: a write error (disk full, size limit) is logged once and recording stops, the session
+goes on; the file keeps the ``open`` and every frame the disk took whole
+(:class:`~mocaplabel.io.stream.StreamWriter`), at its name, and the log line says how many.
 
 Each record is handed to the operating system as it is written, so a server that is killed
 (SIGKILL, the out-of-memory killer) loses none of the frames it accepted: its recordings stay
@@ -24,6 +24,7 @@ The server calls, for a session with recording on::
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import logging
 import os
@@ -108,6 +109,8 @@ class IngestRecorder:
         if msg.session != self.session:
             log.warning("recorder of %s given a frame of %s: ignored", self.session, msg.session)
             return
+        if msg.token is not None:  # a secret, and useless once the session is gone: not kept
+            msg = dataclasses.replace(msg, token=None)
         try:
             if writer.write(msg, receive_us):
                 self.frames += 1
