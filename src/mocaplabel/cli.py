@@ -372,6 +372,9 @@ def _configure_demo(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-osc", action="store_true", help="no OSC output")
     p.add_argument("--osc-preset", default="unity", choices=("unity", "unreal", "raw"),
                    help="OSC axes and units (default: unity)")  # fmt: skip
+    p.add_argument("--token", metavar="TOKEN",
+                   help="the demo server's token, which its clients must present ('generate': "
+                   "make one and show it; default: $MOCAPLABEL_TOKEN, else none)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no live status line")
     p.add_argument("--offline", action="store_true",
                    help="no server: label in-process and print the accuracy table")  # fmt: skip
@@ -396,6 +399,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         udp_port=args.udp_port,
         osc=None if args.no_osc else args.osc,
         osc_preset=args.osc_preset,
+        token=args.token if args.token is not None else os.environ.get("MOCAPLABEL_TOKEN", ""),
     )
     with status_printer(not args.quiet) as show:
         summary = run_until_interrupted(

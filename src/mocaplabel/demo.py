@@ -18,12 +18,12 @@ import asyncio
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from mocaplabel.client.replay import format_status, plan_from_scene, run_replay
 from mocaplabel.errors import ConfigError
 from mocaplabel.server.app import Server
-from mocaplabel.server.config import OSC_PROFILES, ServerConfig
+from mocaplabel.server.config import GENERATE_TOKEN, OSC_PROFILES, ServerConfig
 
 log = logging.getLogger("mocaplabel.demo")
 
@@ -40,7 +40,9 @@ class DemoConfig:
     """What the demo runs. ``rate`` Hz of the capture; ``duration`` seconds of streaming (None:
     until stopped); ``ws_port`` / ``udp_port`` of the server (0 = any free port); ``osc``
     ``host:port`` target of the OSC output (None: no OSC) with ``osc_preset`` and
-    ``osc_profile`` (``oscjack``: 4,096-byte datagrams for Unity's OscJack)."""
+    ``osc_profile`` (``oscjack``: 4,096-byte datagrams for Unity's OscJack); ``token`` the
+    server's token ("": none, as a loopback server allows; ``"generate"``: a random one, which
+    the demo prints); the demo's own client presents it."""
 
     subjects: int = 5
     rate: float = 120.0
@@ -51,6 +53,7 @@ class DemoConfig:
     osc: str | None = "127.0.0.1:9000"
     osc_preset: str = "unity"
     osc_profile: str = "oscjack"
+    token: str = field(default="", repr=False)
 
     def __post_init__(self) -> None:
         if self.subjects < 1:
@@ -104,14 +107,22 @@ class DemoSummary:
         return "\n".join(["mocaplabel demo summary"] + [f"  {k:<{width}}  {v}" for k, v in rows])
 
 
-def where_to_subscribe(ws_url: str, udp_port: int, cfg: DemoConfig) -> str:
-    """The lines telling a user where the labeled frames can be received."""
+def where_to_subscribe(
+    ws_url: str, udp_port: int, cfg: DemoConfig, token: str | None = None
+) -> str:
+    """The lines telling a user where the labeled frames can be received (and, when the demo
+    server has a ``token``, that clients need it; a generated one is shown)."""
     lines = [
         f"  WebSocket  {ws_url}  (session {SESSION!r}; python: "
         f"Client.connect({ws_url!r}).subscribe({SESSION!r}), see docs/client.md)",
         f"  frames in  udp://127.0.0.1:{udp_port}  (try: mocaplabel replay FILE.c3d "
         f"--to udp://127.0.0.1:{udp_port} --ws {ws_url})",
     ]
+    if token is not None:
+        shown = token if cfg.token == GENERATE_TOKEN else "required (the one given)"
+        lines.append(
+            f"  token      {shown}: WebSocket clients present it (--token or MOCAPLABEL_TOKEN)"
+        )
     if cfg.osc:
         port = cfg.osc.rpartition(":")[2]
         lines += [
@@ -159,6 +170,7 @@ async def run_demo(
             osc_preset=cfg.osc_preset,
             osc_profile=OSC_PROFILES.get(cfg.osc_profile, 4096),
             stats_interval=0.0,
+            token=cfg.token,
         ),
         emit,
     )  # fmt: skip
@@ -167,7 +179,7 @@ async def run_demo(
 
     def opened(_client: object) -> None:
         emit(f"labeling {scene.n_markers} markers of {cfg.subjects} people; subscribe at:")
-        emit(where_to_subscribe(ws_url, server.udp_port, cfg))
+        emit(where_to_subscribe(ws_url, server.udp_port, cfg, server.token))
         emit("Ctrl-C stops." if cfg.duration is None else f"stops after {cfg.duration:g} s.")
         if cfg.duration is not None:
             timer.append(loop.call_later(cfg.duration, stop.set))
@@ -184,6 +196,7 @@ async def run_demo(
             status=(lambda p: status(format_status(p))) if status is not None else None,
             on_open=opened,
             close=False,  # server.stop() drains the session's in-flight frame, then closes it
+            token=server.token or "",  # "": none (not $MOCAPLABEL_TOKEN)
         )
     finally:
         for t in timer:

@@ -113,3 +113,9 @@ class ServerError(ClientError):
 
 class OpenRefused(ServerError):
     """The server refused to open a session (it answered ``open`` with an ``error``)."""
+
+
+class AccessDenied(ServerError):
+    """The server refused access (revision 3): ``UNAUTHORIZED``, the connection did not present
+    the server's token (or another one); ``FORBIDDEN``, a frame, reset or close of a session
+    this connection does not own, without the session's token (or with another one)."""

@@ -8,6 +8,7 @@ import contextlib
 import socket
 import threading
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -211,12 +212,13 @@ async def test_request_timeout_is_a_client_error() -> None:
 
 # ------------------------------------------------------------------ the blocking client --------
 @contextlib.contextmanager
-def server_in_thread() -> Iterator[Server]:
-    """A server on its own event loop in a thread (the test's thread stays blocking)."""
+def server_in_thread(**config: Any) -> Iterator[Server]:
+    """A server (``config``: settings of :func:`make_config`) on its own event loop in a
+    thread (the test's thread stays blocking)."""
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_forever, daemon=True)
     thread.start()
-    server = Server(make_config())
+    server = Server(make_config(**config))
     asyncio.run_coroutine_threadsafe(server.start(), loop).result(30)
     try:
         yield server

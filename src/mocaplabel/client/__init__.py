@@ -3,8 +3,10 @@
 :class:`AsyncClient` for asyncio code, :class:`Client` for scripts and notebooks (the same
 client on a background event loop). Labeled frames arrive as :class:`LabeledResult` with numpy
 arrays. Errors: :class:`~mocaplabel.errors.ConnectionRefused`,
-:class:`~mocaplabel.errors.OpenRefused`, :class:`~mocaplabel.errors.ServerError`,
-:class:`~mocaplabel.errors.ConnectionLost` (all :class:`~mocaplabel.errors.ClientError`).
+:class:`~mocaplabel.errors.OpenRefused`, :class:`~mocaplabel.errors.AccessDenied`,
+:class:`~mocaplabel.errors.ServerError`, :class:`~mocaplabel.errors.ConnectionLost` (all
+:class:`~mocaplabel.errors.ClientError`). A server with a token wants it: ``connect(...,
+token=...)`` or ``MOCAPLABEL_TOKEN``.
 Usage: ``docs/client.md``. Replaying recordings: :mod:`mocaplabel.client.replay`.
 
 >>> from mocaplabel.client import Client
@@ -16,6 +18,7 @@ Usage: ``docs/client.md``. Replaying recordings: :mod:`mocaplabel.client.replay`
 """
 
 from mocaplabel.errors import (
+    AccessDenied,
     ClientError,
     ConnectionLost,
     ConnectionRefused,
@@ -26,10 +29,13 @@ from mocaplabel.errors import (
 from .blocking import BlockingSubscription, Client
 from .results import LabeledResult, SubjectResult
 from .session import DEFAULT_UDP_PORT, DEFAULT_WS_URL, AsyncClient, Subscription
+from .tokens import ENV_TOKEN
 
 __all__ = [
     "DEFAULT_UDP_PORT",
     "DEFAULT_WS_URL",
+    "ENV_TOKEN",
+    "AccessDenied",
     "AsyncClient",
     "BlockingSubscription",
     "Client",

@@ -134,13 +134,19 @@ class Client:
         transport: Transport | None = None,
         timeout: float = DEFAULT_TIMEOUT,
         open_timeout: float = 10.0,
+        token: str | None = None,
     ) -> Client:
-        """Connect (see :meth:`AsyncClient.connect`)."""
+        """Connect (see :meth:`AsyncClient.connect`; ``token`` default ``$MOCAPLABEL_TOKEN``)."""
         runner = _LoopThread()
         try:
             inner = runner.run(
                 AsyncClient.connect(
-                    url, udp=udp, transport=transport, timeout=timeout, open_timeout=open_timeout
+                    url,
+                    udp=udp,
+                    transport=transport,
+                    timeout=timeout,
+                    open_timeout=open_timeout,
+                    token=token,
                 )
             )
         except BaseException:
@@ -195,6 +201,14 @@ class Client:
 
     def open_message(self, msg: Open, *, timeout: float | None = None) -> Opened:
         return self._runner.run(self.aio.open_message(msg, timeout=timeout))
+
+    def session_token(self, session: str | None = None) -> str | None:
+        """The session's token (see :meth:`AsyncClient.session_token`)."""
+        return self.aio.session_token(session)
+
+    def attach(self, session: str, token: str) -> Description:
+        """Act as the owner of a session opened elsewhere (see :meth:`AsyncClient.attach`)."""
+        return self._runner.run(self.aio.attach(session, token))
 
     def send(
         self,

@@ -17,6 +17,7 @@ from mocaplabel.errors import ConfigError
 
 from .labeled_c3d import DEFAULT_MAX_UNLABELED, MAX_UNLABELED_LIMIT
 from .session import DEFAULT_UDP_PORT, DEFAULT_WS_URL
+from .tokens import ENV_TOKEN
 
 REPLAY_HELP = "stream a C3D, TRC or stream file to a server (labels stripped); --check scores it"
 RECORD_HELP = "write a session's labeled frames to a C3D or stream file"
@@ -45,6 +46,16 @@ def targets(to: str, ws: str | None) -> tuple[str, str | None]:
     raise ConfigError(f"--to must be udp://HOST:PORT or ws://HOST:PORT, got {to!r}")
 
 
+def add_token_option(p: argparse.ArgumentParser) -> None:
+    """``--token``: the server's token (default ``$MOCAPLABEL_TOKEN``)."""
+    p.add_argument(
+        "--token",
+        metavar="TOKEN",
+        help=f"the server's token, when it has one (default: ${ENV_TOKEN}; prefer the "
+        "variable: other users of this machine can read a command line; docs/security.md)",
+    )
+
+
 def configure_replay(p: argparse.ArgumentParser) -> None:
     p.description = (
         f"{REPLAY_HELP}. Paced at the recording's rate (x --speed), or --fast: lossless, as fast "
@@ -65,6 +76,7 @@ def configure_replay(p: argparse.ArgumentParser) -> None:
         help=f"with --to udp://HOST:PORT: the WebSocket for opening the session "
         f"(default: ws://HOST:{WS_PORT})",
     )
+    add_token_option(p)
     p.add_argument("--session", metavar="NAME", help="session name (default: from FILE)")
     how = p.add_mutually_exclusive_group()
     how.add_argument(
@@ -169,6 +181,7 @@ def _stopper(loop: asyncio.AbstractEventLoop, stop: asyncio.Event, sig: int) -> 
 
 def run_replay_command(args: argparse.Namespace) -> int:
     from .replay import format_status, load_replay, run_replay
+    from .session import AsyncClient
 
     url, udp = targets(args.to, args.ws)
     plan = load_replay(
@@ -191,6 +204,13 @@ def run_replay_command(args: argparse.Namespace) -> int:
         f"{plan.session!r} ({url}{', frames over UDP ' + udp if udp else ''})\n"
     )
     sys.stdout.flush()
+    tokens: list[str] = []
+
+    def opened(client: AsyncClient) -> None:
+        token = client.session_token()
+        if token is not None:
+            tokens.append(token)
+
     with status_printer(not args.quiet) as show:
         report = run_until_interrupted(
             lambda stop: run_replay(
@@ -204,9 +224,16 @@ def run_replay_command(args: argparse.Namespace) -> int:
                 close=not args.keep_open,
                 stop=stop,
                 status=lambda p: show(format_status(p)),
+                on_open=opened,
+                token=args.token,
             )
         )
     sys.stdout.write(report.format() + "\n")
+    if args.keep_open and tokens:
+        sys.stdout.write(
+            f"session {plan.session!r} stays open; its token (to send it frames, reset or "
+            f"close it from another connection): {tokens[0]}\n"
+        )
     return 0
 
 
@@ -225,6 +252,7 @@ def configure_record(p: argparse.ArgumentParser) -> None:
                    help="output file (by suffix)")  # fmt: skip
     p.add_argument("--server", default=DEFAULT_WS_URL, metavar="URL",
                    help=f"the server's WebSocket (default: {DEFAULT_WS_URL})")  # fmt: skip
+    add_token_option(p)
     until = p.add_mutually_exclusive_group()
     until.add_argument("--frames", type=positive_int, metavar="N",
                        help="stop after N labeled frames")  # fmt: skip
@@ -256,6 +284,7 @@ def run_record_command(args: argparse.Namespace) -> int:
             duration=args.duration,
             stop=stop,
             max_unlabeled=args.max_unlabeled,
+            token=args.token,
         )
     )
     sys.stdout.write(summary.format() + "\n")

@@ -119,13 +119,15 @@ async def record_session(
     stop: asyncio.Event | None = None,
     progress: Callable[[int], None] | None = None,
     max_unlabeled: int = DEFAULT_MAX_UNLABELED,
+    token: str | None = None,
 ) -> RecordSummary:
     """Subscribe to ``session`` on the server at ``url`` and write its labeled frames to
     ``output`` (``.c3d`` or ``.stream``) until ``frames`` were received, ``duration`` seconds
     passed, the session closed, ``stop`` was set, or the take was cut short (the session
     failed or the connection was lost: what was received is written and
     :attr:`RecordSummary.interrupted` says why). ``max_unlabeled``: unlabeled channels of a C3D
-    (:data:`~mocaplabel.client.labeled_c3d.DEFAULT_MAX_UNLABELED`).
+    (:data:`~mocaplabel.client.labeled_c3d.DEFAULT_MAX_UNLABELED`). ``token``: the server's
+    token (default ``$MOCAPLABEL_TOKEN``); subscribing needs no session token.
 
     Raises (nothing written) when the session cannot be subscribed to, and when a C3D take
     has no frame. An error while writing the C3D keeps the frames received in the stream file
@@ -143,7 +145,7 @@ async def record_session(
     ended = "stopped"
     interrupted = ""
     stream_path = Path(output) if kind == "stream" else spool_path(output)
-    async with await AsyncClient.connect(url) as client:
+    async with await AsyncClient.connect(url, token=token) as client:
         desc = await client.describe(session)
         sub = await client.subscribe(session)
         writer = StreamWriter(stream_path, flush_every=FLUSH_EVERY)

@@ -445,6 +445,7 @@ async def run_replay(
     status_interval: float = 1.0,
     collect: list[LabeledResult] | None = None,
     on_open: Callable[[AsyncClient], None] | None = None,
+    token: str | None = None,
 ) -> ReplayReport:
     """Replay ``plan`` to the server at ``url`` (WebSocket; frames over ``udp`` when given).
 
@@ -454,7 +455,8 @@ async def run_replay(
     and scores every labeled frame against the truth; ``collect`` (a list) receives every
     labeled frame. ``stop`` ends the replay early (e.g. on Ctrl-C). ``status`` is called every
     ``status_interval`` s with a :class:`Progress`. ``close`` closes the session at the end.
-    ``on_open`` is called with the client once the session is open.
+    ``on_open`` is called with the client once the session is open. ``token``: the server's
+    token (default ``$MOCAPLABEL_TOKEN``).
     """
     if not speed > 0 or not math.isfinite(speed):
         raise InputError(f"--speed must be a positive number, got {speed}")
@@ -470,7 +472,7 @@ async def run_replay(
     truth_of: dict[int, IntArray | None] = {}
     sent = 0
     wall0 = time.perf_counter()
-    async with await AsyncClient.connect(url, udp=udp, transport=transport) as client:
+    async with await AsyncClient.connect(url, udp=udp, transport=transport, token=token) as client:
         await client.open_message(plan.open)
         if on_open is not None:
             on_open(client)

@@ -8,7 +8,14 @@ frames. Errors, all in :mod:`mocaplabel.errors`: :class:`ConnectionRefused` (not
 bad URL, failed handshake), :class:`OpenRefused` (the server answered ``open`` with an error;
 ``code`` and ``message`` say why), :class:`ServerError` (any other error reply; an error about a
 frame is raised by the next :meth:`AsyncClient.send`), :class:`ConnectionLost` (the connection
-closed while in use), and :class:`ClientError` for a request without reply in time.
+closed while in use), :class:`AccessDenied` (the server wants its token, or the session belongs
+to another client) and :class:`ClientError` for a request without reply in time.
+
+A server with a token (docs/security.md) wants it from every client: ``connect(..., token=)``,
+by default ``$MOCAPLABEL_TOKEN``; sent in the handshake's ``Authorization`` header. The
+session's own token, from its ``opened`` reply, then goes with every frame (UDP frames need it),
+reset and close of the session; a program that reconnects, or another one acting for the
+owner, uses it again with :meth:`AsyncClient.attach`.
 
 >>> async with await AsyncClient.connect("ws://127.0.0.1:7601") as client:   # doctest: +SKIP
 ...     await client.open("take1", rate=120.0, labels=labels, first_points=first)
@@ -26,7 +33,7 @@ import os
 import time
 from collections import deque
 from collections.abc import AsyncIterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal
@@ -38,6 +45,7 @@ from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from mocaplabel.errors import (
+    AccessDenied,
     ClientError,
     ConnectionLost,
     ConnectionRefused,
@@ -71,6 +79,7 @@ from mocaplabel.protocol.messages import (
 )
 
 from .results import LabeledResult
+from .tokens import resolve_token
 
 log = logging.getLogger("mocaplabel.client")
 
@@ -82,6 +91,8 @@ DEFAULT_TIMEOUT = 120.0
 #: Labeled frames a subscription buffers before it drops its oldest.
 DEFAULT_QUEUE = 4096
 UINT32 = 2**32
+#: Error codes of an access refusal (raised as :class:`AccessDenied`).
+_ACCESS_CODES = (ErrorCode.UNAUTHORIZED, ErrorCode.FORBIDDEN)
 
 Transport = Literal["ws", "udp"]
 PointsLike = npt.ArrayLike
@@ -232,7 +243,9 @@ class AsyncClient:
         self._subs: dict[str, Subscription] = {}
         self._seq: dict[str, int] = {}
         self._frame_errors: deque[ServerError] = deque(maxlen=64)
+        self._tokens: dict[str, str] = {}  # session → its token (from opened, or attach)
         self._lost: ConnectionLost | None = None
+        self._denied: AccessDenied | None = None  # the server refused this connection
         self._default_session: str | None = None
         self._reader = asyncio.get_running_loop().create_task(
             self._read_forever(), name="mocaplabel-client-reader"
@@ -248,22 +261,32 @@ class AsyncClient:
         transport: Transport | None = None,
         timeout: float = DEFAULT_TIMEOUT,
         open_timeout: float = 10.0,
+        token: str | None = None,
     ) -> AsyncClient:
         """Connect to the server's WebSocket ``url`` (``ws://HOST:PORT``).
 
         ``udp`` (``udp://HOST:PORT``, ``HOST:PORT`` or a tuple) also opens a UDP socket to the
         server's UDP ingest; frames then go over UDP unless ``transport="ws"`` (frames over UDP
         get no error reply: the server counts bad ones). ``timeout``: seconds to wait for a
-        reply. Raises :class:`ConnectionRefused` when nothing answers at ``url``.
+        reply. ``token``: the server's token (default ``$MOCAPLABEL_TOKEN``; ``""``: none). Raises
+        :class:`ConnectionRefused` when nothing answers at ``url``; a server that wants another
+        token refuses the connection, which the first request raises as :class:`AccessDenied`.
         """
         if transport not in (None, "ws", "udp"):
             raise InputError(f"transport must be 'ws' or 'udp', got {transport!r}")
         if transport == "udp" and udp is None:
             udp = (urlsplit(url).hostname or "127.0.0.1", DEFAULT_UDP_PORT)
         target = parse_udp(udp) if udp is not None else None
+        secret = resolve_token(token)
+        headers = {"Authorization": f"Bearer {secret}"} if secret is not None else None
         try:
             ws = await connect(
-                url, max_size=None, open_timeout=open_timeout, compression=None, max_queue=None
+                url,
+                max_size=None,
+                open_timeout=open_timeout,
+                compression=None,
+                max_queue=None,
+                additional_headers=headers,
             )
         except InvalidURI as exc:
             raise ConnectionRefused(f"{url!r} is not a WebSocket URL (ws://HOST:PORT)") from exc
@@ -349,10 +372,10 @@ class AsyncClient:
             self._lost = exc
         for w in self._waiters:
             if not w.future.done():
-                w.future.set_exception(ConnectionLost(f"{w.request}: {exc}"))
+                w.future.set_exception(self._denied or ConnectionLost(f"{w.request}: {exc}"))
         self._waiters.clear()
         for sub in self._subs.values():
-            sub._finish(ConnectionLost(str(exc)))
+            sub._finish(self._denied or ConnectionLost(str(exc)))
         self._subs.clear()
 
     def _take(self, kind: type, session: str | None) -> _Waiter | None:
@@ -389,6 +412,7 @@ class AsyncClient:
             if sub is not None:
                 sub._finish(reason=msg.reason or "closed")
             self.sessions.pop(msg.session, None)
+            self._tokens.pop(msg.session, None)
         waiter = self._take(type(msg), session)
         if waiter is not None:
             waiter.future.set_result(msg)
@@ -396,7 +420,15 @@ class AsyncClient:
             log.debug("unexpected %s from the server ignored", type(msg).__name__)
 
     def _on_error(self, err: Error) -> None:
-        exc_type = ServerError
+        exc_type: type[ServerError] = AccessDenied if err.code in _ACCESS_CODES else ServerError
+        if err.code == ErrorCode.UNAUTHORIZED and err.session is None:
+            # The whole connection is refused (the server closes it): every request fails so.
+            self._denied = AccessDenied(err.code, err.message)
+            for w in self._waiters:
+                if not w.future.done():
+                    w.future.set_exception(self._denied)
+            self._waiters.clear()
+            return
         waiter: _Waiter | None = None
         if err.seq is None:
             for i, w in enumerate(self._waiters):
@@ -404,13 +436,13 @@ class AsyncClient:
                     waiter = self._waiters.pop(i)
                     break
         if waiter is not None:
-            if waiter.kind is Opened:
+            if waiter.kind is Opened and exc_type is ServerError:
                 exc_type = OpenRefused
             waiter.future.set_exception(
                 exc_type(err.code, err.message, session=err.session, seq=err.seq)
             )
             return
-        exc = ServerError(err.code, err.message, session=err.session, seq=err.seq)
+        exc = exc_type(err.code, err.message, session=err.session, seq=err.seq)
         sub = self._subs.get(err.session) if err.session is not None else None
         if err.seq is None and sub is not None and err.code == ErrorCode.INTERNAL:
             self._subs.pop(sub.session, None)
@@ -432,6 +464,7 @@ class AsyncClient:
             await self._ws.send(codec.encode(msg))
         except ConnectionClosed as exc:
             self._discard(waiter)
+            await self._closed(exc)
             raise ConnectionLost(f"{what}: the connection to {self.url} was lost") from exc
         wait = self.timeout if timeout is None else timeout
         try:
@@ -440,11 +473,20 @@ class AsyncClient:
             self._discard(waiter)
             raise ClientError(f"no reply to {what} from {self.url} within {wait:g} s") from None
 
+    async def _closed(self, exc: ConnectionClosed) -> None:
+        """The connection closed under a send: once what the server sent before is read,
+        raise why it refused the connection, if it did."""
+        await asyncio.wait([self._reader])
+        if self._denied is not None:
+            raise self._denied from exc
+
     def _discard(self, waiter: _Waiter) -> None:
         with contextlib.suppress(ValueError):
             self._waiters.remove(waiter)
 
     def _check_alive(self) -> None:
+        if self._denied is not None:
+            raise self._denied
         if self._lost is not None:
             raise ConnectionLost(str(self._lost))
 
@@ -492,9 +534,7 @@ class AsyncClient:
             events=True if events else None,
         )
         opened: Opened = await self._request(msg, Opened, session, timeout)
-        self.sessions[session] = opened.subjects
-        self._default_session = session
-        self._seq.setdefault(session, 0)
+        self._opened(opened)
         sub = self._subs.get(session)
         if sub is not None and not sub.subjects:
             sub.subjects = opened.subjects
@@ -503,10 +543,42 @@ class AsyncClient:
     async def open_message(self, msg: Open, *, timeout: float | None = None) -> Opened:
         """Open a session from a ready ``Open`` message (e.g. one read from a stream file)."""
         opened: Opened = await self._request(msg, Opened, msg.session, timeout)
-        self.sessions[msg.session] = opened.subjects
-        self._default_session = msg.session
-        self._seq.setdefault(msg.session, 0)
+        self._opened(opened)
         return opened
+
+    def _opened(self, opened: Opened) -> None:
+        """Remember a session this client opened: its subjects, and its token if it has one."""
+        name = opened.session
+        self.sessions[name] = opened.subjects
+        self._default_session = name
+        self._seq.setdefault(name, 0)
+        if opened.token is not None:
+            self._tokens[name] = opened.token
+        else:
+            self._tokens.pop(name, None)
+
+    def session_token(self, session: str | None = None) -> str | None:
+        """The token of a session (default: the last one opened), from its ``opened`` reply or
+        :meth:`attach`; None when the server has no token. Keep it to act on the session from
+        another connection (:meth:`attach`); it is a secret, like the server's token."""
+        return self._tokens.get(self._session(session))
+
+    async def attach(self, session: str, token: str) -> Description:
+        """Act as the owner of ``session``, opened by another connection (this program before
+        it reconnected, or another one), with the session's ``token`` (its ``opened`` carried
+        it): this client's frames, resets and closes of it carry the token, which makes this
+        connection an owner on the server. Returns the session's description (its subjects),
+        and makes it the default session. A wrong token is refused at the first frame, reset or
+        close (:class:`AccessDenied`)."""
+        self._tokens[session] = token
+        try:
+            desc = await self.describe(session)
+        except BaseException:
+            self._tokens.pop(session, None)
+            raise
+        self._default_session = session
+        self._seq.setdefault(session, 0)
+        return desc
 
     def _session(self, session: str | None) -> str:
         name = session or self._default_session
@@ -548,13 +620,18 @@ class AsyncClient:
             source_frame=int(source_frame),
             source_time_us=int(source_time_us),
             track_ids=ids,
+            token=self._tokens.get(name),
         )
         await self.send_frame(frame, transport=transport)
         return frame.seq
 
     async def send_frame(self, frame: Frame, *, transport: Transport | None = None) -> None:
-        """Send a ready ``Frame`` message (see :meth:`send`)."""
+        """Send a ready ``Frame`` message (see :meth:`send`); it goes with the session's token
+        when this client knows it (a frame read from a file is given it)."""
         way = transport or self.transport
+        token = self._tokens.get(frame.session)
+        if token is not None and frame.token != token:
+            frame = replace(frame, token=token)
         data = codec.encode(frame)
         if way == "udp":
             if self._udp is None:
@@ -569,6 +646,7 @@ class AsyncClient:
             try:
                 await self._ws.send(data)
             except ConnectionClosed as exc:
+                await self._closed(exc)
                 raise ConnectionLost(f"the connection to {self.url} was lost") from exc
         else:
             raise InputError(f"transport must be 'ws' or 'udp', got {way!r}")
@@ -639,15 +717,19 @@ class AsyncClient:
         name = self._session(session)
         self._check_alive()
         try:
-            await self._ws.send(codec.encode(Reset(name)))
+            await self._ws.send(codec.encode(Reset(name, token=self._tokens.get(name))))
         except ConnectionClosed as exc:
+            await self._closed(exc)
             raise ConnectionLost(f"the connection to {self.url} was lost") from exc
 
     async def close_session(self, session: str | None = None) -> Closed:
         """Close a session on the server (its subscribers get ``closed``)."""
         name = self._session(session)
-        closed: Closed = await self._request(Close(name), Closed, name)
+        closed: Closed = await self._request(
+            Close(name, token=self._tokens.get(name)), Closed, name
+        )
         self.sessions.pop(name, None)
+        self._tokens.pop(name, None)
         if self._default_session == name:
             self._default_session = None
         return closed
