@@ -37,7 +37,13 @@ for the session's ``events`` gets ``Restarted``. Sizes are bounded by
 :class:`~mocaplabel.server.config.ServerConfig`: sessions, connections, subscribers per
 session, each subscriber's queue, each lossless queue, message and datagram bytes (a WebSocket
 message over ``max_message_bytes`` gets ``TOO_LARGE``; one over twice that is refused by the
-WebSocket layer, which closes the connection with code 1009).
+WebSocket layer, which closes the connection with code 1009). Slots are given back and
+requests budgeted (:mod:`mocaplabel.server.watchdog`, :mod:`mocaplabel.server.admission`):
+idle connections are closed, connections that do not read dropped, abandoned sessions closed;
+connections and sessions are bounded per client, realtime sessions by the cores; each
+connection is read one message ahead at most (what it can make the server hold is bounded by
+``max_message_bytes``), no faster than its request budget, and closed once it has spent its
+budget of refused messages.
 """
 
 from __future__ import annotations
@@ -81,6 +87,7 @@ from mocaplabel.protocol.messages import (
     Subscribed,
     Unsubscribe,
 )
+from mocaplabel.server.admission import Admission, client_of
 from mocaplabel.server.children import WorkerError
 from mocaplabel.server.config import ServerConfig
 from mocaplabel.server.fanout import Payload, Subscriber, encode_for, publish
@@ -96,6 +103,14 @@ from mocaplabel.server.session import (
 )
 from mocaplabel.server.standby import Standby
 from mocaplabel.server.udp_socket import kernel_drops, set_receive_buffer
+from mocaplabel.server.watchdog import (
+    CLOSE_GRACE_S,
+    COUNTERS,
+    REFUSED_CODE,
+    ConnectionGuard,
+    Watchdog,
+    close_within,
+)
 
 log = logging.getLogger("mocaplabel.server")
 
@@ -110,6 +125,9 @@ CLOSED_NAMES_KEPT = 64
 #: Seconds shutdown waits for the handlers of the connections it dropped at its deadline (they
 #: return at once: their sockets are gone).
 ABORT_GRACE_S = 1.0
+#: Messages the WebSocket layer reads ahead of the one being handled (its ``max_queue``): a
+#: connection whose request waits is read no further.
+READ_AHEAD = 0
 #: Session counters the server's stats add up over its sessions, closed ones included.
 SUMMED = (
     "frames_in",
@@ -129,11 +147,13 @@ SUMMED = (
 
 
 class _Connection:
-    """One WebSocket client: its socket and its subscriptions (session → subscriber)."""
+    """One WebSocket client: its socket, its subscriptions (session → subscriber) and its
+    account (:class:`~mocaplabel.server.watchdog.ConnectionGuard`: budgets, sends)."""
 
-    def __init__(self, ws: ServerConnection, conn_id: int) -> None:
+    def __init__(self, ws: ServerConnection, conn_id: int, guard: ConnectionGuard) -> None:
         self.ws = ws
         self.id = conn_id
+        self.guard = guard
         self.subscriptions: dict[str, Subscriber] = {}
 
 
@@ -171,6 +191,12 @@ class Server:
         self._udp_log = RateLimitedLog(
             logging.getLogger("mocaplabel.server.udp"), self.config.error_log_interval
         )
+        self._ws_log = RateLimitedLog(
+            logging.getLogger("mocaplabel.server.ws"), self.config.error_log_interval
+        )
+        self._flood_log = RateLimitedLog(
+            logging.getLogger("mocaplabel.server.ws"), self.config.error_log_interval
+        )
         self._udp: asyncio.DatagramTransport | None = None
         self._udp_socket: Any = None
         self._udp_buffer = 0  # bytes, as the kernel reports it
@@ -182,6 +208,7 @@ class Server:
         # Every ingest recording path given out: a recording is at its name only once closed.
         self._recordings: set[Path] = set()
         self._stats_task: asyncio.Task[None] | None = None
+        self._watch_task: asyncio.Task[None] | None = None
         self._started = False
         self._stopping = False
         self._stopped = asyncio.Event()
@@ -196,9 +223,12 @@ class Server:
                 "ws_refused",
                 "sessions_opened",
                 "sessions_failed",
+                *COUNTERS,
             ),
             0,
         )
+        self._admission = Admission(self.config)
+        self._watchdog = Watchdog(self.config, self._admission, self.counters)
         #: one labeling worker started ahead, for restarts (started with the first session)
         self._standby: Standby | None = (
             Standby() if self.config.standby_worker and self.config.worker_restarts > 0 else None
@@ -253,11 +283,19 @@ class Server:
             cfg.host,
             cfg.ws_port,
             max_size=cfg.max_message_bytes * 2,
-            max_queue=64,
+            max_queue=READ_AHEAD,
             compression=None,
+            open_timeout=cfg.handshake_timeout,
+            ping_interval=cfg.ping_interval or None,
+            ping_timeout=cfg.ping_timeout or None,
         )
         if cfg.stats_interval > 0:
             self._stats_task = loop.create_task(self._log_stats_forever())
+        self._watch_task = loop.create_task(
+            self._watchdog.run(
+                lambda: self._connections.values(), lambda: self.sessions, self._close_abandoned
+            )
+        )
         log.info("serving on %s: UDP %d, WebSocket %d", cfg.host, self.udp_port, self.ws_port)
 
     async def stop(self, reason: str = SHUTDOWN_REASON) -> None:
@@ -284,6 +322,8 @@ class Server:
             self._udp.close()
         if self._stats_task is not None:
             self._stats_task.cancel()
+        if self._watch_task is not None:
+            self._watch_task.cancel()
         for task in list(self._tasks):
             task.cancel()
         starting = list(self._starting.values())
@@ -392,11 +432,15 @@ class Server:
         if session is not None:
             one = self.sessions[session].stats()
             one["osc_targets"] = len(self.config.osc_targets)
+            need = self._admission.need(self.sessions[session])
+            one["need_cores"], one["cpu_frame_ms"] = need.cores, need.frame_ms
             return one
         values: dict[str, int | float] = dict(self.counters)
         values["datagrams_rejected"] = self.counters["udp_rejected"]  # its name before revision 1
         values["protocol_revision"] = PROTOCOL_REVISION
         values["udp_receive_buffer"] = self._udp_buffer
+        values["realtime_cores"] = self._admission.capacity
+        values["realtime_need"] = sum(self._admission.need(s).cores for s in self.sessions.values())
         values["standby_pid"] = 0 if self._standby is None else self._standby.pid or 0
         drops = self._kernel_drops()
         if drops is not None:
@@ -516,6 +560,25 @@ class Server:
         while len(self._gone) > CLOSED_NAMES_KEPT:
             self._gone.popitem(last=False)
 
+    async def _close_abandoned(self, session: Session, reason: str) -> None:
+        """Close a session nobody uses (the watchdog's verdict ``reason``) as a ``close``
+        does: its accepted frames labeled and published, its subscribers told, its worker
+        stopped."""
+        if self.sessions.get(session.name) is not session or session.state != "open":
+            return
+        session.state = "closing"
+        left = await session.drain(self.config.close_timeout)
+        if self.sessions.get(session.name) is not session:  # it failed meanwhile
+            return
+        if left:
+            reason += f"; {left} frames were not labeled within {self.config.close_timeout:g} s"
+        self.counters["sessions_abandoned"] += 1
+        log.warning("session %s closed: %s", session.name, reason)
+        self._log_session_stats(session)
+        self._notify_closed(session, reason)
+        self._forget(session, f"it was closed ({reason})")
+        await session.close(self.config.shutdown_timeout)
+
     async def _drop_session(self, session: Session, reason: str, timeout: float) -> None:
         self._forget(session, f"it was closed ({reason})")
         await session.close(timeout)
@@ -558,28 +621,37 @@ class Server:
             )
 
     # ------------------------------------------------------------------ WebSocket ---------------
+    def _connection_refusal(self, client: str) -> str | None:
+        """Why a new connection of ``client`` is refused, or None."""
+        if self._stopping:
+            return SHUTDOWN_REASON
+        if len(self._connections) >= self.config.max_connections:
+            return f"too many connections (limit {self.config.max_connections})"
+        mine = sum(1 for c in self._connections.values() if c.guard.client == client)
+        return self._admission.connection_refusal(client, mine)
+
     async def _handle(self, ws: ServerConnection) -> None:
-        if self._stopping or len(self._connections) >= self.config.max_connections:
+        client = client_of(ws.remote_address)
+        refusal = self._connection_refusal(client)
+        if refusal is not None:
             self.counters["ws_refused"] += 1
-            with contextlib.suppress(ConnectionClosed):
-                await ws.send(
-                    codec.encode(
-                        Error(
-                            ErrorCode.OVERLOADED,
-                            f"too many connections (limit {self.config.max_connections})"
-                            if not self._stopping
-                            else SHUTDOWN_REASON,
-                        )
-                    )
-                )
-                await ws.close(1013, "overloaded")
+            with contextlib.suppress(ConnectionClosed, TimeoutError):
+                error = codec.encode(Error(ErrorCode.OVERLOADED, refusal))
+                await asyncio.wait_for(ws.send(error), CLOSE_GRACE_S)
+            await close_within(ws, REFUSED_CODE, "overloaded", CLOSE_GRACE_S)
             return
-        conn = _Connection(ws, next(self._conn_ids))
+        guard = ConnectionGuard(ws, client, self.config, self.counters)
+        conn = _Connection(ws, next(self._conn_ids), guard)
         self._connections[conn.id] = conn
         self.counters["ws_connections_total"] += 1
         try:
             async for data in ws:
-                await self._on_ws_message(conn, data, now_us())
+                if not await guard.begin_request():
+                    break
+                try:
+                    await self._on_ws_message(conn, data, now_us())
+                finally:
+                    guard.end_request()
         except ConnectionClosed:
             pass
         finally:
@@ -594,12 +666,16 @@ class Server:
     async def _reply(self, conn: _Connection, msg: Message, as_json: bool) -> None:
         payload: Payload = encode_for(msg, _form(as_json))
         with contextlib.suppress(ConnectionClosed):
-            await conn.ws.send(payload)
+            await conn.guard.send(payload)
 
     async def _send_error(self, conn: _Connection, as_json: bool, error: Error) -> None:
+        """Answer with ``error`` (logged, rate-limited); a connection over its budget of
+        refused messages is then closed."""
         self.counters["ws_rejected"] += 1
-        log.info("connection %d: %s: %s", conn.id, error.code.name, error.message)
+        self._ws_log.info("connection %d: %s: %s", conn.id, error.code.name, error.message)
         await self._reply(conn, error, as_json)
+        if conn.guard.refused_over_budget():
+            await conn.guard.close_for_flooding(as_json, self._flood_log)
 
     async def _refuse(
         self, conn: _Connection, request: Message, as_json: bool, code: ErrorCode, message: str
@@ -678,7 +754,7 @@ class Server:
             await self._refuse(conn, frame, as_json, ErrorCode.NOT_ALLOWED, str(exc))
 
     async def _ws_open(self, conn: _Connection, msg: Any, as_json: bool, receive_us: int) -> None:
-        error = self._check_open(msg)
+        error = self._check_open(msg, conn.guard.client)
         if error is not None:
             await self._send_error(conn, as_json, error)
             return
@@ -705,6 +781,7 @@ class Server:
         # other requests naming it wait for the reply. Opening takes seconds (a worker process
         # starts): it runs apart so this connection keeps reading.
         self.sessions[msg.session] = session
+        self._admission.opened(session, conn.guard.client)
         self._gone.pop(msg.session, None)
         if cfg.record_dir:
             self._start_recording(session, receive_us)
@@ -712,8 +789,8 @@ class Server:
         self._starting[session] = start  # at once: a close read next must find it
         self._spawn(self._open_session(conn, session, start, as_json))
 
-    def _check_open(self, msg: Open) -> Error | None:
-        """The error reply for an Open that cannot start, or None."""
+    def _check_open(self, msg: Open, client: str) -> Error | None:
+        """The error reply for an Open that cannot start (``client`` sent it), or None."""
         name = msg.session
 
         def refuse(code: ErrorCode, message: str) -> Error:
@@ -735,6 +812,9 @@ class Server:
                 ErrorCode.BAD_OPEN,
                 f"unknown labeler {msg.labeler!r}; choose from: {', '.join(labeler_names())}",
             )
+        refusal = self._admission.open_refusal(msg, client, self.sessions.values())
+        if refusal is not None:
+            return refuse(ErrorCode.OVERLOADED, f"cannot open session {name!r}: {refusal}")
         first = msg.first_points
         if first is None:
             return None
@@ -871,7 +951,7 @@ class Server:
             f"sub{next(self._sub_ids)}",
             name,
             sub_msg.format,
-            conn.ws.send,
+            conn.guard.send,
             self.config.subscriber_queue,
             events=bool(sub_msg.events),
         )

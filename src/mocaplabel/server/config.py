@@ -38,6 +38,13 @@ MAX_UDP_RECEIVE_BUFFER = 1024**3
 MAX_WORKER_RESTARTS = 1000
 MAX_RESTART_WINDOW_S = 86400.0
 MAX_SNAPSHOT_INTERVAL = 10_000
+#: Upper bound of every timeout below (s): a day.
+MAX_TIMEOUT_S = 86400.0
+#: Upper bound of ``ws_request_rate`` / ``ws_refused_rate`` (per second) and of their bursts.
+MAX_REQUEST_RATE = 1_000_000
+#: Upper bound of ``realtime_cores`` and of ``realtime_subject_ms`` (ms).
+MAX_REALTIME_CORES = 4096.0
+MAX_SUBJECT_MS = 1000.0
 
 
 @dataclass(frozen=True)
@@ -90,6 +97,35 @@ class ServerConfig:
     (about a second and a half here); it starts 5 s after the first session is open, and
     again after each use (at idle priority where the system lets it return to normal), and
     costs one idle process with the labeling modules imported (about 190 MB here).
+
+    Resource limits (docs/protocol.md §4; :mod:`mocaplabel.server.watchdog`,
+    :mod:`mocaplabel.server.admission`, :mod:`mocaplabel.server.budget`); every timeout is
+    in seconds, 0..:data:`MAX_TIMEOUT_S`, where 0 means never:
+    ``idle_timeout``: a WebSocket connection that has sent no request for this long and has no
+    subscription and no session of its own is closed (code 1000). ``send_timeout``: a
+    connection that leaves what the server sends it unread this long (a send waiting for the
+    peer to read: a subscriber or a client that never reads) is dropped, its subscriptions
+    freed. ``abandoned_timeout``: a session whose opening connection is gone, with no
+    subscriber and no frame received for this long, is closed like a ``close`` (its frames
+    labeled, its recording finished) and its worker stopped. ``handshake_timeout`` (> 0): the
+    WebSocket opening handshake must finish within it. ``ping_interval`` / ``ping_timeout``:
+    the WebSocket keepalive (0 = off): a peer that does not answer a ping within
+    ``ping_timeout`` is dropped. ``max_connections_per_client`` / ``max_sessions_per_client``:
+    the most connections and sessions (open or opening, whether their opening connection is
+    still there or not) of one client, the peer's IP address: every process on this machine is
+    one client (127.0.0.1 or ::1), so on a server that only listens on loopback these bound all
+    local tools together. ``ws_request_rate`` (messages per second) and ``ws_request_burst``
+    (messages): the request budget of each connection, a token bucket over every message it
+    sends; beyond it the server reads no further from that connection until the budget has
+    refilled (its sender waits: nothing is lost). ``ws_refused_rate`` / ``ws_refused_burst``:
+    the budget of messages answered with an ``error``; the connection that spends it gets
+    ``OVERLOADED`` and is closed (code 1008). ``realtime_cores``: the cores realtime sessions
+    may keep busy together, 0 = every core this process may run on but one, and at least
+    half of one (:func:`~mocaplabel.server.admission.usable_cores`); an ``open`` of a realtime
+    session whose estimated need would exceed it is refused ``OVERLOADED``. A session needs its
+    rate times its CPU time per frame: measured on its labeling worker (and identification
+    process) once it labels; for a new one, that of the sessions of its labeler per subject,
+    else ``realtime_subject_ms`` per subject (ms, 0 < ms <= :data:`MAX_SUBJECT_MS`).
     """
 
     host: str = "127.0.0.1"
@@ -119,6 +155,20 @@ class ServerConfig:
     worker_restart_window: float = 60.0
     snapshot_interval: int = 60
     standby_worker: bool = True
+    idle_timeout: float = 60.0
+    send_timeout: float = 10.0
+    abandoned_timeout: float = 60.0
+    handshake_timeout: float = 10.0
+    ping_interval: float = 20.0
+    ping_timeout: float = 20.0
+    max_connections_per_client: int = 64
+    max_sessions_per_client: int = 8
+    ws_request_rate: float = 5000.0
+    ws_request_burst: int = 5000
+    ws_refused_rate: float = 20.0
+    ws_refused_burst: int = 200
+    realtime_cores: float = 0.0
+    realtime_subject_ms: float = 1.2
 
     def __post_init__(self) -> None:
         try:
@@ -184,6 +234,50 @@ class ServerConfig:
         for name in ("worker_start_timeout", "shutdown_timeout", "close_timeout"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be > 0 seconds, got {getattr(self, name)}")
+        self._check_limits()
+
+    def _check_limits(self) -> None:
+        """The resource limits (the class docstring's last paragraph)."""
+        for name in (
+            "idle_timeout",
+            "send_timeout",
+            "abandoned_timeout",
+            "ping_interval",
+            "ping_timeout",
+        ):
+            value = getattr(self, name)
+            if not 0 <= value <= MAX_TIMEOUT_S:
+                raise ConfigError(
+                    f"{name} must be 0..{MAX_TIMEOUT_S:g} seconds (0 = never), got {value}"
+                )
+        if not 0 < self.handshake_timeout <= MAX_TIMEOUT_S:
+            raise ConfigError(
+                f"handshake_timeout must be > 0 and <= {MAX_TIMEOUT_S:g} seconds, got "
+                f"{self.handshake_timeout}"
+            )
+        for name in ("max_connections_per_client", "max_sessions_per_client"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be at least 1, got {getattr(self, name)}")
+        for name in ("ws_request_rate", "ws_refused_rate"):
+            value = getattr(self, name)
+            if not 0 < value <= MAX_REQUEST_RATE:
+                raise ConfigError(
+                    f"{name} must be > 0 and <= {MAX_REQUEST_RATE} per second, got {value}"
+                )
+        for name in ("ws_request_burst", "ws_refused_burst"):
+            value = getattr(self, name)
+            if not 1 <= value <= MAX_REQUEST_RATE:
+                raise ConfigError(f"{name} must be 1..{MAX_REQUEST_RATE} messages, got {value}")
+        if not 0 <= self.realtime_cores <= MAX_REALTIME_CORES:
+            raise ConfigError(
+                f"realtime_cores must be 0..{MAX_REALTIME_CORES:g} (0 = all cores but one), "
+                f"got {self.realtime_cores}"
+            )
+        if not 0 < self.realtime_subject_ms <= MAX_SUBJECT_MS:
+            raise ConfigError(
+                f"realtime_subject_ms must be > 0 and <= {MAX_SUBJECT_MS:g} ms, got "
+                f"{self.realtime_subject_ms}"
+            )
 
 
 def parse_target(text: str) -> tuple[str, int]:
@@ -279,6 +373,56 @@ _HELP: dict[str, tuple[str, str]] = {
     "standby_worker": (
         "keep one labeling worker started ahead for restarts: true/false (default true)",
         "BOOL",
+    ),
+    "idle_timeout": (
+        "seconds a connection with no request, subscription or session is kept, 0 = forever "
+        "(default 60)",
+        "S",
+    ),
+    "send_timeout": (
+        "seconds a connection may leave what it is sent unread before it is dropped, 0 = "
+        "forever (default 10)",
+        "S",
+    ),
+    "abandoned_timeout": (
+        "seconds a session whose opener is gone, with no subscriber and no frame, is kept, "
+        "0 = forever (default 60)",
+        "S",
+    ),
+    "handshake_timeout": ("seconds the WebSocket opening handshake may take (default 10)", "S"),
+    "ping_interval": ("seconds between WebSocket keepalive pings, 0 = none (default 20)", "S"),
+    "ping_timeout": ("seconds a keepalive ping waits for its pong, 0 = forever (default 20)", "S"),
+    "max_connections_per_client": (
+        "most WebSocket connections from one IP address (default 64; every local process "
+        "is one client)",
+        "N",
+    ),
+    "max_sessions_per_client": (
+        "most sessions opened from one IP address (default 8; every local process is one client)",
+        "N",
+    ),
+    "ws_request_rate": (
+        "messages per second a connection may send; beyond, it is read slower (default 5000)",
+        "N",
+    ),
+    "ws_request_burst": ("messages a connection may send at once above the rate (5000)", "N"),
+    "ws_refused_rate": (
+        "refused messages per second a connection may send before it is closed (default 20)",
+        "N",
+    ),
+    "ws_refused_burst": (
+        "refused messages a connection may send at once above that rate (default 200)",
+        "N",
+    ),
+    "realtime_cores": (
+        "cores realtime sessions may keep busy together; an open beyond is refused, 0 = all "
+        "but one (default 0)",
+        "N",
+    ),
+    "realtime_subject_ms": (
+        "CPU ms per subject per frame assumed for a new session until one of its labeler "
+        "is measured (default 1.2)",
+        "MS",
     ),
 }
 
