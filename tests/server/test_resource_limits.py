@@ -100,10 +100,11 @@ async def never_reading(server: Server) -> AsyncIterator[Client]:
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     sock.connect(("127.0.0.1", server.ws_port))
-    async with connect(
-        f"ws://127.0.0.1:{server.ws_port}", sock=sock, max_queue=1, max_size=None
-    ) as ws:
+    ws = await connect(f"ws://127.0.0.1:{server.ws_port}", sock=sock, max_queue=1, max_size=None)
+    try:
         yield Client(ws, json=True)
+    finally:  # it would not see its close answered: it does not read
+        ws.transport.abort()
 
 
 async def test_a_subscriber_that_never_reads_is_dropped_and_the_others_keep_receiving(
@@ -114,7 +115,7 @@ async def test_a_subscriber_that_never_reads_is_dropped_and_the_others_keep_rece
     config = make_config(send_timeout=0.5, max_subscribers=2)
     name = "watched"
     async with running(config) as server, client(server) as feed, never_reading(server) as stuck:
-        await feed.send(open_msg(scene, name))
+        await feed.send(open_msg(scene, name, labeler="closest-point"))  # fast: frames pile up
         await feed.expect(Opened)
         await feed.send(Subscribe(name))
         await feed.expect(Subscribed)
@@ -122,11 +123,13 @@ async def test_a_subscriber_that_never_reads_is_dropped_and_the_others_keep_rece
         await until(lambda: len(server.sessions[name].subscribers) == 2, "it subscribed")
         t = 0
         while server.counters["ws_stalled_dropped"] == 0:
-            t += 1
             assert t < 50_000, "the subscriber that never reads was never dropped"
-            await feed.send(Frame(name, t, _mirrored(scene, t)))
-            got = await feed.expect(LabeledFrame)
-            assert got.seq == t  # lossless, in order: nothing lost for the reading one
+            batch = range(t + 1, t + 33)
+            for seq in batch:
+                await feed.send(Frame(name, seq, _mirrored(scene, seq)))
+            for seq in batch:  # lossless, in order: nothing lost for the one that reads
+                assert (await feed.expect(LabeledFrame)).seq == seq
+            t = batch[-1]
         assert server.stats(name)["subscribers"] == 1
         async with client(server) as newcomer:  # its slot is free
             await newcomer.send(Subscribe(name))
