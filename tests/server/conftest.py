@@ -55,6 +55,9 @@ def frame_msg(scene: Scene, name: str, t: int) -> Frame:
 def make_config(**kw: Any) -> ServerConfig:
     values: dict[str, Any] = {"udp_port": 0, "ws_port": 0, "stats_interval": 0.0}
     values.setdefault("standby_worker", False)  # a process each test would start for nothing
+    # Tests open small realtime sessions side by side on a machine other tests keep busy: the
+    # cores' measure would refuse some. Admission has its own tests (test_resource_limits).
+    values.setdefault("realtime_cores", 1000.0)
     values.update(kw)
     return ServerConfig(**values)
 

@@ -168,7 +168,7 @@ class ServerConfig:
     ws_refused_rate: float = 20.0
     ws_refused_burst: int = 200
     realtime_cores: float = 0.0
-    realtime_subject_ms: float = 1.2
+    realtime_subject_ms: float = 1.5
 
     def __post_init__(self) -> None:
         try:
@@ -421,7 +421,7 @@ _HELP: dict[str, tuple[str, str]] = {
     ),
     "realtime_subject_ms": (
         "CPU ms per subject per frame assumed for a new session until one of its labeler "
-        "is measured (default 1.2)",
+        "is measured (default 1.5)",
         "MS",
     ),
 }
