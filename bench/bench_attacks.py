@@ -3,12 +3,12 @@
 
 Each attack runs against a fresh server process on free ports:
 
-- **buffering**: a client that never reads sends ``get_stats`` requests until the server's
-  replies to it fill the socket buffers (its handler then waits on a send), then messages of
-  just under twice ``max_message_bytes`` (8 MiB by default), each send given up after 3 s.
-  Reported: the server process's resident memory (``psutil``) before, at its peak, and 3 s
-  after the client has gone; how many big messages the server took in; whether the server
-  dropped the client by itself (``send_timeout``).
+- **buffering**: a client opens a session and at once sends a ``describe`` of it, which waits
+  (the connection's handler with it) until the session's worker has started, seconds; meanwhile
+  it sends 64 messages of just under twice ``max_message_bytes`` (8 MiB by default). Reported:
+  the server process's resident memory (``psutil``) before, at its peak, once the messages are
+  answered, and 3 s after the client has gone; how many big messages the server took in while
+  the handler waited (their sends finished before the ``description`` came).
 - **flood**: a healthy realtime session (synthetic scene, 3 people at 120 Hz, sent over UDP in
   real time, labeled frames received over WebSocket) for 5 s alone, then 10 s while a client
   sends malformed messages over WebSocket as fast as it can, connecting again whenever it is
@@ -34,6 +34,7 @@ import argparse
 import asyncio
 import contextlib
 import itertools
+import json
 import os
 import re
 import socket
@@ -50,6 +51,8 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
 from mocaplabel.protocol import codec
 from mocaplabel.protocol.messages import (
+    Describe,
+    Description,
     Error,
     Frame,
     GetStats,
@@ -164,43 +167,50 @@ async def not_reading(url: str, port: int) -> ClientConnection:
 
 # ---------------------------------------------------------------------- buffering -------------
 async def buffering(src: str | None, big: int) -> dict[str, Any]:
+    scene = synthetic_scene(2, n_frames=240, seed=3)
     async with serve(src) as served:
         await asyncio.sleep(1.0)
         before = served.rss_mb()
         peak = before
-        ws = await not_reading(served.url, served.ws_port)
-        stats = codec.encode(GetStats())
-        sent_stats = 0
-        with contextlib.suppress(TimeoutError, ConnectionClosed):
-            for _ in range(20_000):  # the replies fill the buffers; then its sends wait
-                await asyncio.wait_for(ws.send(stats), 3.0)
-                sent_stats += 1
-        payload = b"\x80" * (8 * MIB - 64)
-        taken = 0
         started = time.monotonic()
-        for _ in range(big):
-            try:
-                await asyncio.wait_for(ws.send(payload), 3.0)
-            except (TimeoutError, ConnectionClosed):
-                break
-            taken += 1
-            peak = max(peak, served.rss_mb())
-        for _ in range(30):  # the server reads what is in the sockets
-            peak = max(peak, served.rss_mb())
-            await asyncio.sleep(0.1)
-        dropped = ws.transport.is_closing()
-        ws.transport.abort()
+        async with connect(served.url, max_size=None) as ws:
+            # The describe waits until the session's worker has started (seconds): meanwhile
+            # the connection's handler is blocked, and the big messages come.
+            await ws.send(codec.encode(open_msg(scene, "slow", "lossless")))
+            await ws.send(codec.encode(Describe("slow")))
+            answered: list[float] = []
+
+            async def read() -> None:
+                with contextlib.suppress(ConnectionClosed):
+                    async for data in ws:
+                        if isinstance(decode(data), Description):
+                            answered.append(time.monotonic())
+
+            reading = asyncio.ensure_future(read())
+            payload = b"\x80" * (8 * MIB - 64)
+            sent: list[float] = []
+            for _ in range(big):
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(ws.send(payload), TIMEOUT_S)
+                sent.append(time.monotonic())
+                peak = max(peak, served.rss_mb())
+            while not answered:
+                await asyncio.sleep(0.1)
+                peak = max(peak, served.rss_mb())
+            await asyncio.sleep(2.0)  # the big messages are answered (TOO_LARGE)
+            handled = served.rss_mb()
+            reading.cancel()
+        taken = sum(t < answered[0] for t in sent)
         await asyncio.sleep(3.0)
         after = served.rss_mb()
         return {
             "rss before MB": before,
             "rss peak MB": peak,
             "peak - before MB": peak - before,
+            "once handled MB": handled - before,
             "3 s after it left MB": after - before,
-            "get_stats sent": sent_stats,
-            "8 MiB messages taken": taken,
-            "seconds": time.monotonic() - started,
-            "dropped by the server": "yes" if dropped else "no",
+            "8 MiB messages taken while it waited": taken,
+            "seconds it waited": answered[0] - started,
         }
 
 
@@ -224,7 +234,7 @@ async def flood(src: str | None, alone_s: float, flood_s: float) -> dict[str, An
         start = time.monotonic()
         flood_at = start + 2.0 + alone_s  # 2 s for the labeler's training
         end = flood_at + flood_s
-        counts = {"messages": 0, "connections": 0, "closed": 0}
+        counts = {"messages": 0, "connections": 0}
         flooding = asyncio.ensure_future(_flood_until(served, flood_at, end, counts))
         for t in range(scene.n_frames):
             due = start + t / scene.rate
@@ -258,19 +268,44 @@ def _longest_gap(times: list[float], start: float, end: float) -> float:
 
 
 async def _flood_until(served: Served, start: float, end: float, counts: dict[str, int]) -> None:
+    """The flood, from a process of its own (so it does not slow this one's pacing)."""
     await asyncio.sleep(max(0.0, start - time.monotonic()))
+    child = await asyncio.create_subprocess_exec(
+        sys.executable, __file__, "--flood-child", served.url, str(end - time.monotonic()),
+        stdout=asyncio.subprocess.PIPE,
+    )  # fmt: skip
+    out, _ = await child.communicate()
+    counts.update(json.loads(out.decode().strip().splitlines()[-1]))
+
+
+async def flood_child(url: str, seconds: float) -> dict[str, int]:
+    """Send malformed messages as fast as possible for ``seconds``, reading (and dropping) the
+    replies, connecting again whenever the server closes the connection."""
+    end = time.monotonic() + seconds
+    counts = {"messages": 0, "connections": 0}
     junk = b"\xc1 not msgpack"
     while time.monotonic() < end:
         try:
-            async with connect(served.url, max_size=None, open_timeout=5) as ws:
+            async with connect(url, max_size=None, open_timeout=5) as ws:
                 counts["connections"] += 1
-                while time.monotonic() < end:
-                    await ws.send(junk)
-                    counts["messages"] += 1
-                    if counts["messages"] % 64 == 0:
-                        await asyncio.sleep(0)  # let this process's own tasks run too
+
+                async def drain(ws: ClientConnection = ws) -> None:
+                    with contextlib.suppress(ConnectionClosed):
+                        async for _ in ws:
+                            pass
+
+                reading = asyncio.ensure_future(drain())
+                try:
+                    while time.monotonic() < end:
+                        await ws.send(junk)
+                        counts["messages"] += 1
+                        if counts["messages"] % 64 == 0:
+                            await asyncio.sleep(0)  # let the reader run
+                finally:
+                    reading.cancel()
         except (ConnectionClosed, InvalidHandshake, OSError, TimeoutError):
-            counts["closed"] += 1
+            await asyncio.sleep(0)
+    return counts
 
 
 # ---------------------------------------------------------------------- slots -----------------
@@ -388,7 +423,8 @@ async def run(args: argparse.Namespace) -> str:
     parts = [f"mocaplabel serve under attack ({where}, {psutil.cpu_count()} cores)"]
     attacks = args.attack.split(",")
     if "buffering" in attacks:
-        parts.append(_table("buffering (a client that never reads):", await buffering(src, 64)))
+        result = await buffering(src, 64)
+        parts.append(_table("buffering (a connection whose handler waits):", result))
     if "flood" in attacks:
         result = await flood(src, args.alone, args.flood)
         parts.append(_table("flood (malformed WebSocket messages, reconnecting):", result))
@@ -408,4 +444,7 @@ def main(argv: Sequence[str] | None = None) -> str:
 
 
 if __name__ == "__main__":
-    print(main(sys.argv[1:]))
+    if sys.argv[1:2] == ["--flood-child"]:
+        print(json.dumps(asyncio.run(flood_child(sys.argv[2], float(sys.argv[3])))))
+    else:
+        print(main(sys.argv[1:]))

@@ -120,8 +120,9 @@ class ServerConfig:
     refilled (its sender waits: nothing is lost). ``ws_refused_rate`` / ``ws_refused_burst``:
     the budget of messages answered with an ``error``; the connection that spends it gets
     ``OVERLOADED`` and is closed (code 1008). ``realtime_cores``: the cores realtime sessions
-    may keep busy together, 0 = every core this process may run on but one, and at least
-    half of one (:func:`~mocaplabel.server.admission.usable_cores`); an ``open`` of a realtime
+    may keep busy together (0..:data:`MAX_REALTIME_CORES`), 0 = every core this process may run
+    on but one, and at least half of them
+    (:func:`~mocaplabel.server.admission.usable_cores`); an ``open`` of a realtime
     session whose estimated need would exceed it is refused ``OVERLOADED``. A session needs its
     rate times its CPU time per frame: measured on its labeling worker (and identification
     process) once it labels; for a new one, that of the sessions of its labeler per subject,
