@@ -10,6 +10,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+#: Tokens short of one that still count as one (the refill's rounding).
+EPSILON = 1e-9
+
 
 @dataclass
 class TokenBucket:
@@ -25,7 +28,9 @@ class TokenBucket:
 
     def __post_init__(self) -> None:
         if not (self.rate > 0 and self.burst >= 1):
-            raise ValueError(f"a token bucket needs rate > 0 and burst >= 1, got {self}")
+            raise ValueError(
+                f"a token bucket needs rate > 0 and burst >= 1, got {self.rate}, {self.burst}"
+            )
         self.tokens = float(self.burst)
 
     def _refill(self, now: float) -> None:
@@ -36,8 +41,8 @@ class TokenBucket:
     def take(self, now: float) -> bool:
         """Spend one token if there is one (True); else count a refusal (False)."""
         self._refill(now)
-        if self.tokens >= 1.0:
-            self.tokens -= 1.0
+        if self.tokens >= 1.0 - EPSILON:
+            self.tokens = max(0.0, self.tokens - 1.0)
             self.spent += 1
             return True
         self.refused += 1
@@ -46,4 +51,5 @@ class TokenBucket:
     def wait(self, now: float) -> float:
         """Seconds until a token is there (0.0: :meth:`take` would succeed now)."""
         self._refill(now)
-        return max(0.0, (1.0 - self.tokens) / self.rate)
+        short = 1.0 - self.tokens
+        return short / self.rate if short > EPSILON else 0.0
