@@ -11,6 +11,7 @@ import logging
 import socket
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -298,4 +299,5 @@ async def test_a_connection_over_its_request_rate_is_read_slower_and_loses_nothi
 )
 def test_limit_settings_are_validated(name: str, value: float) -> None:
     with pytest.raises(ConfigError, match=name):
-        ServerConfig(**{name: value})
+        values: dict[str, Any] = {name: value}
+        ServerConfig(**values)
