@@ -13,8 +13,10 @@ Each attack runs against a fresh server process on free ports:
   real time, labeled frames received over WebSocket) for 5 s alone, then 10 s while a client
   sends malformed messages over WebSocket as fast as it can, connecting again whenever it is
   closed. Reported: labeled frames per second and the longest gap between two labeled frames,
-  alone and under the flood; the server's log lines during the flood; the flood's messages and
-  connections.
+  alone and under the flood; the server's log lines during the flood; the flood's messages
+  (sent, and answered by the server) and connections; the CPU seconds the server process and
+  the flooder spent during the flood (on a machine of few cores the flooder's own CPU slows the
+  labeling too, whatever the server does).
 - **slots**: the three ways of holding slots forever: idle connections up to the limit, then
   a new client; subscribers that never read up to ``max_subscribers`` on a session being fed,
   then a new subscriber; sessions opened and left (``max_sessions`` 4 for both, to spare the
@@ -234,8 +236,9 @@ async def flood(src: str | None, alone_s: float, flood_s: float) -> dict[str, An
         start = time.monotonic()
         flood_at = start + 2.0 + alone_s  # 2 s for the labeler's training
         end = flood_at + flood_s
-        counts = {"messages": 0, "connections": 0}
-        flooding = asyncio.ensure_future(_flood_until(served, flood_at, end, counts))
+        counts: dict[str, Any] = {"messages": 0, "connections": 0}
+        cpu: dict[str, float] = {}
+        flooding = asyncio.ensure_future(_flood_until(served, flood_at, end, counts, cpu))
         for t in range(scene.n_frames):
             due = start + t / scene.rate
             now = time.monotonic()
@@ -249,6 +252,7 @@ async def flood(src: str | None, alone_s: float, flood_s: float) -> dict[str, An
         await asyncio.sleep(0.5)
         receiving.cancel()
         sock.close()
+        stats = (await request(ws, GetStats(), Stats)).values
         alone = [a for a in arrivals if start + 2.0 <= a < flood_at]
         under = [a for a in arrivals if flood_at <= a < end]
         return {
@@ -257,8 +261,11 @@ async def flood(src: str | None, alone_s: float, flood_s: float) -> dict[str, An
             "longest gap alone ms": _longest_gap(alone, start + 2.0, flood_at),
             "longest gap under flood ms": _longest_gap(under, flood_at, end),
             "log lines during flood": served.lines_between(flood_at, end + 0.5),
-            "flood messages": counts["messages"],
+            "flood messages sent": counts["messages"],
+            "flood messages the server answered": int(stats["ws_rejected"]),
             "flood connections": counts["connections"],
+            "server CPU s during flood": cpu["server"],
+            "flooder CPU s": cpu["flooder"],
         }
 
 
@@ -267,22 +274,29 @@ def _longest_gap(times: list[float], start: float, end: float) -> float:
     return 1e3 * max(b - a for a, b in itertools.pairwise(edges))
 
 
-async def _flood_until(served: Served, start: float, end: float, counts: dict[str, int]) -> None:
-    """The flood, from a process of its own (so it does not slow this one's pacing)."""
+async def _flood_until(
+    served: Served, start: float, end: float, counts: dict[str, Any], cpu: dict[str, float]
+) -> None:
+    """The flood, from a process of its own (so it does not slow this one's pacing); the CPU
+    seconds the server and the flooder spent meanwhile."""
     await asyncio.sleep(max(0.0, start - time.monotonic()))
+    server = psutil.Process(served.proc.pid)
+    before = sum(server.cpu_times()[:2])
     child = await asyncio.create_subprocess_exec(
         sys.executable, __file__, "--flood-child", served.url, str(end - time.monotonic()),
         stdout=asyncio.subprocess.PIPE,
     )  # fmt: skip
     out, _ = await child.communicate()
+    cpu["server"] = sum(server.cpu_times()[:2]) - before
     counts.update(json.loads(out.decode().strip().splitlines()[-1]))
+    cpu["flooder"] = counts.pop("cpu_s")
 
 
-async def flood_child(url: str, seconds: float) -> dict[str, int]:
+async def flood_child(url: str, seconds: float) -> dict[str, float]:
     """Send malformed messages as fast as possible for ``seconds``, reading (and dropping) the
     replies, connecting again whenever the server closes the connection."""
     end = time.monotonic() + seconds
-    counts = {"messages": 0, "connections": 0}
+    counts: dict[str, float] = {"messages": 0, "connections": 0}
     junk = b"\xc1 not msgpack"
     while time.monotonic() < end:
         try:
@@ -305,7 +319,7 @@ async def flood_child(url: str, seconds: float) -> dict[str, int]:
                     reading.cancel()
         except (ConnectionClosed, InvalidHandshake, OSError, TimeoutError):
             await asyncio.sleep(0)
-    return counts
+    return {**counts, "cpu_s": time.process_time()}
 
 
 # ---------------------------------------------------------------------- slots -----------------
