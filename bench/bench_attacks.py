@@ -252,7 +252,8 @@ async def flood(src: str | None, alone_s: float, flood_s: float) -> dict[str, An
         await asyncio.sleep(0.5)
         receiving.cancel()
         sock.close()
-        stats = (await request(ws, GetStats(), Stats)).values
+        async with connect(served.url, max_size=None) as other:
+            stats = (await request(other, GetStats(), Stats)).values
         alone = [a for a in arrivals if start + 2.0 <= a < flood_at]
         under = [a for a in arrivals if flood_at <= a < end]
         return {
