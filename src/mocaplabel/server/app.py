@@ -40,6 +40,13 @@ message over ``max_message_bytes`` gets ``TOO_LARGE``; one over twice that is re
 WebSocket layer, which closes the connection with code 1009). Who may connect, and act on a
 session, is decided by :class:`~mocaplabel.server.auth.AccessControl` (the server token, the
 session's owner and token, the ``Origin`` allow-list).
+WebSocket layer, which closes the connection with code 1009). Slots are given back and
+requests budgeted (:mod:`mocaplabel.server.watchdog`, :mod:`mocaplabel.server.admission`):
+idle connections are closed, connections that do not read dropped, abandoned sessions closed;
+connections and sessions are bounded per client, realtime sessions by the cores; each
+connection is read one message ahead at most (what it can make the server hold is bounded by
+``max_message_bytes``), no faster than its request budget, and closed once it has spent its
+budget of refused messages.
 """
 
 from __future__ import annotations
@@ -84,6 +91,7 @@ from mocaplabel.protocol.messages import (
     Subscribed,
     Unsubscribe,
 )
+from mocaplabel.server.admission import Admission, client_of
 from mocaplabel.server.auth import UNAUTHORIZED_CODE, UNAUTHORIZED_REASON, AccessControl
 from mocaplabel.server.children import WorkerError
 from mocaplabel.server.config import ServerConfig
@@ -100,6 +108,14 @@ from mocaplabel.server.session import (
 )
 from mocaplabel.server.standby import Standby
 from mocaplabel.server.udp_socket import kernel_drops, set_receive_buffer
+from mocaplabel.server.watchdog import (
+    CLOSE_GRACE_S,
+    COUNTERS,
+    REFUSED_CODE,
+    ConnectionGuard,
+    Watchdog,
+    close_within,
+)
 
 log = logging.getLogger("mocaplabel.server")
 
@@ -114,6 +130,9 @@ CLOSED_NAMES_KEPT = 64
 #: Seconds shutdown waits for the handlers of the connections it dropped at its deadline (they
 #: return at once: their sockets are gone).
 ABORT_GRACE_S = 1.0
+#: Messages the WebSocket layer reads ahead of the one being handled (its ``max_queue``): a
+#: connection whose request waits is read no further.
+READ_AHEAD = 0
 #: Session counters the server's stats add up over its sessions, closed ones included.
 SUMMED = (
     "frames_in",
@@ -133,11 +152,13 @@ SUMMED = (
 
 
 class _Connection:
-    """One WebSocket client: its socket and its subscriptions (session → subscriber)."""
+    """One WebSocket client: its socket, its subscriptions (session → subscriber) and its
+    account (:class:`~mocaplabel.server.watchdog.ConnectionGuard`: budgets, sends)."""
 
-    def __init__(self, ws: ServerConnection, conn_id: int) -> None:
+    def __init__(self, ws: ServerConnection, conn_id: int, guard: ConnectionGuard) -> None:
         self.ws = ws
         self.id = conn_id
+        self.guard = guard
         self.subscriptions: dict[str, Subscriber] = {}
 
 
@@ -176,6 +197,12 @@ class Server:
         self._udp_log = RateLimitedLog(
             logging.getLogger("mocaplabel.server.udp"), self.config.error_log_interval
         )
+        self._ws_log = RateLimitedLog(
+            logging.getLogger("mocaplabel.server.ws"), self.config.error_log_interval
+        )
+        self._flood_log = RateLimitedLog(
+            logging.getLogger("mocaplabel.server.ws"), self.config.error_log_interval
+        )
         self._udp: asyncio.DatagramTransport | None = None
         self._udp_socket: Any = None
         self._udp_buffer = 0  # bytes, as the kernel reports it
@@ -187,6 +214,7 @@ class Server:
         # Every ingest recording path given out: a recording is at its name only once closed.
         self._recordings: set[Path] = set()
         self._stats_task: asyncio.Task[None] | None = None
+        self._watch_task: asyncio.Task[None] | None = None
         self._started = False
         self._stopping = False
         self._stopped = asyncio.Event()
@@ -201,8 +229,13 @@ class Server:
                 "ws_refused",
                 "sessions_opened",
                 "sessions_failed",
+                *COUNTERS,
             ),
             0,
+        )
+        self._admission = Admission(self.config)
+        self._watchdog = Watchdog(
+            self.config, self._admission, self.counters, owners=self._owners_of
         )
         #: one labeling worker started ahead, for restarts (started with the first session)
         self._standby: Standby | None = (
@@ -264,12 +297,20 @@ class Server:
             cfg.host,
             cfg.ws_port,
             max_size=cfg.max_message_bytes * 2,
-            max_queue=64,
+            max_queue=READ_AHEAD,
             compression=None,
             process_request=self._access.process_request,
+            open_timeout=cfg.handshake_timeout,
+            ping_interval=cfg.ping_interval or None,
+            ping_timeout=cfg.ping_timeout or None,
         )
         if cfg.stats_interval > 0:
             self._stats_task = loop.create_task(self._log_stats_forever())
+        self._watch_task = loop.create_task(
+            self._watchdog.run(
+                lambda: self._connections.values(), lambda: self.sessions, self._close_abandoned
+            )
+        )
         log.info("serving on %s: UDP %d, WebSocket %d", cfg.host, self.udp_port, self.ws_port)
         if not self._access.required:
             log.log(
@@ -303,6 +344,8 @@ class Server:
             self._udp.close()
         if self._stats_task is not None:
             self._stats_task.cancel()
+        if self._watch_task is not None:
+            self._watch_task.cancel()
         for task in list(self._tasks):
             task.cancel()
         starting = list(self._starting.values())
@@ -412,11 +455,15 @@ class Server:
             one = self.sessions[session].stats()
             one["osc_targets"] = len(self.config.osc_targets)
             one.update(self._access.session_stats(self.sessions[session]))
+            need = self._admission.need(self.sessions[session])
+            one["need_cores"], one["cpu_frame_ms"] = need.cores, need.frame_ms
             return one
         values: dict[str, int | float] = dict(self.counters)
         values["datagrams_rejected"] = self.counters["udp_rejected"]  # its name before revision 1
         values["protocol_revision"] = PROTOCOL_REVISION
         values["udp_receive_buffer"] = self._udp_buffer
+        values["realtime_cores"] = self._admission.capacity
+        values["realtime_need"] = sum(self._admission.need(s).cores for s in self.sessions.values())
         values["standby_pid"] = 0 if self._standby is None else self._standby.pid or 0
         drops = self._kernel_drops()
         if drops is not None:
@@ -537,6 +584,25 @@ class Server:
         while len(self._gone) > CLOSED_NAMES_KEPT:
             self._gone.popitem(last=False)
 
+    async def _close_abandoned(self, session: Session, reason: str) -> None:
+        """Close a session nobody uses (the watchdog's verdict ``reason``) as a ``close``
+        does: its accepted frames labeled and published, its subscribers told, its worker
+        stopped."""
+        if self.sessions.get(session.name) is not session or session.state != "open":
+            return
+        session.state = "closing"
+        left = await session.drain(self.config.close_timeout)
+        if self.sessions.get(session.name) is not session:  # it failed meanwhile
+            return
+        if left:
+            reason += f"; {left} frames were not labeled within {self.config.close_timeout:g} s"
+        self.counters["sessions_abandoned"] += 1
+        log.warning("session %s closed: %s", session.name, reason)
+        self._log_session_stats(session)
+        self._notify_closed(session, reason)
+        self._forget(session, f"it was closed ({reason})")
+        await session.close(self.config.shutdown_timeout)
+
     async def _drop_session(self, session: Session, reason: str, timeout: float) -> None:
         self._forget(session, f"it was closed ({reason})")
         await session.close(timeout)
@@ -582,34 +648,43 @@ class Server:
             )
 
     # ------------------------------------------------------------------ WebSocket ---------------
+    def _connection_refusal(self, client: str) -> str | None:
+        """Why a new connection of ``client`` is refused, or None."""
+        if self._stopping:
+            return SHUTDOWN_REASON
+        if len(self._connections) >= self.config.max_connections:
+            return f"too many connections (limit {self.config.max_connections})"
+        mine = sum(1 for c in self._connections.values() if c.guard.client == client)
+        return self._admission.connection_refusal(client, mine)
+
     async def _handle(self, ws: ServerConnection) -> None:
-        refusal = self._access.authenticate(ws)
-        if refusal is not None:  # nothing this connection sends is read
-            with contextlib.suppress(ConnectionClosed):
-                await ws.send(codec.encode(refusal))
-                await ws.close(UNAUTHORIZED_CODE, UNAUTHORIZED_REASON)
+        unauthorized = self._access.authenticate(ws)
+        if unauthorized is not None:  # nothing this connection sends is read
+            with contextlib.suppress(ConnectionClosed, TimeoutError):
+                await asyncio.wait_for(ws.send(codec.encode(unauthorized)), CLOSE_GRACE_S)
+            await close_within(ws, UNAUTHORIZED_CODE, UNAUTHORIZED_REASON, CLOSE_GRACE_S)
             return
-        if self._stopping or len(self._connections) >= self.config.max_connections:
+        client = client_of(ws.remote_address)
+        refusal = self._connection_refusal(client)
+        if refusal is not None:
             self.counters["ws_refused"] += 1
-            with contextlib.suppress(ConnectionClosed):
-                await ws.send(
-                    codec.encode(
-                        Error(
-                            ErrorCode.OVERLOADED,
-                            f"too many connections (limit {self.config.max_connections})"
-                            if not self._stopping
-                            else SHUTDOWN_REASON,
-                        )
-                    )
-                )
-                await ws.close(1013, "overloaded")
+            with contextlib.suppress(ConnectionClosed, TimeoutError):
+                error = codec.encode(Error(ErrorCode.OVERLOADED, refusal))
+                await asyncio.wait_for(ws.send(error), CLOSE_GRACE_S)
+            await close_within(ws, REFUSED_CODE, "overloaded", CLOSE_GRACE_S)
             return
-        conn = _Connection(ws, next(self._conn_ids))
+        guard = ConnectionGuard(ws, client, self.config, self.counters)
+        conn = _Connection(ws, next(self._conn_ids), guard)
         self._connections[conn.id] = conn
         self.counters["ws_connections_total"] += 1
         try:
             async for data in ws:
-                await self._on_ws_message(conn, data, now_us())
+                if not await guard.begin_request():
+                    break
+                try:
+                    await self._on_ws_message(conn, data, now_us())
+                finally:
+                    guard.end_request()
         except ConnectionClosed:
             pass
         finally:
@@ -624,12 +699,16 @@ class Server:
     async def _reply(self, conn: _Connection, msg: Message, as_json: bool) -> None:
         payload: Payload = encode_for(msg, _form(as_json))
         with contextlib.suppress(ConnectionClosed):
-            await conn.ws.send(payload)
+            await conn.guard.send(payload)
 
     async def _send_error(self, conn: _Connection, as_json: bool, error: Error) -> None:
+        """Answer with ``error`` (logged, rate-limited); a connection over its budget of
+        refused messages is then closed."""
         self.counters["ws_rejected"] += 1
-        log.info("connection %d: %s: %s", conn.id, error.code.name, error.message)
+        self._ws_log.info("connection %d: %s: %s", conn.id, error.code.name, error.message)
         await self._reply(conn, error, as_json)
+        if conn.guard.refused_over_budget():
+            await conn.guard.close_for_flooding(as_json, self._flood_log)
 
     async def _refuse(
         self, conn: _Connection, request: Message, as_json: bool, code: ErrorCode, message: str
@@ -687,6 +766,14 @@ class Server:
             )
         return session
 
+    def _owners_of(self, session: Session) -> set[int]:
+        """The connections that own ``session``: its opener, and those that presented its
+        token; a session is abandoned only once all of them are gone."""
+        owners = self._access.owners(session)
+        if session.owner is not None:
+            owners.add(session.owner)
+        return owners
+
     async def _may_act(
         self, conn: _Connection, session: Session, request: Frame | Reset | Close, as_json: bool
     ) -> bool:
@@ -723,7 +810,7 @@ class Server:
             await self._refuse(conn, frame, as_json, ErrorCode.NOT_ALLOWED, str(exc))
 
     async def _ws_open(self, conn: _Connection, msg: Any, as_json: bool, receive_us: int) -> None:
-        error = self._check_open(msg)
+        error = self._check_open(msg, conn.guard.client)
         if error is not None:
             await self._send_error(conn, as_json, error)
             return
@@ -751,6 +838,7 @@ class Server:
         # starts): it runs apart so this connection keeps reading.
         self.sessions[msg.session] = session
         self._access.register(session, conn.id)  # the opener owns it
+        self._admission.opened(session, conn.guard.client)
         self._gone.pop(msg.session, None)
         if cfg.record_dir:
             self._start_recording(session, receive_us)
@@ -758,8 +846,8 @@ class Server:
         self._starting[session] = start  # at once: a close read next must find it
         self._spawn(self._open_session(conn, session, start, as_json))
 
-    def _check_open(self, msg: Open) -> Error | None:
-        """The error reply for an Open that cannot start, or None."""
+    def _check_open(self, msg: Open, client: str) -> Error | None:
+        """The error reply for an Open that cannot start (``client`` sent it), or None."""
         name = msg.session
 
         def refuse(code: ErrorCode, message: str) -> Error:
@@ -781,6 +869,9 @@ class Server:
                 ErrorCode.BAD_OPEN,
                 f"unknown labeler {msg.labeler!r}; choose from: {', '.join(labeler_names())}",
             )
+        refusal = self._admission.open_refusal(msg, client, self.sessions.values())
+        if refusal is not None:
+            return refuse(ErrorCode.OVERLOADED, f"cannot open session {name!r}: {refusal}")
         first = msg.first_points
         if first is None:
             return None
@@ -918,7 +1009,7 @@ class Server:
             f"sub{next(self._sub_ids)}",
             name,
             sub_msg.format,
-            conn.ws.send,
+            conn.guard.send,
             self.config.subscriber_queue,
             events=bool(sub_msg.events),
         )

@@ -175,6 +175,12 @@ class AccessControl:
         access = self._sessions.get(session)
         return None if access is None else access.token
 
+    def owners(self, session: object) -> set[int]:
+        """The connections that own ``session``: its opener and those that presented its token
+        (empty for a session it does not know)."""
+        access = self._sessions.get(session)
+        return set() if access is None else set(access.owners)
+
     def check_request(
         self, session: object, name: str, conn_id: int, token: str | None, what: str
     ) -> str | None:
