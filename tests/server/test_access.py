@@ -46,6 +46,7 @@ from tests.server.conftest import (
     make_config,
     open_msg,
     running,
+    until,
 )
 
 TOKEN = "the-server-token-of-these-tests"
@@ -195,6 +196,25 @@ async def test_ownership_survives_a_reconnect_only_with_the_session_token(scene:
             assert (await second.expect(LabeledFrame)).seq == 2
             await second.send(Close(name, id=2))
             assert (await second.expect(Closed)).id == 2
+
+
+async def test_a_session_claimed_with_its_token_is_not_abandoned(scene: Scene) -> None:
+    """The opener leaves; a connection that presented the session's token owns it, so the
+    session is kept past abandoned_timeout while that connection stays (no subscriber, no
+    frame), and closed as abandoned once it leaves too."""
+    name = "claimed"
+    async with running(secured(abandoned_timeout=0.3)) as server:
+        async with client(server, additional_headers=AUTH) as first:
+            await first.send(open_msg(scene, name))
+            opened: Opened = await first.expect(Opened)
+        async with client(server, additional_headers=AUTH) as second:
+            frame = frame_msg(scene, name, 1)
+            await second.send(Frame(name, 1, frame.points, 1, 1, token=opened.token))
+            await until(lambda: server.sessions[name].frames_in == 1, "the frame is taken")
+            await asyncio.sleep(1.5)  # five abandoned_timeouts with no frame, owner present
+            assert name in server.sessions
+        await until(lambda: name not in server.sessions, "closed once its owners are gone")
+        assert server.stats()["sessions_abandoned"] == 1
 
 
 async def test_udp_frames_need_the_session_token(scene: Scene, tmp_path: Path) -> None:
