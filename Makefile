@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint typecheck pytest bench clean osc-tools
+.PHONY: demo test lint typecheck pytest bench fuzz clean osc-tools
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -20,8 +20,8 @@ demo: $(STAMP)
 test: lint typecheck pytest
 
 lint: $(STAMP)
-	$(BIN)/ruff check src tests bench
-	$(BIN)/ruff format --check src tests bench
+	$(BIN)/ruff check src tests bench fuzz
+	$(BIN)/ruff format --check src tests bench fuzz
 
 typecheck: $(STAMP)
 	$(BIN)/mypy
@@ -44,6 +44,16 @@ osc-tools:
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
+
+# Coverage-guided fuzzing (fuzz/README.md): every target in turn for FUZZ_SECONDS each, from the
+# committed seeds; crashes are written to fuzz/crashes/ (regression inputs the tests replay) and
+# make the target fail. atheris is installed into .venv here only: make test does not need it.
+FUZZ_SECONDS ?= 60
+FUZZ_TARGETS ?= all
+fuzz: $(STAMP)
+	@$(BIN)/python -c 'import atheris' 2>/dev/null || { echo "installing atheris into $(VENV)"; \
+	  $(BIN)/python -m pip install --quiet 'atheris>=2.3'; }
+	$(BIN)/python -m fuzz.run $(FUZZ_TARGETS) --seconds $(FUZZ_SECONDS)
 
 clean:
 	rm -rf $(VENV) build dist .mypy_cache .pytest_cache .ruff_cache

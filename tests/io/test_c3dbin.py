@@ -9,7 +9,8 @@ import ezc3d
 import numpy as np
 import pytest
 
-from mocaplabel.io import _c3dbin
+from mocaplabel.errors import FileFormatError
+from mocaplabel.io import _c3dbin, read_c3d
 
 from ..conftest import SHARED_MOCAP, require_shared
 
@@ -56,3 +57,65 @@ def test_dec_float_conversion() -> None:
     """VAX F-floats (DEC processor) decode to the IEEE value: 1.0 is stored as 0x4080 0x0000."""
     raw = np.array([0x4080, 0x0000, 0xC0C0, 0x0000, 0, 0], dtype="<u2").tobytes()
     np.testing.assert_array_equal(_c3dbin.decode_floats(raw, _c3dbin.DEC), [1.0, -1.5, 0.0])
+
+
+# Found by the fuzzer (fuzz/crashes/recording): damaged parameter sections that ezc3d 1.7 cannot
+# survive are refused by our own walk first, so ezc3d never sees them.
+def _written_c3d(tmp_path: Path) -> bytearray:
+    from mocaplabel.io import Recording, write_c3d
+
+    path = tmp_path / "r.c3d"
+    write_c3d(path, Recording(("A:X", "A:Y"), np.ones((3, 2, 3)), 100.0))
+    return bytearray(path.read_bytes())
+
+
+def _record(raw: bytearray, name: bytes) -> int:
+    """Where the body (after the name and the offset) of the named record starts."""
+    at = raw.find(name, _c3dbin.BLOCK)
+    assert at > 0
+    return at + len(name) + 2
+
+
+def test_text_parameter_without_dimensions_is_refused(tmp_path: Path) -> None:
+    """A text parameter with no dimensions made ezc3d die of a segfault (the whole process)."""
+    raw = _written_c3d(tmp_path)
+    body = _record(raw, b"CONTACT")
+    raw[body + 1 : body + 4] = b"\x00p\x00"  # no dimensions, one character, no description
+    path = tmp_path / "bad.c3d"
+    path.write_bytes(bytes(raw))
+    with pytest.raises(FileFormatError, match="CONTACT is text with no dimensions"):
+        _c3dbin.inspect(path)
+    with pytest.raises(FileFormatError, match=r"bad\.c3d"):
+        read_c3d(path)
+
+
+@pytest.mark.parametrize("record", [b"POINT", b"CONTACT"])
+def test_description_longer_than_127_is_refused(tmp_path: Path, record: bytes) -> None:
+    """ezc3d reads a description's length as a signed byte: 252 made it allocate and fill
+    12 GB for a 1.6 kB file. A group's or a parameter's description is at most 127 long."""
+    raw = _written_c3d(tmp_path)
+    body = _record(raw, record)
+    if record == b"CONTACT":  # text of one dimension: type, 1, length, text, description
+        assert raw[body : body + 2] == b"\xff\x01"
+        body += 3 + raw[body + 2]
+    raw[body] = 200
+    path = tmp_path / "bad.c3d"
+    path.write_bytes(bytes(raw))
+    with pytest.raises(FileFormatError, match="is 200 characters long"):
+        _c3dbin.inspect(path)
+
+
+def test_out_of_range_residual_word_reads_without_warning(tmp_path: Path) -> None:
+    """A float file's fourth word of +inf (damage) casts without a RuntimeWarning (the test
+    suite turns those into errors) and the point stays."""
+    from mocaplabel.io import Recording, write_c3d
+
+    path = tmp_path / "r.c3d"
+    write_c3d(path, Recording(("A", "B"), np.ones((2, 2, 3)), 100.0))
+    layout = _c3dbin.inspect(path)
+    raw = bytearray(path.read_bytes())
+    start = layout.data_offset + 12
+    raw[start : start + 4] = np.array([np.inf], "<f4").tobytes()
+    path.write_bytes(bytes(raw))
+    pos, res = _c3dbin.read_points(path, layout, 2)
+    assert np.isfinite(pos[0, 0]).all() and res[0, 0] >= 0

@@ -319,6 +319,20 @@ def _s8(byte: int) -> int:
     return byte - 256 if byte > 127 else byte
 
 
+#: Longest group or parameter description read: ezc3d 1.7 reads the length byte as signed, and
+#: a longer one makes it allocate and fill gigabytes (12 GB and 30 s for a 1.6 kB file).
+MAX_DESCRIPTION = 127
+
+
+def _check_description(path: Path, what: str, length: int) -> None:
+    if length > MAX_DESCRIPTION:
+        raise _fail(
+            path,
+            f"parameter section: the description of {what} is {length} characters long "
+            f"(at most {MAX_DESCRIPTION} can be read)",
+        )
+
+
 def _walk_parameters(
     path: Path, section: bytes, processor: int, base: int = 0
 ) -> dict[tuple[str, str], RawParameter]:
@@ -351,6 +365,7 @@ def _walk_parameters(
             if body + 1 > end or body + 1 + section[body] > end:
                 raise _fail(path, f"parameter section: group {name} runs past its end")
             record_end = body + 1 + section[body]
+            _check_description(path, f"group {name}", section[body])
             groups[-ident] = name
         elif ident > 0:
             if body + 2 > end:
@@ -364,12 +379,15 @@ def _walk_parameters(
             dims_end = body + 2 + n_dims
             if dims_end > end:
                 raise _fail(path, f"parameter section: parameter {name} runs past its end")
+            if ptype == CHAR and n_dims == 0:  # ezc3d 1.7 dies of a segfault on it
+                raise _fail(path, f"parameter {name} is text with no dimensions (no length)")
             dims = tuple(section[body + 2 : dims_end])
             count = int(np.prod(dims)) if n_dims else 1
             data_end = dims_end + abs(ptype) * count
             if data_end + 1 > end or data_end + 1 + section[data_end] > end:
                 raise _fail(path, f"parameter section: parameter {name} runs past its end")
             record_end = data_end + 1 + section[data_end]
+            _check_description(path, f"parameter {name}", section[data_end])
             param = RawParameter(ptype, dims, section[dims_end:data_end], base + dims_end)
             pending.append((ident, name, param))
         else:
@@ -420,7 +438,8 @@ def read_points(
         word4 = block[:, :, 3]
         invalid = ~(word4 >= 0)  # negative or NaN residual word: no data
         # The fourth float holds an int16: camera mask in the high byte, residual in the low.
-        packed = np.where(invalid, 0, word4).astype(np.int64)
+        # (A damaged file's word can be inf or past int64: clipped, it casts without a warning.)
+        packed = np.where(invalid, 0, np.minimum(word4, 65535)).astype(np.int64)
         residual_byte = packed & 0xFF
     else:
         block16 = np.frombuffer(raw, dtype=_int_dtype(layout.processor))
