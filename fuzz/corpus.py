@@ -160,6 +160,40 @@ def seeds() -> dict[str, dict[str, bytes]]:
     }
 
 
+def _dict_line(data: bytes) -> str:
+    return (
+        '"'
+        + "".join(chr(b) if 32 <= b < 127 and b not in b'"\\' else f"\\x{b:02x}" for b in data)
+        + '"'
+    )
+
+
+def dictionaries() -> dict[str, list[bytes]]:
+    """libFuzzer dictionaries (``-dict=``): the protocol's type and field names as the wire
+    carries them (msgpack strings, JSON strings), so mutations can splice them in."""
+    from mocaplabel.protocol.codec import SPEC_BY_TYPE
+
+    words = {"v", "type", *SPEC_BY_TYPE}
+    words |= {f.name for spec in SPEC_BY_TYPE.values() for f in spec.fields}
+    words |= {"name", "markers", "positions", "flags", "point_index", "confidence"}
+    words |= {"realtime", "lossless", "mm", "cm", "m", "msgpack", "json", "online", "online-v2"}
+    ordered = sorted(words)
+    return {
+        "msgpack": [encode_str(w) for w in ordered],
+        "json": [f'"{w}":'.encode() for w in ordered],
+    }
+
+
+def encode_str(word: str) -> bytes:
+    import msgpack
+
+    packed: bytes = msgpack.packb(word, use_bin_type=True)
+    return packed
+
+
+DICTS = Path(__file__).resolve().parent / "dicts"
+
+
 def write(root: Path = CORPUS) -> int:
     """Write the seed corpus under ``root`` (replacing what was there); returns files written."""
     count = 0
@@ -171,6 +205,9 @@ def write(root: Path = CORPUS) -> int:
         for name, data in files.items():
             (folder / name).write_bytes(data)
             count += 1
+    DICTS.mkdir(exist_ok=True)
+    for name, words in dictionaries().items():
+        (DICTS / f"{name}.dict").write_text("".join(_dict_line(w) + "\n" for w in words))
     return count
 
 

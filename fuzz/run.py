@@ -87,6 +87,8 @@ def fuzz_one(name: str, libfuzzer_args: list[str]) -> None:
     corpus.mkdir(parents=True, exist_ok=True)
     dirs = [str(corpus), str(SEEDS / name)] + ([str(crashes)] if crashes.is_dir() else [])
     argv = [sys.argv[0], f"-max_len={target.max_len}", f"-artifact_prefix={work}/"]
+    if target.dictionary:
+        argv.append(f"-dict={ROOT / 'fuzz' / 'dicts' / target.dictionary}.dict")
     atheris.Setup(argv + libfuzzer_args + dirs, test_one_input)
     atheris.Fuzz()
 

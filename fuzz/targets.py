@@ -74,6 +74,7 @@ class Target:
     allowed: tuple[type[BaseException], ...]
     max_len: int
     doc: str
+    dictionary: str = ""  # fuzz/dicts/NAME.dict: words the mutations splice in
 
 
 def _roundtrip(msg: Message) -> None:
@@ -222,15 +223,25 @@ def fuzz_model(data: bytes) -> None:
 TARGETS: dict[str, Target] = {
     t.name: t
     for t in (
-        Target("msgpack", fuzz_msgpack, (ProtocolError,), 16_384, "a WebSocket binary message"),
-        Target("json", fuzz_json, (ProtocolError,), 16_384, "a WebSocket text message"),
-        Target("datagram", fuzz_datagram, (ProtocolError,), 65_507, "a UDP frame datagram"),
+        Target(
+            "msgpack",
+            fuzz_msgpack,
+            (ProtocolError,),
+            16_384,
+            "a WebSocket binary message",
+            "msgpack",
+        ),
+        Target("json", fuzz_json, (ProtocolError,), 16_384, "a WebSocket text message", "json"),
+        Target(
+            "datagram", fuzz_datagram, (ProtocolError,), 65_507, "a UDP frame datagram", "msgpack"
+        ),
         Target(
             "stream",
             fuzz_stream,
             (),
             16_384,
             "a stream file to replay, recover (and to C3D) or find in record_dir",
+            "msgpack",
         ),
         Target("recording", fuzz_recording, (FileFormatError,), 16_384, "a C3D or TRC file"),
         Target("model", fuzz_model, (ModelError,), 16_384, "a subject model file / open text"),
