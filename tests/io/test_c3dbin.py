@@ -105,9 +105,10 @@ def test_description_longer_than_127_is_refused(tmp_path: Path, record: bytes) -
         _c3dbin.inspect(path)
 
 
-def test_out_of_range_residual_word_reads_without_warning(tmp_path: Path) -> None:
-    """A float file's fourth word of +inf (damage) casts without a RuntimeWarning (the test
-    suite turns those into errors) and the point stays."""
+def test_damaged_floats_read_without_warning(tmp_path: Path) -> None:
+    """A float file's fourth word of +inf and a coordinate that is a signalling NaN (damage)
+    cast without a RuntimeWarning (the test suite turns those into errors): the first point
+    stays, the second is missing."""
     from mocaplabel.io import Recording, write_c3d
 
     path = tmp_path / "r.c3d"
@@ -116,6 +117,8 @@ def test_out_of_range_residual_word_reads_without_warning(tmp_path: Path) -> Non
     raw = bytearray(path.read_bytes())
     start = layout.data_offset + 12
     raw[start : start + 4] = np.array([np.inf], "<f4").tobytes()
+    raw[start + 4 : start + 8] = np.array([0x7FBC3F80], "<u4").tobytes()  # a signalling NaN
     path.write_bytes(bytes(raw))
     pos, res = _c3dbin.read_points(path, layout, 2)
     assert np.isfinite(pos[0, 0]).all() and res[0, 0] >= 0
+    assert np.isnan(pos[0, 1, 0])

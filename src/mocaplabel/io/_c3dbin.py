@@ -434,7 +434,8 @@ def read_points(
     if layout.scale < 0:
         block = decode_floats(raw, layout.processor).reshape(n_frames, words)[:, : 4 * n]
         block = block.reshape(n_frames, n, 4)
-        xyz = block[:, :, :3].astype(np.float64)
+        with np.errstate(invalid="ignore"):  # a signalling NaN in a damaged file stays NaN
+            xyz = block[:, :, :3].astype(np.float64)
         word4 = block[:, :, 3]
         invalid = ~(word4 >= 0)  # negative or NaN residual word: no data
         # The fourth float holds an int16: camera mask in the high byte, residual in the low.
