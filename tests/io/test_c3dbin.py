@@ -89,6 +89,21 @@ def test_text_parameter_without_dimensions_is_refused(tmp_path: Path) -> None:
         read_c3d(path)
 
 
+@pytest.mark.parametrize("key", [("POINT", "USED"), ("POINT", "RATE"), ("ANALOG", "USED")])
+def test_parameter_without_value_is_refused(tmp_path: Path, key: tuple[str, str]) -> None:
+    """POINT:USED (and the other parameters ezc3d reads a value of) with no value, a dimension
+    of 0, made ezc3d die of a segfault."""
+    raw = _written_c3d(tmp_path)
+    param = _c3dbin.inspect(tmp_path / "r.c3d").parameters[key]
+    assert param.dims == ()
+    at, size = param.offset - 2, len(param.data)  # type, no dimensions, the value
+    raw[at + 1 : at + 4] = bytes([1, 0, size - 1])  # one dimension of 0, a description instead
+    path = tmp_path / "bad.c3d"
+    path.write_bytes(bytes(raw))
+    with pytest.raises(FileFormatError, match=f"parameter {key[0]}:{key[1]} has no value"):
+        _c3dbin.inspect(path)
+
+
 @pytest.mark.parametrize("record", [b"POINT", b"CONTACT"])
 def test_description_longer_than_127_is_refused(tmp_path: Path, record: bytes) -> None:
     """ezc3d reads a description's length as a signed byte: 252 made it allocate and fill

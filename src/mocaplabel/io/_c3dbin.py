@@ -234,6 +234,9 @@ def inspect(path: Path) -> Layout:
     rate = float(decode_floats(head[20:24], processor)[0])
 
     parameters = _walk_parameters(path, section, processor, start)
+    for group, name in sorted(NEEDS_VALUE & parameters.keys()):
+        if not parameters[group, name].data:  # ezc3d 1.7 dies of a segfault on it
+            raise _fail(path, f"parameter {group}:{name} has no value")
 
     # POINT:DATA_START and POINT:USED are authoritative when present (the readers follow them).
     used = _first_int(parameters, ("POINT", "USED"), processor)
@@ -318,6 +321,14 @@ def _s8(byte: int) -> int:
     """A byte as a signed 8-bit integer."""
     return byte - 256 if byte > 127 else byte
 
+
+#: Parameters whose first value ezc3d 1.7 reads without checking there is one: present with
+#: no value (a dimension of 0), they make it die of a segfault.
+NEEDS_VALUE = frozenset(
+    {("POINT", "USED"), ("POINT", "SCALE"), ("POINT", "RATE"), ("POINT", "FRAMES"),
+     ("ANALOG", "USED"), ("ANALOG", "GEN_SCALE"), ("ANALOG", "RATE"),
+     ("ROTATION", "USED"), ("ROTATION", "DATA_START"), ("ROTATION", "RATIO")}
+)  # fmt: skip
 
 #: Longest group or parameter description read: ezc3d 1.7 reads the length byte as signed, and
 #: a longer one makes it allocate and fill gigabytes (12 GB and 30 s for a 1.6 kB file).
