@@ -387,7 +387,9 @@ def report(run: Run) -> str:
     out = [
         f"{len(names)} realtime sessions x {run.subjects} synthetic subject(s) (45 markers, 1 "
         f"ghost per frame), 120 Hz over UDP for {minutes} min; a worker SIGKILLed every "
-        f"{run.kill_every:g} min; subscribers joining and leaving; OSC out.",
+        f"{run.kill_every:g} min; subscribers joining and leaving; OSC out. Frames by the minute "
+        "sent, all sessions; p50: the median session's, p99 and max: the worst session's; "
+        "load: 1-minute load average; MB: resident memory.",
         "",
         "| min | load | server MB | worker MB | tree MB | sent | labeled | skipped | lost "
         "| p50 ms | p99 ms | max ms | sender late p99 ms | kills / events / restarts | subs +/- "
