@@ -438,8 +438,9 @@ def report(run: Run) -> str:
         "Totals (here: what the session's lasting subscriber saw; server: its stats at the end):",
         "",
         "| session | sent | labeled | skipped | lost | lost told by `restarted` | server "
-        "frames_in | labeled | skipped | dropped | worker restarts |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "frames_in | labeled | skipped | missing (seq gaps) | dropped (kernel) "
+        "| worker restarts |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, rows, st, told_by in zip(names, per, run.final, run.events, strict=True):
         told = sum(int(e.lost or 0) for e in told_by)
@@ -447,7 +448,8 @@ def report(run: Run) -> str:
             f"| {name} | {sum(r['sent'] for r in rows)} | {sum(r['labeled'] for r in rows)} "
             f"| {sum(r['skipped'] for r in rows)} | {sum(r['lost'] for r in rows)} | {told} "
             f"| {int(st['frames_in'])} | {int(st['frames_labeled'])} "
-            f"| {int(st['frames_skipped'])} | {int(st['frames_dropped'])} "
+            f"| {int(st['frames_skipped'])} | {int(st.get('frames_missing', -1))} "
+            f"| {int(st['frames_dropped'])} "
             f"| {int(st['worker_restarts'])} |"
         )
     churn = run.churn
