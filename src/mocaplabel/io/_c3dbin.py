@@ -331,7 +331,7 @@ NEEDS_VALUE = frozenset(
 )  # fmt: skip
 
 #: Longest group or parameter description read: ezc3d 1.7 reads the length byte as signed, and
-#: a longer one makes it allocate and fill gigabytes (12 GB and 30 s for a 1.6 kB file).
+#: a longer one makes it allocate and fill gigabytes.
 MAX_DESCRIPTION = 127
 
 
