@@ -23,9 +23,12 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import re
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 import traceback
 import warnings
@@ -111,9 +114,17 @@ def run_target(
     flags = [f"-max_total_time={seconds}", f"-timeout={timeout}", f"-rss_limit_mb={rss_mb}",
              "-print_final_stats=1"]  # fmt: skip
     cmd = [sys.executable, "-m", "fuzz.run", name, "--child", "--", *flags, *extra]
+    shm = Path("/dev/shm")
+    scratch = tempfile.mkdtemp(prefix="mocaplabel-fuzz-", dir=shm if shm.is_dir() else None)
+    env = {**os.environ, "MOCAPLABEL_FUZZ_SCRATCH": scratch}
     t0 = time.monotonic()
-    with open(log, "w") as out:
-        proc = subprocess.run(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, check=False)
+    try:
+        with open(log, "w") as out:
+            proc = subprocess.run(
+                cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, check=False
+            )
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
     wall = time.monotonic() - t0
     text = log.read_text(errors="replace")
     for block in re.findall(r"=== NEW CRASH.*?(?=\n#|\n===|\Z)", text, re.S):

@@ -29,9 +29,11 @@ itself, as it is.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import logging
+import os
 import shutil
 import struct
 import tempfile
@@ -53,6 +55,9 @@ from mocaplabel.protocol.messages import Message, messages_equal
 #: Flag bits of the ``stream`` target's first byte.
 STREAM_TAIL = 0x01  # the bytes after the last whole record become a record cut short
 STREAM_RAW = 0x02  # the rest of the input is the file, as it is
+
+#: A folder the file targets' scratch folders go in (set by fuzz.run, which removes it).
+SCRATCH_ENV = "MOCAPLABEL_FUZZ_SCRATCH"
 
 _HEADER = struct.Struct("<8sII").pack(b"MLSTREAM", 1, 1)
 _RECORD = struct.Struct("<Iq")
@@ -143,8 +148,10 @@ class _Scratch:
 
     def __init__(self) -> None:
         shm = Path("/dev/shm")
-        base = shm if shm.is_dir() else None
+        base = os.environ.get(SCRATCH_ENV) or (shm if shm.is_dir() else None)
         self.root = Path(tempfile.mkdtemp(prefix="mocaplabel-fuzz-", dir=base))
+        # (libFuzzer ends the process without atexit: fuzz.run removes SCRATCH_ENV's folder.)
+        atexit.register(shutil.rmtree, self.root, ignore_errors=True)
 
     def fresh(self, name: str) -> Path:
         """An empty folder ``name`` under the root (emptied if it was used before)."""
