@@ -261,3 +261,45 @@ def test_true_labels_and_small_offsets_are_not_trades() -> None:
     pos = ALIKE[[1, 0, 2, 3, 4]]
     measured = np.array([True, False, True, True, True])
     assert not traded(s, pos, measured, P).any()
+
+
+def plate_and_pelvis() -> tuple[Structure, FloatArray]:
+    """A plate of three markers (0, 1, 2) and a pelvis of three (3, 4, 5) 200 mm below: each
+    plate marker's partners are its two plate mates and the three pelvis markers, and every
+    pair of the six is a candidate of each, at its distance (sd 1 mm, 100 frames)."""
+    true = np.array(
+        [
+            [0.0, 0.0, 1000.0],
+            [90.0, 0.0, 1000.0],
+            [40.0, 70.0, 1000.0],
+            [0.0, 0.0, 800.0],
+            [120.0, 20.0, 800.0],
+            [60.0, 90.0, 780.0],
+        ]
+    )
+    s = Structure.empty(6, 5, 100.0)
+    for m in range(6):
+        others = [j for j in range(6) if j != m]
+        s.cand[m, :5] = others
+        s.mean[m, :5] = np.linalg.norm(true[others] - true[m], axis=1)
+        s.var[m, :5] = 1.0
+        s.n[m, :5] = 100.0
+        if m < 3:
+            s.partners[m] = others
+            s.link[m] = np.arange(5)
+    s.built = True
+    return s, true
+
+
+def test_links_a_bent_joint_breaks_do_not_contradict_a_plate() -> None:
+    """The spine bends: the pelvis drops 40 mm. Each plate marker breaks three of its five
+    links, but the pelvis markers break with its plate mates too: a bent joint, not a wrong
+    label. A plate marker on a wrong point breaks with its mates as well and is contradicted."""
+    s, true = plate_and_pelvis()
+    bent = true.copy()
+    bent[3:] += [0.0, 0.0, -40.0]
+    measured = np.ones(6, dtype=bool)
+    assert not contradicted(s, bent, measured, P)[:3].any()
+    wrong = bent.copy()
+    wrong[0] += [0.0, -60.0, 0.0]
+    assert contradicted(s, wrong, measured, P)[0]

@@ -2,7 +2,9 @@
 contradicted labels compete again.
 
 A measured marker whose links to its measured partners (at least two) are mostly off their mean
-distance ``D`` by more than ``link_z`` sds ``A`` and more than ``link_mm``, or whose point is that
+distance ``D`` by more than ``link_z`` sds ``A`` and more than ``link_mm`` (a link a bent joint
+explains does not count: the partner breaks as well with the partners the marker still holds
+to, as a back plate's links to the pelvis all break when the spine bends), or whose point is that
 far from where its body's pose puts it, is contradicted (distances cannot see a mirror image; a
 pose can, once its neighbourhood has been seen in as many frames as its prior counts as). Two
 neighbours each of which fits its other links better on the other's point are traded (a vote
@@ -31,6 +33,10 @@ NEAR_MM = 60.0
 Z2_CAP = 25.0
 #: The marker's own motion counts at most this much: a tie-breaker.
 MOTION_Z2_CAP = 9.0
+#: A broken link is put down to a bent joint when the partner breaks as well with this many of
+#: the partners the marker holds to: a group of three that moved together (with one, a chain
+#: of markers each on its neighbour's point vouches for itself).
+BENT_GROUP = 2
 
 
 def _links(s: Structure) -> tuple[IntArray, FloatArray, FloatArray]:
@@ -56,6 +62,7 @@ def contradicted(
     with np.errstate(invalid="ignore"):
         off = np.abs(d - mean)
         bad = both & (off > p.link_mm) & (off > p.link_z * np.sqrt(var))
+    bad &= ~_bent(s, positions, measured, bad, both & ~bad, p)
     n_links = both.sum(axis=1)
     out: BoolArray = (n_links >= 2) & (2 * bad.sum(axis=1) > n_links)
     if body is not None:
@@ -68,6 +75,44 @@ def contradicted(
         seen = np.where(s.partners >= 0, s.n[rows, np.maximum(s.link, 0)], np.inf).min(axis=1)
         out |= measured & body.ok & far & (seen >= PRIOR_OBSERVATIONS)
     return out
+
+
+def _bent(
+    s: Structure,
+    positions: FloatArray,
+    measured: BoolArray,
+    bad: BoolArray,
+    hold: BoolArray,
+    p: VerifyParams,
+) -> BoolArray:
+    """``(M, K)`` broken links ``bad`` that a bent joint explains: the partner breaks as well
+    with :data:`BENT_GROUP` partners the marker still holds to (their own pairs, among the
+    partner's candidates, off their means by as much). A marker on a wrong point breaks with
+    partners that still hold to each other; a group of markers that moved together (a plate
+    across a bending spine) breaks only across the joint."""
+    n, k = s.partners.shape
+    slot = np.maximum(s.partners, 0)
+    # pair (a, b) of i's partners: b's column among a's candidates (M, Ka, Kb)
+    cand_a = s.cand[slot]  # (M, Ka, C)
+    col = cand_a[:, :, None, :] == slot[:, None, :, None]  # (M, Ka, Kb, C)
+    known = col.any(axis=3)
+    c = np.argmax(col, axis=3)
+    a_idx = slot[:, :, None]
+    pair_mean = s.mean[a_idx, c]
+    pair_var = s.posterior_var()[a_idx, c]
+    b_idx = np.broadcast_to(slot[:, None, :], (n, k, k))
+    pd = np.linalg.norm(positions[a_idx] - positions[b_idx], axis=3)
+    with np.errstate(invalid="ignore"):
+        off = np.abs(pd - pair_mean)
+        broke = (
+            known
+            & (s.n[a_idx, c] >= 1)
+            & measured[a_idx]
+            & measured[b_idx]
+            & (off > p.link_mm)
+            & (off > p.link_z * np.sqrt(pair_var))
+        )
+    return bad & ((broke & hold[:, None, :]).sum(axis=2) >= BENT_GROUP)
 
 
 def traded(s: Structure, positions: FloatArray, measured: BoolArray, p: VerifyParams) -> BoolArray:
