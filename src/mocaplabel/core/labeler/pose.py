@@ -92,7 +92,8 @@ def _middle_eigenvalue(a: float, b: float, c: float, d: float, e: float, f: floa
 @njit(cache=True, error_model="numpy")
 def _fit_all(
     partners: IntArray,
-    link_var: FloatArray,
+    link: IntArray,
+    post: FloatArray,
     ref: FloatArray,
     ref_ok: BoolArray,
     positions: FloatArray,
@@ -100,6 +101,7 @@ def _fit_all(
     pose_r: FloatArray,
     pose_age: FloatArray,
     max_age_s: float,
+    todo: BoolArray,
     est: FloatArray,
     ok: BoolArray,
     rms: FloatArray,
@@ -109,7 +111,10 @@ def _fit_all(
     full: BoolArray,
     lever: FloatArray,
 ) -> None:
-    """:func:`fit_poses`, marker by marker (the outputs are filled in place)."""
+    """:func:`fit_poses`, marker by marker, for the markers ``todo`` (their rows of the
+    outputs are filled in place, as :meth:`Poses.none`'s where no pose is had). ``post``: the
+    posterior variances of the candidate pairs (:meth:`Structure.posterior_var`), ``link`` each
+    partner's slot in them; unknown reference rows and positions count as 0."""
     n_markers, k = partners.shape
     src = np.zeros((1, k, 3))
     dst = np.zeros((1, k, 3))
@@ -118,6 +123,21 @@ def _fit_all(
     t1 = np.empty((1, 3))
     miss = np.zeros(k)
     for m in range(n_markers):
+        if not todo[m]:
+            continue
+        for j in range(k + 1):  # as Poses.none, until fitted
+            for a in range(3):
+                est[m, j, a] = np.nan
+        ok[m] = False
+        rms[m] = np.nan
+        full[m] = False
+        lever[m] = 0.0
+        for j in range(k):
+            used[m, j] = False
+        for a in range(3):
+            t_out[m, a] = 0.0
+            for b in range(3):
+                r_out[m, a, b] = 1.0 if a == b else 0.0
         if not ref_ok[m, 0]:
             continue
         n = 0
@@ -125,10 +145,15 @@ def _fit_all(
             p = partners[m, j]
             use = p >= 0 and measured[p] and ref_ok[m, j + 1]
             used[m, j] = use
-            w[0, j] = 1.0 / max(link_var[m, j], 1.0) if use else 0.0
+            # the partner's link variance (Structure.link_var): inf where it has none
+            var = post[m, max(link[m, j], 0)]
+            if not (p >= 0 and link[m, j] >= 0 and np.isfinite(var)):
+                var = np.inf
+            w[0, j] = 1.0 / max(var, 1.0) if use else 0.0
             for a in range(3):
                 src[0, j, a] = ref[m, j + 1, a] if use else 0.0
-                dst[0, j, a] = positions[p, a] if use else 0.0
+                x = positions[max(p, 0), a]
+                dst[0, j, a] = (x if np.isfinite(x) else 0.0) if use else 0.0
             n += use
         if n == 0:
             continue
@@ -234,6 +259,91 @@ def _fit_all(
                 r_out[m, a, b] = r1[0, a, b]
 
 
+@dataclass
+class _Fitted:
+    """One call of :func:`fit_poses`, kept on its structure: what went in and what came out."""
+
+    post: FloatArray
+    partners: IntArray
+    link: IntArray
+    ref: FloatArray
+    ref_ok: BoolArray
+    pose_r: FloatArray
+    pose_age: FloatArray
+    max_age_s: float
+    positions: FloatArray
+    measured: BoolArray
+    poses: Poses
+
+
+@njit(cache=True)
+def _same_neighbourhoods(
+    partners: IntArray,
+    link: IntArray,
+    ref: FloatArray,
+    ref_ok: BoolArray,
+    pose_r: FloatArray,
+    pose_age: FloatArray,
+    old_partners: IntArray,
+    old_link: IntArray,
+    old_ref: FloatArray,
+    old_ref_ok: BoolArray,
+    old_pose_r: FloatArray,
+    old_pose_age: FloatArray,
+) -> bool:
+    """Whether every neighbourhood is as it was (NaN in ``ref`` only where unknown)."""
+    if partners.shape != old_partners.shape or ref.shape != old_ref.shape:
+        return False
+    n_markers, k = partners.shape
+    for m in range(n_markers):
+        if pose_age[m] != old_pose_age[m] and not (
+            np.isnan(pose_age[m]) and np.isnan(old_pose_age[m])
+        ):
+            return False
+        for j in range(k):
+            if partners[m, j] != old_partners[m, j] or link[m, j] != old_link[m, j]:
+                return False
+        for j in range(k + 1):
+            if ref_ok[m, j] != old_ref_ok[m, j]:
+                return False
+            if ref_ok[m, j]:
+                for a in range(3):
+                    if ref[m, j, a] != old_ref[m, j, a]:
+                        return False
+        for a in range(3):
+            for b in range(3):
+                if pose_r[m, a, b] != old_pose_r[m, a, b]:
+                    return False
+    return True
+
+
+@njit(cache=True)
+def _moved(
+    partners: IntArray,
+    positions: FloatArray,
+    measured: BoolArray,
+    old_positions: FloatArray,
+    old_measured: BoolArray,
+) -> BoolArray:
+    """``(M,)`` the markers one of whose partners was measured, or left unmeasured, or moved
+    since the positions of the last fit: only their fits can differ."""
+    n_markers, k = partners.shape
+    changed = np.zeros(positions.shape[0], dtype=np.bool_)
+    for p in range(positions.shape[0]):
+        if measured[p] != old_measured[p]:
+            changed[p] = True
+        elif measured[p]:
+            for a in range(3):
+                if positions[p, a] != old_positions[p, a]:
+                    changed[p] = True
+    out = np.zeros(n_markers, dtype=np.bool_)
+    for m in range(n_markers):
+        for j in range(k):
+            if partners[m, j] >= 0 and changed[partners[m, j]]:
+                out[m] = True
+    return out
+
+
 def fit_poses(
     structure: Structure, positions: FloatArray, measured: BoolArray, max_age_s: float
 ) -> Poses:
@@ -243,23 +353,63 @@ def fit_poses(
     fitted, each partner weighted by its steadiness ``1 / A²``, and trimmed once; with one or
     two, only its translation, the rotation kept from the last full fit if that is less than
     ``max_age_s`` old (a hand with two of its markers hidden still predicts the third).
-    Compiled (numba): one pass over the markers.
+    Compiled (numba): one pass over the markers. A second call on an unchanged structure (the
+    frame's poses fitted again once its labels are final) fits again only the markers one of
+    whose partners' points changed: a fit depends on nothing else, so the others are copied.
     """
     s = structure
     n_markers, k1 = s.ref_ok.shape
-    out = Poses.none(n_markers, k1 - 1)
-    out.est[:] = np.nan
-    pos = np.ascontiguousarray(np.where(np.isfinite(positions), positions, 0.0))
+    post = s.posterior_var()
+    pos = np.ascontiguousarray(positions, dtype=np.float64)
+    seen = np.ascontiguousarray(measured)
+    last = s._fits
+    if (
+        isinstance(last, _Fitted)
+        and last.post is post
+        and last.max_age_s == max_age_s
+        and last.positions.shape == pos.shape
+        and _same_neighbourhoods(
+            s.partners,
+            s.link,
+            s.ref,
+            s.ref_ok,
+            s.pose_r,
+            s.pose_age,
+            last.partners,
+            last.link,
+            last.ref,
+            last.ref_ok,
+            last.pose_r,
+            last.pose_age,
+        )
+    ):
+        todo = _moved(s.partners, pos, seen, last.positions, last.measured)
+        out = _copy(last.poses)
+    else:
+        todo = np.ones(n_markers, dtype=bool)
+        k = k1 - 1
+        out = Poses(
+            np.empty((n_markers, k1, 3)),
+            np.empty(n_markers, dtype=bool),
+            np.empty(n_markers),
+            np.empty((n_markers, k), dtype=bool),
+            np.empty((n_markers, 3, 3)),
+            np.empty((n_markers, 3)),
+            np.empty(n_markers, dtype=bool),
+            np.empty(n_markers),
+        )
     _fit_all(
-        np.ascontiguousarray(s.partners),
-        np.ascontiguousarray(s.link_var()),
-        np.ascontiguousarray(np.where(s.ref_ok[:, :, None], s.ref, 0.0)),
-        np.ascontiguousarray(s.ref_ok),
+        s.partners,
+        s.link,
+        post,
+        s.ref,
+        s.ref_ok,
         pos,
-        np.ascontiguousarray(measured),
-        np.ascontiguousarray(s.pose_r),
-        np.ascontiguousarray(s.pose_age),
+        seen,
+        s.pose_r,
+        s.pose_age,
         float(max_age_s),
+        todo,
         out.est,
         out.ok,
         out.rms,
@@ -269,7 +419,34 @@ def fit_poses(
         out.full,
         out.lever,
     )
+    s._fits = _Fitted(
+        post,
+        s.partners.copy(),
+        s.link.copy(),
+        s.ref.copy(),
+        s.ref_ok.copy(),
+        s.pose_r.copy(),
+        s.pose_age.copy(),
+        float(max_age_s),
+        pos.copy(),
+        seen.copy(),
+        _copy(out),
+    )
     return out
+
+
+def _copy(poses: Poses) -> Poses:
+    p = poses
+    return Poses(
+        p.est.copy(),
+        p.ok.copy(),
+        p.rms.copy(),
+        p.used.copy(),
+        p.r.copy(),
+        p.t.copy(),
+        p.full.copy(),
+        p.lever.copy(),
+    )
 
 
 def remember(structure: Structure, poses: Poses, dt: float) -> None:

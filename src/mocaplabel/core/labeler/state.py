@@ -73,6 +73,8 @@ class Structure:
     prior_var: float = 100.0
     built: bool = False
     _posterior: FloatArray | None = field(default=None, repr=False, compare=False)
+    #: the last pose fit's inputs and outputs (:func:`~.pose.fit_poses`), compared by value
+    _fits: object | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def empty(cls, n_markers: int, k: int, prior_var: float) -> Structure:
