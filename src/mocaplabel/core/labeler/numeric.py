@@ -4,7 +4,8 @@ A step compiled from its numpy form must label exactly as before, so its sums mu
 numpy's did: :func:`pairwise_sum` is numpy's summation of a contiguous row (one running sum
 below eight terms, eight interleaved ones from there on), :func:`dot3` its ``einsum`` of three
 products (the first and last added first), :func:`norm3` ``np.linalg.norm`` of a 3-vector and
-:func:`cap` ``np.minimum`` against a constant (a NaN stays NaN). Transcendental functions
+:func:`cap` and :func:`max_nan` ``np.minimum`` and ``np.maximum`` against a constant (a NaN
+stays NaN). Transcendental functions
 (``log``, ``exp``) are not reproduced: numpy's vectorised ones round differently from the
 compiled ones, so the steps take them from numpy.
 """
@@ -61,3 +62,9 @@ def norm3(x0: float, x1: float, x2: float) -> float:
 def cap(x: float, most: float) -> float:
     """``np.minimum(x, most)``: NaN stays NaN."""
     return most if x > most else x
+
+
+@njit(cache=True, inline="always")
+def max_nan(x: float, least: float) -> float:
+    """``np.maximum(x, least)``: NaN stays NaN."""
+    return least if x < least else x

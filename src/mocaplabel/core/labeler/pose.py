@@ -19,6 +19,7 @@ import numpy as np
 from numba import njit
 
 from mocaplabel.core.kernels import _kabsch_rows
+from mocaplabel.core.labeler.numeric import max_nan, pairwise_sum
 from mocaplabel.core.labeler.state import BoolArray, Prediction, Structure
 from mocaplabel.core.types import FloatArray, IntArray
 
@@ -457,6 +458,52 @@ def remember(structure: Structure, poses: Poses, dt: float) -> None:
     s.pose_age[poses.full] = 0.0
 
 
+@njit(cache=True)
+def _body(
+    used: BoolArray,
+    link_var: FloatArray,
+    rms: FloatArray,
+    ok: BoolArray,
+    full: BoolArray,
+    lever: FloatArray,
+    est: FloatArray,
+    pose_age: FloatArray,
+    hidden_s: FloatArray,
+    floor2: float,
+    shape_s: float,
+    wide2: float,
+) -> tuple[FloatArray, FloatArray, BoolArray, FloatArray]:
+    """:func:`body_prediction`, marker by marker: ``mu``, ``var``, ``ok``, ``wide``."""
+    n_markers, k = used.shape
+    mu = np.empty((n_markers, 3))
+    var = np.empty(n_markers)
+    good = np.empty(n_markers, dtype=np.bool_)
+    wide = np.empty(n_markers)
+    terms = np.empty(k)
+    for m in range(n_markers):
+        for j in range(k):
+            terms[j] = 1.0 / max_nan(link_var[m, j], 1e-6) if used[m, j] else 0.0
+        info = pairwise_sum(terms, k)
+        spread = 3.0 / info if info != 0.0 else np.inf
+        v = max_nan(spread, floor2) * (1.0 + hidden_s[m] / shape_s)
+        fit = rms[m] if np.isfinite(rms[m]) else 0.0
+        v = v + fit**2  # a bent body fits badly
+        # a kept rotation has turned since: the marker's lever arm times the angle it may
+        # have made
+        kept = ok[m] and not full[m]
+        age = (pose_age[m] if kept else 0.0) + 1e-3
+        turned = lever[m] * TURN_RAD_S * age if kept else 0.0
+        v = v + turned**2
+        finite = True
+        for a in range(3):
+            mu[m, a] = est[m, 0, a]
+            finite = finite and np.isfinite(est[m, 0, a])
+        good[m] = ok[m] and finite
+        var[m] = v if good[m] else np.inf
+        wide[m] = max_nan(var[m], wide2)
+    return mu, var, good, wide
+
+
 def body_prediction(
     structure: Structure,
     poses: Poses,
@@ -470,17 +517,20 @@ def body_prediction(
     was last refreshed then: the variance doubles every ``shape_s``, as a random walk's), plus
     the square of the partners' own fit residual (a neighbourhood that is not rigid this frame
     predicts badly). ``wide``: the body roughly right but its shape changed (a shoulder marker
-    when the arm rises), sd ``wide_sd_mm``."""
-    info = np.where(poses.used, 1.0 / np.maximum(structure.link_var(), 1e-6), 0.0).sum(axis=1)
-    with np.errstate(divide="ignore"):
-        var = np.maximum(3.0 / info, floor_mm**2) * (1.0 + hidden_s / shape_s)
-    var = var + np.where(np.isfinite(poses.rms), poses.rms, 0.0) ** 2  # a bent body fits badly
-    # a kept rotation has turned since: the marker's lever arm times the angle it may have made
-    kept = poses.ok & ~poses.full
-    age = np.where(kept, structure.pose_age, 0.0) + 1e-3
-    turned = np.where(kept, poses.lever * TURN_RAD_S * age, 0.0)
-    var = var + turned**2
-    mu = poses.est[:, 0].copy()
-    ok = poses.ok & np.all(np.isfinite(mu), axis=1)
-    var = np.where(ok, var, np.inf)
-    return Prediction(mu=mu, var=var, ok=ok, wide=np.maximum(var, wide_sd_mm**2))
+    when the arm rises), sd ``wide_sd_mm``. Compiled (numba)."""
+    n = poses.ok.shape[0]
+    mu, var, ok, wide = _body(
+        np.ascontiguousarray(poses.used),
+        np.ascontiguousarray(structure.link_var()),
+        np.ascontiguousarray(poses.rms, dtype=np.float64),
+        np.ascontiguousarray(poses.ok),
+        np.ascontiguousarray(poses.full),
+        np.ascontiguousarray(poses.lever, dtype=np.float64),
+        np.ascontiguousarray(poses.est, dtype=np.float64),
+        np.ascontiguousarray(structure.pose_age, dtype=np.float64),
+        np.ascontiguousarray(np.broadcast_to(hidden_s, (n,)), dtype=np.float64),
+        float(floor_mm**2),
+        float(shape_s),
+        float(wide_sd_mm**2),
+    )
+    return Prediction(mu=mu, var=var, ok=ok, wide=wide)
