@@ -21,7 +21,9 @@ From the repository root::
     python -m bench.bench_labeler_identity --reference ref.npz # this tree against a saved one
 
 ``python -m bench labeler_identity`` compares the working tree with ``HEAD`` (about 3 min).
-The exit status is 1 when a label differs.
+``--labeler NAME`` records another registered labeler (``online``: the first version, which
+shares the motion model; its model-start scene is left out). The exit status is 1 when a
+label differs.
 """
 
 from __future__ import annotations
@@ -88,20 +90,26 @@ def _scenes() -> list[tuple[str, Any, Any]]:
     return out
 
 
-def record(path: Path) -> None:
-    """Label every fixed scene with :data:`LABELER`; save each frame's output to ``path``."""
+def record(path: Path, name: str = LABELER) -> None:
+    """Label every fixed scene with labeler ``name``; save each frame's output to ``path``."""
+    import logging
+
     import numpy as np
 
     from mocaplabel.core.registry import make_labeler
 
+    logging.disable(logging.WARNING)  # the labelers' notes on their scenes: not what is compared
     arrays: dict[str, Any] = {}
-    keys = []
-    for n, (key, scene, models) in enumerate(_scenes()):
-        labeler: Any = make_labeler(LABELER)
+    keys: list[str] = []
+    for key, scene, models in _scenes():
+        n = len(keys)
+        labeler: Any = make_labeler(name)
         if models is None:
             labeler.start(scene.labels, scene.first_frame(), scene.rate)
-        else:
+        elif hasattr(labeler, "start_models"):
             labeler.start_models(models, scene.rate)
+        else:
+            continue
         index, pos, conf = [], [], []
         for t in range(1, scene.n_frames):
             result = labeler.label(scene.frame(t).copy())
@@ -115,14 +123,14 @@ def record(path: Path) -> None:
     np.savez_compressed(path, keys=np.array(keys), **arrays)
 
 
-def _record_in_child(path: Path, src: Path | None) -> None:
+def _record_in_child(path: Path, src: Path | None, name: str) -> None:
     """:func:`record` in a one-thread child; ``src``: the ``mocaplabel`` sources to use."""
     env = {**os.environ, **THREAD_VARS}
     if src is not None:
         env["PYTHONPATH"] = os.pathsep.join([str(src), env.get("PYTHONPATH", "")]).rstrip(
             os.pathsep
         )
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--record", str(path)]
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--record", str(path), "--labeler", name]
     proc = subprocess.run(cmd, cwd=ROOT, env=env, timeout=CHILD_TIMEOUT_S)
     if proc.returncode != 0:
         raise RuntimeError(f"recording failed (exit {proc.returncode}): {' '.join(cmd)}")
@@ -151,7 +159,7 @@ def _sources_of(rev: str) -> Path:
 
 
 # --- comparing -------------------------------------------------------------------------------
-def compare(ours: Path, theirs: Path) -> tuple[str, bool]:
+def compare(ours: Path, theirs: Path, name: str = LABELER) -> tuple[str, bool]:
     """The table of differences between two recordings; whether every label agrees."""
     import numpy as np
 
@@ -182,7 +190,7 @@ def compare(ours: Path, theirs: Path) -> tuple[str, bool]:
             f"{rows.size:11d} {first:>6s} {dpos:13.3g} {dconf:11.3g}{note}"
         )
     verdict = "every label the same" if same else "LABELS DIFFER"
-    lines += ["", f"{LABELER}: {verdict} (frames counted from 1, the first labeled frame)."]
+    lines += ["", f"{name}: {verdict} (frames counted from 1, the first labeled frame)."]
     return "\n".join(lines), same
 
 
@@ -194,22 +202,23 @@ def run(argv: Sequence[str]) -> tuple[str, bool]:
     how.add_argument("--reference", metavar="FILE", type=Path, help="compare with a saved file")
     how.add_argument("--save", metavar="FILE", type=Path, help="save this tree's output, only")
     how.add_argument("--record", metavar="FILE", type=Path, help=argparse.SUPPRESS)  # the child
+    ap.add_argument("--labeler", default=LABELER, help=f"the labeler to record (default {LABELER})")
     args = ap.parse_args(list(argv))
     if args.record is not None:
-        record(args.record)
+        record(args.record, args.labeler)
         return "", True
     if not DATA.is_dir():
         return f"(skipped: the shared recordings folder {DATA} is absent)", True
     with tempfile.TemporaryDirectory() as tmp:
         ours = Path(tmp) / "ours.npz" if args.save is None else args.save
-        _record_in_child(ours, ROOT / "src")
+        _record_in_child(ours, ROOT / "src", args.labeler)
         if args.save is not None:
-            return f"saved {LABELER}'s output on {len(CASES) + 1} scenes to {args.save}", True
+            return f"saved {args.labeler}'s output on the fixed scenes to {args.save}", True
         theirs = args.reference
         if theirs is None:
             theirs = Path(tmp) / "theirs.npz"
-            _record_in_child(theirs, _sources_of(args.against or "HEAD"))
-        text, same = compare(ours, theirs)
+            _record_in_child(theirs, _sources_of(args.against or "HEAD"), args.labeler)
+        text, same = compare(ours, theirs, args.labeler)
         against = args.reference or (args.against or "HEAD")
         return f"this tree against {against}:\n{text}", same
 

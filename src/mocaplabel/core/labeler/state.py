@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
+from numba import njit
 
 from mocaplabel.core.motion import KalmanBank
 from mocaplabel.core.types import FloatArray, IntArray
@@ -98,10 +99,7 @@ class Structure:
         ``prior_var`` as though :data:`PRIOR_OBSERVATIONS` frames had shown that much: a
         pair seen in a few calm frames is not yet known to be rigid (inf: never seen)."""
         if self._posterior is None:
-            n = self.n
-            var = np.where(np.isfinite(self.var), self.var, 0.0)
-            post = (n * var + PRIOR_OBSERVATIONS * self.prior_var) / (n + PRIOR_OBSERVATIONS)
-            out = np.where((n > 0) & (self.cand >= 0), post, np.inf)
+            out = _posterior(self.n, self.var, self.cand, self.prior_var, PRIOR_OBSERVATIONS)
             out.flags.writeable = False  # shared until the statistics change
             self._posterior = out
         return self._posterior
@@ -114,10 +112,7 @@ class Structure:
     def link_var(self) -> FloatArray:
         """``(M, K)`` the posterior variance ``A²`` of each partner's distance to the marker
         (mm²; inf where there is no partner)."""
-        rows = np.arange(self.partners.shape[0])[:, None]
-        var = self.posterior_var()[rows, np.maximum(self.link, 0)]
-        ok = (self.partners >= 0) & (self.link >= 0) & np.isfinite(var)
-        return np.where(ok, var, np.inf)
+        return _link_var(self.posterior_var(), self.partners, self.link)
 
     @property
     def has_body(self) -> BoolArray:
@@ -144,10 +139,12 @@ class History:
         self.filled = min(self.filled + 1, self.positions.shape[0])
 
     def ordered(self) -> FloatArray:
-        """The stored frames, oldest first."""
+        """The stored frames, oldest first (a copy)."""
         f = self.positions.shape[0]
-        idx = (self.at - self.filled + np.arange(self.filled)) % f
-        return self.positions[idx]
+        first = (self.at - self.filled) % f
+        if first + self.filled <= f:
+            return self.positions[first : first + self.filled].copy()
+        return np.concatenate([self.positions[first:], self.positions[: first + self.filled - f]])
 
 
 @dataclass
@@ -190,5 +187,41 @@ class Frame:
         self.assign = assign
         self.cost = cost
         self.measured = assign >= 0
-        self.positions = np.full((assign.shape[0], 3), np.nan)
-        self.positions[self.measured] = self.points[assign[self.measured]]
+        self.positions = _positions(self.points, assign)
+
+
+@njit(cache=True)
+def _positions(points: FloatArray, assign: IntArray) -> FloatArray:
+    """``(M, 3)`` the point each marker was given (NaN: none)."""
+    out = np.full((assign.shape[0], 3), np.nan)
+    for m in range(assign.shape[0]):
+        if assign[m] >= 0:
+            for a in range(3):
+                out[m, a] = points[assign[m], a]
+    return out
+
+
+@njit(cache=True)
+def _posterior(
+    n: FloatArray, var: FloatArray, cand: IntArray, prior_var: float, prior_n: float
+) -> FloatArray:
+    """:meth:`Structure.posterior_var`, pair by pair."""
+    out = np.empty(n.shape)
+    for m in range(n.shape[0]):
+        for c in range(n.shape[1]):
+            v = var[m, c] if np.isfinite(var[m, c]) else 0.0
+            post = (n[m, c] * v + prior_n * prior_var) / (n[m, c] + prior_n)
+            out[m, c] = post if n[m, c] > 0 and cand[m, c] >= 0 else np.inf
+    return out
+
+
+@njit(cache=True)
+def _link_var(post: FloatArray, partners: IntArray, link: IntArray) -> FloatArray:
+    """:meth:`Structure.link_var`, partner by partner."""
+    out = np.empty(partners.shape)
+    for m in range(partners.shape[0]):
+        for j in range(partners.shape[1]):
+            v = post[m, max(link[m, j], 0)]
+            ok = partners[m, j] >= 0 and link[m, j] >= 0 and np.isfinite(v)
+            out[m, j] = v if ok else np.inf
+    return out
