@@ -70,24 +70,53 @@ def components(
     if body is None or not body.ok.any():
         out.append(Component(motion.mu, motion.var + r, math.log(1 - em), motion.ok))
     else:
-        both = motion.ok & body.ok
-        only_m = motion.ok & ~body.ok
-        only_b = body.ok & ~motion.ok
-        with np.errstate(invalid="ignore", divide="ignore"):
-            # product of N(x̂, S) and N(b, σ²): precision 1/S + 1/σ², mean precision-weighted
-            prec = 1.0 / motion.var + 1.0 / body.var
-            fused = (motion.mu / motion.var[:, None] + body.mu / body.var[:, None]) / prec[:, None]
-            fused_var = 1.0 / prec
-        out.append(Component(fused, fused_var + r, math.log((1 - em) * (1 - eb)), both))
-        out.append(Component(motion.mu, motion.var + r, math.log((1 - em) * eb), both))
-        out.append(Component(body.mu, body.var + r, math.log(em * (1 - eb)), both))
-        out.append(Component(motion.mu, motion.var + r, math.log(1 - em), only_m))
-        out.append(Component(body.mu, body.var + r, math.log(1 - eb), only_b))
+        both, only_m, only_b, fused, fused_var, motion_var, body_var = _fuse(
+            motion.mu, motion.var, motion.ok, body.mu, body.var, body.ok, float(r)
+        )
+        out.append(Component(fused, fused_var, math.log((1 - em) * (1 - eb)), both))
+        out.append(Component(motion.mu, motion_var, math.log((1 - em) * eb), both))
+        out.append(Component(body.mu, body_var, math.log(em * (1 - eb)), both))
+        out.append(Component(motion.mu, motion_var, math.log(1 - em), only_m))
+        out.append(Component(body.mu, body_var, math.log(1 - eb), only_b))
         if body.wide is not None:  # the body roughly right, its shape changed
             out.append(Component(body.mu, body.wide + r, math.log(eb), body.ok))
     if found is not None and found.ok.any():
         out.append(Component(found.mu, found.var + r, math.log(0.5), found.ok))
     return out
+
+
+@njit(cache=True, error_model="numpy")
+def _fuse(
+    motion_mu: FloatArray,
+    motion_var: FloatArray,
+    motion_ok: BoolArray,
+    body_mu: FloatArray,
+    body_var: FloatArray,
+    body_ok: BoolArray,
+    r: float,
+) -> tuple[BoolArray, BoolArray, BoolArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """:func:`components`' markers with both predictions, motion's only and body's only, and
+    the product of ``N(x̂, S)`` and ``N(b, σ²)``: precision ``1/S + 1/σ²``, mean
+    precision-weighted; the variances of the point (``r`` added) of it, of motion and of body."""
+    n = motion_var.shape[0]
+    both = np.empty(n, dtype=np.bool_)
+    only_m = np.empty(n, dtype=np.bool_)
+    only_b = np.empty(n, dtype=np.bool_)
+    fused = np.empty((n, 3))
+    fused_var = np.empty(n)
+    m_var = np.empty(n)
+    b_var = np.empty(n)
+    for m in range(n):
+        both[m] = motion_ok[m] and body_ok[m]
+        only_m[m] = motion_ok[m] and not body_ok[m]
+        only_b[m] = body_ok[m] and not motion_ok[m]
+        prec = 1.0 / motion_var[m] + 1.0 / body_var[m]
+        for a in range(3):
+            fused[m, a] = (motion_mu[m, a] / motion_var[m] + body_mu[m, a] / body_var[m]) / prec
+        fused_var[m] = 1.0 / prec + r
+        m_var[m] = motion_var[m] + r
+        b_var[m] = body_var[m] + r
+    return both, only_m, only_b, fused, fused_var, m_var, b_var
 
 
 def _threshold(p: AssignParams) -> float:
@@ -96,12 +125,11 @@ def _threshold(p: AssignParams) -> float:
     return math.log(p.detect_prob / (1.0 - p.detect_prob)) - math.log(density)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _nearest(
     swept: FloatArray,
     order: IntArray,
     axes: IntArray,
-    start: IntArray,
     centre: FloatArray,
     bound: float,
     out: IntArray,
@@ -111,10 +139,9 @@ def _nearest(
     with ``distance_upper_bound``: squared distances summed axis by axis, strictly below
     ``bound²``), into ``out`` (the number of points where fewer; ``best``: room for their
     squared distances). ``swept`` ``(3, P)``: the points' coordinates sorted along ``axes[0]``
-    (point ``order[s]`` at column ``s``), and ``start`` (:func:`_buckets`) where each stretch of
-    that axis begins: only the slab within ``bound`` of the centre along it is looked at, and a
-    point already that far along ``axes[1]`` is passed over (its squared distance cannot be
-    smaller)."""
+    (point ``order[s]`` at column ``s``): only the slab within ``bound`` of the centre along it
+    is looked at, and a point already that far along ``axes[1]`` is passed over (its squared
+    distance cannot be smaller)."""
     n_points = swept.shape[1]
     k = out.shape[0]
     limit = bound * bound
@@ -125,8 +152,8 @@ def _nearest(
     keys = swept[a0]
     # a slab a little wider than the bound: the squared-distance test alone decides
     reach = bound * (1.0 + 1e-9) + 1e-9
-    lo_key, hi_key = centre[a0] - reach, centre[a0] + reach
-    s = _first_at_least(keys, start, lo_key)
+    s = np.searchsorted(keys, centre[a0] - reach)
+    hi_key = centre[a0] + reach
     c0, c1, c2 = centre[0], centre[1], centre[2]
     while s < n_points and keys[s] <= hi_key:
         if (centre[a1] - swept[a1, s]) ** 2 < limit:
@@ -143,39 +170,6 @@ def _nearest(
                 best[j] = d2
                 out[j] = p
         s += 1
-
-
-@njit(cache=True)
-def _buckets(keys: FloatArray) -> IntArray:
-    """For sorted ``keys`` (at least one), ``start[b]``: the first index whose key is at least
-    ``keys[0] + b w``, for ``len(keys)`` stretches of width ``w`` (then ``len(keys)``)."""
-    n = keys.shape[0]
-    width = (keys[n - 1] - keys[0]) / n
-    start = np.empty(n + 2, dtype=np.intp)
-    s = 0
-    for b in range(n + 2):
-        edge = keys[0] + b * width
-        while s < n and keys[s] < edge:
-            s += 1
-        start[b] = s
-    return start
-
-
-@njit(cache=True)
-def _first_at_least(keys: FloatArray, start: IntArray, value: float) -> int:
-    """The first index of sorted ``keys`` whose key is at least ``value`` (``len(keys)`` if
-    none), as ``np.searchsorted(keys, value)``: from the stretch before ``value``'s, onwards."""
-    n = keys.shape[0]
-    width = (keys[n - 1] - keys[0]) / n
-    s = 0
-    if width > 0.0 and value > keys[0]:
-        b = min((value - keys[0]) / width, float(n)) - 1.0  # one stretch early: rounding
-        s = start[int(b)] if b > 0.0 else 0
-    while s > 0 and keys[s - 1] >= value:  # never needed but where the stretches are tiny
-        s -= 1
-    while s < n and keys[s] < value:
-        s += 1
-    return s
 
 
 @njit(cache=True)
@@ -227,7 +221,6 @@ def _pairs(
     for s in range(n_points):
         for a in range(3):
             swept[a, s] = points[order[s], a]
-    start = _buckets(swept[axes[0]])
     cand = np.full((n_markers, n_groups * k), n_points, dtype=np.intp)
     reach = np.empty(n_markers)
     best = np.empty(k)
@@ -247,7 +240,7 @@ def _pairs(
         for m in range(n_markers):
             if reach[m] > 0:
                 near = cand[m, g * k : (g + 1) * k]
-                _nearest(swept, order, axes, start, mu[first, m], bound, near, best)
+                _nearest(swept, order, axes, mu[first, m], bound, near, best)
     rows = np.empty(n_markers * n_groups * k, dtype=np.intp)
     cols = np.empty_like(rows)
     cost = np.empty(rows.size)

@@ -156,13 +156,15 @@ class Labeler:
         frame = Frame(
             pts, elapsed / self.rate, predict(self.tracks, elapsed / self.rate, self.params.predict)
         )
-        tree = cKDTree(pts) if pts.shape[0] else None
-        self._assign(frame, tree)
+        # no step needs a tree of the points (each finds its neighbours itself): verify's
+        # competition only needs to know that free points near the contradicted may compete
+        near = True if pts.shape[0] else None
+        self._assign(frame, None)
         self._pose(frame)
         self._find(frame)
         if frame.body is not None or frame.found is not None:
-            self._assign(frame, tree)
-        self._verify(frame, tree)
+            self._assign(frame, None)
+        self._verify(frame, near)
         acquired = self._acquire(frame)
         poses = self._recover(frame)
         self._update(frame, poses, acquired, int(elapsed))
@@ -256,7 +258,7 @@ class Labeler:
             found = found if more is None else Finder._merge(found, more)
         frame.found = found if found.ok.any() else None
 
-    def _verify(self, frame: Frame, tree: cKDTree | None) -> None:
+    def _verify(self, frame: Frame, tree: cKDTree | bool | None) -> None:
         if not (self.structure.built and self.params.runs("verify")):
             return
         s, body = self.structure, frame.body

@@ -316,7 +316,7 @@ def compete(
     points: FloatArray,
     assign: IntArray,
     bad: BoolArray,
-    tree: cKDTree | None,
+    tree: cKDTree | bool | None,
     motion_mu: FloatArray,
     motion_var: FloatArray,
     motion_ok: BoolArray,
@@ -326,14 +326,17 @@ def compete(
     bodies' poses (``body``) and their own motion predictions (``motion_mu`` ``(M, 3)``,
     per-axis ``motion_var``). The motion counts at most :data:`MOTION_Z2_CAP`: a motion model
     follows whatever point its marker was given, so it only breaks ties between points the
-    structure finds alike. ``tree``: the frame's points' tree (``None``: only the points
-    held compete). The options and their costs are compiled (numba)."""
+    structure finds alike. ``tree``: the frame's points' tree, or ``True``: the free points
+    within :data:`NEAR_MM` of those held compete too (found here, the tree itself is not
+    needed); ``None`` or ``False``: only the points held. The options and their costs are
+    compiled (numba)."""
     markers = np.flatnonzero(bad)
     if markers.size == 0:
         return assign
     pts = np.ascontiguousarray(points, dtype=np.float64)
     assign = np.ascontiguousarray(assign, dtype=np.intp)
-    cand = _options(pts, assign, markers, NEAR_MM if tree is not None else -1.0)
+    near = tree is not None and tree is not False
+    cand = _options(pts, assign, markers, NEAR_MM if near else -1.0)
     n = assign.shape[0]
     if body is None:
         body = Prediction(np.zeros((n, 3)), np.zeros(n), np.zeros(n, dtype=bool))
