@@ -262,7 +262,8 @@ def _fit_all(
 
 @dataclass
 class _Fitted:
-    """One call of :func:`fit_poses`, kept on its structure: what went in and what came out."""
+    """The last call of :func:`fit_poses`, kept on its structure: the neighbourhoods it fitted
+    (copies), the positions it fitted them to and its fits (never handed out: copies are)."""
 
     post: FloatArray
     partners: IntArray
@@ -384,12 +385,14 @@ def fit_poses(
             last.pose_age,
         )
     ):
+        # the same neighbourhoods: the kept fits, refitted where a partner's point changed
         todo = _moved(s.partners, pos, seen, last.positions, last.measured)
-        out = _copy(last.poses)
+        kept = last.poses
+        last.positions, last.measured = pos.copy(), seen.copy()
     else:
         todo = np.ones(n_markers, dtype=bool)
         k = k1 - 1
-        out = Poses(
+        kept = Poses(
             np.empty((n_markers, k1, 3)),
             np.empty(n_markers, dtype=bool),
             np.empty(n_markers),
@@ -398,6 +401,19 @@ def fit_poses(
             np.empty((n_markers, 3)),
             np.empty(n_markers, dtype=bool),
             np.empty(n_markers),
+        )
+        s._fits = _Fitted(
+            post,
+            s.partners.copy(),
+            s.link.copy(),
+            s.ref.copy(),
+            s.ref_ok.copy(),
+            s.pose_r.copy(),
+            s.pose_age.copy(),
+            float(max_age_s),
+            pos.copy(),
+            seen.copy(),
+            kept,
         )
     _fit_all(
         s.partners,
@@ -411,29 +427,16 @@ def fit_poses(
         s.pose_age,
         float(max_age_s),
         todo,
-        out.est,
-        out.ok,
-        out.rms,
-        out.used,
-        out.r,
-        out.t,
-        out.full,
-        out.lever,
+        kept.est,
+        kept.ok,
+        kept.rms,
+        kept.used,
+        kept.r,
+        kept.t,
+        kept.full,
+        kept.lever,
     )
-    s._fits = _Fitted(
-        post,
-        s.partners.copy(),
-        s.link.copy(),
-        s.ref.copy(),
-        s.ref_ok.copy(),
-        s.pose_r.copy(),
-        s.pose_age.copy(),
-        float(max_age_s),
-        pos.copy(),
-        seen.copy(),
-        _copy(out),
-    )
-    return out
+    return _copy(kept)  # the kept fits stay the structure's own
 
 
 def _copy(poses: Poses) -> Poses:
