@@ -20,7 +20,8 @@ From the repository root::
     python -m bench.bench_labeler_identity --save ref.npz      # this tree's output, kept
     python -m bench.bench_labeler_identity --reference ref.npz # this tree against a saved one
 
-``python -m bench labeler_identity`` compares the working tree with ``HEAD`` (about 3 min).
+``python -m bench labeler_identity`` compares the working tree with ``HEAD`` (about 3 min;
+nothing to do when ``src`` is as committed).
 ``--labeler NAME`` records another registered labeler (``online``: the first version, which
 shares the motion model; its model-start scene is left out). The exit status is 1 when a
 label differs.
@@ -224,7 +225,21 @@ def run(argv: Sequence[str]) -> tuple[str, bool]:
 
 
 def main(argv: Sequence[str] | None = None) -> str:
-    """Compare this tree with ``HEAD`` (or as ``argv`` says); the report."""
+    """Compare this tree with ``HEAD`` (or as ``argv`` says); the report. Without arguments
+    and with ``src`` as committed there is nothing to compare: say so (in seconds)."""
+    if not argv:
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", "src"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        if dirty.returncode == 0 and not dirty.stdout.strip():
+            return (
+                "src/ is as committed: nothing to compare with HEAD "
+                "(python -m bench.bench_labeler_identity --against REV compares with a commit)"
+            )
     return run(argv or [])[0]
 
 
