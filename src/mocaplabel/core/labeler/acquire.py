@@ -135,6 +135,12 @@ class Acquirer:
         self.paths: dict[int, deque[FloatArray]] = {}
         self.paths_of: dict[int, FloatArray] = {}
 
+    @property
+    def window(self) -> int:
+        """How many frames of labeled positions :meth:`acquire` reads (its ``history``, this
+        frame last): the latest ``frames``."""
+        return int(self.p.frames)
+
     def follow(self, points: FloatArray) -> npt.NDArray[np.int32]:
         """Track this frame's unexplained points; their ids."""
         ids = self.tracker.update(points)

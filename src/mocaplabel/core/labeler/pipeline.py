@@ -292,7 +292,9 @@ class Labeler:
         taken = np.zeros(frame.points.shape[0], dtype=bool)
         taken[frame.assign[frame.measured]] = True
         free = np.flatnonzero(~taken)
-        window = np.concatenate([self.history.ordered(), frame.positions[None]], axis=0)
+        # the frames the acquirer reads, this one last (not the whole history: a copy a frame)
+        earlier = self.history.last(self.acquirer.window - 1)
+        window = np.concatenate([earlier, frame.positions[None]], axis=0)
         pairs = self.acquirer.acquire(frame.points, free, window, unplaced)
         if pairs:
             assign = frame.assign.copy()

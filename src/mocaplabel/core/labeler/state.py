@@ -138,6 +138,16 @@ class History:
         self.at = (self.at + 1) % self.positions.shape[0]
         self.filled = min(self.filled + 1, self.positions.shape[0])
 
+    def last(self, n: int) -> FloatArray:
+        """The ``n`` latest stored frames (fewer while fewer are stored), oldest first (a
+        copy)."""
+        f = self.positions.shape[0]
+        n = max(0, min(int(n), self.filled))
+        first = (self.at - n) % f
+        if first + n <= f:
+            return self.positions[first : first + n].copy()
+        return np.concatenate([self.positions[first:], self.positions[: first + n - f]])
+
     def ordered(self) -> FloatArray:
         """The stored frames, oldest first (a copy)."""
         f = self.positions.shape[0]
