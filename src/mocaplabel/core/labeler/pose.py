@@ -90,6 +90,22 @@ def _middle_eigenvalue(a: float, b: float, c: float, d: float, e: float, f: floa
     return 3.0 * q - largest - smallest
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _spread_enough(a: float, b: float, c: float, d: float, e: float, f: float) -> bool:
+    """Whether the middle eigenvalue of the covariance ``[[a, d, e], [d, b, f], [e, f, c]]``
+    is at least :data:`MIN_SPREAD_MM` squared. Most neighbourhoods span far more: for a
+    covariance ``λ2 >= e2 / (3 tr)`` (``e2`` the sum of its principal 2×2 minors, as
+    ``e2 <= 3 λ1 λ2``), and where that bound is twice the threshold the answer is yes without
+    the eigenvalue (its rounding is orders of magnitude below that margin); else it is
+    computed (:func:`_middle_eigenvalue`)."""
+    least = MIN_SPREAD_MM * MIN_SPREAD_MM
+    trace = a + b + c
+    minors = (a * b - d * d) + (a * c - e * e) + (b * c - f * f)
+    if trace > 0.0 and minors >= 2.0 * least * 3.0 * trace:
+        return True
+    return bool(np.sqrt(max(_middle_eigenvalue(a, b, c, d, e, f), 0.0)) >= MIN_SPREAD_MM)
+
+
 @njit(cache=True, error_model="numpy")
 def _fit_all(
     partners: IntArray,
@@ -180,8 +196,7 @@ def _fit_all(
                     sxy += x * y
                     sxz += x * z
                     syz += y * z
-            mid = _middle_eigenvalue(sxx / n, syy / n, szz / n, sxy / n, sxz / n, syz / n)
-            if np.sqrt(max(mid, 0.0)) >= MIN_SPREAD_MM:
+            if _spread_enough(sxx / n, syy / n, szz / n, sxy / n, sxz / n, syz / n):
                 _kabsch_rows(src, dst, w, r1, t1)
                 # one trim: refit without the worst partner where it misses badly and three remain
                 worst, total = -1, 0.0

@@ -137,7 +137,8 @@ def _gains(
     measured: BoolArray,
 ) -> tuple[FloatArray, BoolArray]:
     """``(M, K)`` what each marker gains on its ``j``-th partner's point (:func:`traded`;
-    ``-inf`` where that link is not measured at both ends), and where it is."""
+    ``-inf`` where that link is not measured at both ends, and where the partner does not have
+    the marker among its own partners: no trade is weighed there), and where it is measured."""
     n_markers, k = partners.shape
     gain = np.full((n_markers, k), -np.inf)
     ok = np.zeros((n_markers, k), dtype=np.bool_)
@@ -146,6 +147,7 @@ def _gains(
     var = np.empty(k)
     z_own = np.empty(k)
     z_other = np.empty(k)
+    apart = np.empty((k, k))  # the distances between the marker's partners' points
     for m in range(n_markers):
         for j in range(k):
             p = max(partners[m, j], 0)
@@ -164,19 +166,32 @@ def _gains(
             z_own[j] = cap((own - mean[j]) ** 2 / var[j], Z2_CAP) if ok[m, j] else 0.0
         stay_all = pairwise_sum(z_own, k)
         for j in range(k):
-            if not ok[m, j]:
+            apart[j, j] = 0.0
+            for q in range(j + 1, k):  # symmetric: a pair's squares are the same either way
+                d0 = part[q, 0] - part[j, 0]
+                d1 = part[q, 1] - part[j, 1]
+                d2 = part[q, 2] - part[j, 2]
+                apart[j, q] = apart[q, j] = np.sqrt(dot3(d0, d1, d2, d0, d1, d2))
+        for j in range(k):
+            if not ok[m, j] or not _has(partners, partners[m, j], m):
                 continue
             # i's links that count when it trades with partner j: the measured ones but the
             # one to j (its distance to itself, 0 against its mean, is taken out again)
             for q in range(k):
-                d0 = part[q, 0] - part[j, 0]
-                d1 = part[q, 1] - part[j, 1]
-                d2 = part[q, 2] - part[j, 2]
-                other = np.sqrt(dot3(d0, d1, d2, d0, d1, d2))
-                z_other[q] = cap((other - mean[q]) ** 2 / var[q], Z2_CAP) if ok[m, q] else 0.0
+                z = (apart[j, q] - mean[q]) ** 2 / var[q] if ok[m, q] else 0.0
+                z_other[q] = cap(z, Z2_CAP) if ok[m, q] else 0.0
             move = pairwise_sum(z_other, k) - z_other[j]
             gain[m, j] = (stay_all - z_own[j]) - move
     return gain, ok
+
+
+@njit(cache=True, inline="always")
+def _has(partners: IntArray, p: int, m: int) -> bool:
+    """Whether ``m`` is among ``p``'s partners."""
+    for b in range(partners.shape[1]):  # noqa: SIM110 (compiled: a loop, not a generator)
+        if partners[p, b] == m:
+            return True
+    return False
 
 
 @njit(cache=True)
