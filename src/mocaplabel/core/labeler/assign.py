@@ -137,12 +137,11 @@ def _nearest(
 ) -> None:
     """The ``len(out)`` points nearest to ``centre`` closer than ``bound`` (as ``cKDTree.query``
     with ``distance_upper_bound``: squared distances summed axis by axis, strictly below
-    ``bound²``; equally near ones by index), into ``out`` (the number of points where fewer;
-    ``best``: room for their squared distances). ``swept`` ``(3, P)``: the points' coordinates
-    sorted along ``axes[0]`` (point ``order[s]`` at column ``s``): they are looked at outwards
-    from the centre along that axis, the nearer side first, until the next is farther along it
-    alone than the bound or than the ``k``-th nearest so far; a point already that far along
-    ``axes[1]`` is passed over (its squared distance cannot be smaller)."""
+    ``bound²``), into ``out`` (the number of points where fewer; ``best``: room for their
+    squared distances). ``swept`` ``(3, P)``: the points' coordinates sorted along ``axes[0]``
+    (point ``order[s]`` at column ``s``): only the slab within ``bound`` of the centre along it
+    is looked at, and a point already that far along ``axes[1]`` is passed over (its squared
+    distance cannot be smaller)."""
     n_points = swept.shape[1]
     k = out.shape[0]
     limit = bound * bound
@@ -151,35 +150,26 @@ def _nearest(
         best[j] = np.inf
     a0, a1 = axes[0], axes[1]
     keys = swept[a0]
-    c = centre[a0]
-    right = np.searchsorted(keys, c)
-    left = right - 1
+    # a slab a little wider than the bound: the squared-distance test alone decides
+    reach = bound * (1.0 + 1e-9) + 1e-9
+    s = np.searchsorted(keys, centre[a0] - reach)
+    hi_key = centre[a0] + reach
     c0, c1, c2 = centre[0], centre[1], centre[2]
-    while left >= 0 or right < n_points:
-        # the nearer side along the axis; its square is that term of the squared distance
-        if right >= n_points or (left >= 0 and c - keys[left] <= keys[right] - c):
-            s = left
-            left -= 1
-        else:
-            s = right
-            right += 1
-        along = (c - keys[s]) ** 2
-        if along >= limit or along > best[k - 1]:
-            break  # every point left is at least this far along the axis
-        if (centre[a1] - swept[a1, s]) ** 2 >= limit:
-            continue
-        d2 = (c0 - swept[0, s]) ** 2
-        d2 += (c1 - swept[1, s]) ** 2
-        d2 += (c2 - swept[2, s]) ** 2
-        p = order[s]
-        if d2 < limit and (d2 < best[k - 1] or (d2 == best[k - 1] and p < out[k - 1])):
-            j = k - 1
-            while j > 0 and (best[j - 1] > d2 or (best[j - 1] == d2 and out[j - 1] > p)):
-                best[j] = best[j - 1]
-                out[j] = out[j - 1]
-                j -= 1
-            best[j] = d2
-            out[j] = p
+    while s < n_points and keys[s] <= hi_key:
+        if (centre[a1] - swept[a1, s]) ** 2 < limit:
+            d2 = (c0 - swept[0, s]) ** 2
+            d2 += (c1 - swept[1, s]) ** 2
+            d2 += (c2 - swept[2, s]) ** 2
+            if d2 < limit and d2 < best[k - 1]:
+                p = order[s]
+                j = k - 1
+                while j > 0 and (best[j - 1] > d2 or (best[j - 1] == d2 and out[j - 1] > p)):
+                    best[j] = best[j - 1]
+                    out[j] = out[j - 1]
+                    j -= 1
+                best[j] = d2
+                out[j] = p
+        s += 1
 
 
 @njit(cache=True)
