@@ -314,3 +314,21 @@ def test_the_prediction_dataclass_is_what_kernels_return() -> None:
     body = pose.body_prediction(s, poses, 1.5, np.zeros(3), 1.0, 25.0)
     assert isinstance(body, Prediction)
     assert not body.ok.any() and np.isinf(body.var).all()
+
+
+def test_the_frame_result_is_the_one_from_the_assignment() -> None:
+    """:meth:`Frame.result` builds what :meth:`FrameResult.from_assignment` builds."""
+    from mocaplabel.core.labeler.state import Frame
+
+    rng = np.random.default_rng(9)
+    points = rng.normal(0.0, 100.0, (12, 3))
+    assign = np.array([3, -1, 0, 7, -1, -1, 11, 2], dtype=np.intp)
+    frame = Frame(points, 1 / 120, Prediction.none(8))
+    frame.set_assignment(assign, np.zeros(8))
+    frame.recovered = np.where(rng.random((8, 1)) < 0.5, rng.normal(0.0, 1.0, (8, 3)), np.nan)
+    conf = rng.random(8)
+    got = frame.result(conf)
+    want = FrameResult.from_assignment(points, assign, frame.recovered, conf)
+    for name in ("positions", "flags", "point_index", "confidence", "unlabeled"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+        assert getattr(got, name).dtype == getattr(want, name).dtype

@@ -171,7 +171,7 @@ class Labeler:
         conf = np.where(
             frame.measured, 1.0 / (1.0 + np.exp(np.minimum(frame.cost, 50.0))), frame.recovered_conf
         )
-        return FrameResult.from_assignment(pts, frame.assign, frame.recovered, conf)
+        return frame.result(conf)
 
     # --- extras ------------------------------------------------------------------------------
     def use_identifier(self, identifier: Identifier | None) -> None:

@@ -19,7 +19,15 @@ import numpy.typing as npt
 from numba import njit
 
 from mocaplabel.core.motion import KalmanBank
-from mocaplabel.core.types import FloatArray, IntArray
+from mocaplabel.core.types import (
+    FLAG_HAS_MODEL,
+    FLAG_MEASURED,
+    FLAG_OCCLUDED,
+    FLAG_RECOVERED,
+    FloatArray,
+    FrameResult,
+    IntArray,
+)
 
 BoolArray = npt.NDArray[np.bool_]
 
@@ -198,6 +206,49 @@ class Frame:
         self.cost = cost
         self.measured = assign >= 0
         self.positions = _positions(self.points, assign)
+
+    def result(self, confidence: FloatArray) -> FrameResult:
+        """The frame's :class:`~mocaplabel.core.types.FrameResult`: each marker's point, or its
+        recovered estimate, with ``confidence`` (what :meth:`FrameResult.from_assignment`
+        makes of the assignment and the estimates, compiled)."""
+        positions, flags, unlabeled = _result(
+            self.points, self.assign, np.ascontiguousarray(self.recovered, dtype=np.float64)
+        )
+        return FrameResult(
+            positions=positions,
+            flags=flags,
+            point_index=self.assign.astype(np.intp),
+            confidence=np.asarray(confidence, dtype=np.float64),
+            unlabeled=unlabeled,
+        )
+
+
+@njit(cache=True)
+def _result(
+    points: FloatArray, assign: IntArray, recovered: FloatArray
+) -> tuple[FloatArray, npt.NDArray[np.uint8], IntArray]:
+    """:meth:`Frame.result`'s positions, flags and unlabeled points."""
+    n = assign.shape[0]
+    positions = np.full((n, 3), np.nan)
+    flags = np.empty(n, dtype=np.uint8)
+    taken = np.zeros(points.shape[0], dtype=np.bool_)
+    for m in range(n):
+        if assign[m] >= 0:
+            taken[assign[m]] = True
+            flags[m] = FLAG_HAS_MODEL | FLAG_MEASURED
+            for a in range(3):
+                positions[m, a] = points[assign[m], a]
+        elif (
+            np.isfinite(recovered[m, 0])
+            and np.isfinite(recovered[m, 1])
+            and np.isfinite(recovered[m, 2])
+        ):
+            flags[m] = FLAG_HAS_MODEL | FLAG_RECOVERED
+            for a in range(3):
+                positions[m, a] = recovered[m, a]
+        else:
+            flags[m] = FLAG_HAS_MODEL | FLAG_OCCLUDED
+    return positions, flags, np.flatnonzero(~taken)
 
 
 @njit(cache=True)
