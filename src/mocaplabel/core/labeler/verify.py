@@ -62,8 +62,11 @@ def contradicted(
     with np.errstate(invalid="ignore"):
         off = np.abs(d - mean)
         bad = both & (off > p.link_mm) & (off > p.link_z * np.sqrt(var))
-    bad &= ~_bent(s, positions, measured, bad, both & ~bad, p)
     n_links = both.sum(axis=1)
+    # only a marker the vote would condemn is asked whether a bent joint explains its links
+    vote = np.flatnonzero((n_links >= 2) & (2 * bad.sum(axis=1) > n_links))
+    if vote.size:
+        bad[vote] &= ~_bent(s, vote, positions, measured, bad[vote], (both & ~bad)[vote], p)
     out: BoolArray = (n_links >= 2) & (2 * bad.sum(axis=1) > n_links)
     if body is not None:
         with np.errstate(invalid="ignore"):
@@ -79,19 +82,21 @@ def contradicted(
 
 def _bent(
     s: Structure,
+    rows: IntArray,
     positions: FloatArray,
     measured: BoolArray,
     bad: BoolArray,
     hold: BoolArray,
     p: VerifyParams,
 ) -> BoolArray:
-    """``(M, K)`` broken links ``bad`` that a bent joint explains: the partner breaks as well
-    with :data:`BENT_GROUP` partners the marker still holds to (their own pairs, among the
-    partner's candidates, off their means by as much). A marker on a wrong point breaks with
-    partners that still hold to each other; a group of markers that moved together (a plate
-    across a bending spine) breaks only across the joint."""
-    n, k = s.partners.shape
-    slot = np.maximum(s.partners, 0)
+    """``(R, K)`` broken links ``bad`` of the markers ``rows`` that a bent joint explains:
+    the partner breaks as well with :data:`BENT_GROUP` partners the marker still holds to
+    (their own pairs, among the partner's candidates, off their means by as much). A marker on
+    a wrong point breaks with partners that still hold to each other; a group of markers that
+    moved together (a plate across a bending spine) breaks only across the joint."""
+    k = s.partners.shape[1]
+    n = rows.size
+    slot = np.maximum(s.partners[rows], 0)  # the markers ``rows``' partners
     # pair (a, b) of i's partners: b's column among a's candidates (M, Ka, Kb)
     cand_a = s.cand[slot]  # (M, Ka, C)
     col = cand_a[:, :, None, :] == slot[:, None, :, None]  # (M, Ka, Kb, C)
