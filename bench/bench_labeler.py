@@ -11,8 +11,10 @@ included; ``online-v2 bg`` runs those two in a process of its own, as the realti
 (:class:`mocaplabel.server.identifier.ProcessIdentifier`, on the other core), with the frames
 paced at the capture rate; ``online`` is timed
 after its bootstrap (closest-point tracking of its first frames, then training), as in
-``bench_online``. Reported: median, p99 and max per call, the median over the baseline's, and the
-accuracy over all frames.
+``bench_online``. The compiled kernels of ``online-v2`` are loaded (or compiled) once before any
+labeler is timed (:func:`mocaplabel.core.labeler.warmup.warm_up`, outside the measured frames,
+as a realtime worker would at its start). Reported: median, p99 and max per call, the median
+over the baseline's, and the accuracy over all frames.
 
 From the repository root: ``python -m bench.bench_labeler [--subjects 1 5 10] [--frames 1200]``.
 """
@@ -97,10 +99,12 @@ def _time_run(scene: Any, name: str) -> dict[str, Any]:
 
 def measure(subjects: Sequence[int], n_frames: int) -> dict[str, Any]:
     """Time every labeler on every scene (in this process); plain data for JSON."""
+    from mocaplabel.core.labeler.warmup import warm_up
     from mocaplabel.sim.presets import named_scene
 
     rows = []
     with _one_thread() as how:
+        warm_up()  # numba's first calls (a cache load, or a compile) outside the timed frames
         for n in subjects:
             scene = named_scene("cmu-hdm05", DATA, n_subjects=n, n_frames=n_frames, rate=RATE)
             for name in LABELERS:

@@ -5,7 +5,8 @@ labeled first frame, one thread, a child process): each step method of
 :class:`mocaplabel.core.labeler.pipeline.OnlineLabeler` is wrapped with a timer, and the table
 gives, per step, its calls per frame and the median, mean and p99 of one call, beside the whole
 ``label()`` call. The subject models are fitted inline here (no identification process): the
-update step's p99 holds them.
+update step's p99 holds them. The compiled kernels are loaded before the timed frames
+(:func:`mocaplabel.core.labeler.warmup.warm_up`).
 
 From the repository root: ``python -m bench.bench_labeler_steps [--subjects 10] [--frames 1200]``.
 """
@@ -33,9 +34,11 @@ def measure(subjects: int, n_frames: int) -> dict[str, Any]:
     """Per-step and whole-frame times (ms) of one run."""
     import numpy as np
 
+    from mocaplabel.core.labeler.warmup import warm_up
     from mocaplabel.core.registry import make_labeler
     from mocaplabel.sim.presets import named_scene
 
+    warm_up()  # numba's first calls (a cache load, or a compile) outside the timed frames
     scene = named_scene("cmu-hdm05", DATA, n_subjects=subjects, n_frames=n_frames, rate=RATE)
     labeler: Any = make_labeler("online-v2")
     labeler.start(scene.labels, scene.first_frame(), scene.rate)

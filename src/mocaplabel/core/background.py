@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial import cKDTree
+from numba import njit
 
 from mocaplabel.core.types import FloatArray, IntArray
 from mocaplabel.errors import InputError
@@ -192,40 +192,94 @@ def follow_points(
     its points ``(P, 3)`` and which of them are free ``(P,)``. In each frame a followed point
     takes the nearest free point to where it is expected (its last position, plus its last
     step once it has one), within ``first_gate_mm`` while it has no step yet and ``gate_mm``
-    after; two that want one point: the nearer gets it. One that finds none coasts on.
-    Returns ``(F,)`` the index of its point in the last frame, -1 where it has none there.
+    after; two that want one point: the nearer gets it (the first, at the same distance). One
+    that finds none coasts on. Returns ``(F,)`` the index of its point in the last frame, -1
+    where it has none there. The frames' free points are gathered here and followed by a
+    compiled pass (a few dozen followers, dozens of frames when a slow result comes back).
     """
     n = start.shape[0]
-    pos = np.array(start, dtype=np.float64)
+    if len(frames) == 0:
+        return np.full(n, -1, dtype=np.intp)
+    sizes = np.array([len(pts) for pts, _ in frames], dtype=np.intp)
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
+    points = np.concatenate([np.asarray(pts, dtype=np.float64).reshape(-1, 3) for pts, _ in frames])
+    free = np.concatenate([np.asarray(f, dtype=bool).reshape(-1) for _, f in frames])
+    return _follow(np.array(start, dtype=np.float64), points, free, offsets, first_gate_mm, gate_mm)
+
+
+@njit(cache=True)
+def _follow(
+    pos: FloatArray,
+    points: FloatArray,
+    free: BoolArray,
+    offsets: IntArray,
+    first_gate_mm: float,
+    gate_mm: float,
+) -> IntArray:
+    """:func:`follow_points` over the frames' points laid end to end (frame ``f``'s: rows
+    ``offsets[f]`` to ``offsets[f + 1]``, ``free`` where they may be taken); each follower's
+    point in the last frame (-1)."""
+    n = pos.shape[0]
     vel = np.zeros((n, 3))
-    stepped = np.zeros(n, dtype=bool)
-    alive = np.all(np.isfinite(pos), axis=1)
+    stepped = np.zeros(n, dtype=np.bool_)
+    alive = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        alive[i] = np.isfinite(pos[i, 0]) and np.isfinite(pos[i, 1]) and np.isfinite(pos[i, 2])
     last = np.full(n, -1, dtype=np.intp)
-    for pts, free in frames:
-        last = np.full(n, -1, dtype=np.intp)
-        ok_pts = np.asarray(free, dtype=bool) & np.all(np.isfinite(pts), axis=1)
-        fidx = np.flatnonzero(ok_pts)
-        rows = np.flatnonzero(alive)
-        expect = pos + vel
-        if fidx.size == 0 or rows.size == 0:
-            pos = np.where(alive[:, None], expect, pos)
-            continue
-        # the nearest free point of each (a k-d tree: hundreds of followers over dozens of
-        # frames when a slow result comes back)
-        dn, near = cKDTree(pts[fidx]).query(expect[rows], k=1)
-        ok = dn <= np.where(stepped[rows], gate_mm, first_gate_mm)
-        # one point, one follower: the nearest of those that want it
-        order = np.lexsort((dn, near))
-        order = order[ok[order]]
-        first = np.ones(order.size, dtype=bool)
-        first[1:] = near[order][1:] != near[order][:-1]
-        win = rows[order[first]]
-        got = fidx[near[order[first]]]
-        new = pts[got]
-        vel[win] = new - pos[win]
-        stepped[win] = True
-        coast = np.setdiff1d(rows, win)
-        pos[coast] = expect[coast]
-        pos[win] = new
-        last[win] = got
+    near = np.full(n, -1, dtype=np.intp)
+    dist = np.empty(n)
+    expect = np.empty((n, 3))
+    winner = np.full(points.shape[0], -1, dtype=np.intp)
+    usable = np.empty(points.shape[0], dtype=np.bool_)
+    for j in range(points.shape[0]):
+        usable[j] = (
+            free[j]
+            and np.isfinite(points[j, 0])
+            and np.isfinite(points[j, 1])
+            and np.isfinite(points[j, 2])
+        )
+    for f in range(offsets.shape[0] - 1):
+        lo, hi = offsets[f], offsets[f + 1]
+        for i in range(n):
+            last[i] = -1
+            near[i] = -1
+            for a in range(3):
+                expect[i, a] = pos[i, a] + vel[i, a]
+        # the nearest free point of each (as a k-d tree's: squares added in order), within
+        # its gate; one point, one follower: the nearest of those that want it (the first
+        # follower on a tie)
+        for i in range(n):
+            if not alive[i]:
+                continue
+            best, at = np.inf, -1
+            for j in range(lo, hi):
+                if not usable[j]:
+                    continue
+                d2 = (expect[i, 0] - points[j, 0]) ** 2
+                d2 += (expect[i, 1] - points[j, 1]) ** 2
+                d2 += (expect[i, 2] - points[j, 2]) ** 2
+                if d2 < best:
+                    best, at = d2, j
+            if at < 0:
+                continue
+            dist[i] = np.sqrt(best)
+            if dist[i] <= (gate_mm if stepped[i] else first_gate_mm):
+                near[i] = at
+                w = winner[at]
+                if w < 0 or dist[i] < dist[w]:
+                    winner[at] = i
+        for i in range(n):
+            if not alive[i]:
+                continue
+            at = near[i]
+            if at >= 0 and winner[at] == i:
+                for a in range(3):
+                    new = points[at, a]
+                    vel[i, a] = new - pos[i, a]
+                    pos[i, a] = new
+                stepped[i] = True
+                last[i] = at - lo
+            else:  # coasts on
+                for a in range(3):
+                    pos[i, a] = expect[i, a]
     return last

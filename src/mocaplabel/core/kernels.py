@@ -184,53 +184,62 @@ def _top_eigvec4(
     return q0 * qn, qx * qn, qy * qn, qz * qn
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _kabsch_rows(
     src: FloatArray, dst: FloatArray, weight: FloatArray, r_out: FloatArray, t_out: FloatArray
 ) -> None:
     """Fill ``r_out`` ``(B, 3, 3)`` and ``t_out`` ``(B, 3)`` row by row (see :func:`kabsch`)."""
     n_rows = weight.shape[0]
     n_pts = weight.shape[1]
-    cs = np.empty(3)
-    cd = np.empty(3)
-    h = np.empty((3, 3))
     for b in range(n_rows):
         # weighted centroids, as recovery.kabsch: coordinates of points with w <= 0 taken as 0
+        # (in scalars: no scratch arrays to allocate per call)
         wsum = 0.0
         n_pos = 0
-        for k in range(3):
-            cs[k] = 0.0
-            cd[k] = 0.0
+        cs0 = cs1 = cs2 = 0.0
+        cd0 = cd1 = cd2 = 0.0
         for i in range(n_pts):
             w = weight[b, i]
             wsum += w
             if w > 0.0:
                 n_pos += 1
-                for k in range(3):
-                    cs[k] += w * src[b, i, k]
-                    cd[k] += w * dst[b, i, k]
+                cs0 += w * src[b, i, 0]
+                cs1 += w * src[b, i, 1]
+                cs2 += w * src[b, i, 2]
+                cd0 += w * dst[b, i, 0]
+                cd1 += w * dst[b, i, 1]
+                cd2 += w * dst[b, i, 2]
         wsum = max(wsum, 1e-12)
-        for k in range(3):
-            cs[k] /= wsum
-            cd[k] /= wsum
+        cs0 /= wsum
+        cs1 /= wsum
+        cs2 /= wsum
+        cd0 /= wsum
+        cd1 /= wsum
+        cd2 /= wsum
         # cross-covariance H = Σ w (s - s̄)(d - d̄)ᵀ
-        for j in range(3):
-            for k in range(3):
-                h[j, k] = 0.0
+        sxx = sxy = sxz = syx = syy = syz = szx = szy = szz = 0.0
         if n_pos >= 2:
             for i in range(n_pts):
                 w = weight[b, i]
                 if w == 0.0:
                     continue  # contributes exactly 0 in recovery.kabsch too
                 pos = w > 0.0
-                for j in range(3):
-                    hs = ((src[b, i, j] if pos else 0.0) - cs[j]) * w
-                    for k in range(3):
-                        h[j, k] += hs * ((dst[b, i, k] if pos else 0.0) - cd[k])
+                hs0 = ((src[b, i, 0] if pos else 0.0) - cs0) * w
+                hs1 = ((src[b, i, 1] if pos else 0.0) - cs1) * w
+                hs2 = ((src[b, i, 2] if pos else 0.0) - cs2) * w
+                e0 = (dst[b, i, 0] if pos else 0.0) - cd0
+                e1 = (dst[b, i, 1] if pos else 0.0) - cd1
+                e2 = (dst[b, i, 2] if pos else 0.0) - cd2
+                sxx += hs0 * e0
+                sxy += hs0 * e1
+                sxz += hs0 * e2
+                syx += hs1 * e0
+                syy += hs1 * e1
+                syz += hs1 * e2
+                szx += hs2 * e0
+                szy += hs2 * e1
+                szz += hs2 * e2
         # Horn's symmetric 4×4 N; its top eigenvector is the rotation quaternion (q0, qx, qy, qz)
-        sxx, sxy, sxz = h[0, 0], h[0, 1], h[0, 2]
-        syx, syy, syz = h[1, 0], h[1, 1], h[1, 2]
-        szx, szy, szz = h[2, 0], h[2, 1], h[2, 2]
         q0, qx, qy, qz = _top_eigvec4(
             sxx + syy + szz,
             syz - szy,
@@ -252,10 +261,9 @@ def _kabsch_rows(
         r_out[b, 2, 0] = 2.0 * (qz * qx - q0 * qy)
         r_out[b, 2, 1] = 2.0 * (qz * qy + q0 * qx)
         r_out[b, 2, 2] = q0 * q0 - qx * qx - qy * qy + qz * qz
-        for j in range(3):
-            t_out[b, j] = cd[j] - (
-                r_out[b, j, 0] * cs[0] + r_out[b, j, 1] * cs[1] + r_out[b, j, 2] * cs[2]
-            )
+        t_out[b, 0] = cd0 - (r_out[b, 0, 0] * cs0 + r_out[b, 0, 1] * cs1 + r_out[b, 0, 2] * cs2)
+        t_out[b, 1] = cd1 - (r_out[b, 1, 0] * cs0 + r_out[b, 1, 1] * cs1 + r_out[b, 1, 2] * cs2)
+        t_out[b, 2] = cd2 - (r_out[b, 2, 0] * cs0 + r_out[b, 2, 1] * cs1 + r_out[b, 2, 2] * cs2)
 
 
 def kabsch(src: FloatArray, dst: FloatArray, weight: FloatArray) -> tuple[FloatArray, FloatArray]:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from numba import njit
 
 from mocaplabel.errors import InputError
 
@@ -98,14 +99,12 @@ class KalmanBank:
         return int(self.pos.shape[0])
 
     def predict(self, dt: float) -> None:
-        """Time update ``x⁻ = A x``, ``P⁻ = A P Aᵀ + Q`` (Eq. 3) for every marker."""
-        q = self.q
-        self.pos = self.pos + self.vel * dt
+        """Time update ``x⁻ = A x``, ``P⁻ = A P Aᵀ + Q`` (Eq. 3) for every marker (new arrays;
+        compiled)."""
         # P⁻ = F P Fᵀ + Q with F = [[1, dt], [0, 1]], Q = q [[dt⁴/4, dt³/2], [dt³/2, dt²]]
-        p00 = self.p00 + 2.0 * dt * self.p01 + dt * dt * self.p11 + q * dt**4 / 4.0
-        p01 = self.p01 + dt * self.p11 + q * dt**3 / 2.0
-        p11 = self.p11 + q * dt * dt
-        self.p00, self.p01, self.p11 = p00, p01, p11
+        self.pos, self.p00, self.p01, self.p11 = _predict(
+            self.pos, self.vel, self.p00, self.p01, self.p11, self.q, dt, dt**3, dt**4
+        )
 
     def innovation_var(self) -> FloatArray:
         """Per-axis innovation variance ``S = H P⁻ Hᵀ + R`` (Eq. 4)."""
@@ -130,30 +129,18 @@ class KalmanBank:
         ``r`` overrides the measurement variance (per marker), e.g. for model-recovered positions.
         Markers not yet alive are (re)started at their observation.
         """
-        if not which.any():
-            return
         rv = np.broadcast_to(np.asarray(self.r if r is None else r, dtype=np.float64), (self.n,))
-        idx = np.flatnonzero(which)
-        fresh = idx[~self.alive[idx]]
-        run = idx[self.alive[idx]]
-        if run.size:
-            s = self.p00[run] + rv[run]  # S = H P⁻ Hᵀ + R
-            k0 = self.p00[run] / s  # K = P⁻ Hᵀ S⁻¹ (position and velocity gains)
-            k1 = self.p01[run] / s
-            innov = y[run] - self.pos[run]
-            self.pos[run] += k0[:, None] * innov  # x = x⁻ + K (y - H x⁻)
-            self.vel[run] += k1[:, None] * innov
-            p00, p01, p11 = self.p00[run], self.p01[run], self.p11[run]
-            self.p00[run] = (1.0 - k0) * p00  # P = (I - K H) P⁻
-            self.p01[run] = (1.0 - k0) * p01
-            self.p11[run] = p11 - k1 * p01
-        if fresh.size:
-            self.pos[fresh] = y[fresh]
-            self.vel[fresh] = 0.0
-            self.p00[fresh] = rv[fresh]
-            self.p01[fresh] = 0.0
-            self.p11[fresh] = 1.0e6
-            self.alive[fresh] = True
+        _update(
+            np.ascontiguousarray(which, dtype=np.bool_),
+            np.ascontiguousarray(y, dtype=np.float64),
+            np.ascontiguousarray(rv),
+            self.pos,
+            self.vel,
+            self.p00,
+            self.p01,
+            self.p11,
+            self.alive,
+        )
 
     def swap(self, i: int, j: int) -> None:
         """Exchange the filters of markers ``i`` and ``j`` (their labels were swapped)."""
@@ -164,3 +151,69 @@ class KalmanBank:
     def damp_velocity(self, which: BoolArray, factor: float) -> None:
         """Shrink the velocity of markers unseen this frame so a lost marker does not fly away."""
         self.vel[which] *= factor
+
+
+@njit(cache=True)
+def _predict(
+    pos: FloatArray,
+    vel: FloatArray,
+    p00: FloatArray,
+    p01: FloatArray,
+    p11: FloatArray,
+    q: FloatArray,
+    dt: float,
+    dt3: float,
+    dt4: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """:meth:`KalmanBank.predict`: the predicted positions and covariance blocks (new arrays;
+    ``dt3``, ``dt4``: ``dt`` cubed and to the fourth, as Python raises them)."""
+    n = pos.shape[0]
+    out = np.empty((n, 3))
+    a = np.empty(n)
+    b = np.empty(n)
+    c = np.empty(n)
+    for m in range(n):
+        for k in range(3):
+            out[m, k] = pos[m, k] + vel[m, k] * dt
+        a[m] = p00[m] + 2.0 * dt * p01[m] + dt * dt * p11[m] + q[m] * dt4 / 4.0
+        b[m] = p01[m] + dt * p11[m] + q[m] * dt3 / 2.0
+        c[m] = p11[m] + q[m] * dt * dt
+    return out, a, b, c
+
+
+@njit(cache=True)
+def _update(
+    which: BoolArray,
+    y: FloatArray,
+    rv: FloatArray,
+    pos: FloatArray,
+    vel: FloatArray,
+    p00: FloatArray,
+    p01: FloatArray,
+    p11: FloatArray,
+    alive: BoolArray,
+) -> None:
+    """:meth:`KalmanBank.update`, marker by marker, in place."""
+    for m in range(which.shape[0]):
+        if not which[m]:
+            continue
+        if alive[m]:
+            s = p00[m] + rv[m]  # S = H P⁻ Hᵀ + R
+            k0 = p00[m] / s  # K = P⁻ Hᵀ S⁻¹ (position and velocity gains)
+            k1 = p01[m] / s
+            for k in range(3):
+                innov = y[m, k] - pos[m, k]
+                pos[m, k] += k0 * innov  # x = x⁻ + K (y - H x⁻)
+                vel[m, k] += k1 * innov
+            old = p01[m]
+            p00[m] = (1.0 - k0) * p00[m]  # P = (I - K H) P⁻
+            p01[m] = (1.0 - k0) * old
+            p11[m] = p11[m] - k1 * old
+        else:
+            for k in range(3):
+                pos[m, k] = y[m, k]
+                vel[m, k] = 0.0
+            p00[m] = rv[m]
+            p01[m] = 0.0
+            p11[m] = 1.0e6
+            alive[m] = True

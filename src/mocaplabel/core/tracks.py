@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from numba import njit
 from scipy.optimize import linear_sum_assignment
-from scipy.spatial.distance import cdist
 
 from mocaplabel.errors import InputError
 
@@ -80,39 +80,25 @@ class UnlabeledTracker:
         if not np.all(np.isfinite(pts)):
             raise InputError("unlabeled points must be finite")
         n, k = pts.shape[0], self.ids_.shape[0]
-        ids = np.full(n, -1, dtype=np.int32)
-        point_track = np.full(n, -1, dtype=np.intp)
+        gate = float(self.params.gate_mm)
+        rows = cols = np.zeros(0, dtype=np.intp)
+        dist = np.zeros((k, n))
         if n and k:
-            predicted = self.positions_ + self.velocity_
-            dist: FloatArray = cdist(predicted, pts)  # (K, U) distances, mm
-            gate = self.params.gate_mm
-            cost = np.where(dist <= gate, dist, gate * 1e3)
+            dist, cost = _gated(self.positions_, self.velocity_, pts, gate)
             rows, cols = linear_sum_assignment(cost)
-            ok = dist[rows, cols] <= gate
-            rows, cols = rows[ok], cols[ok]
-            point_track[cols] = rows
-            ids[cols] = self.ids_[rows]
-        matched = point_track >= 0
-        new = ~matched
-        ids[new] = self._fresh(int(np.count_nonzero(new)))
-        # Update matched tracks; carry unmatched ones (coasting on their velocity).
-        track_hit = np.zeros(k, dtype=bool)
-        track_hit[point_track[matched]] = True
-        rows = point_track[matched]
-        velocity = self.velocity_.copy()
-        positions = self.positions_ + self.velocity_
-        velocity[rows] = pts[matched] - self.positions_[rows]
-        positions[rows] = pts[matched]
-        missed = self.missed_ + 1
-        missed[rows] = 0
-        keep = ~track_hit & (missed <= self.params.max_missed)
-        self.positions_ = np.concatenate([positions[rows], positions[keep], pts[new]])
-        self.velocity_ = np.concatenate(
-            [velocity[rows], velocity[keep], np.zeros((int(new.sum()), 3))]
-        )
-        self.ids_ = np.concatenate([self.ids_[rows], self.ids_[keep], ids[new]]).astype(np.int32)
-        self.missed_ = np.concatenate(
-            [missed[rows], missed[keep], np.zeros(int(new.sum()), dtype=np.intp)]
+        ids, self.positions_, self.velocity_, self.ids_, self.missed_, self._next_id = _advance(
+            pts,
+            np.asarray(rows, dtype=np.intp),
+            np.asarray(cols, dtype=np.intp),
+            dist,
+            self.positions_,
+            self.velocity_,
+            self.ids_,
+            self.missed_,
+            gate,
+            int(self.params.max_missed),
+            int(self._next_id),
+            MAX_ID,
         )
         if self.ids_.shape[0] > self.params.max_tracks:
             order = np.argsort(self.missed_, kind="stable")[: self.params.max_tracks]
@@ -121,3 +107,101 @@ class UnlabeledTracker:
             self.ids_ = self.ids_[order]
             self.missed_ = self.missed_[order]
         return ids
+
+
+@njit(cache=True)
+def _gated(
+    positions: FloatArray, velocity: FloatArray, points: FloatArray, gate: float
+) -> tuple[FloatArray, FloatArray]:
+    """``(K, U)`` distances from each track's constant-velocity prediction to each point
+    (``cdist``'s, its squares added in order), and the costs: the distance within ``gate``,
+    ``1000 gate`` beyond."""
+    k, n = positions.shape[0], points.shape[0]
+    dist = np.empty((k, n))
+    cost = np.empty((k, n))
+    for t in range(k):
+        p0 = positions[t, 0] + velocity[t, 0]
+        p1 = positions[t, 1] + velocity[t, 1]
+        p2 = positions[t, 2] + velocity[t, 2]
+        for u in range(n):
+            d = (p0 - points[u, 0]) ** 2
+            d += (p1 - points[u, 1]) ** 2
+            d += (p2 - points[u, 2]) ** 2
+            dist[t, u] = np.sqrt(d)
+            cost[t, u] = dist[t, u] if dist[t, u] <= gate else gate * 1e3
+    return dist, cost
+
+
+@njit(cache=True)
+def _advance(
+    points: FloatArray,
+    rows: npt.NDArray[np.intp],
+    cols: npt.NDArray[np.intp],
+    dist: FloatArray,
+    positions: FloatArray,
+    velocity: FloatArray,
+    ids_: Int32Array,
+    missed_: npt.NDArray[np.intp],
+    gate: float,
+    max_missed: int,
+    next_id: int,
+    max_id: int,
+) -> tuple[Int32Array, FloatArray, FloatArray, Int32Array, npt.NDArray[np.intp], int]:
+    """:meth:`UnlabeledTracker.update` once the tracks are matched to the points (``rows``,
+    ``cols``, kept within ``gate``): the points' ids, then the tracks (matched ones in the
+    points' order, then those coasting, then the new ones) and the next fresh id."""
+    n, k = points.shape[0], positions.shape[0]
+    point_track = np.full(n, -1, dtype=np.intp)
+    for i in range(rows.shape[0]):
+        if dist[rows[i], cols[i]] <= gate:
+            point_track[cols[i]] = rows[i]
+    ids = np.empty(n, dtype=np.int32)
+    hit = np.zeros(k, dtype=np.bool_)
+    n_new = 0
+    for u in range(n):
+        if point_track[u] >= 0:
+            ids[u] = ids_[point_track[u]]
+            hit[point_track[u]] = True
+        else:
+            ids[u] = np.int32((next_id + n_new) % (max_id + 1))  # fresh, in the points' order
+            n_new += 1
+    next_id = (next_id + n_new) % (max_id + 1)
+    n_keep = 0
+    for t in range(k):
+        if not hit[t] and missed_[t] + 1 <= max_missed:
+            n_keep += 1
+    size = (n - n_new) + n_keep + n_new
+    out_pos = np.empty((size, 3))
+    out_vel = np.empty((size, 3))
+    out_ids = np.empty(size, dtype=np.int32)
+    out_missed = np.empty(size, dtype=np.intp)
+    j = 0
+    for u in range(n):  # matched tracks, in the points' order
+        t = point_track[u]
+        if t < 0:
+            continue
+        for a in range(3):
+            out_vel[j, a] = points[u, a] - positions[t, a]
+            out_pos[j, a] = points[u, a]
+        out_ids[j] = ids_[t]
+        out_missed[j] = 0
+        j += 1
+    for t in range(k):  # coasting on their velocity
+        if hit[t] or missed_[t] + 1 > max_missed:
+            continue
+        for a in range(3):
+            out_vel[j, a] = velocity[t, a]
+            out_pos[j, a] = positions[t, a] + velocity[t, a]
+        out_ids[j] = ids_[t]
+        out_missed[j] = missed_[t] + 1
+        j += 1
+    for u in range(n):  # new
+        if point_track[u] >= 0:
+            continue
+        for a in range(3):
+            out_vel[j, a] = 0.0
+            out_pos[j, a] = points[u, a]
+        out_ids[j] = ids[u]
+        out_missed[j] = 0
+        j += 1
+    return ids, out_pos, out_vel, out_ids, out_missed, next_id

@@ -17,8 +17,10 @@ from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
+from numba import njit
 from scipy.optimize import linear_sum_assignment
 
+from mocaplabel.core.labeler.numeric import norm3, pairwise_sum
 from mocaplabel.core.labeler.params import AcquireParams
 from mocaplabel.core.labeler.state import BoolArray
 from mocaplabel.core.tracks import TrackParams, UnlabeledTracker
@@ -54,6 +56,57 @@ def mirror_plane(left: FloatArray, right: FloatArray) -> tuple[FloatArray, Float
     return 0.5 * (left + right).mean(axis=0), normal / size
 
 
+@njit(cache=True)
+def _rigid_to(paths: FloatArray, history: FloatArray, rigid_sd_mm: float) -> BoolArray:
+    """``(n, M)`` whether each path ``(n, F, 3)`` kept its distance to each marker of
+    ``history`` ``(F, M, 3)`` (NaN: not measured in a frame, never rigid) within
+    ``rigid_sd_mm`` (the sd over the frames, as ``np.std`` of the ``(n, F, M)`` distances:
+    its sums over the frames in order, or pairwise when there is one marker)."""
+    n, f = paths.shape[0], paths.shape[1]
+    n_markers = history.shape[1]
+    out = np.zeros((n, n_markers), dtype=np.bool_)
+    d = np.empty(f)
+    dev = np.empty(f)
+    for t in range(n):
+        for m in range(n_markers):
+            for k in range(f):
+                d[k] = norm3(
+                    paths[t, k, 0] - history[k, m, 0],
+                    paths[t, k, 1] - history[k, m, 1],
+                    paths[t, k, 2] - history[k, m, 2],
+                )
+            mean = _frame_sum(d, f, n_markers) / f
+            for k in range(f):
+                dev[k] = (d[k] - mean) * (d[k] - mean)
+            sd = np.sqrt(_frame_sum(dev, f, n_markers) / f)
+            out[t, m] = np.isfinite(sd) and sd <= rigid_sd_mm
+    return out
+
+
+@njit(cache=True, inline="always")
+def _frame_sum(x: FloatArray, f: int, n_markers: int) -> float:
+    """A sum over the frames as numpy's over axis 1 of ``(n, F, M)``: in order, or its
+    pairwise summation when ``M`` is 1 (the frames then lie contiguous)."""
+    if n_markers == 1:
+        return pairwise_sum(x, f)
+    total = 0.0
+    for k in range(f):
+        total += x[k]
+    return total
+
+
+@njit(cache=True)
+def _moves_with(rigid: BoolArray, subject_of: IntArray, n_subjects: int) -> BoolArray:
+    """``(n, S)`` whether each path is rigid to at least three markers of each subject."""
+    n, n_markers = rigid.shape
+    count = np.zeros((n, n_subjects), dtype=np.intp)
+    for t in range(n):
+        for m in range(n_markers):
+            if rigid[t, m]:
+                count[t, subject_of[m]] += 1
+    return count >= 3
+
+
 class Acquirer:
     """Follows the unexplained points and hands out the markers they turn out to be."""
 
@@ -81,6 +134,12 @@ class Acquirer:
         self.tracker = UnlabeledTracker(TrackParams(gate_mm=60.0, max_missed=0))
         self.paths: dict[int, deque[FloatArray]] = {}
         self.paths_of: dict[int, FloatArray] = {}
+
+    @property
+    def window(self) -> int:
+        """How many frames of labeled positions :meth:`acquire` reads (its ``history``, this
+        frame last): the latest ``frames``."""
+        return int(self.p.frames)
 
     def follow(self, points: FloatArray) -> npt.NDArray[np.int32]:
         """Track this frame's unexplained points; their ids."""
@@ -110,16 +169,12 @@ class Acquirer:
         if not ready or not unplaced.any() or history.shape[0] < f:
             return []
         paths = np.stack([np.stack(list(self.paths[int(ids[i])])) for i in ready])  # (n, F, 3)
-        d = np.linalg.norm(paths[:, :, None, :] - history[None, -f:], axis=3)  # (n, F, M)
-        with np.errstate(invalid="ignore"):
-            sd = d.std(axis=1)
-        rigid = np.isfinite(sd) & (sd <= self.p.rigid_sd_mm)
+        window = np.ascontiguousarray(history[-f:], dtype=np.float64)
+        rigid = _rigid_to(paths, window, float(self.p.rigid_sd_mm))  # (n, M)
         # subjects each point moves with (rigid to three of their markers): a point that moves
         # with two (a hand resting on another person) is nobody's yet
         n_subjects = int(self.subject_of.max()) + 1
-        moves_with = np.stack(
-            [(rigid & (self.subject_of == s)).sum(axis=1) >= 3 for s in range(n_subjects)], axis=1
-        )
+        moves_with = _moves_with(rigid, self.subject_of, n_subjects)
         alone = moves_with.sum(axis=1) == 1
         out: list[tuple[int, int]] = []
         taken: set[int] = set()

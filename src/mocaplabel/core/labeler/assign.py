@@ -70,24 +70,53 @@ def components(
     if body is None or not body.ok.any():
         out.append(Component(motion.mu, motion.var + r, math.log(1 - em), motion.ok))
     else:
-        both = motion.ok & body.ok
-        only_m = motion.ok & ~body.ok
-        only_b = body.ok & ~motion.ok
-        with np.errstate(invalid="ignore", divide="ignore"):
-            # product of N(x̂, S) and N(b, σ²): precision 1/S + 1/σ², mean precision-weighted
-            prec = 1.0 / motion.var + 1.0 / body.var
-            fused = (motion.mu / motion.var[:, None] + body.mu / body.var[:, None]) / prec[:, None]
-            fused_var = 1.0 / prec
-        out.append(Component(fused, fused_var + r, math.log((1 - em) * (1 - eb)), both))
-        out.append(Component(motion.mu, motion.var + r, math.log((1 - em) * eb), both))
-        out.append(Component(body.mu, body.var + r, math.log(em * (1 - eb)), both))
-        out.append(Component(motion.mu, motion.var + r, math.log(1 - em), only_m))
-        out.append(Component(body.mu, body.var + r, math.log(1 - eb), only_b))
+        both, only_m, only_b, fused, fused_var, motion_var, body_var = _fuse(
+            motion.mu, motion.var, motion.ok, body.mu, body.var, body.ok, float(r)
+        )
+        out.append(Component(fused, fused_var, math.log((1 - em) * (1 - eb)), both))
+        out.append(Component(motion.mu, motion_var, math.log((1 - em) * eb), both))
+        out.append(Component(body.mu, body_var, math.log(em * (1 - eb)), both))
+        out.append(Component(motion.mu, motion_var, math.log(1 - em), only_m))
+        out.append(Component(body.mu, body_var, math.log(1 - eb), only_b))
         if body.wide is not None:  # the body roughly right, its shape changed
             out.append(Component(body.mu, body.wide + r, math.log(eb), body.ok))
     if found is not None and found.ok.any():
         out.append(Component(found.mu, found.var + r, math.log(0.5), found.ok))
     return out
+
+
+@njit(cache=True, error_model="numpy")
+def _fuse(
+    motion_mu: FloatArray,
+    motion_var: FloatArray,
+    motion_ok: BoolArray,
+    body_mu: FloatArray,
+    body_var: FloatArray,
+    body_ok: BoolArray,
+    r: float,
+) -> tuple[BoolArray, BoolArray, BoolArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """:func:`components`' markers with both predictions, motion's only and body's only, and
+    the product of ``N(x̂, S)`` and ``N(b, σ²)``: precision ``1/S + 1/σ²``, mean
+    precision-weighted; the variances of the point (``r`` added) of it, of motion and of body."""
+    n = motion_var.shape[0]
+    both = np.empty(n, dtype=np.bool_)
+    only_m = np.empty(n, dtype=np.bool_)
+    only_b = np.empty(n, dtype=np.bool_)
+    fused = np.empty((n, 3))
+    fused_var = np.empty(n)
+    m_var = np.empty(n)
+    b_var = np.empty(n)
+    for m in range(n):
+        both[m] = motion_ok[m] and body_ok[m]
+        only_m[m] = motion_ok[m] and not body_ok[m]
+        only_b[m] = body_ok[m] and not motion_ok[m]
+        prec = 1.0 / motion_var[m] + 1.0 / body_var[m]
+        for a in range(3):
+            fused[m, a] = (motion_mu[m, a] / motion_var[m] + body_mu[m, a] / body_var[m]) / prec
+        fused_var[m] = 1.0 / prec + r
+        m_var[m] = motion_var[m] + r
+        b_var[m] = body_var[m] + r
+    return both, only_m, only_b, fused, fused_var, m_var, b_var
 
 
 def _threshold(p: AssignParams) -> float:
@@ -96,35 +125,156 @@ def _threshold(p: AssignParams) -> float:
     return math.log(p.detect_prob / (1.0 - p.detect_prob)) - math.log(density)
 
 
+@njit(cache=True, inline="always")
+def _nearest(
+    swept: FloatArray,
+    order: IntArray,
+    axes: IntArray,
+    centre: FloatArray,
+    bound: float,
+    out: IntArray,
+    best: FloatArray,
+) -> None:
+    """The ``len(out)`` points nearest to ``centre`` closer than ``bound`` (as ``cKDTree.query``
+    with ``distance_upper_bound``: squared distances summed axis by axis, strictly below
+    ``bound²``), into ``out`` (the number of points where fewer; ``best``: room for their
+    squared distances). ``swept`` ``(3, P)``: the points' coordinates sorted along ``axes[0]``
+    (point ``order[s]`` at column ``s``): only the slab within ``bound`` of the centre along it
+    is looked at, and a point already that far along ``axes[1]`` is passed over (its squared
+    distance cannot be smaller)."""
+    n_points = swept.shape[1]
+    k = out.shape[0]
+    limit = bound * bound
+    for j in range(k):
+        out[j] = n_points
+        best[j] = np.inf
+    a0, a1 = axes[0], axes[1]
+    keys = swept[a0]
+    # a slab a little wider than the bound: the squared-distance test alone decides
+    reach = bound * (1.0 + 1e-9) + 1e-9
+    s = np.searchsorted(keys, centre[a0] - reach)
+    hi_key = centre[a0] + reach
+    c0, c1, c2 = centre[0], centre[1], centre[2]
+    while s < n_points and keys[s] <= hi_key:
+        if (centre[a1] - swept[a1, s]) ** 2 < limit:
+            d2 = (c0 - swept[0, s]) ** 2
+            d2 += (c1 - swept[1, s]) ** 2
+            d2 += (c2 - swept[2, s]) ** 2
+            if d2 < limit and d2 < best[k - 1]:
+                p = order[s]
+                j = k - 1
+                while j > 0 and (best[j - 1] > d2 or (best[j - 1] == d2 and out[j - 1] > p)):
+                    best[j] = best[j - 1]
+                    out[j] = out[j - 1]
+                    j -= 1
+                best[j] = d2
+                out[j] = p
+        s += 1
+
+
 @njit(cache=True)
-def _price(
-    cand: IntArray,
+def _pairs(
     points: FloatArray,
     mu: FloatArray,
     var: FloatArray,
-    base: FloatArray,
+    log_var: FloatArray,
+    ok: BoolArray,
+    logw: FloatArray,
+    group: IntArray,
+    n_groups: int,
     limit: float,
-) -> FloatArray:
-    """``(M, C)`` cost of each marker's candidate points: the least over the components ``k``
-    of ``base[k] + |p - mu[k]|² / (2 var[k]) - limit`` (``inf`` where none prices it)."""
-    n_comps, n_markers = base.shape
+    k: int,
+) -> tuple[IntArray, IntArray, FloatArray]:
+    """:func:`pair_costs` after its inputs are stacked: ``mu`` ``(C, M, 3)``, ``var``,
+    ``log_var`` (the log of ``var`` where ``ok``, else 0), ``ok`` ``(C, M)``, ``logw`` ``(C,)``,
+    ``group`` ``(C,)`` the distinct centre each component shares (numbered in order).
+
+    Per component and marker: the cost at the centre ``b = 1.5 (log 2π + log s²) - log w``
+    and its gate (the pair is worth taking inside ``sqrt(2 s² (limit - b))``); per distinct
+    centre, the :data:`NEIGHBOURS` nearest points within the widest gate of its components
+    (every marker of that centre the same bound: the widest of all); then every component
+    prices each marker's candidates (max-mixture), and the pairs of negative cost come out
+    marker by marker, point by point."""
+    n_comps, n_markers = var.shape
     n_points = points.shape[0]
-    best = np.full(cand.shape, np.inf)
+    base = np.full((n_comps, n_markers), np.inf)
+    radius = np.full((n_comps, n_markers), -1.0)
+    for c in range(n_comps):
+        for m in range(n_markers):
+            v = var[c, m] if ok[c, m] else 1.0
+            b = 1.5 * (_LOG_2PI + log_var[c, m]) - logw[c]
+            room = limit - b
+            if ok[c, m] and room > 0:
+                base[c, m] = b
+                radius[c, m] = np.sqrt(2.0 * v * room)
+    # the points sorted along the axis they spread most on (then the next), for the sweeps
+    spread = np.empty(3)
+    for a in range(3):
+        lo, hi = np.inf, -np.inf
+        for p in range(n_points):
+            lo = min(lo, points[p, a])
+            hi = max(hi, points[p, a])
+        spread[a] = hi - lo
+    axes = np.argsort(-spread)
+    order = np.argsort(points[:, axes[0]])
+    swept = np.empty((3, n_points))
+    for s in range(n_points):
+        for a in range(3):
+            swept[a, s] = points[order[s], a]
+    cand = np.full((n_markers, n_groups * k), n_points, dtype=np.intp)
+    reach = np.empty(n_markers)
+    best = np.empty(k)
+    for g in range(n_groups):
+        first = -1
+        for c in range(n_comps):
+            if group[c] == g:
+                first = c if first < 0 else first
+        bound = -np.inf
+        for m in range(n_markers):
+            reach[m] = -np.inf
+            for c in range(n_comps):
+                if group[c] == g:
+                    reach[m] = max(reach[m], radius[c, m])
+            if reach[m] > 0:
+                bound = max(bound, reach[m])
+        for m in range(n_markers):
+            if reach[m] > 0:
+                near = cand[m, g * k : (g + 1) * k]
+                _nearest(swept, order, axes, mu[first, m], bound, near, best)
+    rows = np.empty(n_markers * n_groups * k, dtype=np.intp)
+    cols = np.empty_like(rows)
+    cost = np.empty(rows.size)
+    n_out = 0
+    width = n_groups * k
+    row = np.empty(width, dtype=np.intp)
     for m in range(n_markers):
-        for j in range(cand.shape[1]):
+        for j in range(width):  # the candidates in order (insertion: a dozen at most)
             p = cand[m, j]
-            if p >= n_points:
-                continue
-            for k in range(n_comps):
-                if not base[k, m] < np.inf:
+            i = j
+            while i > 0 and row[i - 1] > p:
+                row[i] = row[i - 1]
+                i -= 1
+            row[i] = p
+        for j in range(width):
+            p = row[j]
+            if p >= n_points or (j > 0 and row[j - 1] == p):
+                continue  # each point once per marker
+            least = np.inf
+            for c in range(n_comps):
+                if not base[c, m] < np.inf:
                     continue
                 d2 = 0.0
                 for a in range(3):
-                    d2 += (points[p, a] - mu[k, m, a]) ** 2
-                cost = base[k, m] + d2 / (2.0 * var[k, m]) - limit
-                if cost < best[m, j]:
-                    best[m, j] = cost
-    return best
+                    d2 += (points[p, a] - mu[c, m, a]) ** 2
+                price = base[c, m] + d2 / (2.0 * var[c, m]) - limit
+                if price < least:
+                    least = price
+            if least < 0.0:
+                rows[n_out] = m
+                cols[n_out] = p
+                cost[n_out] = least
+                n_out += 1
+    return rows[:n_out], cols[:n_out], cost[:n_out]
 
 
 def pair_costs(
@@ -132,47 +282,132 @@ def pair_costs(
 ) -> tuple[IntArray, IntArray, FloatArray]:
     """The pairs ``(marker, point)`` with a negative cost, and their costs.
 
-    Each distinct centre (motion, body, fused, found) is queried once for its
+    Each distinct centre (motion, body, fused, found) is searched once for its
     :data:`NEIGHBOURS` nearest points within the widest gate of its components; every
-    component then prices each marker's candidates, and a pair costs its best component's."""
+    component then prices each marker's candidates, and a pair costs its best component's.
+    Compiled (numba), the search a sweep along the points' widest axis; ``tree`` is not
+    needed (accepted for callers that have one)."""
     n_points = points.shape[0]
     empty = np.zeros(0, dtype=np.intp)
     if n_points == 0 or not comps:
         return empty, empty, np.zeros(0)
-    limit = _threshold(p)
-    n_markers = comps[0].mu.shape[0]
-    tree = tree if tree is not None else cKDTree(points)
-    k = min(NEIGHBOURS, n_points)
-    # per component (rows): -log w N at the centre, and the gate (c < 0 inside it)
     mus = np.stack([c.mu for c in comps])
     variances = np.stack([c.var for c in comps])
     ok = np.stack([c.ok for c in comps])
     logw = np.array([c.logw for c in comps])
-    var = np.where(ok, variances, 1.0)  # markers it does not predict are priced out below
-    b = 1.5 * (_LOG_2PI + np.log(var)) - logw[:, None]
-    room = limit - b
-    good = ok & (room > 0)
-    base = np.where(good, b, np.inf)
-    radius = np.where(good, np.sqrt(2.0 * var * np.maximum(room, 0.0)), -1.0)
-    grids = []
-    centres: dict[int, list[int]] = {}
-    for n, c in enumerate(comps):
-        centres.setdefault(id(c.mu), []).append(n)
-    for members in centres.values():  # a few distinct centres
-        reach = radius[members].max(axis=0)
-        idx = np.flatnonzero(reach > 0)
-        grid = np.full((n_markers, k), n_points, dtype=np.intp)
-        if idx.size:
-            mu = mus[members[0], idx]
-            _, near = tree.query(mu, k=k, distance_upper_bound=float(reach[idx].max()))
-            grid[idx] = np.asarray(near, dtype=np.intp).reshape(idx.size, k)
-        grids.append(grid)
-    cand = np.sort(np.concatenate(grids, axis=1), axis=1)
-    cand[:, 1:][cand[:, 1:] == cand[:, :-1]] = n_points  # each point once per marker
-    # each component prices every candidate (max-mixture), compiled
-    best = _price(cand, points, mus, variances, base, limit)
-    rows, slot = np.nonzero((cand < n_points) & (best < 0.0))
-    return rows, cand[rows, slot], best[rows, slot]
+    log_var = np.log(np.where(ok, variances, 1.0))  # numpy's log, as the costs always had
+    centres: dict[int, int] = {}
+    group = np.array([centres.setdefault(id(c.mu), len(centres)) for c in comps], dtype=np.intp)
+    return _pairs(
+        np.ascontiguousarray(points, dtype=np.float64),
+        mus,
+        variances,
+        log_var,
+        ok,
+        logw,
+        group,
+        len(centres),
+        _threshold(p),
+        min(NEIGHBOURS, n_points),
+    )
+
+
+@njit(cache=True)
+def _split(
+    n_markers: int, n_points: int, rows: IntArray, cols: IntArray, cost: FloatArray
+) -> tuple[IntArray, FloatArray, IntArray, IntArray, IntArray, IntArray, FloatArray]:
+    """:func:`solve`'s bookkeeping: the pairs whose marker and point have no other candidate
+    taken (``assign``, ``taken_cost``); the rest's markers ``mk`` and points ``pt`` (sorted, as
+    ``np.unique``), each pair's rows in them (``m_inv``, ``p_inv``) and its ``cost``."""
+    assign = np.full(n_markers, -1, dtype=np.intp)
+    taken_cost = np.zeros(n_markers)
+    per_marker = np.zeros(n_markers, dtype=np.intp)
+    per_point = np.zeros(n_points, dtype=np.intp)
+    for i in range(rows.shape[0]):
+        per_marker[rows[i]] += 1
+        per_point[cols[i]] += 1
+    n_rest = 0
+    for i in range(rows.shape[0]):
+        if per_marker[rows[i]] == 1 and per_point[cols[i]] == 1:
+            assign[rows[i]] = cols[i]
+            taken_cost[rows[i]] = cost[i]
+        else:
+            n_rest += 1
+    # only markers and points with a pair left take part, in order
+    m_at = np.full(n_markers, -1, dtype=np.intp)
+    p_at = np.full(n_points, -1, dtype=np.intp)
+    for i in range(rows.shape[0]):
+        if not (per_marker[rows[i]] == 1 and per_point[cols[i]] == 1):
+            m_at[rows[i]] = 0
+            p_at[cols[i]] = 0
+    nm = 0
+    for m in range(n_markers):
+        if m_at[m] == 0:
+            m_at[m] = nm
+            nm += 1
+    npt = 0
+    for p in range(n_points):
+        if p_at[p] == 0:
+            p_at[p] = npt
+            npt += 1
+    mk = np.empty(nm, dtype=np.intp)
+    pt = np.empty(npt, dtype=np.intp)
+    for m in range(n_markers):
+        if m_at[m] >= 0:
+            mk[m_at[m]] = m
+    for p in range(n_points):
+        if p_at[p] >= 0:
+            pt[p_at[p]] = p
+    m_inv = np.empty(n_rest, dtype=np.intp)
+    p_inv = np.empty(n_rest, dtype=np.intp)
+    rest = np.empty(n_rest)
+    j = 0
+    for i in range(rows.shape[0]):
+        if not (per_marker[rows[i]] == 1 and per_point[cols[i]] == 1):
+            m_inv[j] = m_at[rows[i]]
+            p_inv[j] = p_at[cols[i]]
+            rest[j] = cost[i]
+            j += 1
+    return assign, taken_cost, mk, pt, m_inv, p_inv, rest
+
+
+@njit(cache=True)
+def _square(nm: int, npt: int, m_inv: IntArray, p_inv: IntArray, cost: FloatArray) -> FloatArray:
+    """The dense square problem of :func:`solve`: markers then ghosts (rows), points then
+    missing (columns); absent pairs forbidden (inf), each node's own null and every
+    ghost-missing pair at cost 0."""
+    square = np.full((nm + npt, npt + nm), np.inf)
+    for i in range(m_inv.shape[0]):
+        square[m_inv[i], p_inv[i]] = cost[i]
+    for m in range(nm):
+        square[m, npt + m] = 0.0
+    for p in range(npt):
+        square[nm + p, p] = 0.0
+    for r in range(nm, nm + npt):
+        for c in range(npt, npt + nm):
+            square[r, c] = 0.0
+    return square
+
+
+@njit(cache=True)
+def _take(
+    assign: IntArray,
+    taken_cost: FloatArray,
+    mk: IntArray,
+    pt: IntArray,
+    m_inv: IntArray,
+    p_inv: IntArray,
+    cost: FloatArray,
+    col_of: IntArray,
+) -> None:
+    """The matching's pairs (``col_of``: each row's column) into ``assign`` and their costs."""
+    npt = pt.shape[0]
+    for m in range(mk.shape[0]):
+        if col_of[m] < npt:
+            assign[mk[m]] = pt[col_of[m]]
+    for i in range(m_inv.shape[0]):
+        if col_of[m_inv[i]] == p_inv[i]:
+            taken_cost[mk[m_inv[i]]] = cost[i]
 
 
 def solve(
@@ -186,34 +421,23 @@ def solve(
     the edge "ghost of p" - "missing of m" at cost 0, so that a full matching always exists and
     its cost is the sum of the pairs taken. Weights are shifted by a constant (every full
     matching has the same number of edges), as the sparse solver wants them positive. A pair
-    whose marker and point have no other candidate is taken without the solver; a small rest
-    is solved densely (:data:`DENSE_NODES`).
+    whose marker and point have no other candidate is taken without the solver (its cost is
+    negative, so it beats "missing" and "ghost"); a small rest is solved densely
+    (:data:`DENSE_NODES`). The bookkeeping around the solver is compiled (numba).
     """
-    assign = np.full(n_markers, -1, dtype=np.intp)
-    taken_cost = np.zeros(n_markers)
-    # a pair whose marker and point have no other candidate is its own component: taken
-    # (its cost is negative, so it beats "missing" and "ghost")
-    alone = (np.bincount(rows, minlength=n_markers)[rows] == 1) & (
-        np.bincount(cols, minlength=n_points)[cols] == 1
+    assign, taken_cost, mk, pt, m_inv, p_inv, cost = _split(
+        int(n_markers),
+        int(n_points),
+        np.ascontiguousarray(rows, dtype=np.intp),
+        np.ascontiguousarray(cols, dtype=np.intp),
+        np.ascontiguousarray(cost, dtype=np.float64),
     )
-    assign[rows[alone]] = cols[alone]
-    taken_cost[rows[alone]] = cost[alone]
-    rows, cols, cost = rows[~alone], cols[~alone], cost[~alone]
-    if rows.size == 0:
+    if m_inv.size == 0:
         return assign, taken_cost
-    # only markers and points with a candidate pair take part
-    mk, m_inv = np.unique(rows, return_inverse=True)
-    pt, p_inv = np.unique(cols, return_inverse=True)
     nm, npt = mk.size, pt.size
     if nm + npt <= DENSE_NODES:
-        # small: the same matching as a dense square problem (LAPJV), every ghost-missing
-        # pair allowed at cost 0, absent pairs forbidden
-        square = np.full((nm + npt, npt + nm), np.inf)
-        square[m_inv, p_inv] = cost
-        square[np.arange(nm), npt + np.arange(nm)] = 0.0
-        square[nm + np.arange(npt), np.arange(npt)] = 0.0
-        square[nm:, npt:] = 0.0
-        col_of = linear_sum_assignment(square)[1]
+        # small: the same matching as a dense square problem (LAPJV)
+        col_of = linear_sum_assignment(_square(nm, npt, m_inv, p_inv, cost))[1]
     else:
         shift = 1.0 - min(float(cost.min()), 0.0)
         r = np.concatenate([m_inv, np.arange(nm), nm + np.arange(npt), nm + p_inv])
@@ -221,15 +445,7 @@ def solve(
         w = np.concatenate([cost, np.zeros(nm), np.zeros(npt), np.zeros(cost.size)]) + shift
         graph = csr_matrix((w, (r, c)), shape=(nm + npt, npt + nm))
         col_of = min_weight_full_bipartite_matching(graph)[1]
-    matched = col_of[:nm]
-    real = matched < npt
-    assign[mk[real]] = pt[matched[real]]
-    # the cost of each pair taken: look its (marker, point) key up among the candidates'
-    keys = m_inv.astype(np.int64) * npt + p_inv
-    order = np.argsort(keys)
-    got = np.flatnonzero(real)
-    where = order[np.searchsorted(keys[order], got.astype(np.int64) * npt + matched[got])]
-    taken_cost[mk[got]] = cost[where]
+    _take(assign, taken_cost, mk, pt, m_inv, p_inv, cost, np.asarray(col_of, dtype=np.intp))
     return assign, taken_cost
 
 

@@ -33,10 +33,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy.optimize import linear_sum_assignment
 
 from mocaplabel.core.background import FitJob, Fitted, Identifier, IdentifyJob, follow_points
 from mocaplabel.core.identify import IdentifyParams
+from mocaplabel.core.labeler.numeric import norm3, pairwise_sum
 from mocaplabel.core.labeler.params import IdentifyStepParams
 from mocaplabel.core.labeler.state import BoolArray, Prediction, Structure
 from mocaplabel.core.model import SubjectModel
@@ -72,30 +74,21 @@ def by_distances(
     rigid_sd_mm: float,
 ) -> Prediction:
     """Lost markers found among the ``free`` points by their distances to measured candidates
-    rigid to them (posterior sd at most ``rigid_sd_mm``)."""
+    rigid to them (posterior sd at most ``rigid_sd_mm``). The costs are compiled (numba)."""
     n = lost.shape[0]
     out = Prediction.none(n)
-    measured = np.all(np.isfinite(positions), axis=1)
-    slot = np.maximum(structure.cand, 0)
-    var_all = structure.posterior_var()
-    links = (structure.cand >= 0) & measured[slot] & (var_all <= rigid_sd_mm**2)
-    want = np.flatnonzero(lost & (links.sum(axis=1) >= DISTANCE_LINKS))
-    q = np.flatnonzero(free)
+    want, q, cost = _distance_costs(
+        structure.cand,
+        structure.mean,
+        structure.posterior_var(),
+        np.ascontiguousarray(points, dtype=np.float64),
+        np.ascontiguousarray(free),
+        np.ascontiguousarray(lost),
+        np.ascontiguousarray(positions, dtype=np.float64),
+        rigid_sd_mm**2,
+    )
     if want.size == 0 or q.size == 0:
         return out
-    # (L, C, Q): distance from each candidate partner of each lost marker to each free point
-    part = positions[slot[want]]  # (L, C, 3)
-    d = np.linalg.norm(part[:, :, None, :] - points[q][None, None, :, :], axis=3)
-    mean = structure.mean[want][:, :, None]
-    var = var_all[want][:, :, None] + DISTANCE_SD_MM**2
-    use = links[want][:, :, None]
-    z2 = (d - mean) ** 2 / var
-    fit = use & (z2 <= DISTANCE_Z2)
-    count = fit.sum(axis=1)  # (L, Q)
-    mean_z2 = np.where(fit, z2, 0.0).sum(axis=1) / np.maximum(count, 1)
-    # enough links, and most of the measured ones; the most first, then the best fit
-    need = np.maximum(DISTANCE_LINKS, (links[want].sum(axis=1) + 1) // 2)[:, None]
-    cost = np.where(count >= need, -count + mean_z2 / (DISTANCE_Z2 + 1.0), np.inf)
     ok_rows = np.isfinite(cost).any(axis=1)
     if not ok_rows.any():
         return out
@@ -106,6 +99,75 @@ def by_distances(
     out.var[m] = FOUND_SD_MM**2
     out.ok[m] = True
     return out
+
+
+@njit(cache=True)
+def _distance_costs(
+    cand: IntArray,
+    mean: FloatArray,
+    post: FloatArray,
+    points: FloatArray,
+    free: BoolArray,
+    lost: BoolArray,
+    positions: FloatArray,
+    rigid_var: float,
+) -> tuple[IntArray, IntArray, FloatArray]:
+    """:func:`by_distances`' candidates: the lost markers with :data:`DISTANCE_LINKS` measured
+    rigid candidates, the free points, and ``(L, Q)`` the cost of each marker at each point:
+    minus the links that fit there, plus their mean squared z over ``DISTANCE_Z2 + 1`` (inf
+    with too few). The mean's sum runs as numpy's over a ``(L, C, Q)`` array did: in order, or
+    pairwise when there is one point (its rows then lie contiguous)."""
+    n_markers, n_cand = cand.shape
+    measured = np.empty(positions.shape[0], dtype=np.bool_)
+    for m in range(positions.shape[0]):
+        measured[m] = (
+            np.isfinite(positions[m, 0])
+            and np.isfinite(positions[m, 1])
+            and np.isfinite(positions[m, 2])
+        )
+    links = np.zeros((n_markers, n_cand), dtype=np.bool_)
+    n_links = np.zeros(n_markers, dtype=np.intp)
+    for m in range(n_markers):
+        for c in range(n_cand):
+            links[m, c] = (
+                cand[m, c] >= 0 and measured[max(cand[m, c], 0)] and post[m, c] <= rigid_var
+            )
+            n_links[m] += links[m, c]
+    want = np.flatnonzero(lost & (n_links >= DISTANCE_LINKS))
+    q = np.flatnonzero(free)
+    cost = np.full((want.shape[0], q.shape[0]), np.inf)
+    terms = np.empty(n_cand)
+    for i in range(want.shape[0]):
+        m = want[i]
+        # enough links, and most of the measured ones; the most first, then the best fit
+        need = max(DISTANCE_LINKS, (n_links[m] + 1) // 2)
+        for j in range(q.shape[0]):
+            p = q[j]
+            count = 0
+            for c in range(n_cand):
+                terms[c] = 0.0
+                if not links[m, c]:
+                    continue
+                other = cand[m, c]
+                d = norm3(
+                    positions[other, 0] - points[p, 0],
+                    positions[other, 1] - points[p, 1],
+                    positions[other, 2] - points[p, 2],
+                )
+                z2 = (d - mean[m, c]) ** 2 / (post[m, c] + DISTANCE_SD_MM**2)
+                if z2 <= DISTANCE_Z2:
+                    terms[c] = z2
+                    count += 1
+            if q.shape[0] == 1:
+                total = pairwise_sum(terms, n_cand)
+            else:
+                total = 0.0
+                for c in range(n_cand):
+                    total += terms[c]
+            mean_z2 = total / max(count, 1)
+            if count >= need:
+                cost[i, j] = -count + mean_z2 / (DISTANCE_Z2 + 1.0)
+    return want, q, cost
 
 
 @dataclass

@@ -156,20 +156,22 @@ class Labeler:
         frame = Frame(
             pts, elapsed / self.rate, predict(self.tracks, elapsed / self.rate, self.params.predict)
         )
-        tree = cKDTree(pts) if pts.shape[0] else None
-        self._assign(frame, tree)
+        # no step needs a tree of the points (each finds its neighbours itself): verify's
+        # competition only needs to know that free points near the contradicted may compete
+        near = True if pts.shape[0] else None
+        self._assign(frame, None)
         self._pose(frame)
         self._find(frame)
         if frame.body is not None or frame.found is not None:
-            self._assign(frame, tree)
-        self._verify(frame, tree)
+            self._assign(frame, None)
+        self._verify(frame, near)
         acquired = self._acquire(frame)
         poses = self._recover(frame)
         self._update(frame, poses, acquired, int(elapsed))
         conf = np.where(
             frame.measured, 1.0 / (1.0 + np.exp(np.minimum(frame.cost, 50.0))), frame.recovered_conf
         )
-        return FrameResult.from_assignment(pts, frame.assign, frame.recovered, conf)
+        return frame.result(conf)
 
     # --- extras ------------------------------------------------------------------------------
     def use_identifier(self, identifier: Identifier | None) -> None:
@@ -256,7 +258,7 @@ class Labeler:
             found = found if more is None else Finder._merge(found, more)
         frame.found = found if found.ok.any() else None
 
-    def _verify(self, frame: Frame, tree: cKDTree | None) -> None:
+    def _verify(self, frame: Frame, tree: cKDTree | bool | None) -> None:
         if not (self.structure.built and self.params.runs("verify")):
             return
         s, body = self.structure, frame.body
@@ -290,7 +292,9 @@ class Labeler:
         taken = np.zeros(frame.points.shape[0], dtype=bool)
         taken[frame.assign[frame.measured]] = True
         free = np.flatnonzero(~taken)
-        window = np.concatenate([self.history.ordered(), frame.positions[None]], axis=0)
+        # the frames the acquirer reads, this one last (not the whole history: a copy a frame)
+        earlier = self.history.last(self.acquirer.window - 1)
+        window = np.concatenate([earlier, frame.positions[None]], axis=0)
         pairs = self.acquirer.acquire(frame.points, free, window, unplaced)
         if pairs:
             assign = frame.assign.copy()

@@ -19,6 +19,7 @@ import numpy as np
 from numba import njit
 
 from mocaplabel.core.kernels import _kabsch_rows
+from mocaplabel.core.labeler.numeric import max_nan, pairwise_sum
 from mocaplabel.core.labeler.state import BoolArray, Prediction, Structure
 from mocaplabel.core.types import FloatArray, IntArray
 
@@ -89,10 +90,27 @@ def _middle_eigenvalue(a: float, b: float, c: float, d: float, e: float, f: floa
     return 3.0 * q - largest - smallest
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _spread_enough(a: float, b: float, c: float, d: float, e: float, f: float) -> bool:
+    """Whether the middle eigenvalue of the covariance ``[[a, d, e], [d, b, f], [e, f, c]]``
+    is at least :data:`MIN_SPREAD_MM` squared. Most neighbourhoods span far more: for a
+    covariance ``λ2 >= e2 / (3 tr)`` (``e2`` the sum of its principal 2×2 minors, as
+    ``e2 <= 3 λ1 λ2``), and where that bound is twice the threshold the answer is yes without
+    the eigenvalue (its rounding is orders of magnitude below that margin); else it is
+    computed (:func:`_middle_eigenvalue`)."""
+    least = MIN_SPREAD_MM * MIN_SPREAD_MM
+    trace = a + b + c
+    minors = (a * b - d * d) + (a * c - e * e) + (b * c - f * f)
+    if trace > 0.0 and minors >= 2.0 * least * 3.0 * trace:
+        return True
+    return bool(np.sqrt(max(_middle_eigenvalue(a, b, c, d, e, f), 0.0)) >= MIN_SPREAD_MM)
+
+
 @njit(cache=True, error_model="numpy")
 def _fit_all(
     partners: IntArray,
-    link_var: FloatArray,
+    link: IntArray,
+    post: FloatArray,
     ref: FloatArray,
     ref_ok: BoolArray,
     positions: FloatArray,
@@ -100,6 +118,7 @@ def _fit_all(
     pose_r: FloatArray,
     pose_age: FloatArray,
     max_age_s: float,
+    todo: BoolArray,
     est: FloatArray,
     ok: BoolArray,
     rms: FloatArray,
@@ -109,7 +128,10 @@ def _fit_all(
     full: BoolArray,
     lever: FloatArray,
 ) -> None:
-    """:func:`fit_poses`, marker by marker (the outputs are filled in place)."""
+    """:func:`fit_poses`, marker by marker, for the markers ``todo`` (their rows of the
+    outputs are filled in place, as :meth:`Poses.none`'s where no pose is had). ``post``: the
+    posterior variances of the candidate pairs (:meth:`Structure.posterior_var`), ``link`` each
+    partner's slot in them; unknown reference rows and positions count as 0."""
     n_markers, k = partners.shape
     src = np.zeros((1, k, 3))
     dst = np.zeros((1, k, 3))
@@ -118,6 +140,21 @@ def _fit_all(
     t1 = np.empty((1, 3))
     miss = np.zeros(k)
     for m in range(n_markers):
+        if not todo[m]:
+            continue
+        for j in range(k + 1):  # as Poses.none, until fitted
+            for a in range(3):
+                est[m, j, a] = np.nan
+        ok[m] = False
+        rms[m] = np.nan
+        full[m] = False
+        lever[m] = 0.0
+        for j in range(k):
+            used[m, j] = False
+        for a in range(3):
+            t_out[m, a] = 0.0
+            for b in range(3):
+                r_out[m, a, b] = 1.0 if a == b else 0.0
         if not ref_ok[m, 0]:
             continue
         n = 0
@@ -125,10 +162,15 @@ def _fit_all(
             p = partners[m, j]
             use = p >= 0 and measured[p] and ref_ok[m, j + 1]
             used[m, j] = use
-            w[0, j] = 1.0 / max(link_var[m, j], 1.0) if use else 0.0
+            # the partner's link variance (Structure.link_var): inf where it has none
+            var = post[m, max(link[m, j], 0)]
+            if not (p >= 0 and link[m, j] >= 0 and np.isfinite(var)):
+                var = np.inf
+            w[0, j] = 1.0 / max(var, 1.0) if use else 0.0
             for a in range(3):
                 src[0, j, a] = ref[m, j + 1, a] if use else 0.0
-                dst[0, j, a] = positions[p, a] if use else 0.0
+                x = positions[max(p, 0), a]
+                dst[0, j, a] = (x if np.isfinite(x) else 0.0) if use else 0.0
             n += use
         if n == 0:
             continue
@@ -154,8 +196,7 @@ def _fit_all(
                     sxy += x * y
                     sxz += x * z
                     syz += y * z
-            mid = _middle_eigenvalue(sxx / n, syy / n, szz / n, sxy / n, sxz / n, syz / n)
-            if np.sqrt(max(mid, 0.0)) >= MIN_SPREAD_MM:
+            if _spread_enough(sxx / n, syy / n, szz / n, sxy / n, sxz / n, syz / n):
                 _kabsch_rows(src, dst, w, r1, t1)
                 # one trim: refit without the worst partner where it misses badly and three remain
                 worst, total = -1, 0.0
@@ -234,6 +275,92 @@ def _fit_all(
                 r_out[m, a, b] = r1[0, a, b]
 
 
+@dataclass
+class _Fitted:
+    """The last call of :func:`fit_poses`, kept on its structure: the neighbourhoods it fitted
+    (copies), the positions it fitted them to and its fits (never handed out: copies are)."""
+
+    post: FloatArray
+    partners: IntArray
+    link: IntArray
+    ref: FloatArray
+    ref_ok: BoolArray
+    pose_r: FloatArray
+    pose_age: FloatArray
+    max_age_s: float
+    positions: FloatArray
+    measured: BoolArray
+    poses: Poses
+
+
+@njit(cache=True)
+def _same_neighbourhoods(
+    partners: IntArray,
+    link: IntArray,
+    ref: FloatArray,
+    ref_ok: BoolArray,
+    pose_r: FloatArray,
+    pose_age: FloatArray,
+    old_partners: IntArray,
+    old_link: IntArray,
+    old_ref: FloatArray,
+    old_ref_ok: BoolArray,
+    old_pose_r: FloatArray,
+    old_pose_age: FloatArray,
+) -> bool:
+    """Whether every neighbourhood is as it was (NaN in ``ref`` only where unknown)."""
+    if partners.shape != old_partners.shape or ref.shape != old_ref.shape:
+        return False
+    n_markers, k = partners.shape
+    for m in range(n_markers):
+        if pose_age[m] != old_pose_age[m] and not (
+            np.isnan(pose_age[m]) and np.isnan(old_pose_age[m])
+        ):
+            return False
+        for j in range(k):
+            if partners[m, j] != old_partners[m, j] or link[m, j] != old_link[m, j]:
+                return False
+        for j in range(k + 1):
+            if ref_ok[m, j] != old_ref_ok[m, j]:
+                return False
+            if ref_ok[m, j]:
+                for a in range(3):
+                    if ref[m, j, a] != old_ref[m, j, a]:
+                        return False
+        for a in range(3):
+            for b in range(3):
+                if pose_r[m, a, b] != old_pose_r[m, a, b]:
+                    return False
+    return True
+
+
+@njit(cache=True)
+def _moved(
+    partners: IntArray,
+    positions: FloatArray,
+    measured: BoolArray,
+    old_positions: FloatArray,
+    old_measured: BoolArray,
+) -> BoolArray:
+    """``(M,)`` the markers one of whose partners was measured, or left unmeasured, or moved
+    since the positions of the last fit: only their fits can differ."""
+    n_markers, k = partners.shape
+    changed = np.zeros(positions.shape[0], dtype=np.bool_)
+    for p in range(positions.shape[0]):
+        if measured[p] != old_measured[p]:
+            changed[p] = True
+        elif measured[p]:
+            for a in range(3):
+                if positions[p, a] != old_positions[p, a]:
+                    changed[p] = True
+    out = np.zeros(n_markers, dtype=np.bool_)
+    for m in range(n_markers):
+        for j in range(k):
+            if partners[m, j] >= 0 and changed[partners[m, j]]:
+                out[m] = True
+    return out
+
+
 def fit_poses(
     structure: Structure, positions: FloatArray, measured: BoolArray, max_age_s: float
 ) -> Poses:
@@ -243,33 +370,102 @@ def fit_poses(
     fitted, each partner weighted by its steadiness ``1 / A²``, and trimmed once; with one or
     two, only its translation, the rotation kept from the last full fit if that is less than
     ``max_age_s`` old (a hand with two of its markers hidden still predicts the third).
-    Compiled (numba): one pass over the markers.
+    Compiled (numba): one pass over the markers. A second call on an unchanged structure (the
+    frame's poses fitted again once its labels are final) fits again only the markers one of
+    whose partners' points changed: a fit depends on nothing else, so the others are copied.
     """
     s = structure
     n_markers, k1 = s.ref_ok.shape
-    out = Poses.none(n_markers, k1 - 1)
-    out.est[:] = np.nan
-    pos = np.ascontiguousarray(np.where(np.isfinite(positions), positions, 0.0))
+    post = s.posterior_var()
+    pos = np.ascontiguousarray(positions, dtype=np.float64)
+    seen = np.ascontiguousarray(measured)
+    last = s._fits
+    if (
+        isinstance(last, _Fitted)
+        and last.post is post
+        and last.max_age_s == max_age_s
+        and last.positions.shape == pos.shape
+        and _same_neighbourhoods(
+            s.partners,
+            s.link,
+            s.ref,
+            s.ref_ok,
+            s.pose_r,
+            s.pose_age,
+            last.partners,
+            last.link,
+            last.ref,
+            last.ref_ok,
+            last.pose_r,
+            last.pose_age,
+        )
+    ):
+        # the same neighbourhoods: the kept fits, refitted where a partner's point changed
+        todo = _moved(s.partners, pos, seen, last.positions, last.measured)
+        kept = last.poses
+        last.positions, last.measured = pos.copy(), seen.copy()
+    else:
+        todo = np.ones(n_markers, dtype=bool)
+        k = k1 - 1
+        kept = Poses(
+            np.empty((n_markers, k1, 3)),
+            np.empty(n_markers, dtype=bool),
+            np.empty(n_markers),
+            np.empty((n_markers, k), dtype=bool),
+            np.empty((n_markers, 3, 3)),
+            np.empty((n_markers, 3)),
+            np.empty(n_markers, dtype=bool),
+            np.empty(n_markers),
+        )
+        s._fits = _Fitted(
+            post,
+            s.partners.copy(),
+            s.link.copy(),
+            s.ref.copy(),
+            s.ref_ok.copy(),
+            s.pose_r.copy(),
+            s.pose_age.copy(),
+            float(max_age_s),
+            pos.copy(),
+            seen.copy(),
+            kept,
+        )
     _fit_all(
-        np.ascontiguousarray(s.partners),
-        np.ascontiguousarray(s.link_var()),
-        np.ascontiguousarray(np.where(s.ref_ok[:, :, None], s.ref, 0.0)),
-        np.ascontiguousarray(s.ref_ok),
+        s.partners,
+        s.link,
+        post,
+        s.ref,
+        s.ref_ok,
         pos,
-        np.ascontiguousarray(measured),
-        np.ascontiguousarray(s.pose_r),
-        np.ascontiguousarray(s.pose_age),
+        seen,
+        s.pose_r,
+        s.pose_age,
         float(max_age_s),
-        out.est,
-        out.ok,
-        out.rms,
-        out.used,
-        out.r,
-        out.t,
-        out.full,
-        out.lever,
+        todo,
+        kept.est,
+        kept.ok,
+        kept.rms,
+        kept.used,
+        kept.r,
+        kept.t,
+        kept.full,
+        kept.lever,
     )
-    return out
+    return _copy(kept)  # the kept fits stay the structure's own
+
+
+def _copy(poses: Poses) -> Poses:
+    p = poses
+    return Poses(
+        p.est.copy(),
+        p.ok.copy(),
+        p.rms.copy(),
+        p.used.copy(),
+        p.r.copy(),
+        p.t.copy(),
+        p.full.copy(),
+        p.lever.copy(),
+    )
 
 
 def remember(structure: Structure, poses: Poses, dt: float) -> None:
@@ -278,6 +474,52 @@ def remember(structure: Structure, poses: Poses, dt: float) -> None:
     s.pose_age = s.pose_age + dt
     s.pose_r[poses.full] = poses.r[poses.full]
     s.pose_age[poses.full] = 0.0
+
+
+@njit(cache=True)
+def _body(
+    used: BoolArray,
+    link_var: FloatArray,
+    rms: FloatArray,
+    ok: BoolArray,
+    full: BoolArray,
+    lever: FloatArray,
+    est: FloatArray,
+    pose_age: FloatArray,
+    hidden_s: FloatArray,
+    floor2: float,
+    shape_s: float,
+    wide2: float,
+) -> tuple[FloatArray, FloatArray, BoolArray, FloatArray]:
+    """:func:`body_prediction`, marker by marker: ``mu``, ``var``, ``ok``, ``wide``."""
+    n_markers, k = used.shape
+    mu = np.empty((n_markers, 3))
+    var = np.empty(n_markers)
+    good = np.empty(n_markers, dtype=np.bool_)
+    wide = np.empty(n_markers)
+    terms = np.empty(k)
+    for m in range(n_markers):
+        for j in range(k):
+            terms[j] = 1.0 / max_nan(link_var[m, j], 1e-6) if used[m, j] else 0.0
+        info = pairwise_sum(terms, k)
+        spread = 3.0 / info if info != 0.0 else np.inf
+        v = max_nan(spread, floor2) * (1.0 + hidden_s[m] / shape_s)
+        fit = rms[m] if np.isfinite(rms[m]) else 0.0
+        v = v + fit**2  # a bent body fits badly
+        # a kept rotation has turned since: the marker's lever arm times the angle it may
+        # have made
+        kept = ok[m] and not full[m]
+        age = (pose_age[m] if kept else 0.0) + 1e-3
+        turned = lever[m] * TURN_RAD_S * age if kept else 0.0
+        v = v + turned**2
+        finite = True
+        for a in range(3):
+            mu[m, a] = est[m, 0, a]
+            finite = finite and np.isfinite(est[m, 0, a])
+        good[m] = ok[m] and finite
+        var[m] = v if good[m] else np.inf
+        wide[m] = max_nan(var[m], wide2)
+    return mu, var, good, wide
 
 
 def body_prediction(
@@ -293,17 +535,20 @@ def body_prediction(
     was last refreshed then: the variance doubles every ``shape_s``, as a random walk's), plus
     the square of the partners' own fit residual (a neighbourhood that is not rigid this frame
     predicts badly). ``wide``: the body roughly right but its shape changed (a shoulder marker
-    when the arm rises), sd ``wide_sd_mm``."""
-    info = np.where(poses.used, 1.0 / np.maximum(structure.link_var(), 1e-6), 0.0).sum(axis=1)
-    with np.errstate(divide="ignore"):
-        var = np.maximum(3.0 / info, floor_mm**2) * (1.0 + hidden_s / shape_s)
-    var = var + np.where(np.isfinite(poses.rms), poses.rms, 0.0) ** 2  # a bent body fits badly
-    # a kept rotation has turned since: the marker's lever arm times the angle it may have made
-    kept = poses.ok & ~poses.full
-    age = np.where(kept, structure.pose_age, 0.0) + 1e-3
-    turned = np.where(kept, poses.lever * TURN_RAD_S * age, 0.0)
-    var = var + turned**2
-    mu = poses.est[:, 0].copy()
-    ok = poses.ok & np.all(np.isfinite(mu), axis=1)
-    var = np.where(ok, var, np.inf)
-    return Prediction(mu=mu, var=var, ok=ok, wide=np.maximum(var, wide_sd_mm**2))
+    when the arm rises), sd ``wide_sd_mm``. Compiled (numba)."""
+    n = poses.ok.shape[0]
+    mu, var, ok, wide = _body(
+        np.ascontiguousarray(poses.used),
+        np.ascontiguousarray(structure.link_var()),
+        np.ascontiguousarray(poses.rms, dtype=np.float64),
+        np.ascontiguousarray(poses.ok),
+        np.ascontiguousarray(poses.full),
+        np.ascontiguousarray(poses.lever, dtype=np.float64),
+        np.ascontiguousarray(poses.est, dtype=np.float64),
+        np.ascontiguousarray(structure.pose_age, dtype=np.float64),
+        np.ascontiguousarray(np.broadcast_to(hidden_s, (n,)), dtype=np.float64),
+        float(floor_mm**2),
+        float(shape_s),
+        float(wide_sd_mm**2),
+    )
+    return Prediction(mu=mu, var=var, ok=ok, wide=wide)

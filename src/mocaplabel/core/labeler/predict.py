@@ -10,10 +10,12 @@ a kicking foot nothing about kicks.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
+from mocaplabel.core.labeler.numeric import cap, max_nan
 from mocaplabel.core.labeler.params import PredictParams
 from mocaplabel.core.labeler.state import BoolArray, Prediction, Tracks
-from mocaplabel.core.types import FloatArray
+from mocaplabel.core.types import FloatArray, IntArray
 
 #: Weight of one frame in each marker's running mean of its normalised innovation squared.
 NIS_RATE = 0.2
@@ -30,12 +32,41 @@ def predict(tracks: Tracks, dt: float, p: PredictParams) -> Prediction:
     """
     kal = tracks.kalman
     kal.predict(dt)  # x⁻ = A x, P⁻ = A P Aᵀ + Q (Eq. 3)
-    var = np.maximum(kal.innovation_var(), p.min_sd_mm**2)
-    ok = kal.alive & ((tracks.unseen == 0) | (var <= p.max_sd_mm**2))
-    var = np.where(ok, var, np.inf)
-    wide = np.minimum(var + (0.5 * p.jolt_mm_s2 * dt * dt) ** 2, p.max_sd_mm**2)
-    wide = np.maximum(wide, var)
+    var, ok, wide = _spread(
+        kal.p00,
+        kal.r,
+        kal.alive,
+        tracks.unseen,
+        p.min_sd_mm**2,
+        p.max_sd_mm**2,
+        (0.5 * p.jolt_mm_s2 * dt * dt) ** 2,
+    )
     return Prediction(mu=kal.pos.copy(), var=var, ok=ok, wide=wide)
+
+
+@njit(cache=True)
+def _spread(
+    p00: FloatArray,
+    r: float,
+    alive: BoolArray,
+    unseen: IntArray,
+    least: float,
+    most: float,
+    jolt: float,
+) -> tuple[FloatArray, BoolArray, FloatArray]:
+    """:func:`predict`'s variances: ``var`` (inf where the prediction is dropped), ``ok`` and
+    ``wide``; ``least``, ``most``: the squared sds, ``jolt`` the jolt's squared displacement."""
+    n = p00.shape[0]
+    var = np.empty(n)
+    ok = np.empty(n, dtype=np.bool_)
+    wide = np.empty(n)
+    for m in range(n):
+        v = max_nan(p00[m] + r, least)
+        ok[m] = alive[m] and (unseen[m] == 0 or v <= most)
+        var[m] = v if ok[m] else np.inf
+        w = cap(var[m] + jolt, most)
+        wide[m] = max_nan(w, var[m])
+    return var, ok, wide
 
 
 def adapt_noise(tracks: Tracks, measured: BoolArray, y: FloatArray, p: PredictParams) -> None:
@@ -44,10 +75,44 @@ def adapt_noise(tracks: Tracks, measured: BoolArray, y: FloatArray, p: PredictPa
     ``ν = |y - x⁻|² / (3 S)`` should average 1; its running mean ``ν̄`` multiplies ``q`` by
     ``ν̄^NIS_RATE`` each frame, within ``[accel_sd², jolt²]``."""
     kal = tracks.kalman
-    ok = measured & kal.alive
-    s = kal.innovation_var()
-    innov2 = np.where(ok[:, None], y - kal.pos, 0.0) ** 2
-    nis = np.minimum(innov2.sum(axis=1) / (3.0 * s), NIS_CLIP)
-    tracks.nis = np.where(ok, (1.0 - NIS_RATE) * tracks.nis + NIS_RATE * nis, tracks.nis)
-    q = kal.q * np.where(ok, tracks.nis**NIS_RATE, 1.0)
+    ok, tracks.nis = _innovations(
+        np.ascontiguousarray(measured),
+        kal.alive,
+        kal.p00,
+        kal.r,
+        np.ascontiguousarray(y, dtype=np.float64),
+        kal.pos,
+        tracks.nis,
+        1.0 - NIS_RATE,
+    )
+    q = kal.q * np.where(ok, tracks.nis**NIS_RATE, 1.0)  # numpy's power, as always
     kal.q = np.clip(q, tracks.q_floor, p.jolt_mm_s2**2)
+
+
+@njit(cache=True)
+def _innovations(
+    measured: BoolArray,
+    alive: BoolArray,
+    p00: FloatArray,
+    r: float,
+    y: FloatArray,
+    pos: FloatArray,
+    nis: FloatArray,
+    keep: float,
+) -> tuple[BoolArray, FloatArray]:
+    """:func:`adapt_noise`'s markers to adapt and their new running ``nis`` (a new array;
+    ``keep``: the weight of the old one)."""
+    n = measured.shape[0]
+    ok = np.empty(n, dtype=np.bool_)
+    out = np.empty(n)
+    for m in range(n):
+        ok[m] = measured[m] and alive[m]
+        if not ok[m]:
+            out[m] = nis[m]
+            continue
+        innov2 = (y[m, 0] - pos[m, 0]) ** 2
+        innov2 += (y[m, 1] - pos[m, 1]) ** 2
+        innov2 += (y[m, 2] - pos[m, 2]) ** 2
+        now = cap(innov2 / (3.0 * (p00[m] + r)), NIS_CLIP)
+        out[m] = keep * nis[m] + NIS_RATE * now
+    return ok, out

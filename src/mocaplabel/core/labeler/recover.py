@@ -10,6 +10,7 @@ prediction.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from mocaplabel.core.labeler.params import RecoverParams
 from mocaplabel.core.labeler.pose import Poses
@@ -32,6 +33,33 @@ def _displacement(s: Structure, positions: FloatArray, measured: BoolArray) -> F
     return np.where((n > 0)[:, None], mean, np.nan)
 
 
+@njit(cache=True)
+def _place(
+    est: FloatArray,
+    measured: BoolArray,
+    motion_mu: FloatArray,
+    motion_ok: BoolArray,
+    unseen_s: FloatArray,
+    predict_s: float,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`recover` once each marker's estimate ``est`` ``(M, 3)`` is had (NaN: none)."""
+    n = est.shape[0]
+    out = np.full((n, 3), np.nan)
+    conf = np.zeros(n)
+    for m in range(n):
+        if measured[m]:
+            continue
+        if np.isfinite(est[m, 0]) and np.isfinite(est[m, 1]) and np.isfinite(est[m, 2]):
+            for a in range(3):
+                out[m, a] = est[m, a]
+            conf[m] = POSE_CONFIDENCE
+        elif motion_ok[m] and unseen_s[m] <= predict_s:
+            for a in range(3):
+                out[m, a] = motion_mu[m, a]
+            conf[m] = MOTION_CONFIDENCE
+    return out, conf
+
+
 def recover(
     s: Structure,
     poses: Poses,
@@ -46,10 +74,12 @@ def recover(
         est = np.where(poses.ok[:, None], poses.est[:, 0], np.nan)
     else:
         est = _displacement(s, positions, measured)
-    have = ~measured & np.all(np.isfinite(est), axis=1)
-    out = np.where(have[:, None], est, np.nan)
-    conf = np.where(have, POSE_CONFIDENCE, 0.0)
-    coast = ~measured & ~have & motion.ok & (unseen_s <= p.predict_s)
-    out[coast] = motion.mu[coast]
-    conf[coast] = MOTION_CONFIDENCE
-    return out, conf
+    n = est.shape[0]
+    return _place(
+        est,
+        np.ascontiguousarray(measured),
+        np.ascontiguousarray(motion.mu, dtype=np.float64),
+        np.ascontiguousarray(motion.ok),
+        np.ascontiguousarray(np.broadcast_to(unseen_s, (n,)), dtype=np.float64),
+        float(p.predict_s),
+    )

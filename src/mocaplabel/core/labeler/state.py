@@ -16,9 +16,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
+from numba import njit
 
 from mocaplabel.core.motion import KalmanBank
-from mocaplabel.core.types import FloatArray, IntArray
+from mocaplabel.core.types import (
+    FLAG_HAS_MODEL,
+    FLAG_MEASURED,
+    FLAG_OCCLUDED,
+    FLAG_RECOVERED,
+    FloatArray,
+    FrameResult,
+    IntArray,
+)
 
 BoolArray = npt.NDArray[np.bool_]
 
@@ -73,6 +82,8 @@ class Structure:
     prior_var: float = 100.0
     built: bool = False
     _posterior: FloatArray | None = field(default=None, repr=False, compare=False)
+    #: the last pose fit's inputs and outputs (:func:`~.pose.fit_poses`), compared by value
+    _fits: object | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def empty(cls, n_markers: int, k: int, prior_var: float) -> Structure:
@@ -96,10 +107,7 @@ class Structure:
         ``prior_var`` as though :data:`PRIOR_OBSERVATIONS` frames had shown that much: a
         pair seen in a few calm frames is not yet known to be rigid (inf: never seen)."""
         if self._posterior is None:
-            n = self.n
-            var = np.where(np.isfinite(self.var), self.var, 0.0)
-            post = (n * var + PRIOR_OBSERVATIONS * self.prior_var) / (n + PRIOR_OBSERVATIONS)
-            out = np.where((n > 0) & (self.cand >= 0), post, np.inf)
+            out = _posterior(self.n, self.var, self.cand, self.prior_var, PRIOR_OBSERVATIONS)
             out.flags.writeable = False  # shared until the statistics change
             self._posterior = out
         return self._posterior
@@ -112,10 +120,7 @@ class Structure:
     def link_var(self) -> FloatArray:
         """``(M, K)`` the posterior variance ``A²`` of each partner's distance to the marker
         (mm²; inf where there is no partner)."""
-        rows = np.arange(self.partners.shape[0])[:, None]
-        var = self.posterior_var()[rows, np.maximum(self.link, 0)]
-        ok = (self.partners >= 0) & (self.link >= 0) & np.isfinite(var)
-        return np.where(ok, var, np.inf)
+        return _link_var(self.posterior_var(), self.partners, self.link)
 
     @property
     def has_body(self) -> BoolArray:
@@ -141,11 +146,23 @@ class History:
         self.at = (self.at + 1) % self.positions.shape[0]
         self.filled = min(self.filled + 1, self.positions.shape[0])
 
-    def ordered(self) -> FloatArray:
-        """The stored frames, oldest first."""
+    def last(self, n: int) -> FloatArray:
+        """The ``n`` latest stored frames (fewer while fewer are stored), oldest first (a
+        copy)."""
         f = self.positions.shape[0]
-        idx = (self.at - self.filled + np.arange(self.filled)) % f
-        return self.positions[idx]
+        n = max(0, min(int(n), self.filled))
+        first = (self.at - n) % f
+        if first + n <= f:
+            return self.positions[first : first + n].copy()
+        return np.concatenate([self.positions[first:], self.positions[: first + n - f]])
+
+    def ordered(self) -> FloatArray:
+        """The stored frames, oldest first (a copy)."""
+        f = self.positions.shape[0]
+        first = (self.at - self.filled) % f
+        if first + self.filled <= f:
+            return self.positions[first : first + self.filled].copy()
+        return np.concatenate([self.positions[first:], self.positions[: first + self.filled - f]])
 
 
 @dataclass
@@ -188,5 +205,84 @@ class Frame:
         self.assign = assign
         self.cost = cost
         self.measured = assign >= 0
-        self.positions = np.full((assign.shape[0], 3), np.nan)
-        self.positions[self.measured] = self.points[assign[self.measured]]
+        self.positions = _positions(self.points, assign)
+
+    def result(self, confidence: FloatArray) -> FrameResult:
+        """The frame's :class:`~mocaplabel.core.types.FrameResult`: each marker's point, or its
+        recovered estimate, with ``confidence`` (what :meth:`FrameResult.from_assignment`
+        makes of the assignment and the estimates, compiled)."""
+        positions, flags, unlabeled = _result(
+            self.points, self.assign, np.ascontiguousarray(self.recovered, dtype=np.float64)
+        )
+        return FrameResult(
+            positions=positions,
+            flags=flags,
+            point_index=self.assign.astype(np.intp),
+            confidence=np.asarray(confidence, dtype=np.float64),
+            unlabeled=unlabeled,
+        )
+
+
+@njit(cache=True)
+def _result(
+    points: FloatArray, assign: IntArray, recovered: FloatArray
+) -> tuple[FloatArray, npt.NDArray[np.uint8], IntArray]:
+    """:meth:`Frame.result`'s positions, flags and unlabeled points."""
+    n = assign.shape[0]
+    positions = np.full((n, 3), np.nan)
+    flags = np.empty(n, dtype=np.uint8)
+    taken = np.zeros(points.shape[0], dtype=np.bool_)
+    for m in range(n):
+        if assign[m] >= 0:
+            taken[assign[m]] = True
+            flags[m] = FLAG_HAS_MODEL | FLAG_MEASURED
+            for a in range(3):
+                positions[m, a] = points[assign[m], a]
+        elif (
+            np.isfinite(recovered[m, 0])
+            and np.isfinite(recovered[m, 1])
+            and np.isfinite(recovered[m, 2])
+        ):
+            flags[m] = FLAG_HAS_MODEL | FLAG_RECOVERED
+            for a in range(3):
+                positions[m, a] = recovered[m, a]
+        else:
+            flags[m] = FLAG_HAS_MODEL | FLAG_OCCLUDED
+    return positions, flags, np.flatnonzero(~taken)
+
+
+@njit(cache=True)
+def _positions(points: FloatArray, assign: IntArray) -> FloatArray:
+    """``(M, 3)`` the point each marker was given (NaN: none)."""
+    out = np.full((assign.shape[0], 3), np.nan)
+    for m in range(assign.shape[0]):
+        if assign[m] >= 0:
+            for a in range(3):
+                out[m, a] = points[assign[m], a]
+    return out
+
+
+@njit(cache=True)
+def _posterior(
+    n: FloatArray, var: FloatArray, cand: IntArray, prior_var: float, prior_n: float
+) -> FloatArray:
+    """:meth:`Structure.posterior_var`, pair by pair."""
+    out = np.empty(n.shape)
+    for m in range(n.shape[0]):
+        for c in range(n.shape[1]):
+            v = var[m, c] if np.isfinite(var[m, c]) else 0.0
+            post = (n[m, c] * v + prior_n * prior_var) / (n[m, c] + prior_n)
+            out[m, c] = post if n[m, c] > 0 and cand[m, c] >= 0 else np.inf
+    return out
+
+
+@njit(cache=True)
+def _link_var(post: FloatArray, partners: IntArray, link: IntArray) -> FloatArray:
+    """:meth:`Structure.link_var`, partner by partner."""
+    out = np.empty(partners.shape)
+    for m in range(partners.shape[0]):
+        for j in range(partners.shape[1]):
+            v = post[m, max(link[m, j], 0)]
+            ok = partners[m, j] >= 0 and link[m, j] >= 0 and np.isfinite(v)
+            out[m, j] = v if ok else np.inf
+    return out

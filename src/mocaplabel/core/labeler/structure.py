@@ -141,52 +141,23 @@ def choose_partners(s: Structure, history: FloatArray, p: StructureParams) -> No
     rigid to each other (:data:`MUTUAL_FACTOR`), the most rigid first. A marker whose neighbourhood
     changes gets a new reference shape from the latest frame of ``history`` ``(F, M, 3)``
     (oldest first, NaN: not measured) that measured it and three of its new partners; one
-    never measured with them keeps its old neighbourhood."""
-    sd = np.sqrt(s.posterior_var())
-    usable = (s.cand >= 0) & (s.n >= 1) & (sd <= p.rigid_sd_mm)
-    key = np.where(usable, sd, np.inf)
-    order = np.argsort(key, axis=1, kind="stable")
-    # greedily, most rigid first: a candidate joins if it is rigid to the partners already in
-    # (the pose fit takes the whole neighbourhood as one rigid body)
-    n_markers = s.cand.shape[0]
-    rigid = np.zeros((n_markers, n_markers), dtype=bool)
-    loose = (s.cand >= 0) & (s.n >= 1) & (sd <= MUTUAL_FACTOR * p.rigid_sd_mm)
-    mm, cc = np.nonzero(loose)
-    rigid[mm, s.cand[mm, cc]] = True
-    rigid &= rigid.T  # known (nearly) rigid both ways
-    new = np.full((n_markers, p.partners), -1, dtype=np.intp)
-    link = np.full((n_markers, p.partners), -1, dtype=np.intp)
-    count = np.zeros(n_markers, dtype=np.intp)
-    rows = np.arange(n_markers)
-    for k in range(order.shape[1]):  # the dozen candidates, in order, for every marker at once
-        slot = order[:, k]
-        c = s.cand[rows, slot]
-        ok = usable[rows, slot] & (count < p.partners)
-        inside = new >= 0
-        clash = inside & ~rigid[np.maximum(new, 0), np.maximum(c, 0)[:, None]]
-        ok &= ~clash.any(axis=1)
-        at = np.flatnonzero(ok)
-        new[at, count[at]] = c[at]
-        link[at, count[at]] = slot[at]
-        count[at] += 1
-    # compare as sets: the same partners in another order keep their reference rows
-    changed = (np.sort(new, axis=1) != np.sort(s.partners, axis=1)).any(axis=1)
+    never measured with them keeps its old neighbourhood. Compiled (numba)."""
+    new, link, changed = _choose(
+        s.cand, s.n, s.posterior_var(), s.partners, p.partners, p.rigid_sd_mm, MUTUAL_FACTOR
+    )
     # partners no longer rigid leave at once, whether or not a new shape can be made now
     drop_loose(s, p.rigid_sd_mm)
     idx = np.flatnonzero(changed)
     if idx.size == 0:
         return
     rows = np.concatenate([idx[:, None], new[idx]], axis=1)  # the marker, then its partners
-    seen = np.all(np.isfinite(history[:, np.maximum(rows, 0)]), axis=3) & (rows >= 0)  # (F, n, K+1)
-    usable_f = seen[:, :, 0] & (seen[:, :, 1:].sum(axis=2) >= 3)
-    has = usable_f.any(axis=0)
-    last = history.shape[0] - 1 - np.argmax(usable_f[::-1], axis=0)
-    idx, rows, last = idx[has], rows[has], last[has]
+    last, have = _latest(np.ascontiguousarray(history, dtype=np.float64), rows)
+    has = last >= 0
+    idx, rows, last, have = idx[has], rows[has], last[has], have[has]
     if idx.size == 0:
         return
     s.partners[idx] = new[idx]
     s.link[idx] = link[idx]
-    have = seen[last, np.flatnonzero(has)]
     pos = history[last[:, None], np.maximum(rows, 0)]
     s.ref[idx] = np.where(have[:, :, None], pos, np.nan)
     s.ref_ok[idx] = have
@@ -194,21 +165,145 @@ def choose_partners(s: Structure, history: FloatArray, p: StructureParams) -> No
     s.built = True
 
 
+@njit(cache=True)
+def _choose(
+    cand: IntArray,
+    count: FloatArray,
+    post: FloatArray,
+    partners: IntArray,
+    k: int,
+    rigid_sd_mm: float,
+    mutual: float,
+) -> tuple[IntArray, IntArray, BoolArray]:
+    """:func:`choose_partners`' choice: each marker's new partners ``(M, k)`` and their slots
+    in ``cand``, and whether they differ (as sets) from ``partners``."""
+    n_markers, n_cand = cand.shape
+    sd = np.sqrt(post)
+    usable = np.zeros((n_markers, n_cand), dtype=np.bool_)
+    loose = np.zeros((n_markers, n_cand), dtype=np.bool_)
+    for m in range(n_markers):
+        for c in range(n_cand):
+            known = cand[m, c] >= 0 and count[m, c] >= 1
+            usable[m, c] = known and sd[m, c] <= rigid_sd_mm
+            loose[m, c] = known and sd[m, c] <= mutual * rigid_sd_mm
+    # pairs known (nearly) rigid both ways
+    rigid = np.zeros((n_markers, n_markers), dtype=np.bool_)
+    for m in range(n_markers):
+        for c in range(n_cand):
+            if loose[m, c]:
+                rigid[m, cand[m, c]] = True
+    for m in range(n_markers):
+        for c in range(n_cand):
+            q = cand[m, c]
+            if loose[m, c] and not rigid[q, m]:
+                rigid[m, q] = False
+    new = np.full((n_markers, k), -1, dtype=np.intp)
+    link = np.full((n_markers, k), -1, dtype=np.intp)
+    changed = np.zeros(n_markers, dtype=np.bool_)
+    order = np.empty(n_cand, dtype=np.intp)
+    key = np.empty(n_cand)
+    mine = np.empty(k, dtype=np.intp)
+    theirs = np.empty(k, dtype=np.intp)
+    for m in range(n_markers):
+        # the candidates by their sd, the most rigid first (stable: ties in slot order)
+        for c in range(n_cand):
+            key[c] = sd[m, c] if usable[m, c] else np.inf
+            i = c
+            while i > 0 and key[order[i - 1]] > key[c]:
+                order[i] = order[i - 1]
+                i -= 1
+            order[i] = c
+        # greedily: a candidate joins if it is (nearly) rigid, both ways, to the partners
+        # already in (the pose fit takes the whole neighbourhood as one rigid body)
+        n = 0
+        for i in range(n_cand):
+            slot = order[i]
+            c = cand[m, slot]
+            if not usable[m, slot] or n >= k:
+                continue
+            fits = True
+            for j in range(n):
+                if not rigid[new[m, j], c]:
+                    fits = False
+                    break
+            if fits:
+                new[m, n] = c
+                link[m, n] = slot
+                n += 1
+        # compare as sets: the same partners in another order keep their reference rows
+        for j in range(k):  # insertion sorts of a few
+            a, b = new[m, j], partners[m, j]
+            i = j
+            while i > 0 and mine[i - 1] > a:
+                mine[i] = mine[i - 1]
+                i -= 1
+            mine[i] = a
+            i = j
+            while i > 0 and theirs[i - 1] > b:
+                theirs[i] = theirs[i - 1]
+                i -= 1
+            theirs[i] = b
+        for j in range(k):
+            if mine[j] != theirs[j]:
+                changed[m] = True
+    return new, link, changed
+
+
+@njit(cache=True)
+def _latest(history: FloatArray, rows: IntArray) -> tuple[IntArray, BoolArray]:
+    """For each row of markers (the marker, then its partners; -1: none), the latest frame of
+    ``history`` that measured the marker and three of them (-1: none) and which it measured."""
+    n_frames = history.shape[0]
+    n, width = rows.shape
+    last = np.full(n, -1, dtype=np.intp)
+    have = np.zeros((n, width), dtype=np.bool_)
+    seen = np.empty(width, dtype=np.bool_)
+    for i in range(n):
+        for f in range(n_frames - 1, -1, -1):
+            count = 0
+            for j in range(width):
+                q = rows[i, j]
+                seen[j] = q >= 0
+                if q >= 0:
+                    for a in range(3):
+                        seen[j] = seen[j] and np.isfinite(history[f, q, a])
+                if j > 0 and seen[j]:
+                    count += 1
+            if seen[0] and count >= 3:
+                last[i] = f
+                for j in range(width):
+                    have[i, j] = seen[j]
+                break
+    return last, have
+
+
 def drop_loose(s: Structure, rigid_sd_mm: float) -> IntArray:
     """Partners whose distance to their marker is no longer rigid (posterior sd over
     ``rigid_sd_mm``) leave its neighbourhood; the markers that lost one. The labeler runs it
     every frame at :data:`MUTUAL_FACTOR` times its rigid sd (clearly loose: a neighbourhood
     chosen on the first frame's prior alone spans a joint the moment the joint bends, long
-    before the next choice of partners), and each choice of partners at the rigid sd."""
-    rows = np.arange(s.partners.shape[0])[:, None]
-    var = s.posterior_var()[rows, np.maximum(s.link, 0)]
-    gone = (s.partners >= 0) & ~((s.link >= 0) & (var <= rigid_sd_mm**2))
-    lost: IntArray = np.flatnonzero(gone.any(axis=1))
-    if lost.size:
-        s.partners[gone] = -1
-        s.link[gone] = -1
-        s.ref_ok[:, 1:][gone] = False
-    return lost
+    before the next choice of partners), and each choice of partners at the rigid sd.
+    Compiled (numba)."""
+    return _drop_loose(s.partners, s.link, s.ref_ok, s.posterior_var(), rigid_sd_mm**2)
+
+
+@njit(cache=True)
+def _drop_loose(
+    partners: IntArray, link: IntArray, ref_ok: BoolArray, post: FloatArray, most: float
+) -> IntArray:
+    """:func:`drop_loose` in place; the markers that lost a partner."""
+    n_markers, k = partners.shape
+    lost = np.zeros(n_markers, dtype=np.bool_)
+    for m in range(n_markers):
+        for j in range(k):
+            if partners[m, j] < 0:
+                continue
+            if not (link[m, j] >= 0 and post[m, max(link[m, j], 0)] <= most):
+                partners[m, j] = -1
+                link[m, j] = -1
+                ref_ok[m, j + 1] = False
+                lost[m] = True
+    return np.flatnonzero(lost)
 
 
 def update_shapes(

@@ -20,9 +20,11 @@ changed (a joint that had not bent for seconds) keeps its point, since no other 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
+from mocaplabel.core.labeler.numeric import cap, dot3, norm3, pairwise_sum
 from mocaplabel.core.labeler.params import VerifyParams
 from mocaplabel.core.labeler.state import PRIOR_OBSERVATIONS, BoolArray, Prediction, Structure
 from mocaplabel.core.types import FloatArray, IntArray
@@ -45,6 +47,124 @@ def _links(s: Structure) -> tuple[IntArray, FloatArray, FloatArray]:
     return np.maximum(s.partners, 0), s.mean[rows, link], s.posterior_var()[rows, link]
 
 
+@njit(cache=True)
+def _bent(
+    a: int,
+    partners_m: IntArray,
+    holds: BoolArray,
+    cand: IntArray,
+    mean: FloatArray,
+    post: FloatArray,
+    count: FloatArray,
+    positions: FloatArray,
+    measured: BoolArray,
+    link_mm: float,
+    link_z: float,
+) -> bool:
+    """True if a marker's broken link to its partner ``a`` is one a bent joint explains: ``a``
+    breaks as well with :data:`BENT_GROUP` of the partners the marker still holds to
+    (``holds``; their own pairs, among ``a``'s candidates, off their means by as much). A
+    marker on a wrong point breaks with partners that still hold to each other; a group of
+    markers that moved together (a plate across a bending spine) breaks only across the
+    joint."""
+    n_bent = 0
+    for b in range(partners_m.shape[0]):
+        if not holds[b]:
+            continue
+        pb = partners_m[b]
+        for c in range(cand.shape[1]):
+            if cand[a, c] != pb:
+                continue
+            if count[a, c] >= 1 and measured[a] and measured[pb]:
+                d = norm3(
+                    positions[pb, 0] - positions[a, 0],
+                    positions[pb, 1] - positions[a, 1],
+                    positions[pb, 2] - positions[a, 2],
+                )
+                off = abs(d - mean[a, c])
+                if off > link_mm and off > link_z * np.sqrt(post[a, c]):
+                    n_bent += 1
+            break
+    return n_bent >= BENT_GROUP
+
+
+@njit(cache=True)
+def _contradicted(
+    partners: IntArray,
+    link: IntArray,
+    cand: IntArray,
+    mean: FloatArray,
+    post: FloatArray,
+    count: FloatArray,
+    positions: FloatArray,
+    measured: BoolArray,
+    link_mm: float,
+    link_z: float,
+    body_mu: FloatArray,
+    body_var: FloatArray,
+    body_ok: BoolArray,
+    far_z2: float,
+) -> BoolArray:
+    """:func:`contradicted`, marker by marker (``body_ok`` all False: no body)."""
+    n_markers, k = partners.shape
+    out = np.zeros(n_markers, dtype=np.bool_)
+    broken = np.zeros(k, dtype=np.bool_)
+    holds = np.zeros(k, dtype=np.bool_)
+    for m in range(n_markers):
+        if not measured[m]:
+            continue
+        n_links = 0
+        for j in range(k):
+            broken[j] = False
+            holds[j] = False
+            p = partners[m, j]
+            if p < 0 or link[m, j] < 0 or not measured[p]:
+                continue
+            n_links += 1
+            slot = link[m, j]
+            d = norm3(
+                positions[p, 0] - positions[m, 0],
+                positions[p, 1] - positions[m, 1],
+                positions[p, 2] - positions[m, 2],
+            )
+            off = abs(d - mean[m, slot])
+            if off > link_mm and off > link_z * np.sqrt(post[m, slot]):
+                broken[j] = True
+            else:
+                holds[j] = True
+        n_bad = 0
+        for j in range(k):
+            if broken[j] and not _bent(
+                partners[m, j],
+                partners[m],
+                holds,
+                cand,
+                mean,
+                post,
+                count,
+                positions,
+                measured,
+                link_mm,
+                link_z,
+            ):
+                n_bad += 1
+        if n_links >= 2 and 2 * n_bad > n_links:
+            out[m] = True
+        elif body_ok[m]:
+            miss2 = (positions[m, 0] - body_mu[m, 0]) ** 2
+            miss2 += (positions[m, 1] - body_mu[m, 1]) ** 2
+            miss2 += (positions[m, 2] - body_mu[m, 2]) ** 2
+            if miss2 > link_mm * link_mm and miss2 > far_z2 * body_var[m]:
+                # a neighbourhood seen in fewer frames than its prior counts as is not yet
+                # known to be rigid: its pose may not overrule the label
+                seen = np.inf
+                for j in range(k):
+                    if partners[m, j] >= 0:
+                        seen = min(seen, count[m, max(link[m, j], 0)])
+                out[m] = seen >= PRIOR_OBSERVATIONS
+    return out
+
+
 def contradicted(
     s: Structure,
     positions: FloatArray,
@@ -55,69 +175,116 @@ def contradicted(
     """``(M,)`` measured markers most of whose measured links break the structure, or whose
     point is off where their body's pose puts them (``body``) by more than ``link_z`` sds and
     ``link_mm``: distances cannot see a mirror image (two markers swapped across a limb keep
-    every distance), a pose can."""
-    slot, mean, var = _links(s)
-    both = (s.partners >= 0) & (s.link >= 0) & measured[:, None] & measured[slot]
-    d = np.linalg.norm(positions[slot] - positions[:, None, :], axis=2)
-    with np.errstate(invalid="ignore"):
-        off = np.abs(d - mean)
-        bad = both & (off > p.link_mm) & (off > p.link_z * np.sqrt(var))
-    n_links = both.sum(axis=1)
-    # only a marker the vote would condemn is asked whether a bent joint explains its links
-    vote = np.flatnonzero((n_links >= 2) & (2 * bad.sum(axis=1) > n_links))
-    if vote.size:
-        bad[vote] &= ~_bent(s, vote, positions, measured, bad[vote], (both & ~bad)[vote], p)
-    out: BoolArray = (n_links >= 2) & (2 * bad.sum(axis=1) > n_links)
-    if body is not None:
-        with np.errstate(invalid="ignore"):
-            miss2 = ((positions - body.mu) ** 2).sum(axis=1)
-            far = (miss2 > p.link_mm**2) & (miss2 > 3.0 * p.link_z**2 * body.var)
-        # a neighbourhood seen in fewer frames than its prior counts as is not yet known to
-        # be rigid: its pose may not overrule the label
-        rows = np.arange(s.partners.shape[0])[:, None]
-        seen = np.where(s.partners >= 0, s.n[rows, np.maximum(s.link, 0)], np.inf).min(axis=1)
-        out |= measured & body.ok & far & (seen >= PRIOR_OBSERVATIONS)
-    return out
+    every distance), a pose can. Compiled (numba): one pass over the markers."""
+    n = s.partners.shape[0]
+    if body is None:
+        body = Prediction(np.zeros((n, 3)), np.zeros(n), np.zeros(n, dtype=bool))
+    return _contradicted(
+        s.partners,
+        s.link,
+        s.cand,
+        s.mean,
+        s.posterior_var(),
+        s.n,
+        np.ascontiguousarray(positions, dtype=np.float64),
+        np.ascontiguousarray(measured),
+        float(p.link_mm),
+        float(p.link_z),
+        np.ascontiguousarray(body.mu, dtype=np.float64),
+        np.ascontiguousarray(body.var, dtype=np.float64),
+        np.ascontiguousarray(body.ok),
+        3.0 * p.link_z**2,
+    )
 
 
-def _bent(
-    s: Structure,
-    rows: IntArray,
+@njit(cache=True)
+def _gains(
+    partners: IntArray,
+    link: IntArray,
+    mean_all: FloatArray,
+    post: FloatArray,
     positions: FloatArray,
     measured: BoolArray,
-    bad: BoolArray,
-    hold: BoolArray,
-    p: VerifyParams,
-) -> BoolArray:
-    """``(R, K)`` broken links ``bad`` of the markers ``rows`` that a bent joint explains:
-    the partner breaks as well with :data:`BENT_GROUP` partners the marker still holds to
-    (their own pairs, among the partner's candidates, off their means by as much). A marker on
-    a wrong point breaks with partners that still hold to each other; a group of markers that
-    moved together (a plate across a bending spine) breaks only across the joint."""
-    k = s.partners.shape[1]
-    n = rows.size
-    slot = np.maximum(s.partners[rows], 0)  # the markers ``rows``' partners
-    # pair (a, b) of i's partners: b's column among a's candidates (M, Ka, Kb)
-    cand_a = s.cand[slot]  # (M, Ka, C)
-    col = cand_a[:, :, None, :] == slot[:, None, :, None]  # (M, Ka, Kb, C)
-    known = col.any(axis=3)
-    c = np.argmax(col, axis=3)
-    a_idx = slot[:, :, None]
-    pair_mean = s.mean[a_idx, c]
-    pair_var = s.posterior_var()[a_idx, c]
-    b_idx = np.broadcast_to(slot[:, None, :], (n, k, k))
-    pd = np.linalg.norm(positions[a_idx] - positions[b_idx], axis=3)
-    with np.errstate(invalid="ignore"):
-        off = np.abs(pd - pair_mean)
-        broke = (
-            known
-            & (s.n[a_idx, c] >= 1)
-            & measured[a_idx]
-            & measured[b_idx]
-            & (off > p.link_mm)
-            & (off > p.link_z * np.sqrt(pair_var))
-        )
-    return bad & ((broke & hold[:, None, :]).sum(axis=2) >= BENT_GROUP)
+) -> tuple[FloatArray, BoolArray]:
+    """``(M, K)`` what each marker gains on its ``j``-th partner's point (:func:`traded`;
+    ``-inf`` where that link is not measured at both ends, and where the partner does not have
+    the marker among its own partners: no trade is weighed there), and where it is measured."""
+    n_markers, k = partners.shape
+    gain = np.full((n_markers, k), -np.inf)
+    ok = np.zeros((n_markers, k), dtype=np.bool_)
+    part = np.zeros((k, 3))
+    mean = np.empty(k)
+    var = np.empty(k)
+    z_own = np.empty(k)
+    z_other = np.empty(k)
+    apart = np.empty((k, k))  # the distances between the marker's partners' points
+    for m in range(n_markers):
+        for j in range(k):
+            p = max(partners[m, j], 0)
+            slot = max(link[m, j], 0)
+            mean[j] = mean_all[m, slot]
+            var[j] = post[m, slot]
+            ok[m, j] = partners[m, j] >= 0 and link[m, j] >= 0 and measured[m] and measured[p]
+            for a in range(3):
+                part[j, a] = positions[p, a] if ok[m, j] else 0.0
+        o0 = positions[m, 0] if measured[m] else 0.0
+        o1 = positions[m, 1] if measured[m] else 0.0
+        o2 = positions[m, 2] if measured[m] else 0.0
+        for j in range(k):
+            d0, d1, d2 = part[j, 0] - o0, part[j, 1] - o1, part[j, 2] - o2
+            own = np.sqrt(dot3(d0, d1, d2, d0, d1, d2))
+            z_own[j] = cap((own - mean[j]) ** 2 / var[j], Z2_CAP) if ok[m, j] else 0.0
+        stay_all = pairwise_sum(z_own, k)
+        for j in range(k):
+            apart[j, j] = 0.0
+            for q in range(j + 1, k):  # symmetric: a pair's squares are the same either way
+                d0 = part[q, 0] - part[j, 0]
+                d1 = part[q, 1] - part[j, 1]
+                d2 = part[q, 2] - part[j, 2]
+                apart[j, q] = apart[q, j] = np.sqrt(dot3(d0, d1, d2, d0, d1, d2))
+        for j in range(k):
+            if not ok[m, j] or not _has(partners, partners[m, j], m):
+                continue
+            # i's links that count when it trades with partner j: the measured ones but the
+            # one to j (its distance to itself, 0 against its mean, is taken out again)
+            for q in range(k):
+                z = (apart[j, q] - mean[q]) ** 2 / var[q] if ok[m, q] else 0.0
+                z_other[q] = cap(z, Z2_CAP) if ok[m, q] else 0.0
+            move = pairwise_sum(z_other, k) - z_other[j]
+            gain[m, j] = (stay_all - z_own[j]) - move
+    return gain, ok
+
+
+@njit(cache=True, inline="always")
+def _has(partners: IntArray, p: int, m: int) -> bool:
+    """Whether ``m`` is among ``p``'s partners."""
+    for b in range(partners.shape[1]):  # noqa: SIM110 (compiled: a loop, not a generator)
+        if partners[p, b] == m:
+            return True
+    return False
+
+
+@njit(cache=True)
+def _trades(partners: IntArray, gain: FloatArray, ok: BoolArray, least: float) -> BoolArray:
+    """Markers ``i`` with a partner ``j`` that has ``i`` among its own partners, both gaining
+    more than ``least`` together by trading points (the partner's gain: its first slot of
+    ``i``)."""
+    n_markers, k = partners.shape
+    out = np.zeros(n_markers, dtype=np.bool_)
+    for m in range(n_markers):
+        for j in range(k):
+            if not ok[m, j]:
+                continue
+            p = partners[m, j]
+            back = -1
+            for b in range(k):
+                if partners[p, b] == m:
+                    back = b
+                    break
+            if back >= 0 and gain[m, j] + gain[p, back] > least:
+                out[m] = True
+                out[p] = True
+    return out
 
 
 def traded(s: Structure, positions: FloatArray, measured: BoolArray, p: VerifyParams) -> BoolArray:
@@ -130,36 +297,103 @@ def traded(s: Structure, positions: FloatArray, measured: BoolArray, p: VerifyPa
     ``j``, both measured, the summed squared z (each capped at :data:`Z2_CAP`) of their links to
     their other measured partners (Eq. 1-2) on their own points and on each other's. A trade
     whose sum is lower by more than ``2 link_z²`` (each marker off by ``link_z`` sds on one
-    link) marks both; the competition then decides where they go."""
-    slot, mean, var = _links(s)
-    n = s.partners.shape[0]
-    ok = (s.partners >= 0) & (s.link >= 0) & measured[:, None] & measured[slot]  # (M, K)
-    # distance from marker i's own point and from its j-th partner's point to each of i's
-    # partners k: (M, K) and (M, Kj, K)
-    part = np.where(ok[:, :, None], positions[slot], 0.0)  # (M, K, 3)
-    own_d = part - np.where(measured[:, None], positions, 0.0)[:, None, :]
-    own = np.sqrt(np.einsum("mkc,mkc->mk", own_d, own_d))
-    other_d = part[:, None, :, :] - part[:, :, None, :]
-    other = np.sqrt(np.einsum("mjkc,mjkc->mjk", other_d, other_d))
-    z_own = np.where(ok, np.minimum((own - mean) ** 2 / var, Z2_CAP), 0.0)
-    z_other = np.where(
-        ok[:, None, :], np.minimum((other - mean[:, None, :]) ** 2 / var[:, None, :], Z2_CAP), 0.0
-    )
-    # i's links that count when it trades with partner j: the measured ones but the one to j
-    # (z_other's diagonal is the partner's distance to itself, 0 against its mean)
-    stay = z_own.sum(axis=1)[:, None] - z_own  # (M, Kj)
-    move = z_other.sum(axis=2) - np.einsum("mjj->mj", z_other)
-    gain_i = np.where(ok, stay - move, -np.inf)  # what i gains on its j-th partner's point
-    # what the partner gains on i's point: i among the partner's own partners
-    j = slot
-    where = s.partners[j] == np.arange(n)[:, None, None]  # (M, Kj, Kpartner)
-    has = where.any(axis=2) & ok
-    back = np.where(has, np.argmax(where, axis=2), 0)
-    gain_j = np.where(has, gain_i[j, back], -np.inf)
-    pair = has & (gain_i + gain_j > 2.0 * p.link_z**2)
-    out = pair.any(axis=1)
-    out[j[pair]] = True
-    return out & measured
+    link) marks both; the competition then decides where they go. Compiled (numba)."""
+    pos = np.ascontiguousarray(positions, dtype=np.float64)
+    seen = np.ascontiguousarray(measured)
+    gain, ok = _gains(s.partners, s.link, s.mean, s.posterior_var(), pos, seen)
+    return _trades(s.partners, gain, ok, 2.0 * p.link_z**2) & seen
+
+
+@njit(cache=True)
+def _options(points: FloatArray, assign: IntArray, markers: IntArray, near_mm: float) -> IntArray:
+    """The points ``markers`` compete for, in order: those they hold, and the free points
+    within ``near_mm`` of one of those (none when negative; ``<=``, as a ball query)."""
+    n_points = points.shape[0]
+    taken = np.zeros(n_points, dtype=np.bool_)
+    for m in range(assign.shape[0]):
+        if assign[m] >= 0:
+            taken[assign[m]] = True
+    option = np.zeros(n_points, dtype=np.bool_)
+    limit = near_mm * near_mm
+    for r in range(markers.shape[0]):
+        held = assign[markers[r]]
+        option[held] = True
+        if near_mm < 0.0:
+            continue
+        for q in range(n_points):
+            if taken[q] or option[q]:
+                continue
+            d2 = (points[q, 0] - points[held, 0]) ** 2
+            d2 += (points[q, 1] - points[held, 1]) ** 2
+            d2 += (points[q, 2] - points[held, 2]) ** 2
+            if d2 <= limit:
+                option[q] = True
+    return np.flatnonzero(option)
+
+
+@njit(cache=True)
+def _competition(
+    points: FloatArray,
+    assign: IntArray,
+    bad: BoolArray,
+    markers: IntArray,
+    cand: IntArray,
+    partners: IntArray,
+    link: IntArray,
+    mean: FloatArray,
+    post: FloatArray,
+    motion_mu: FloatArray,
+    motion_var: FloatArray,
+    motion_ok: BoolArray,
+    body_mu: FloatArray,
+    body_var: FloatArray,
+    body_ok: BoolArray,
+) -> FloatArray:
+    """``(R, Q)`` the cost of each contradicted marker on each point it competes for
+    (:func:`compete`; ``body_ok`` all False: no body)."""
+    k = partners.shape[1]
+    cost = np.zeros((markers.shape[0], cand.shape[0]))
+    for r in range(markers.shape[0]):
+        m = markers[r]
+        n_use = 0
+        for j in range(k):
+            p = max(partners[m, j], 0)
+            # partners that vouch: measured and not contradicted themselves
+            if partners[m, j] < 0 or link[m, j] < 0 or assign[p] < 0 or bad[p]:
+                continue
+            n_use += 1
+            slot = max(link[m, j], 0)
+            at = assign[p]
+            for q in range(cand.shape[0]):
+                c = cand[q]
+                d = norm3(
+                    points[at, 0] - points[c, 0],
+                    points[at, 1] - points[c, 1],
+                    points[at, 2] - points[c, 2],
+                )
+                cost[r, q] += cap((d - mean[m, slot]) ** 2 / post[m, slot], Z2_CAP)
+        for q in range(cand.shape[0]):
+            cost[r, q] /= max(n_use, 1)
+        # its own motion: the squared z of each point from its prediction, capped like a link
+        if motion_ok[m]:
+            for q in range(cand.shape[0]):
+                c = cand[q]
+                dm = (points[c, 0] - motion_mu[m, 0]) ** 2
+                dm += (points[c, 1] - motion_mu[m, 1]) ** 2
+                dm += (points[c, 2] - motion_mu[m, 2]) ** 2
+                cost[r, q] += cap(dm / (3.0 * motion_var[m]), MOTION_Z2_CAP)
+        if body_ok[m]:  # where its body's pose puts it, capped like a link
+            n_use += 1
+            for q in range(cand.shape[0]):
+                c = cand[q]
+                db = (points[c, 0] - body_mu[m, 0]) ** 2
+                db += (points[c, 1] - body_mu[m, 1]) ** 2
+                db += (points[c, 2] - body_mu[m, 2]) ** 2
+                cost[r, q] += cap(db / (3.0 * body_var[m]), Z2_CAP)
+        if n_use == 0:  # a marker with no partner to judge by keeps its point
+            for q in range(cand.shape[0]):
+                cost[r, q] = 0.0 if cand[q] == assign[m] else Z2_CAP
+    return cost
 
 
 def compete(
@@ -167,7 +401,7 @@ def compete(
     points: FloatArray,
     assign: IntArray,
     bad: BoolArray,
-    tree: cKDTree | None,
+    tree: cKDTree | bool | None,
     motion_mu: FloatArray,
     motion_var: FloatArray,
     motion_ok: BoolArray,
@@ -177,44 +411,37 @@ def compete(
     bodies' poses (``body``) and their own motion predictions (``motion_mu`` ``(M, 3)``,
     per-axis ``motion_var``). The motion counts at most :data:`MOTION_Z2_CAP`: a motion model
     follows whatever point its marker was given, so it only breaks ties between points the
-    structure finds alike."""
+    structure finds alike. ``tree``: the frame's points' tree, or ``True``: the free points
+    within :data:`NEAR_MM` of those held compete too (found here, the tree itself is not
+    needed); ``None`` or ``False``: only the points held. The options and their costs are
+    compiled (numba)."""
     markers = np.flatnonzero(bad)
     if markers.size == 0:
         return assign
-    held = assign[markers]
-    taken = np.zeros(points.shape[0], dtype=bool)
-    taken[assign[assign >= 0]] = True
-    options = set(held.tolist())
-    if tree is not None:
-        for near in tree.query_ball_point(points[held], NEAR_MM):  # a few markers
-            options.update(q for q in near if not taken[q])
-    cand = np.array(sorted(options), dtype=np.intp)
-    measured = assign >= 0
-    positions = np.full((assign.shape[0], 3), np.nan)
-    positions[measured] = points[assign[measured]]
-    slot, mean, var = _links(s)
-    sure = measured & ~bad  # partners that vouch: measured and not contradicted themselves
-    use = (s.partners[markers] >= 0) & (s.link[markers] >= 0) & sure[slot[markers]]
-    part = positions[slot[markers]]  # (R, K, 3)
-    d = np.linalg.norm(part[:, :, None, :] - points[cand][None, None, :, :], axis=3)  # (R, K, Q)
-    z2 = np.minimum((d - mean[markers][:, :, None]) ** 2 / var[markers][:, :, None], Z2_CAP)
-    n_use = use.sum(axis=1)
-    cost = np.where(use[:, :, None], z2, 0.0).sum(axis=1) / np.maximum(n_use, 1)[:, None]
-    # its own motion: the squared z of each point from its prediction, capped like a link's
-    dm = ((points[cand][None, :, :] - motion_mu[markers][:, None, :]) ** 2).sum(axis=2)
-    with np.errstate(invalid="ignore"):
-        zm = np.minimum(dm / (3.0 * motion_var[markers][:, None]), MOTION_Z2_CAP)
-    cost = cost + np.where(motion_ok[markers][:, None], zm, 0.0)
-    if body is not None:  # where its body's pose puts it, capped like a link
-        db = ((points[cand][None, :, :] - body.mu[markers][:, None, :]) ** 2).sum(axis=2)
-        with np.errstate(invalid="ignore"):
-            zb = np.minimum(db / (3.0 * body.var[markers][:, None]), Z2_CAP)
-        has = body.ok[markers]
-        cost = cost + np.where(has[:, None], zb, 0.0)
-        n_use = n_use + has
-    # a marker with no partner to judge by keeps its point
-    own = cand[None, :] == held[:, None]
-    cost = np.where((n_use == 0)[:, None], np.where(own, 0.0, Z2_CAP), cost)
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    assign = np.ascontiguousarray(assign, dtype=np.intp)
+    near = tree is not None and tree is not False
+    cand = _options(pts, assign, markers, NEAR_MM if near else -1.0)
+    n = assign.shape[0]
+    if body is None:
+        body = Prediction(np.zeros((n, 3)), np.zeros(n), np.zeros(n, dtype=bool))
+    cost = _competition(
+        pts,
+        assign,
+        np.ascontiguousarray(bad),
+        markers,
+        cand,
+        s.partners,
+        s.link,
+        s.mean,
+        s.posterior_var(),
+        np.ascontiguousarray(motion_mu, dtype=np.float64),
+        np.ascontiguousarray(motion_var, dtype=np.float64),
+        np.ascontiguousarray(motion_ok),
+        np.ascontiguousarray(body.mu, dtype=np.float64),
+        np.ascontiguousarray(body.var, dtype=np.float64),
+        np.ascontiguousarray(body.ok),
+    )
     rows, cols = linear_sum_assignment(cost)
     out = assign.copy()
     out[markers[rows]] = cand[cols]
