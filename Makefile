@@ -12,6 +12,8 @@ $(BIN)/python:
 
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	@echo "compiling the labeler's kernels into numba's cache (once, about 30 s)"
+	$(BIN)/python -m mocaplabel.core.labeler.warmup
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -155,6 +155,8 @@ async def run_demo(
         + (f" for {cfg.duration:g} s" if cfg.duration else " until Ctrl-C")
     )
     loop = asyncio.get_running_loop()
+    emit("loading the labeler's compiled kernels (compiled once after an install: ~30 s) ...")
+    await loop.run_in_executor(None, _warm_up)
     scene = await loop.run_in_executor(
         None,
         lambda: synthetic_scene(
@@ -216,6 +218,14 @@ async def run_demo(
         latency_p50_ms=report.latency_p50_ms,
         latency_p99_ms=report.latency_p99_ms,
     )
+
+
+def _warm_up() -> None:
+    """Fill numba's cache here, so that the server's labeling worker loads its kernels from it
+    (compiling them there would count against the worker's start timeout)."""
+    from mocaplabel.core.labeler.warmup import warm_up
+
+    warm_up()
 
 
 async def _start_server(

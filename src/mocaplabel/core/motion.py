@@ -129,11 +129,12 @@ class KalmanBank:
         ``r`` overrides the measurement variance (per marker), e.g. for model-recovered positions.
         Markers not yet alive are (re)started at their observation.
         """
-        rv = np.broadcast_to(np.asarray(self.r if r is None else r, dtype=np.float64), (self.n,))
+        rv = np.empty(self.n)  # writable, as every call passes it: one compiled signature
+        rv[:] = self.r if r is None else r
         _update(
             np.ascontiguousarray(which, dtype=np.bool_),
             np.ascontiguousarray(y, dtype=np.float64),
-            np.ascontiguousarray(rv),
+            rv,
             self.pos,
             self.vel,
             self.p00,

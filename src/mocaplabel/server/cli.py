@@ -59,6 +59,11 @@ def run(args: argparse.Namespace) -> int:
         # The server's start-up, stats and shutdown lines are INFO: show them by default.
         logging.getLogger("mocaplabel.server").setLevel(logging.INFO)
     server = Server(config)
+    log = logging.getLogger("mocaplabel.server")
+    log.info("loading the labelers' compiled kernels (compiled once after an install: ~30 s)")
+    from mocaplabel.core.labeler.warmup import warm_up
+
+    warm_up()  # fills numba's cache, from which each session's worker then loads them
 
     async def main() -> None:
         await server.start()

@@ -210,6 +210,22 @@ PRELOAD = (
 )
 
 
+_warm = False  # this process has run the compiled kernels' warm-up
+
+
+def _warm_up() -> None:
+    """Load (or compile) every compiled kernel of the online labelers, once per process, before
+    the first frame: loaded during the first frames instead, they would make a realtime session
+    skip the frames its labeler trains on (milliseconds each from numba's cache, tens of
+    seconds in all when the cache is empty)."""
+    global _warm
+    if not _warm:
+        from mocaplabel.core.labeler.warmup import warm_up
+
+        warm_up()
+        _warm = True
+
+
 def worker_main(
     conn: multiprocessing.connection.Connection,
     spec: WorkerSpec | None,
@@ -232,6 +248,7 @@ def worker_main(
         idle = _lower_priority_while_idle()
         for name in PRELOAD:
             importlib.import_module(name)
+        _warm_up()  # while it waits, at idle priority: an adopted standby labels at once
         try:
             conn.send(("standby",))
             msg = conn.recv()
@@ -337,6 +354,8 @@ class _Worker:
         else:
             self.labeler = build_labeler(self.spec, deferred)
             self.tracker = UnlabeledTracker()
+        if isinstance(self.labeler, self.skips_known) or _online_of(self.labeler) is not None:
+            _warm_up()
         replay = () if restore is None else restore.replay
         for points, elapsed in replay:
             # a frame that failed the first time fails again, leaving the state as it did

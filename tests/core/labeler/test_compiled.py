@@ -306,6 +306,31 @@ def test_after_the_warm_up_labeling_compiles_nothing_more() -> None:
     assert _signatures() == before
 
 
+def test_after_the_warm_up_the_first_labeler_and_its_filters_compile_nothing_more() -> None:
+    """The first labeler (``online``) shares the motion model, the rigid fit and the tracker of
+    unlabeled points: after :func:`warm_up` neither it (frames skipped too) nor a filter update
+    with read-only per-marker variances loads another kernel."""
+    from mocaplabel.core.motion import KalmanBank
+    from mocaplabel.core.online import OnlineLabeler
+
+    warm_up()
+    before = _signatures()
+    rng = np.random.default_rng(10)
+    labels, frames = _scene()
+    frames = frames + rng.normal(0.0, 1.0, frames.shape)
+    frames[50:60, 6] = np.nan
+    lab = OnlineLabeler()
+    lab.start(labels, frames[0], 30.0)
+    for t in range(1, frames.shape[0]):
+        lab.label(frames[t][np.all(np.isfinite(frames[t]), axis=1)], elapsed=1 + t % 2)
+    bank = KalmanBank.create(frames[0, 1:], np.zeros((19, 3)), np.full(19, 10.0), 1.0)
+    bank.predict(1 / 30)
+    r = np.full(19, 4.0)
+    r.flags.writeable = False
+    bank.update(np.ones(19, dtype=bool), frames[1, 1:], r)
+    assert _signatures() == before
+
+
 def test_the_prediction_dataclass_is_what_kernels_return() -> None:
     """The compiled steps hand back the dataclasses the pipeline reads (a smoke test of the
     body prediction's wrapper on an empty structure)."""

@@ -9,7 +9,10 @@ ten markers moving and turning, one marker absent from the first frame (acquired
 for most of a second (lost, then found by its distances), one knocked off its body for a few
 frames (contradicted: a competition), a ghost beside a body, at 30 Hz so that partners are
 chosen again and each subject's model is fitted within the scene; then a background search's
-points are followed to the current frame once. It takes a few tenths of a second once the
+points are followed to the current frame once. The same scene goes once through the first
+labeler (:class:`~mocaplabel.core.online.OnlineLabeler`, which shares the motion model, the
+rigid fit and the tracker of unlabeled points) and through :class:`~mocaplabel.core.tracks.
+UnlabeledTracker`. It takes a few tenths of a second once the
 cache holds the kernels; calling it again costs a tenth (its labeler is new), so call it once
 per process, before the frames that count.
 """
@@ -22,6 +25,8 @@ import numpy as np
 
 from mocaplabel.core.background import follow_points
 from mocaplabel.core.labeler.pipeline import Labeler
+from mocaplabel.core.online import OnlineLabeler
+from mocaplabel.core.tracks import UnlabeledTracker
 from mocaplabel.core.types import FloatArray
 
 #: The generated scene: frames, rate (Hz), markers per body, bodies.
@@ -64,15 +69,21 @@ def warm_up() -> None:
     level = quiet.level
     quiet.setLevel(logging.ERROR)  # the throwaway labeler's notes on its scene
     try:
-        labeler = Labeler()
-        labeler.start(labels, frames[0], RATE)
-        ghost = np.array([[0.0, 0.0, 0.0]])
-        for t in range(1, FRAMES):
-            points = frames[t][np.all(np.isfinite(frames[t]), axis=1)]
-            ghost_at = frames[t, 1] + [60.0, 0.0, 0.0] + ghost
-            labeler.label(np.concatenate([points[::-1], ghost_at]))
+        for labeler in (Labeler(), OnlineLabeler()):
+            labeler.start(labels, frames[0], RATE)
+            tracker = UnlabeledTracker()
+            for t in range(1, FRAMES):
+                points = frames[t][np.all(np.isfinite(frames[t]), axis=1)]
+                ghost_at = frames[t, 1] + [60.0, 0.0, 0.0]
+                points = np.concatenate([points[::-1], ghost_at[None, :]])
+                result = labeler.label(points)
+                tracker.update(points[np.asarray(result.unlabeled, dtype=np.intp)])
         # an identification result coming back from a background process is followed to the
         # current frame (no identifier here: followed once by hand)
         follow_points(frames[0, 1:3], [(frames[1], np.ones(BODIES * MARKERS, bool))], 40.0, 20.0)
     finally:
         quiet.setLevel(level)
+
+
+if __name__ == "__main__":  # fills numba's cache once after an install (the Makefile does)
+    warm_up()
