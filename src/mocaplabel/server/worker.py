@@ -210,20 +210,20 @@ PRELOAD = (
 )
 
 
-_warm = False  # this process has run the compiled kernels' warm-up
+_warmed: set[str] = set()  # the labelers whose compiled kernels this process has loaded
 
 
-def _warm_up() -> None:
-    """Load (or compile) every compiled kernel of the online labelers, once per process, before
-    the first frame: loaded during the first frames instead, they would make a realtime session
+def _warm_up(labelers: tuple[str, ...] = ("online-v2", "online")) -> None:
+    """Load (or compile) the compiled kernels of ``labelers``, once per process, before the
+    first frame: loaded during the first frames instead, they would make a realtime session
     skip the frames its labeler trains on (milliseconds each from numba's cache, tens of
     seconds in all when the cache is empty)."""
-    global _warm
-    if not _warm:
+    wanted = tuple(name for name in labelers if name not in _warmed)
+    if wanted:
         from mocaplabel.core.labeler.warmup import warm_up
 
-        warm_up()
-        _warm = True
+        warm_up(wanted)
+        _warmed.update(wanted)
 
 
 def worker_main(
@@ -354,8 +354,10 @@ class _Worker:
         else:
             self.labeler = build_labeler(self.spec, deferred)
             self.tracker = UnlabeledTracker()
-        if isinstance(self.labeler, self.skips_known) or _online_of(self.labeler) is not None:
-            _warm_up()
+        if isinstance(self.labeler, Labeler):
+            _warm_up(("online-v2",))
+        elif _online_of(self.labeler) is not None:
+            _warm_up(("online",))
         replay = () if restore is None else restore.replay
         for points, elapsed in replay:
             # a frame that failed the first time fails again, leaving the state as it did

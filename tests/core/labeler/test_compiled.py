@@ -24,6 +24,7 @@ from mocaplabel.core.labeler.state import Prediction, Structure
 from mocaplabel.core.labeler.warmup import _scene, warm_up
 from mocaplabel.core.tracks import TrackParams, UnlabeledTracker
 from mocaplabel.core.types import FloatArray, FrameResult
+from mocaplabel.errors import ConfigError
 
 MODULES: list[ModuleType] = [
     *(
@@ -308,12 +309,12 @@ def test_after_the_warm_up_labeling_compiles_nothing_more() -> None:
 
 def test_after_the_warm_up_the_first_labeler_and_its_filters_compile_nothing_more() -> None:
     """The first labeler (``online``) shares the motion model, the rigid fit and the tracker of
-    unlabeled points: after :func:`warm_up` neither it (frames skipped too) nor a filter update
-    with read-only per-marker variances loads another kernel."""
+    unlabeled points: after its own :func:`warm_up` neither it (frames skipped too) nor a filter
+    update with read-only per-marker variances loads another kernel."""
     from mocaplabel.core.motion import KalmanBank
     from mocaplabel.core.online import OnlineLabeler
 
-    warm_up()
+    warm_up(("online",))
     before = _signatures()
     rng = np.random.default_rng(10)
     labels, frames = _scene()
@@ -329,6 +330,11 @@ def test_after_the_warm_up_the_first_labeler_and_its_filters_compile_nothing_mor
     r.flags.writeable = False
     bank.update(np.ones(19, dtype=bool), frames[1, 1:], r)
     assert _signatures() == before
+
+
+def test_a_warm_up_for_an_unknown_labeler_is_refused() -> None:
+    with pytest.raises(ConfigError, match="no warm-up for 'closest-point'"):
+        warm_up(("closest-point",))
 
 
 def test_the_prediction_dataclass_is_what_kernels_return() -> None:

@@ -20,6 +20,7 @@ per process, before the frames that count.
 from __future__ import annotations
 
 import logging
+from collections.abc import Collection
 
 import numpy as np
 
@@ -28,6 +29,7 @@ from mocaplabel.core.labeler.pipeline import Labeler
 from mocaplabel.core.online import OnlineLabeler
 from mocaplabel.core.tracks import UnlabeledTracker
 from mocaplabel.core.types import FloatArray
+from mocaplabel.errors import ConfigError
 
 #: The generated scene: frames, rate (Hz), markers per body, bodies.
 FRAMES = 80
@@ -62,14 +64,24 @@ def _scene() -> tuple[list[str], FloatArray]:
     return labels, frames
 
 
-def warm_up() -> None:
-    """Run every step of the labeler, and so every compiled kernel, once (see the module)."""
+#: The labelers :func:`warm_up` can run, by registered name (the second, then the first).
+LABELERS = ("online-v2", "online")
+
+
+def warm_up(labelers: Collection[str] = LABELERS) -> None:
+    """Run every step of ``labelers`` (names of :data:`LABELERS`), and so every compiled kernel
+    they call, once (see the module)."""
+    unknown = sorted(set(labelers) - set(LABELERS))
+    if unknown:
+        raise ConfigError(f"no warm-up for {unknown[0]!r}; it knows {', '.join(LABELERS)}")
     labels, frames = _scene()
     quiet = logging.getLogger("mocaplabel.core")
     level = quiet.level
     quiet.setLevel(logging.ERROR)  # the throwaway labeler's notes on its scene
     try:
-        for labeler in (Labeler(), OnlineLabeler()):
+        made = {"online-v2": Labeler, "online": OnlineLabeler}
+        for name in (n for n in LABELERS if n in labelers):
+            labeler = made[name]()
             labeler.start(labels, frames[0], RATE)
             tracker = UnlabeledTracker()
             for t in range(1, FRAMES):
@@ -79,7 +91,7 @@ def warm_up() -> None:
                 result = labeler.label(points)
                 tracker.update(points[np.asarray(result.unlabeled, dtype=np.intp)])
         # an identification result coming back from a background process is followed to the
-        # current frame (no identifier here: followed once by hand)
+        # current frame (no identifier here: followed once by hand); both labelers do this
         follow_points(frames[0, 1:3], [(frames[1], np.ones(BODIES * MARKERS, bool))], 40.0, 20.0)
     finally:
         quiet.setLevel(level)
