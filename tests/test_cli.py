@@ -139,13 +139,17 @@ def test_demo_prints_accuracy_table(
 
 
 def test_demo_on_real_synthetic_scene(capsys: pytest.CaptureFixture[str]) -> None:
-    """With sim's presets: demo runs the best registered labeler beside the baseline."""
+    """With sim's presets: demo runs its labeler (``--labeler``, by default the registry's
+    demo labeler) beside the baseline."""
     _real_presets()
-    from mocaplabel.core.registry import best_labeler_name
+    from mocaplabel.core.registry import demo_labeler_name
 
     assert main(["demo", "--offline", "--frames", "300", "--subjects", "2", "--no-progress"]) == 0
     out = capsys.readouterr().out
-    assert "closest-point" in out and best_labeler_name() in out
+    assert "closest-point" in out and f"labeling with {demo_labeler_name()!r}" in out
+    argv = ["demo", "--offline", "--frames", "300", "--subjects", "2", "--labeler", "online"]
+    assert main([*argv, "--no-progress"]) == 0
+    assert "labeling with 'online' beside" in capsys.readouterr().out
 
 
 def test_eval_on_real_synthetic_scene(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -18,8 +18,8 @@ from mocaplabel.demo import DemoConfig
 from mocaplabel.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
-#: Accuracy the live demo must reach on two synthetic people in 3 s (it trains on the first
-#: 50 frames and runs in realtime mode, so a busy machine skips frames but stays accurate).
+#: Accuracy the live demo must reach on two synthetic people in 3 s (it runs in realtime mode,
+#: so a busy machine skips frames but stays accurate).
 ACCURACY_FLOOR = 0.80
 FREE_PORTS = ["--ws-port", "0", "--udp-port", "0"]
 
@@ -75,4 +75,6 @@ def test_bad_options() -> None:
         DemoConfig(rate=-1)
     with pytest.raises(ConfigError, match="--duration"):
         DemoConfig(duration=0)
+    with pytest.raises(ConfigError, match="--labeler must be one of closest-point, online"):
+        DemoConfig(labeler="nope")
     assert main(["demo", "--rate", "0", *FREE_PORTS]) == 2

@@ -27,6 +27,7 @@ from mocaplabel.argtypes import fraction as _fraction
 from mocaplabel.argtypes import frame_range as _frame_range
 from mocaplabel.argtypes import nonneg_float as _nonneg_float
 from mocaplabel.argtypes import positive_int as _positive_int
+from mocaplabel.core.registry import DEMO, demo_labeler_name, labeler_names
 from mocaplabel.errors import ConfigError, MocapLabelError
 
 if TYPE_CHECKING:
@@ -355,7 +356,7 @@ def _configure_demo(p: argparse.ArgumentParser) -> None:
         "Start a server here, stream a synthetic scene of interacting people to it in real "
         "time, subscribe, and show fps, accuracy, latency, skipped and dropped frames; "
         "Ctrl-C (or --duration) stops it with a summary. --offline runs the labelers in-process "
-        "instead and prints the accuracy table (online vs closest point)."
+        "instead and prints the accuracy table (the labeler beside closest point)."
     )
     p.add_argument("--subjects", type=_positive_int, default=5, help="people (default: 5)")
     p.add_argument("--rate", type=float, default=120.0, metavar="HZ",
@@ -376,6 +377,8 @@ def _configure_demo(p: argparse.ArgumentParser) -> None:
                    help="the demo server's token, which its clients must present ('generate': "
                    "make one and show it; default: $MOCAPLABEL_TOKEN, else none)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument("--labeler", choices=labeler_names(),
+                   help=f"the session's labeler (default: {DEMO})")  # fmt: skip
     p.add_argument("--offline", action="store_true",
                    help="no server: label in-process and print the accuracy table")  # fmt: skip
     p.add_argument("--frames", type=_positive_int, default=DEMO_FRAMES, metavar="N",
@@ -400,6 +403,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         osc=None if args.no_osc else args.osc,
         osc_preset=args.osc_preset,
         token=args.token if args.token is not None else os.environ.get("MOCAPLABEL_TOKEN", ""),
+        labeler=args.labeler or demo_labeler_name(),
     )
     with status_printer(not args.quiet) as show:
         summary = run_until_interrupted(
@@ -410,13 +414,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _demo_offline(args: argparse.Namespace) -> int:
-    """Label a synthetic multi-person scene with the best labeler beside the baseline."""
-    from mocaplabel.core.registry import BASELINE, best_labeler_name
+    """Label a synthetic multi-person scene with the demo's labeler beside the baseline."""
+    from mocaplabel.core.registry import BASELINE
     from mocaplabel.eval.report import format_table
     from mocaplabel.eval.run import evaluate
 
     presets = _presets()
-    best = best_labeler_name()
+    best = args.labeler or demo_labeler_name()
     _emit(
         f"mocaplabel demo: {args.subjects} people, {args.frames} frames at 120 Hz; "
         f"labeling with {best!r}" + (f" beside {BASELINE!r}" if best != BASELINE else "")

@@ -21,6 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from mocaplabel.client.replay import format_status, plan_from_scene, run_replay
+from mocaplabel.core.registry import DEMO, labeler_names
 from mocaplabel.errors import ConfigError
 from mocaplabel.server.app import Server
 from mocaplabel.server.config import GENERATE_TOKEN, OSC_PROFILES, ServerConfig
@@ -40,7 +41,8 @@ class DemoConfig:
     """What the demo runs. ``rate`` Hz of the capture; ``duration`` seconds of streaming (None:
     until stopped); ``ws_port`` / ``udp_port`` of the server (0 = any free port); ``osc``
     ``host:port`` target of the OSC output (None: no OSC) with ``osc_preset`` and
-    ``osc_profile`` (``oscjack``: 4,096-byte datagrams for Unity's OscJack); ``token`` the
+    ``osc_profile`` (``oscjack``: 4,096-byte datagrams for Unity's OscJack); ``labeler`` the
+    session's (a registered name); ``token`` the
     server's token ("": none, as a loopback server allows; ``"generate"``: a random one, which
     the demo prints); the demo's own client presents it."""
 
@@ -54,8 +56,13 @@ class DemoConfig:
     osc_preset: str = "unity"
     osc_profile: str = "oscjack"
     token: str = field(default="", repr=False)
+    labeler: str = DEMO
 
     def __post_init__(self) -> None:
+        if self.labeler not in labeler_names():
+            raise ConfigError(
+                f"--labeler must be one of {', '.join(labeler_names())}, got {self.labeler!r}"
+            )
         if self.subjects < 1:
             raise ConfigError(f"--subjects must be at least 1, got {self.subjects}")
         if not (self.rate > 0 and math.isfinite(self.rate)) or self.rate > 1000:
@@ -163,7 +170,9 @@ async def run_demo(
             cfg.subjects, n_frames=round(seconds * cfg.rate), rate=cfg.rate, seed=cfg.seed
         ),
     )
-    plan = plan_from_scene(scene, SESSION, mode="realtime", source="synthetic scene")
+    plan = plan_from_scene(
+        scene, SESSION, mode="realtime", source="synthetic scene", labeler=cfg.labeler
+    )
     server = await _start_server(
         cfg, lambda ws, udp: ServerConfig(
             udp_port=udp,

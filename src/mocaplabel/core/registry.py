@@ -21,6 +21,9 @@ from mocaplabel.errors import ConfigError
 BASELINE = "closest-point"
 #: Name of the online labeler (Yu, Li & Deng 2007), the best one once it is registered.
 ONLINE = "online"
+#: The labeler the live demo runs: the second one (``online-v2``), which keeps up with a realtime
+#: stream of several people where the first skips about a fifth of a 5-person 120 Hz stream.
+DEMO = "online-v2"
 
 
 def lazy(module: str, attr: str, **fixed: Any) -> Callable[..., Labeler]:
@@ -53,6 +56,11 @@ def labeler_names() -> tuple[str, ...]:
 def best_labeler_name() -> str:
     """The online labeler if it is registered, else the closest-point baseline."""
     return ONLINE if ONLINE in LABELERS else BASELINE
+
+
+def demo_labeler_name() -> str:
+    """:data:`DEMO` if it is registered, else the best labeler."""
+    return DEMO if DEMO in LABELERS else best_labeler_name()
 
 
 def make_labeler(name: str, *, without: Sequence[str] = ()) -> Labeler:
