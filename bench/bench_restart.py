@@ -35,7 +35,7 @@ import numpy as np
 
 from mocaplabel.client import AsyncClient
 from mocaplabel.core.tracks import UnlabeledTracker
-from mocaplabel.server.worker import WorkerSpec, build_labeler
+from mocaplabel.server.labelers import WorkerSpec, build_labeler
 from mocaplabel.sim.presets import synthetic_scene
 
 RATE = 120.0

@@ -22,7 +22,7 @@ from mocaplabel.protocol import codec
 from mocaplabel.protocol.messages import Frame, LabeledFrame, Message, Open
 from mocaplabel.server.app import Server
 from mocaplabel.server.config import ServerConfig
-from mocaplabel.server.worker import WorkerSpec, build_labeler
+from mocaplabel.server.labelers import WorkerSpec, build_labeler
 from mocaplabel.sim.presets import synthetic_scene
 from mocaplabel.sim.scene import Scene
 

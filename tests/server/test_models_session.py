@@ -18,7 +18,7 @@ from mocaplabel.protocol.messages import (
     Subscribe,
     Subscribed,
 )
-from mocaplabel.server.worker import WorkerSpec, build_labeler
+from mocaplabel.server.labelers import WorkerSpec, build_labeler
 from mocaplabel.sim.scene import Scene
 from tests.server.conftest import client, flatten, frame_msg, running
 

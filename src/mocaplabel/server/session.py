@@ -54,10 +54,11 @@ from mocaplabel.protocol.messages import (
 )
 from mocaplabel.server.children import RestartBudget, WorkerError
 from mocaplabel.server.fanout import Subscriber
+from mocaplabel.server.labelers import WorkerSpec
 from mocaplabel.server.recorder import IngestRecorder
 from mocaplabel.server.sequence import SequenceTracker
 from mocaplabel.server.standby import Standby
-from mocaplabel.server.worker import Restore, WorkerHandle, WorkerSpec
+from mocaplabel.server.worker import Restore, WorkerHandle
 
 log = logging.getLogger("mocaplabel.server.session")
 

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import logging
 import multiprocessing
 import multiprocessing.connection
@@ -56,83 +55,19 @@ from mocaplabel.server.children import (
     describe_exit,
     reap,
 )
+from mocaplabel.server.labelers import (
+    UNIT_SCALE,
+    Deferred,
+    WorkerSpec,
+    build_labeler,
+    online_of,
+    warm_up_once,
+)
 
 log = logging.getLogger("mocaplabel.server.worker")
 
 #: How long a labeling worker waits for its identification process to start.
 IDENTIFY_START_TIMEOUT_S = 60.0
-#: Millimetres per session unit.
-UNIT_SCALE = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
-
-
-@dataclass(frozen=True, eq=False)
-class WorkerSpec:
-    """What a worker needs to build and start its labeler (picklable).
-
-    ``first_points`` ``(M, 3)`` in ``units`` (NaN = marker absent); ``rate`` in Hz.
-    """
-
-    session: str
-    labeler: str
-    labels: tuple[str, ...]
-    first_points: npt.NDArray[np.float32]
-    rate: float
-    units: str = "mm"
-    train_frames: int = 50
-    log_level: int = logging.WARNING
-    #: subject-model JSON texts (``Open.models``); when given, ``labels``/``first_points`` are
-    #: unused and each model is used ``count`` times
-    models: tuple[str, ...] = ()
-    count: int = 1
-    #: an online labeler identifies in a process of its own (:mod:`mocaplabel.server.identifier`)
-    background_identify: bool = False
-    #: frames between snapshots of the labeler's state sent to the server (0: none)
-    snapshot_interval: int = 0
-
-
-# ------------------------------------------------------------------ the worker process ----------
-def build_labeler(spec: WorkerSpec, identifier: Any = None) -> Any:
-    """The labeler of ``spec``: a registered name; ``train_frames`` applies to the online ones;
-    ``identifier``: where an online labeler sends its identification jobs (None: inside
-    ``label()``), given before it starts (it may build tables for it)."""
-    from mocaplabel.core.online import OnlineLabeler
-    from mocaplabel.core.registry import make_labeler
-
-    labeler = make_labeler(spec.labeler)
-    if identifier is not None and _online_of(labeler) is not None:
-        _online_of(labeler).use_identifier(identifier)
-    if spec.models:
-        return _start_from_models(labeler, spec)
-    if isinstance(labeler, OnlineLabeler) and labeler.params.train_frames != spec.train_frames:
-        params = dataclasses.replace(labeler.params, train_frames=spec.train_frames)
-        labeler = OnlineLabeler(params, name=labeler.name, identifier=identifier)
-    scale = UNIT_SCALE[spec.units]
-    first = np.asarray(spec.first_points, dtype=np.float64) * scale
-    labeler.start(spec.labels, first, spec.rate)
-    return labeler
-
-
-def _start_from_models(labeler: Any, spec: WorkerSpec) -> Any:
-    """Start an online labeler from the session's subject models (no labeled frame)."""
-    import json
-
-    from mocaplabel.core.model import SubjectModel
-    from mocaplabel.errors import InputError
-
-    if not hasattr(labeler, "start_models"):
-        raise InputError(
-            f"labeler {spec.labeler!r} cannot start from subject models; use 'online' or "
-            "'online-v2'"
-        )
-    models: list[SubjectModel] = []
-    for k, text in enumerate(spec.models):
-        try:
-            data = json.loads(text)
-        except ValueError as exc:
-            raise InputError(f"model {k}: not JSON: {exc}") from exc
-        models.extend(SubjectModel.from_dict(data).instances(spec.count))
-    labeler.start_models(models, spec.rate)
-    return labeler
 
 
 def result_problem(
@@ -175,7 +110,6 @@ class Restore:
     replay: tuple[tuple[npt.NDArray[np.float32], int], ...] = ()
 
 
-#: Modules a standby worker imports before it waits for its session (about a second here).
 def _lower_priority_while_idle() -> bool:
     """Run this process at idle priority (Linux ``SCHED_IDLE``) if it may return to normal
     later (:func:`_normal_priority`: root, or an ``RLIMIT_NICE`` that allows nice 0), so a
@@ -198,6 +132,7 @@ def _normal_priority() -> None:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
+#: Modules a standby worker imports before it waits for its session (about a second here).
 PRELOAD = (
     "scipy.optimize",
     "scipy.spatial",
@@ -208,22 +143,6 @@ PRELOAD = (
     "mocaplabel.core.tracks",
     "mocaplabel.server.identifier",
 )
-
-
-_warmed: set[str] = set()  # the labelers whose compiled kernels this process has loaded
-
-
-def _warm_up(labelers: tuple[str, ...] = ("online-v2", "online")) -> None:
-    """Load (or compile) the compiled kernels of ``labelers``, once per process, before the
-    first frame: loaded during the first frames instead, they would make a realtime session
-    skip the frames its labeler trains on (milliseconds each from numba's cache, tens of
-    seconds in all when the cache is empty)."""
-    wanted = tuple(name for name in labelers if name not in _warmed)
-    if wanted:
-        from mocaplabel.core.labeler.warmup import warm_up
-
-        warm_up(wanted)
-        _warmed.update(wanted)
 
 
 def worker_main(
@@ -248,7 +167,7 @@ def worker_main(
         idle = _lower_priority_while_idle()
         for name in PRELOAD:
             importlib.import_module(name)
-        _warm_up()  # while it waits, at idle priority: an adopted standby labels at once
+        warm_up_once()  # while it waits, at idle priority: an adopted standby labels at once
         try:
             conn.send(("standby",))
             msg = conn.recv()
@@ -284,39 +203,7 @@ def worker_main(
         worker.close()
 
 
-def _online_of(labeler: Any) -> Any:
-    """The online labeler inside ``labeler`` (itself, or a model-start wrapper's): one that
-    identifies subjects and can do it in another process (``use_identifier``); else None."""
-    from mocaplabel.core.online import ModelStartLabeler
-
-    if isinstance(labeler, ModelStartLabeler):
-        return labeler.online
-    return labeler if hasattr(labeler, "use_identifier") else None
-
-
-class _Deferred:
-    """An identifier that takes jobs and never answers. A restarted worker's labeler uses it
-    while it replays frames that were identified in the background, and until its new
-    identification process is ready (about a second), so that no identification runs inside
-    ``label()`` meanwhile (tens of milliseconds a frame: a realtime session would skip frames);
-    the job out is forgotten when the real one takes over (``use_identifier``)."""
-
-    def prepare(self, models: Any, params: Any) -> None:
-        pass
-
-    def submit(self, job: Any) -> None:
-        pass
-
-    def poll(self) -> None:
-        return None
-
-    def fit(self, job: Any) -> None:
-        pass
-
-    def fitted(self) -> None:
-        return None
-
-
+# ------------------------------------------------------------------ the worker process ----------
 class _Worker:
     """What lives in the worker process: the labeler, the tracker of unlabeled points, the
     identification process's end, and when the next snapshot of them is due."""
@@ -345,19 +232,19 @@ class _Worker:
         self.skips_known = (OnlineLabeler, Labeler)  # labelers told how many frames passed
         # With an identification process, none runs inside label() until it is ready: not
         # while frames identified in the background are replayed, nor its tables built here.
-        deferred = _Deferred() if identify is not None else None
+        deferred = Deferred() if identify is not None else None
         if restore is not None and restore.snapshot is not None:
             self.labeler, self.tracker = pickle.loads(restore.snapshot)
-            online = _online_of(self.labeler)
+            online = online_of(self.labeler)
             if deferred is not None and online is not None:
                 online.use_identifier(deferred)
         else:
             self.labeler = build_labeler(self.spec, deferred)
             self.tracker = UnlabeledTracker()
         if isinstance(self.labeler, Labeler):
-            _warm_up(("online-v2",))
-        elif _online_of(self.labeler) is not None:
-            _warm_up(("online",))
+            warm_up_once(("online-v2",))
+        elif online_of(self.labeler) is not None:
+            warm_up_once(("online",))
         replay = () if restore is None else restore.replay
         for points, elapsed in replay:
             # a frame that failed the first time fails again, leaving the state as it did
@@ -376,7 +263,7 @@ class _Worker:
         from mocaplabel.server.identifier import ProcessIdentifier
 
         identifier = ProcessIdentifier(identify)
-        online = _online_of(self.labeler)
+        online = online_of(self.labeler)
         if online is None:
             identifier.close()
             return
@@ -384,8 +271,8 @@ class _Worker:
             self.pending.close()
         self.pending = identifier
         self.pending_since = time.monotonic()
-        if not wait and not isinstance(online.identifier, _Deferred):
-            online.use_identifier(_Deferred())  # not inside label() until it is ready
+        if not wait and not isinstance(online.identifier, Deferred):
+            online.use_identifier(Deferred())  # not inside label() until it is ready
         if wait:
             try:
                 identifier.wait_ready(IDENTIFY_START_TIMEOUT_S)
@@ -409,15 +296,15 @@ class _Worker:
             log.warning("%s: the new identification process is gone: %s", self.spec.session, exc)
             pending.close()
             self.pending = None
-            online = _online_of(self.labeler)
-            if isinstance(online.identifier, _Deferred):
+            online = online_of(self.labeler)
+            if isinstance(online.identifier, Deferred):
                 online.use_identifier(None)  # identify inside label() then
             return
         self.pending = None
         if self.identifier is not None:
             self.identifier.close()
         self.identifier = pending
-        _online_of(self.labeler).use_identifier(pending)
+        online_of(self.labeler).use_identifier(pending)
         log.info("%s: identifying in a process of its own", self.spec.session)
         self.conn.send(("identify", True))
 
@@ -426,7 +313,7 @@ class _Worker:
         it identifies inside label() now)."""
         if self.identifier is None:
             return
-        online = _online_of(self.labeler)
+        online = online_of(self.labeler)
         if online is not None and online.identifier is self.identifier:
             return
         self.identifier.close()
@@ -470,7 +357,7 @@ class _Worker:
         from mocaplabel.core.tracks import UnlabeledTracker
 
         # the identifier in use (or the stand-in until a pending one is ready) goes on
-        old = _online_of(self.labeler)
+        old = online_of(self.labeler)
         try:
             labeler = build_labeler(self.spec, None if old is None else old.identifier)
         except Exception as exc:
