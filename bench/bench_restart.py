@@ -22,17 +22,16 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import os
 import pickle
-import re
 import signal
 import sys
 import time
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
+from bench.serving import serve
 from mocaplabel.client import AsyncClient
 from mocaplabel.core.tracks import UnlabeledTracker
 from mocaplabel.server.labelers import WorkerSpec, build_labeler
@@ -84,30 +83,6 @@ def snapshot_rows(subjects: Sequence[int]) -> list[str]:
 
 
 # ------------------------------------------------------------------ 2. restarts ----------------
-@contextlib.asynccontextmanager
-async def serve(*args: str) -> AsyncIterator[str]:
-    """A ``mocaplabel serve`` process on free loopback ports: yields its WebSocket URL."""
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "mocaplabel", "serve", "--udp-port", "0", "--ws-port", "0",
-        "--stats-interval", "0", *args,
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
-    )  # fmt: skip
-    try:
-        assert proc.stdout is not None
-        line = (await asyncio.wait_for(proc.stdout.readline(), TIMEOUT_S)).decode()
-        found = re.search(r"WebSocket (ws://[\d.]+:\d+)", line)
-        if found is None:
-            raise RuntimeError(f"unexpected start-up line from mocaplabel serve: {line!r}")
-        yield found.group(1)
-    finally:
-        if proc.returncode is None:
-            proc.terminate()
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(proc.wait(), 30.0)
-        if proc.returncode is None:
-            proc.kill()
-
-
 async def restarts(n_subjects: int, standby: bool, kills: int) -> list[str]:
     scene = synthetic_scene(n_subjects, n_frames=(kills + 1) * 2 * INTERVAL + 60, seed=0)
     flags = ("--standby-worker", "true" if standby else "false", "--worker-restarts", "100")
