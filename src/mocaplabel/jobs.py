@@ -43,7 +43,8 @@ log = logging.getLogger("mocaplabel.jobs")
 MATCH_TOL_MM = 5.0
 #: Unlabeled points within this distance (mm) of a ``*k`` track's last position continue it.
 TRACK_GATE_MM = 50.0
-#: Residual written for measured markers (C3D: > 0 measured, 0 recovered, -1 missing).
+#: Residual of a measured sample whose input gives none (a TRC, or a C3D with no residuals at
+#: all): C3D's convention is > 0 measured, 0 recovered, -1 missing.
 MEASURED_RESIDUAL = 1.0
 #: Default training window of ``mocaplabel train``: the first 50 frames, as in the paper.
 TRAIN_FRAMES = 50
@@ -115,8 +116,50 @@ def make_job_labeler(name: str | None = None, *, train_frames: int | None = None
 def frame_points(recording: Recording) -> list[FloatArray]:
     """Each frame's unlabeled point cloud: the channels with a finite position and residual >= 0
     (channel identity is ignored)."""
-    present = np.isfinite(recording.positions).all(axis=2) & (recording.residuals >= 0)
+    present = _present(recording)
     return [recording.positions[t, present[t]] for t in range(recording.n_frames)]
+
+
+def _present(recording: Recording) -> npt.NDArray[np.bool_]:
+    return np.isfinite(recording.positions).all(axis=2) & (recording.residuals >= 0)
+
+
+@dataclass(frozen=True, eq=False)
+class _Input:
+    """The recording being labeled: its path, each frame's points and their residuals as the
+    output writes them for measured samples (the input's own, or :func:`_stand_in_residual`)."""
+
+    path: PathLike
+    recording: Recording
+    clouds: list[FloatArray]
+    residuals: list[FloatArray]
+
+    @property
+    def take(self) -> PathLike | None:
+        """The C3D file whose rest the output keeps (``None`` for other formats)."""
+        return self.path if Path(self.path).suffix.lower() == ".c3d" else None
+
+
+def _read_input(path: PathLike) -> _Input:
+    rec = read(path)
+    if rec.n_frames == 0:
+        raise InputError(f"{path}: the recording has no frames")
+    present = _present(rec)
+    real = np.where(rec.residuals > 0, rec.residuals, _stand_in_residual(rec.residuals))
+    return _Input(
+        path,
+        rec,
+        [rec.positions[t, present[t]] for t in range(rec.n_frames)],
+        [real[t, present[t]] for t in range(rec.n_frames)],
+    )
+
+
+def _stand_in_residual(residuals: FloatArray) -> float:
+    """The residual written for a measured sample the input stored with residual 0 (many writers
+    store 0 for every point): the input's smallest residual, one step of its residual grid, so
+    the output's residuals stay on that grid; :data:`MEASURED_RESIDUAL` if it has none."""
+    positive = residuals[residuals > 0]
+    return float(positive.min()) if positive.size else MEASURED_RESIDUAL
 
 
 def match_first_frame(
@@ -145,13 +188,17 @@ class _UnlabeledTracks:
     def __init__(self, n_frames: int, gate_mm: float = TRACK_GATE_MM) -> None:
         self.gate = gate_mm
         self.positions = np.full((n_frames, 0, 3), np.nan)
+        self.residuals = np.full((n_frames, 0), -1.0)
         self._prev = np.zeros((0, 3))
 
-    def push(self, t: int, pts: FloatArray) -> None:
+    def push(self, t: int, pts: FloatArray, residuals: FloatArray) -> None:
+        """Frame ``t``'s unlabeled points ``(K, 3)`` and their residuals ``(K,)``."""
         k = pts.shape[0]
         if k > self.positions.shape[1]:
             grow = np.full((self.positions.shape[0], k - self.positions.shape[1], 3), np.nan)
             self.positions = np.concatenate([self.positions, grow], axis=1)
+            more = np.full((self.residuals.shape[0], grow.shape[1]), -1.0)
+            self.residuals = np.concatenate([self.residuals, more], axis=1)
             self._prev = np.concatenate([self._prev, np.full((grow.shape[1], 3), np.nan)])
         channel = np.full(k, -1, dtype=np.intp)
         live = np.flatnonzero(np.isfinite(self._prev).all(axis=1))
@@ -168,6 +215,7 @@ class _UnlabeledTracks:
         self._prev = np.full_like(self._prev, np.nan)
         self._prev[channel] = pts
         self.positions[t, channel] = pts
+        self.residuals[t, channel] = residuals
 
 
 def label_file(
@@ -194,10 +242,9 @@ def label_file(
         raise ConfigError(
             f"the match tolerance must be a positive number of mm, got {match_tol_mm}"
         )
-    rec = read(input_path)
+    source = _read_input(input_path)
+    rec = source.recording
     first_rec = read(first_frame_path)
-    if rec.n_frames == 0:
-        raise InputError(f"{input_path}: the recording has no frames")
     labeled = first_rec.labeled
     if not labeled.any() or first_rec.n_frames == 0:
         raise InputError(
@@ -211,7 +258,7 @@ def label_file(
     labels = tuple(x for x, keep in zip(first_rec.labels, labeled, strict=True) if keep)
     first_labeled = first_rec.positions[0, labeled]
     first_labeled[~(first_rec.residuals[0, labeled] >= 0)] = np.nan
-    clouds = frame_points(rec)
+    clouds = source.clouds
     match = match_first_frame(first_labeled, clouds[0], match_tol_mm)
     n_labeled = int(np.isfinite(first_labeled).all(axis=1).sum())
     n_matched = int((match >= 0).sum())
@@ -230,9 +277,7 @@ def label_file(
         raise InputError(f"labeler {labeler.name!r} changed the label order")  # pragma: no cover
     return _label_frames(
         labeler,
-        clouds,
-        rec.rate,
-        input_path,
+        source,
         output_path,
         first=(first, match),
         first_frame_labeled=n_labeled,
@@ -269,14 +314,11 @@ def label_file_models(
         raise ConfigError(
             f"two models have the same subject name ({', '.join(names)}): rename one (train --name)"
         )
-    rec = read(input_path)
-    if rec.n_frames == 0:
-        raise InputError(f"{input_path}: the recording has no frames")
-    clouds = frame_points(rec)
+    source = _read_input(input_path)
     labeler = OnlineLabeler(params)
-    labeler.start_models(models, rec.rate)
+    labeler.start_models(models, source.recording.rate)
     summary = _label_frames(
-        labeler, clouds, rec.rate, input_path, output_path, first=None,
+        labeler, source, output_path, first=None,
         first_frame_labeled=0, progress=progress, wall0=wall0,
     )  # fmt: skip
     out = read(output_path)
@@ -365,9 +407,7 @@ def format_consistency(r: ConsistencyReport) -> str:
 
 def _label_frames(
     labeler: Labeler,
-    clouds: list[FloatArray],
-    rate: float,
-    input_path: PathLike,
+    source: _Input,
     output_path: PathLike,
     *,
     first: tuple[FloatArray, IntArray] | None,
@@ -375,7 +415,10 @@ def _label_frames(
     progress: bool,
     wall0: float,
 ) -> LabelSummary:
-    """Run ``labeler`` over the frames (from frame 1 when ``first`` gives frame 0), write C3D."""
+    """Run ``labeler`` over the frames (from frame 1 when ``first`` gives frame 0), write C3D
+    keeping the input's first frame number, residuals and, for a C3D input, the rest of it."""
+    clouds, point_res = source.clouds, source.residuals
+    rate = source.recording.rate
     out_labels = tuple(labeler.labels)
     m, n_frames = len(out_labels), len(clouds)
     pos = np.full((n_frames, m, 3), np.nan)
@@ -386,10 +429,10 @@ def _label_frames(
     if first is not None:
         first_pos, match = first
         pos[0] = first_pos
-        res[0, match >= 0] = MEASURED_RESIDUAL
+        res[0, match >= 0] = point_res[0][match[match >= 0]]
         taken0 = np.zeros(clouds[0].shape[0], dtype=bool)
         taken0[match[match >= 0]] = True
-        tracks.push(0, clouds[0][~taken0])
+        tracks.push(0, clouds[0][~taken0], point_res[0][~taken0])
         n_unlabeled = int((~taken0).sum())
         n_matched = int((match >= 0).sum())
 
@@ -413,27 +456,28 @@ def _label_frames(
             measured = ((result.flags & FLAG_MEASURED) != 0) & finite
             recovered = ((result.flags & FLAG_RECOVERED) != 0) & finite & ~measured
             pos[t, measured | recovered] = result.positions[measured | recovered]
-            res[t, measured] = MEASURED_RESIDUAL
+            taken = measured & (result.point_index >= 0)
+            res[t, taken] = point_res[t][result.point_index[taken]]
+            res[t, measured & ~taken] = MEASURED_RESIDUAL  # a measured marker names its point
             res[t, recovered] = 0.0
             loose = pts[result.unlabeled]
-            tracks.push(t, loose)
+            tracks.push(t, loose, point_res[t][result.unlabeled])
             n_unlabeled += int(loose.shape[0])
             bar.update()
 
     k = tracks.positions.shape[1]
     extra = tuple(f"{UNLABELED_PREFIX}{i}" for i in range(k))
-    upos = tracks.positions
-    ures = np.where(np.isfinite(upos).all(axis=2), MEASURED_RESIDUAL, -1.0)
     out = Recording(
         labels=out_labels + extra,
-        positions=np.concatenate([pos, upos], axis=1),
+        positions=np.concatenate([pos, tracks.positions], axis=1),
         rate=rate,
-        residuals=np.concatenate([res, ures], axis=1),
+        residuals=np.concatenate([res, tracks.residuals], axis=1),
         source=str(output_path),
+        first_frame=source.recording.first_frame,
     )
-    write_c3d(output_path, out)
+    write_c3d(output_path, out, take=source.take)
     return LabelSummary(
-        input_path=str(input_path),
+        input_path=str(source.path),
         output_path=str(output_path),
         labeler=labeler.name,
         rate=rate,

@@ -46,6 +46,21 @@ class RawParameter:
     dims: tuple[int, ...]
     data: bytes
     offset: int = -1
+    description: bytes = b""
+    locked: bool = False
+    #: The name as stored (the keys of :attr:`Layout.parameters` are stripped and upper case).
+    spelling: str = ""
+
+
+@dataclass(frozen=True)
+class RawGroup:
+    """One group record as stored: its name (stripped, upper case), description, lock flag and
+    the name as stored."""
+
+    name: str
+    description: bytes = b""
+    locked: bool = False
+    spelling: str = ""
 
 
 @dataclass(frozen=True)
@@ -62,6 +77,8 @@ class Layout:
     data_start: int  # 1-based 512-byte block of the data section
     rate: float
     parameters: dict[tuple[str, str], RawParameter] = field(repr=False)
+    #: The group records, in file order.
+    groups: tuple[RawGroup, ...] = field(default=(), repr=False)
     #: All-zero frames at the end that are the zero padding of the last block.
     padding_frames: int = 0
 
@@ -138,6 +155,16 @@ class Layout:
         if self.runs_to_end_of_file():
             return self.frames_in_file - self.padding_frames
         return frames
+
+    def first_frame_number(self) -> int:
+        """The number of the first frame: TRIAL:ACTUAL_START_FIELD (two 16-bit words, low word
+        first) when it is there, else the header's (1-based by the standard, 0 in some files)."""
+        start = self.ints("TRIAL", "ACTUAL_START_FIELD")
+        if start is not None and len(start) >= 2:
+            first = (start[0] & 0xFFFF) + ((start[1] & 0xFFFF) << 16)
+            if first == self.first_frame or self.last_frame == MAX_HEADER_FRAME:
+                return first
+        return self.first_frame
 
     def runs_to_end_of_file(self) -> bool:
         """True when only the file size can say how many frames there are."""
@@ -233,7 +260,7 @@ def inspect(path: Path) -> Layout:
     scale = float(decode_floats(head[12:16], processor)[0])
     rate = float(decode_floats(head[20:24], processor)[0])
 
-    parameters = _walk_parameters(path, section, processor, start)
+    groups, parameters = _walk_parameters(path, section, processor, start)
     for group, name in sorted(NEEDS_VALUE & parameters.keys()):
         if not parameters[group, name].data:  # ezc3d 1.7 dies of a segfault on it
             raise _fail(path, f"parameter {group}:{name} has no value")
@@ -272,6 +299,7 @@ def inspect(path: Path) -> Layout:
         data_start=data_start,
         rate=rate,
         parameters=parameters,
+        groups=groups,
     )
     if layout.runs_to_end_of_file():
         layout = replace(layout, padding_frames=_padding_frames(path, layout))
@@ -346,29 +374,32 @@ def _check_description(path: Path, what: str, length: int) -> None:
 
 def _walk_parameters(
     path: Path, section: bytes, processor: int, base: int = 0
-) -> dict[tuple[str, str], RawParameter]:
+) -> tuple[tuple[RawGroup, ...], dict[tuple[str, str], RawParameter]]:
     """Follow the chain of group and parameter records, checking every size against the section
-    (which starts at byte ``base`` of the file)."""
+    (which starts at byte ``base`` of the file): the groups in file order and the parameters by
+    ``(group, name)``, in file order."""
     i16 = _int_dtype(processor)
     end = len(section)
     pos = 4
-    groups: dict[int, str] = {}
+    groups: dict[int, RawGroup] = {}
     pending: list[tuple[int, str, RawParameter]] = []
     seen = 0
     while pos + 2 <= end:
         n_chars = _s8(section[pos])
         if n_chars == 0:
             break
+        locked = n_chars < 0
         n_chars = abs(n_chars)
         ident = _s8(section[pos + 1])
         name_end = pos + 2 + n_chars
         if name_end + 2 > end:
             raise _fail(path, f"parameter section: record at byte {pos} runs past its end")
         try:
-            name = section[pos + 2 : name_end].decode("ascii").strip().upper()
+            spelling = section[pos + 2 : name_end].decode("ascii")
         except UnicodeDecodeError:
             problem = f"parameter section: record at byte {pos} has a non-text name"
             raise _fail(path, problem) from None
+        name = spelling.strip().upper()
         offset_at = name_end
         offset = int(np.frombuffer(section[offset_at : offset_at + 2], dtype=i16)[0])
         body = offset_at + 2
@@ -377,7 +408,7 @@ def _walk_parameters(
                 raise _fail(path, f"parameter section: group {name} runs past its end")
             record_end = body + 1 + section[body]
             _check_description(path, f"group {name}", section[body])
-            groups[-ident] = name
+            groups[-ident] = RawGroup(name, section[body + 1 : record_end], locked, spelling)
         elif ident > 0:
             if body + 2 > end:
                 raise _fail(path, f"parameter section: parameter {name} runs past its end")
@@ -399,7 +430,15 @@ def _walk_parameters(
                 raise _fail(path, f"parameter section: parameter {name} runs past its end")
             record_end = data_end + 1 + section[data_end]
             _check_description(path, f"parameter {name}", section[data_end])
-            param = RawParameter(ptype, dims, section[dims_end:data_end], base + dims_end)
+            param = RawParameter(
+                ptype,
+                dims,
+                section[dims_end:data_end],
+                base + dims_end,
+                section[data_end + 1 : record_end],
+                locked,
+                spelling,
+            )
             pending.append((ident, name, param))
         else:
             raise _fail(path, f"parameter section: record {name} at byte {pos} has group id 0")
@@ -419,8 +458,8 @@ def _walk_parameters(
         group = groups.get(ident)
         if group is None:
             raise _fail(path, f"parameter {name} belongs to group {ident}, which does not exist")
-        out[(group, name)] = param
-    return out
+        out[(group.name, name)] = param
+    return tuple(groups.values()), out
 
 
 def read_points(
@@ -463,3 +502,30 @@ def read_points(
     residuals = np.where(invalid, -1.0, residual_byte * scale)
     xyz[invalid] = np.nan
     return xyz, residuals
+
+
+def read_analog_words(
+    path: Path, layout: Layout, start: int, count: int
+) -> npt.NDArray[np.float32]:
+    """The analog words of frames ``start:start + count`` as stored, ``(count, analog_words)``
+    float32: float files give their floats, integer files their int16 values (unsigned when
+    ANALOG:FORMAT says so). Scale and offset are left to the reader of the parameters."""
+    words = layout.analog_words
+    if words == 0 or count == 0:
+        return np.zeros((count, words), dtype=np.float32)
+    try:
+        with open(path, "rb") as handle:
+            handle.seek(layout.data_offset + start * layout.frame_bytes)
+            raw = handle.read(count * layout.frame_bytes)
+    except OSError as exc:
+        raise FileFormatError(path, f"cannot read file: {exc.strerror or exc}") from exc
+    if len(raw) < count * layout.frame_bytes:
+        raise _fail(path, f"truncated: the data section ends before frame {start + count}")
+    if layout.scale < 0:
+        block = decode_floats(raw, layout.processor)
+    else:
+        fmt = layout.parameters.get(("ANALOG", "FORMAT"))
+        unsigned = fmt is not None and fmt.data.strip().upper().startswith(b"UNSIGNED")
+        dtype = _uint_dtype(layout.processor) if unsigned else _int_dtype(layout.processor)
+        block = np.frombuffer(raw, dtype=dtype).astype(np.float32)
+    return block.reshape(count, layout.frame_words)[:, 4 * layout.n_points :]

@@ -26,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 
 from mocaplabel.errors import FileFormatError, InputError
-from mocaplabel.io import _c3dbin
+from mocaplabel.io import _c3dbin, _c3dtake
 from mocaplabel.io._common import FILE_MODE, check_labels_writable, clean_labels, logger
 from mocaplabel.io.recording import Recording, is_unlabeled, split_label
 
@@ -36,6 +36,8 @@ UNIT_TO_MM = {"": 1.0, "mm": 1.0, "millimeter": 1.0, "millimeters": 1.0, "millim
               "metre": 1000.0, "metres": 1000.0}  # fmt: skip
 
 _TYPE_CHAR, _TYPE_INT, _TYPE_FLOAT = -1, 2, 4
+#: Largest first-frame number written (TRIAL:ACTUAL_START_FIELD holds 32 bits).
+_MAX_FIRST_FRAME = 0x7FFFFFFF
 
 
 def _ezc3d() -> Any:
@@ -53,9 +55,10 @@ def read_c3d(path: str | os.PathLike[str]) -> Recording:
     Positions are millimetres (POINT:UNITS honoured), shape ``(T, N, 3)``, NaN where the point
     is invalid (negative residual word) or all zero. Residuals follow the C3D convention:
     ``> 0`` measured (residual byte x |POINT:SCALE|, in mm), ``0`` interpolated or recovered,
-    ``-1`` missing. Labels past 255 points (POINT:LABELS2, LABELS3, ...) are merged; Vicon
-    subject prefixes from SUBJECTS:LABEL_PREFIXES are applied when the labels lack them;
-    empty labels become ``*N`` and duplicates get ``_2``, ``_3``, ... (logged).
+    ``-1`` missing. ``first_frame`` is the number of the first frame (the header's, or
+    TRIAL:ACTUAL_START_FIELD past 65,535). Labels past 255 points (POINT:LABELS2, LABELS3,
+    ...) are merged; Vicon subject prefixes from SUBJECTS:LABEL_PREFIXES are applied when the
+    labels lack them; empty labels become ``*N`` and duplicates get ``_2``, ``_3``, ... (logged).
 
     Raises :class:`FileFormatError` naming the file for anything damaged or unsupported.
     """
@@ -90,6 +93,7 @@ def read_c3d(path: str | os.PathLike[str]) -> Recording:
         rate=rate,
         residuals=residuals,
         source=str(p),
+        first_frame=layout.first_frame_number(),
     )
 
 
@@ -176,9 +180,18 @@ def _rate(path: Path, params: dict[str, Any], layout: _c3dbin.Layout) -> float:
 
 
 def write_c3d(
-    path: str | os.PathLike[str], recording: Recording, *, residual_scale: float | None = None
+    path: str | os.PathLike[str],
+    recording: Recording,
+    *,
+    residual_scale: float | None = None,
+    take: str | os.PathLike[str] | None = None,
 ) -> None:
-    """Write ``recording`` as a float C3D file (Intel, millimetres).
+    """Write ``recording`` as a float C3D file (Intel, millimetres), its first frame numbered
+    ``recording.first_frame``.
+
+    ``take`` names the C3D file the recording was made from (the same frames): the output then
+    keeps everything of it that is not its point channels (every group and parameter, the analog
+    samples, the header events; ``mocaplabel.io._c3dtake``), and its POINT:UNITS.
 
     Each point's fourth word follows the standard: ``-1`` missing (coordinates 0), ``0`` for a
     recovered point (residual 0 and camera mask 0), else the residual byte ``1..255`` (camera
@@ -200,7 +213,15 @@ def write_c3d(
         scale = _residual_scale(res[measured])
     else:
         scale = float(residual_scale)
-    with C3DWriter(path, recording.labels, recording.rate, t, residual_scale=scale) as writer:
+    with C3DWriter(
+        path,
+        recording.labels,
+        recording.rate,
+        t,
+        residual_scale=scale,
+        first_frame=recording.first_frame,
+        take=take,
+    ) as writer:
         for a in range(0, t, WRITE_CHUNK_FRAMES):
             writer.write(pos[a : a + WRITE_CHUNK_FRAMES], res[a : a + WRITE_CHUNK_FRAMES])
 
@@ -213,7 +234,9 @@ class C3DWriter:
     """Write a float C3D file (Intel, millimetres) a block of frames at a time.
 
     The channels (``labels``), the frame ``rate`` (Hz) and the number of frames ``n_frames`` are
-    fixed when it is created; :meth:`write` then appends frames, holding nothing but the block it
+    fixed when it is created, with the number of the first frame ``first_frame`` (the take's, or 1,
+    when not given) and the ``take`` whose rest the file keeps (:func:`write_c3d`; it must have
+    ``n_frames`` frames); :meth:`write` then appends frames, holding nothing but the block it
     is given, so a file of any length is written in the memory of one block. Point words follow
     :func:`write_c3d`; ``residual_scale`` is |POINT:SCALE| (mm per residual byte, positive; 1.0
     by default). ezc3d lays out the header and the parameter section (for one frame; the frame
@@ -236,6 +259,8 @@ class C3DWriter:
         n_frames: int,
         *,
         residual_scale: float = 1.0,
+        first_frame: int | None = None,
+        take: str | os.PathLike[str] | None = None,
     ) -> None:
         self.path = Path(path)
         self.labels = tuple(str(x) for x in labels)
@@ -251,6 +276,21 @@ class C3DWriter:
             raise InputError(f"residual_scale must be a positive number, got {residual_scale!r}")
         self.n_frames = int(n_frames)
         self.rate = float(rate)
+        self.take = None if take is None else _c3dtake.open_take(Path(take))
+        if self.take is not None and self.take.n_frames != self.n_frames:
+            raise InputError(
+                f"{take} has {self.take.n_frames} frames, the recording written from it "
+                f"{self.n_frames}: a file keeps the rest of a take of the same frames only"
+            )
+        if first_frame is None:
+            first_frame = 1 if self.take is None else self.take.first_frame
+        if int(first_frame) != first_frame or not 0 <= first_frame <= _MAX_FIRST_FRAME:
+            raise InputError(f"first frame must be 0 to {_MAX_FIRST_FRAME}, got {first_frame!r}")
+        self.first_frame = int(first_frame)
+        units = "mm" if self.take is None else self.take.units
+        self._factor = UNIT_TO_MM.get(units, 0.0)
+        if not self._factor:
+            raise InputError(f"{take}: unsupported POINT:UNITS {units!r}")
         self.frames_written = 0
         self._scale = np.float64(np.float32(residual_scale))
         self._fh: BinaryIO | None = None
@@ -263,10 +303,10 @@ class C3DWriter:
             raise FileFormatError(self.path, f"cannot write file: {exc.strerror or exc}") from exc
         self.temp_path = Path(name)
         try:
-            self._layout = self._write_head()
+            data_offset = self._write_head()
             self._fh = open(self.temp_path, "r+b")  # noqa: SIM115 - closed by close/abort
-            self._fh.truncate(self._layout.data_offset)
-            self._fh.seek(self._layout.data_offset)
+            self._fh.truncate(data_offset)
+            self._fh.seek(data_offset)
         except OSError as exc:
             self.abort()
             raise FileFormatError(self.path, f"cannot write file: {exc.strerror or exc}") from exc
@@ -278,10 +318,17 @@ class C3DWriter:
     def closed(self) -> bool:
         return self._fh is None
 
-    def _write_head(self) -> _c3dbin.Layout:
-        """Header and parameter section (ezc3d, one frame), with the frame counts set."""
+    @property
+    def last_frame(self) -> int:
+        """The number of the last frame."""
+        return self.first_frame + self.n_frames - 1
+
+    def _write_head(self) -> int:
+        """Header and parameter section (ezc3d, one frame), with the frame counts set, and the
+        rest of the take when there is one; returns the byte offset of the data."""
         n, t = len(self.labels), self.n_frames
-        scale = -float(np.float32(self._scale))
+        first, last = self.first_frame, self.last_frame
+        scale = -float(np.float32(self._scale / self._factor))
         c = _ezc3d().c3d()
         point = c["parameters"]["POINT"]
         point["RATE"]["value"] = [self.rate]
@@ -290,10 +337,11 @@ class C3DWriter:
         point["LABELS"]["value"] = list(self.labels)
         if t > _c3dbin.MAX_HEADER_FRAME:
             point["LONG_FRAMES"] = _ez_param(_TYPE_FLOAT, np.array([float(t)]))
+        if last >= _c3dbin.MAX_HEADER_FRAME or self._take_has_trial_range():
             c["parameters"]["TRIAL"] = {
                 "__METADATA__": {"DESCRIPTION": "Extended frame range", "IS_LOCKED": False},
-                "ACTUAL_START_FIELD": _ez_param(_TYPE_INT, _int16_words(1)),
-                "ACTUAL_END_FIELD": _ez_param(_TYPE_INT, _int16_words(t)),
+                "ACTUAL_START_FIELD": _ez_param(_TYPE_INT, _int16_words(first)),
+                "ACTUAL_END_FIELD": _ez_param(_TYPE_INT, _int16_words(last)),
             }
         subjects = [s for s in dict.fromkeys(_subject_names(self.labels)) if s]
         if subjects:
@@ -323,12 +371,14 @@ class C3DWriter:
         ):
             raise FileFormatError(self.path, "ezc3d wrote an unexpected layout")  # pragma: no cover
         frames16 = min(t, _c3dbin.MAX_HEADER_FRAME)
+        if self.take is not None:
+            return self._splice_take(layout, scale, frames16)
         data_blocks = -(-t * layout.frame_bytes // _c3dbin.BLOCK)
         with open(self.temp_path, "r+b") as fh:
-            # header words: 4-5 last frame (1-based word 5 at byte 8), 7-8 POINT:SCALE (which
-            # ezc3d leaves at -1; readers such as py-c3d reject the mismatch)
-            fh.seek(8)
-            fh.write(struct.pack("<H", frames16))
+            # header words: 4-5 first and last frame (1-based words at bytes 6 and 8), 7-8
+            # POINT:SCALE (which ezc3d leaves at -1; readers such as py-c3d reject the mismatch)
+            fh.seek(6)
+            fh.write(struct.pack("<HH", *self._header_range()))
             fh.seek(12)
             fh.write(struct.pack("<f", scale))
             _patch_int16(fh, layout, ("POINT", "FRAMES"), frames16)
@@ -338,7 +388,54 @@ class C3DWriter:
                 ("ROTATION", "DATA_START"),
                 min(layout.data_start + data_blocks, _c3dbin.MAX_HEADER_FRAME),
             )
-        return layout
+        return layout.data_offset
+
+    def _header_range(self) -> tuple[int, int]:
+        """The header's 16-bit first and last frame (the TRIAL fields hold longer ranges)."""
+        top = _c3dbin.MAX_HEADER_FRAME
+        return min(self.first_frame, top), min(self.last_frame, top)
+
+    def _take_has_trial_range(self) -> bool:
+        return self.take is not None and (
+            self.take.layout.ints("TRIAL", "ACTUAL_START_FIELD") is not None
+        )
+
+    def _splice_take(self, own: _c3dbin.Layout, scale: float, frames16: int) -> int:
+        """Rewrite the head as the take's records around ezc3d's point records
+        (:mod:`mocaplabel.io._c3dtake`); returns the byte offset of the data."""
+        assert self.take is not None
+        take = self.take
+        frame_bytes = 4 * (4 * len(self.labels) + take.analog_words)
+        data_blocks = -(-self.n_frames * frame_bytes // _c3dbin.BLOCK)
+
+        def section(data_start: int) -> bytes:
+            values = {
+                ("POINT", "FRAMES"): struct.pack("<H", frames16),
+                ("POINT", "SCALE"): struct.pack("<f", scale),
+                ("POINT", "DATA_START"): struct.pack("<H", data_start),
+            }
+            rotation = own.parameters.get(("ROTATION", "DATA_START"))
+            if rotation is not None and len(rotation.data) == 2:
+                end = min(data_start + data_blocks, _c3dbin.MAX_HEADER_FRAME)
+                values["ROTATION", "DATA_START"] = struct.pack("<H", end)
+            return _c3dtake.encode_section(_c3dtake.merged_records(own, take, values))
+
+        size = len(section(2))  # the values do not change the size; the data start does not
+        data_start = 2 + size // _c3dbin.BLOCK
+        first, last = self._header_range()
+        header = _c3dtake.header_block(
+            take,
+            n_points=len(self.labels),
+            scale=scale,
+            data_start=data_start,
+            rate=self.rate,
+            first=first,
+            last=last,
+        )
+        with open(self.temp_path, "r+b") as fh:
+            fh.write(header + section(data_start))
+            fh.truncate()
+        return (data_start - 1) * _c3dbin.BLOCK
 
     def write(self, positions: npt.ArrayLike, residuals: npt.ArrayLike) -> None:
         """Append frames: ``positions`` ``(K, N, 3)`` mm (NaN missing) and ``residuals``
@@ -366,9 +463,13 @@ class C3DWriter:
         measured = ~missing & (res > 0)
         # The standard's fourth word, as a float: camera mask (0) << 8 | residual byte; -1 missing.
         residual_byte = np.clip(np.rint(np.where(measured, res, 0.0) / self._scale), 1, 255)
-        block = np.empty((k, n, 4), dtype="<f4")
-        block[:, :, :3] = np.where(missing[:, :, None], 0.0, pos)
-        block[:, :, 3] = np.where(missing, -1.0, np.where(measured, residual_byte, 0.0))
+        points = np.empty((k, n, 4), dtype="<f4")
+        points[:, :, :3] = np.where(missing[:, :, None], 0.0, pos / self._factor)
+        points[:, :, 3] = np.where(missing, -1.0, np.where(measured, residual_byte, 0.0))
+        block = points.reshape(k, 4 * n)
+        if self.take is not None and self.take.analog_words:
+            analog = self.take.analog(self.frames_written, k).astype("<f4")
+            block = np.concatenate([block, analog], axis=1)
         try:
             self._fh.write(block.tobytes())
         except OSError as exc:

@@ -35,7 +35,9 @@ class Recording:
 
     Positions are millimetres, shape ``(T, N, 3)``, NaN where the marker is missing.
     ``residuals`` has shape ``(T, N)`` and follows the C3D convention: ``> 0`` measured,
-    ``0`` recovered/interpolated, ``-1`` missing.
+    ``0`` recovered/interpolated, ``-1`` missing. ``first_frame`` is the source's number of
+    frame 0 (the C3D header's first frame, 1-based by the standard; a TRC file's first Frame#),
+    so frame ``t`` is the take's frame ``first_frame + t``.
     """
 
     labels: tuple[str, ...]
@@ -43,6 +45,7 @@ class Recording:
     rate: float
     residuals: FloatArray = field(default=None)  # type: ignore[arg-type]
     source: str = ""
+    first_frame: int = 1
 
     def __post_init__(self) -> None:
         pos = np.asarray(self.positions, dtype=np.float64)
@@ -54,6 +57,9 @@ class Recording:
             )
         if not np.isfinite(self.rate) or self.rate <= 0:
             raise InputError(f"frame rate must be a positive number, got {self.rate!r}")
+        if int(self.first_frame) != self.first_frame or self.first_frame < 0:
+            raise InputError(f"first frame must be a whole number >= 0, got {self.first_frame!r}")
+        object.__setattr__(self, "first_frame", int(self.first_frame))
         object.__setattr__(self, "positions", pos)
         object.__setattr__(self, "labels", tuple(str(x) for x in self.labels))
         if self.residuals is None:
@@ -111,6 +117,7 @@ class Recording:
             rate=self.rate,
             residuals=self.residuals[:, idx],
             source=self.source,
+            first_frame=self.first_frame,
         )
 
     def subject(self, name: str) -> Recording:
@@ -125,16 +132,20 @@ class Recording:
         return self.select(idx)
 
     def frames(self, start: int, stop: int | None = None) -> Recording:
-        """A recording of frames ``start:stop``."""
+        """A recording of frames ``start:stop`` (``first_frame`` follows ``start``)."""
+        offset = range(self.n_frames)[start:stop].start if self.n_frames else 0
         return Recording(
             labels=self.labels,
             positions=self.positions[start:stop],
             rate=self.rate,
             residuals=self.residuals[start:stop],
             source=self.source,
+            first_frame=self.first_frame + offset,
         )
 
     def with_subject(self, name: str) -> Recording:
         """The same channels renamed ``name:Marker`` (unlabeled channels are kept as they are)."""
         labels = tuple(x if is_unlabeled(x) else f"{name}:{split_label(x)[1]}" for x in self.labels)
-        return Recording(labels, self.positions, self.rate, self.residuals, self.source)
+        return Recording(
+            labels, self.positions, self.rate, self.residuals, self.source, self.first_frame
+        )

@@ -79,7 +79,15 @@ def read_trc(path: str | os.PathLike[str]) -> Recording:
         )
     positions = table[:, 2:].reshape(n_frames, n, 3) * UNIT_TO_MM[unit]
     positions[np.isnan(positions).any(axis=2)] = np.nan
-    return Recording(labels=clean_labels(names, p), positions=positions, rate=rate, source=str(p))
+    first = table[0, 0] if n_frames else 1.0
+    first_frame = int(first) if np.isfinite(first) and first >= 0 and first == int(first) else 1
+    return Recording(
+        labels=clean_labels(names, p),
+        positions=positions,
+        rate=rate,
+        source=str(p),
+        first_frame=first_frame,
+    )
 
 
 def _parse_rows(path: Path, body: str, width: int, first_line: int) -> npt.NDArray[np.float64]:
@@ -119,6 +127,7 @@ def write_trc(path: str | os.PathLike[str], recording: Recording) -> None:
 
     Coordinates are written with 9 significant digits of their float32 value, so a read gives
     them back exactly to float32. TRC has no residuals: a read gives 1 for present points.
+    Frames are numbered from ``recording.first_frame`` (Frame#, OrigDataStartFrame).
     The file appears at ``path`` only when complete (temporary file + ``os.replace``).
     """
     p = Path(path)
@@ -132,7 +141,7 @@ def write_trc(path: str | os.PathLike[str], recording: Recording) -> None:
         f"PathFileType\t4\t(X/Y/Z)\t{p.name}",
         "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\t"
         "OrigDataStartFrame\tOrigNumFrames",
-        f"{rate}\t{rate}\t{t}\t{n}\tmm\t{rate}\t1\t{t}",
+        f"{rate}\t{rate}\t{t}\t{n}\tmm\t{rate}\t{recording.first_frame}\t{t}",
         "\t".join(["Frame#", "Time", *(f"{x}\t\t" for x in recording.labels)]),
         "\t".join(["", "", *(f"X{i}\tY{i}\tZ{i}" for i in range(1, n + 1))]),
         "",
@@ -140,7 +149,7 @@ def write_trc(path: str | os.PathLike[str], recording: Recording) -> None:
     missing = np.isnan(pos).any(axis=2)
     values = np.char.mod("%.9g", pos.astype(np.float32).reshape(t, 3 * n))
     values[np.repeat(missing, 3, axis=1)] = ""
-    frames = np.char.mod("%d", np.arange(1, t + 1))[:, None]
+    frames = np.char.mod("%d", recording.first_frame + np.arange(t))[:, None]
     times = np.char.mod("%.9g", np.arange(t) / recording.rate)[:, None]
     cells = np.concatenate([frames, times, values], axis=1).astype(object)
     cells[:, :-1] += "\t"
