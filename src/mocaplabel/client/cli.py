@@ -241,13 +241,19 @@ def configure_record(p: argparse.ArgumentParser) -> None:
     p.description = (
         f"{RECORD_HELP}: C3D with one channel per marker (residual > 0 measured, 0 recovered, "
         "-1 missing) and at most --max-unlabeled *N channels for unlabeled points, or a stream "
-        "file of labeled_frame messages. Frames are written to a stream file as they come (for "
+        "file of labeled_frame messages. With --wait it may be started before the session is "
+        "opened (it waits, and misses none of its frames). The C3D keeps the timeline: each "
+        "frame at its source frame number, frames skipped or lost as gaps, at the session's "
+        "rate. Frames are written to a stream file as they come (for "
         "a C3D, FILE.c3d.stream until the C3D is written). Ends after --frames or --duration, "
         "when the session closes, or on Ctrl-C (exit status 0). When the session fails or the "
         "connection is lost the frames received are written all the same and the exit status "
         "is 1; 2 means nothing was written."
     )
     p.add_argument("--session", required=True, metavar="NAME", help="the session to record")
+    p.add_argument("--wait", action="store_true",
+                   help="arm the recording: a session not open yet is waited for, and recorded "
+                   "from its first frame")  # fmt: skip
     p.add_argument("-o", "--output", required=True, metavar="FILE.c3d|FILE.stream",
                    help="output file (by suffix)")  # fmt: skip
     p.add_argument("--server", default=DEFAULT_WS_URL, metavar="URL",
@@ -269,6 +275,10 @@ def configure_record(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _say_waiting(session: str) -> None:
+    sys.stderr.write(f"session {session!r} is not open yet: waiting for it (Ctrl-C to give up)\n")
+
+
 def run_record_command(args: argparse.Namespace) -> int:
     from .labeled_c3d import check_max_unlabeled
     from .record import output_kind, record_session
@@ -285,6 +295,8 @@ def run_record_command(args: argparse.Namespace) -> int:
             stop=stop,
             max_unlabeled=args.max_unlabeled,
             token=args.token,
+            wait=args.wait,
+            waiting=_say_waiting,
         )
     )
     sys.stdout.write(summary.format() + "\n")

@@ -9,6 +9,14 @@ first), so two tracks in one channel are always separated by a gap. A new track 
 channel taken is not written; its points are counted in ``unlabeled_dropped``. The stable ids
 themselves are in the stream file (``mocaplabel record -o FILE.stream``).
 
+Timeline: each frame sits at its source frame number (``source_frame``; when the capture system
+sent none, one after the previous plus the frames the server ``skipped``), the first frame added
+being the file's first frame (C3D header), so frames the server skipped (realtime mode) or never
+got are gaps (every channel missing) and the file lasts as long as the take. A frame numbered
+at or before the previous one, or more than :data:`MAX_GAP_S` seconds after it (the capture
+restarted its count), is placed right after the previous one, the frames after it by their
+numbers' distance to it, and counted in ``renumbered``.
+
 :class:`LabeledC3DBuilder` takes frames one at a time. It keeps the frames in two temporary
 files beside the output (the labeled channels, fixed width; the unlabeled points, one record
 each) and :meth:`~LabeledC3DBuilder.finish` writes the C3D from them in blocks of
@@ -48,6 +56,9 @@ log = logging.getLogger("mocaplabel.client.record")
 
 #: Residual written for measured markers and unlabeled points (``mocaplabel.jobs`` uses the same).
 MEASURED_RESIDUAL = 1.0
+#: Longest gap (seconds of frames at the session's rate) kept as a gap in the timeline; a longer
+#: jump of the source frame number is taken for a restarted count (see the module docstring).
+MAX_GAP_S = 600.0
 #: Default number of unlabeled channels in a recorded C3D (``--max-unlabeled``; channels, 0 to
 #: :data:`MAX_UNLABELED_LIMIT`). Enough for the ghosts and unlabeled markers of several people
 #: at once; beyond it, points of new tracks are dropped and counted.
@@ -91,6 +102,10 @@ class UnlabeledChannels:
     def used(self) -> int:
         """Channels opened so far (they are never closed)."""
         return self._used
+
+    def skip(self, frames: int) -> None:
+        """``frames`` frames with no point (a gap in the timeline) pass."""
+        self._frame += frames
 
     def assign(self, ids: npt.ArrayLike) -> npt.NDArray[np.intp]:
         """Channels ``(U,)`` of the next frame's unlabeled points, given their track ``ids``
@@ -143,15 +158,25 @@ class UnlabeledChannels:
 
 @dataclass(frozen=True)
 class C3DSummary:
-    """What :meth:`LabeledC3DBuilder.finish` wrote: ``frames`` frames of ``markers`` labeled
+    """What :meth:`LabeledC3DBuilder.finish` wrote: ``frames`` frames (``received`` labeled
+    frames and the gaps between them) numbered from ``first_frame``, of ``markers`` labeled
     channels and ``unlabeled_channels`` ``*N`` channels to ``path``; ``unlabeled_dropped``
-    unlabeled points that found no channel."""
+    unlabeled points that found no channel; ``renumbered`` frames placed after the previous one
+    (module docstring)."""
 
     path: str
     frames: int
     markers: int
     unlabeled_channels: int
     unlabeled_dropped: int
+    first_frame: int = 1
+    received: int = 0
+    renumbered: int = 0
+
+    @property
+    def gaps(self) -> int:
+        """Frames of the file with no labeled frame (skipped or lost)."""
+        return self.frames - self.received
 
 
 class LabeledC3DBuilder:
@@ -177,7 +202,13 @@ class LabeledC3DBuilder:
         self.rate = float(rate)
         self.channels = UnlabeledChannels(max_unlabeled)
         self.labels: tuple[str, ...] | None = None
+        #: Frames of the file so far (received and gaps), its first frame's number, frames taken
         self.frames = 0
+        self.first_frame: int | None = None
+        self.received = 0
+        self.renumbered = 0
+        self._base = 0  # the source number of file frame 0 (moves when a count restarts)
+        self._max_gap = max(1, round(MAX_GAP_S * self.rate))
         self._block_points: list[int] = []  # unlabeled points kept, per block of BLOCK_FRAMES
         self._files: list[tuple[Path, BinaryIO]] = []
         for suffix in (".labeled", ".unlabeled"):
@@ -191,9 +222,18 @@ class LabeledC3DBuilder:
             self._files.append((Path(name), os.fdopen(fd, "w+b")))
 
     def add(self, result: LabeledResult) -> None:
-        """Take one labeled frame as a subscriber received it."""
+        """Take one labeled frame as a subscriber received it, at its source frame number."""
+        frame = result.source_frame
+        if frame < 0:  # the capture system numbers no frame: count the skipped ones
+            last = -1 if self.first_frame is None else self.first_frame + self.frames - 1
+            frame = last + 1 + result.skipped
         self.add_arrays(
-            result.labels, result.positions, result.flags, result.unlabeled, result.unlabeled_ids
+            result.labels,
+            result.positions,
+            result.flags,
+            result.unlabeled,
+            result.unlabeled_ids,
+            frame=frame,
         )
 
     def add_arrays(
@@ -203,10 +243,12 @@ class LabeledC3DBuilder:
         flags: npt.ArrayLike,
         unlabeled: npt.ArrayLike,
         unlabeled_ids: npt.ArrayLike,
+        *,
+        frame: int | None = None,
     ) -> None:
         """Take one frame: ``labels`` (M,) ``Subject:Marker``, ``positions`` (M, 3) and
         ``flags`` (M,) NatNet bits of its markers, ``unlabeled`` (U, 3) points and their track
-        ids ``unlabeled_ids`` (U,)."""
+        ids ``unlabeled_ids`` (U,); ``frame`` its number (default: the one after the last)."""
         if not self._files:
             raise InputError(f"{self.path}: the C3D builder is closed")
         if self.labels is None:
@@ -223,6 +265,7 @@ class LabeledC3DBuilder:
         row[:, :3] = p
         row[:, 3] = np.where(measured, MEASURED_RESIDUAL, np.where(recovered, 0.0, -1.0))
         upts = np.asarray(unlabeled, dtype=np.float32).reshape(-1, 3)
+        self._gap(m, self._place(frame))
         cols = self.channels.assign(unlabeled_ids)
         if cols.shape[0] != upts.shape[0]:
             raise InputError(f"{upts.shape[0]} unlabeled points but {cols.shape[0]} ids")
@@ -239,6 +282,44 @@ class LabeledC3DBuilder:
             self._block_points.append(0)
         self._block_points[block] += rec.size
         self.frames += 1
+        self.received += 1
+
+    def _place(self, frame: int | None) -> int:
+        """How many gap frames come before ``frame`` (numbered as the source numbers them)."""
+        if self.first_frame is None:
+            self.first_frame = max(0, frame if frame is not None else 1)
+            self._base = self.first_frame
+            return 0
+        if frame is None:
+            return 0
+        gap = frame - (self._base + self.frames)
+        if 0 <= gap <= self._max_gap:
+            return gap
+        self.renumbered += 1
+        if self.renumbered == 1:
+            log.warning(
+                "%s: frame %d does not follow frame %d: placed after it, and the frames after "
+                "it by their distance to it (the capture system restarted its frame count?)",
+                self.path,
+                frame,
+                self._base + self.frames - 1,
+            )
+        self._base = frame - self.frames
+        return 0
+
+    def _gap(self, m: int, frames: int) -> None:
+        """Write ``frames`` frames with every channel missing."""
+        if frames <= 0:
+            return
+        row = np.zeros((m, 4), dtype="<f4")
+        row[:, 3] = -1.0
+        chunk = 4096
+        for a in range(0, frames, chunk):
+            self._put(0, np.tile(row, (min(chunk, frames - a), 1)).tobytes())
+        self.channels.skip(frames)
+        self.frames += frames
+        while len(self._block_points) <= (self.frames - 1) // BLOCK_FRAMES:
+            self._block_points.append(0)
 
     def _put(self, which: int, data: bytes) -> None:
         try:
@@ -263,7 +344,8 @@ class LabeledC3DBuilder:
                 unl_fh.seek(0)
             except OSError as exc:
                 raise FileFormatError(self.path, f"cannot write: {exc.strerror or exc}") from exc
-            with C3DWriter(self.path, labels, self.rate, self.frames) as writer:
+            first = 1 if self.first_frame is None else self.first_frame
+            with C3DWriter(self.path, labels, self.rate, self.frames, first_frame=first) as writer:
                 for b, points in enumerate(self._block_points):
                     a = b * BLOCK_FRAMES
                     k = min(BLOCK_FRAMES, self.frames - a)
@@ -281,7 +363,16 @@ class LabeledC3DBuilder:
                     writer.write(pos, res)
         finally:
             self.discard()
-        summary = C3DSummary(str(self.path), self.frames, m, c, self.channels.dropped)
+        summary = C3DSummary(
+            str(self.path),
+            self.frames,
+            m,
+            c,
+            self.channels.dropped,
+            first,
+            self.received,
+            self.renumbered,
+        )
         if summary.unlabeled_dropped:
             log.warning(
                 "%s: %d unlabeled points found none of the %d unlabeled channels free "

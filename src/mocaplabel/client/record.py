@@ -25,6 +25,7 @@ Each frame is handed to the operating system as it arrives, so a recorder that i
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import os
 import time
@@ -42,9 +43,11 @@ from mocaplabel.errors import (
     ServerError,
 )
 from mocaplabel.io.stream import StreamWriter
-from mocaplabel.protocol.messages import Opened
+from mocaplabel.protocol.limits import ErrorCode
+from mocaplabel.protocol.messages import Description, Opened
 
 from .labeled_c3d import DEFAULT_MAX_UNLABELED, LabeledC3DBuilder, check_max_unlabeled
+from .results import LabeledResult
 from .session import AsyncClient
 
 log = logging.getLogger("mocaplabel.client.record")
@@ -53,6 +56,9 @@ log = logging.getLogger("mocaplabel.client.record")
 #: labeled frame as it arrives (about 20 µs a frame), so a recorder that is killed loses none
 #: (``mocaplabel recover`` finishes the file it leaves).
 FLUSH_EVERY = 1
+#: Seconds between two questions whether a session armed for has opened (its frames wait in the
+#: subscription meanwhile, so none is lost however long it takes).
+ARMED_POLL_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -75,6 +81,9 @@ class RecordSummary:
     unlabeled_dropped: int = 0
     interrupted: str = ""
     unwritten: int = 0
+    #: C3D: the number of its first frame, and its frames with no labeled frame (skipped, lost)
+    first_frame: int = -1
+    gaps: int = 0
 
     def format(self) -> str:
         extra = f" + {self.unlabeled_channels} unlabeled" if self.unlabeled_channels else ""
@@ -88,10 +97,16 @@ class RecordSummary:
             if self.unwritten
             else ""
         )
+        timeline = (
+            f"; C3D frames {self.first_frame}-{self.first_frame + self.frames + self.gaps - 1} "
+            f"({self.gaps} skipped or lost frames as gaps)"
+            if self.first_frame >= 0
+            else ""
+        )
         return (
             f"recorded {self.frames} labeled frames of session {self.session!r} to {self.path} "
             f"({self.markers} markers{extra}) in {self.seconds:.1f} s; {self.ended}{dropped}"
-            f"{unwritten}"
+            f"{unwritten}{timeline}"
         )
 
 
@@ -120,6 +135,8 @@ async def record_session(
     progress: Callable[[int], None] | None = None,
     max_unlabeled: int = DEFAULT_MAX_UNLABELED,
     token: str | None = None,
+    wait: bool = False,
+    waiting: Callable[[str], None] | None = None,
 ) -> RecordSummary:
     """Subscribe to ``session`` on the server at ``url`` and write its labeled frames to
     ``output`` (``.c3d`` or ``.stream``) until ``frames`` were received, ``duration`` seconds
@@ -128,6 +145,14 @@ async def record_session(
     :attr:`RecordSummary.interrupted` says why). ``max_unlabeled``: unlabeled channels of a C3D
     (:data:`~mocaplabel.client.labeled_c3d.DEFAULT_MAX_UNLABELED`). ``token``: the server's
     token (default ``$MOCAPLABEL_TOKEN``); subscribing needs no session token.
+
+    With ``wait`` the recording may be armed before the session exists: it subscribes at once
+    (waiting for the session, protocol revision 4), so the session's first frame is recorded
+    however soon after its ``open`` it comes; ``waiting`` is called once while it waits.
+    Without it a session that does not exist is a :class:`ServerError` (``UNKNOWN_SESSION``).
+    The C3D keeps the timeline: each frame at its source frame number (the first received is
+    the file's first frame), frames the server skipped or never got as gaps, at the session's
+    rate.
 
     Raises (nothing written) when the session cannot be subscribed to, and when a C3D take
     has no frame. An error while writing the C3D keeps the frames received in the stream file
@@ -146,8 +171,11 @@ async def record_session(
     interrupted = ""
     stream_path = Path(output) if kind == "stream" else spool_path(output)
     async with await AsyncClient.connect(url, token=token) as client:
-        desc = await client.describe(session)
-        sub = await client.subscribe(session)
+        sub = await client.subscribe(session, wait=wait)
+        armed = (waiting or _quiet) if wait else None
+        desc = await _when_open(client, session, stop, deadline, armed)
+        if desc is None:
+            raise InputError(f"session {session!r} was not opened: nothing recorded")
         writer = StreamWriter(stream_path, flush_every=FLUSH_EVERY)
         builder = None
         try:
@@ -159,15 +187,19 @@ async def record_session(
                 if frames is not None and count >= frames:
                     ended = f"{frames} frames"
                     break
-                wait = 0.25
+                poll = 0.25
                 if deadline is not None:
                     left = deadline - time.perf_counter()
                     if left <= 0:
                         ended = f"{duration:g} s"
                         break
-                    wait = min(wait, left)
+                    poll = min(poll, left)
                 try:
-                    result = await asyncio.wait_for(sub.__anext__(), wait)
+                    result = await asyncio.wait_for(sub.__anext__(), poll)
+                    # named by the description (a frame may have come before it, armed)
+                    result = LabeledResult.from_message(
+                        result.message, desc.subjects, result.arrival_time_us
+                    )
                 except TimeoutError:
                     continue
                 except StopAsyncIteration:
@@ -257,7 +289,41 @@ async def record_session(
         ended,
         unlabeled_dropped=written.unlabeled_dropped,
         interrupted=interrupted,
+        first_frame=written.first_frame,
+        gaps=written.gaps,
     )
+
+
+def _quiet(session: str) -> None:
+    """Say nothing while waiting for a session."""
+
+
+async def _when_open(
+    client: AsyncClient,
+    session: str,
+    stop: asyncio.Event,
+    deadline: float | None,
+    waiting: Callable[[str], None] | None,
+) -> Description | None:
+    """The session's description once it is open (a session still opening is waited for by
+    the server); ``None`` when ``stop`` is set or the deadline passes first. Without
+    ``waiting`` (not armed) a session that does not exist is the server's error."""
+    told = False
+    while True:
+        try:
+            return await client.describe(session)
+        except ServerError as exc:
+            if exc.code != ErrorCode.UNKNOWN_SESSION or waiting is None:
+                raise
+        if not told:
+            told = True
+            log.info("session %s is not open yet: waiting for it", session)
+            if waiting is not None:
+                waiting(session)
+        if stop.is_set() or (deadline is not None and time.perf_counter() >= deadline):
+            return None
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), ARMED_POLL_S)
 
 
 def _frames_kept(writer: StreamWriter) -> int:

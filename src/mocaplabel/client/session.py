@@ -665,16 +665,23 @@ class AsyncClient:
         *,
         maxsize: int = DEFAULT_QUEUE,
         events: bool = True,
+        wait: bool = False,
     ) -> Subscription:
         """Subscribe to a session's labeled frames (default: the last one opened), and with
-        ``events`` to its events (:attr:`Subscription.restarts`)."""
+        ``events`` to its events (:attr:`Subscription.restarts`). With ``wait`` a session not
+        open yet is waited for (protocol revision 4): its frames come from its first, and
+        :attr:`Subscription.subjects` stay empty until :meth:`describe` can answer."""
         name = self._session(session)
         sub = Subscription(name, format, self.sessions.get(name, ()), maxsize=maxsize)
         old = self._subs.get(name)
         self._subs[name] = sub
         try:
             await self._request(
-                Subscribe(name, format, events=True if events else None), Subscribed, name
+                Subscribe(
+                    name, format, events=True if events else None, wait=True if wait else None
+                ),
+                Subscribed,
+                name,
             )
         except BaseException:
             if self._subs.get(name) is sub:
@@ -688,7 +695,7 @@ class AsyncClient:
         if not sub.subjects:
             try:
                 sub.subjects = (await self.describe(name)).subjects
-            except ServerError as exc:  # e.g. closed meanwhile: markers are named by index
+            except ServerError as exc:  # not open yet (wait), or closed meanwhile
                 log.info("no description of %s yet: %s", name, exc)
         return sub
 

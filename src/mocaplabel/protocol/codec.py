@@ -109,6 +109,8 @@ def _f(name: str, kind: str, required: bool = True, nullable: bool = False) -> _
 _ID = _f("id", _INT, False, True)
 # Revision 2: ask for a session's events (open: as its opener; subscribe: with its frames).
 _EVENTS = _f("events", _BOOL, False, True)
+# Revision 4: subscribe to a session not open yet.
+_WAIT = _f("wait", _BOOL, False, True)
 # Revision 3: the session's token (opened: given; frame, reset, close: presented).
 _TOKEN = _f("token", _STR, False, True)
 
@@ -148,7 +150,7 @@ _SPECS: tuple[_Spec, ...] = (
     _Spec(
         "subscribe",
         Subscribe,
-        (_f("session", _STR), _f("format", _STR, False), _ID, _EVENTS),
+        (_f("session", _STR), _f("format", _STR, False), _ID, _EVENTS, _WAIT),
     ),
     _Spec("unsubscribe", Unsubscribe, (_f("session", _STR), _ID)),
     _Spec("describe", Describe, (_f("session", _STR), _ID)),

@@ -401,16 +401,20 @@ class Frame:
 @dataclass(frozen=True)
 class Subscribe:
     """Subscribe this connection to a session's labeled frames, as msgpack or JSON messages;
-    with ``events`` (revision 2) also to its events (``Restarted``), in order with the frames."""
+    with ``events`` (revision 2) also to its events (``Restarted``), in order with the frames.
+    With ``wait`` (revision 4) a session not open yet is waited for: ``Subscribed`` comes at
+    once and the frames of the session opened under that name follow from its first."""
 
     session: str
     format: SubscribeFormat = "msgpack"
     id: int | None = None
     events: bool | None = None
+    wait: bool | None = None
 
     def __post_init__(self) -> None:
         _set(self, "id", _request_id(self.id))
         _set(self, "events", _flag(self.events, "events"))
+        _set(self, "wait", _flag(self.wait, "wait"))
         check_name(self.session, "session")
         _choice(self.format, "format", FORMATS)
 

@@ -211,6 +211,8 @@ class Server:
         self._tasks: set[asyncio.Task[Any]] = set()
         # The worker start of each session still opening: a close cancels it (_close_opening).
         self._starting: dict[Session, asyncio.Task[tuple[SubjectInfo, ...]]] = {}
+        # Subscriptions waiting for a session not open yet (subscribe with wait), by name.
+        self._waiting_subs: dict[str, dict[str, Subscriber]] = {}
         # Every ingest recording path given out: a recording is at its name only once closed.
         self._recordings: set[Path] = set()
         self._stats_task: asyncio.Task[None] | None = None
@@ -694,6 +696,7 @@ class Server:
                 session = self.sessions.get(name)
                 if session is not None and session.subscribers.get(sub.id) is sub:
                     del session.subscribers[sub.id]
+                self._drop_waiting(name, sub)
             conn.subscriptions.clear()
 
     async def _reply(self, conn: _Connection, msg: Message, as_json: bool) -> None:
@@ -837,6 +840,7 @@ class Server:
         # other requests naming it wait for the reply. Opening takes seconds (a worker process
         # starts): it runs apart so this connection keeps reading.
         self.sessions[msg.session] = session
+        session.subscribers.update(self._waiting_subs.pop(msg.session, {}))
         self._access.register(session, conn.id)  # the opener owns it
         self._admission.opened(session, conn.guard.client)
         self._gone.pop(msg.session, None)
@@ -984,16 +988,21 @@ class Server:
     ) -> None:
         sub_msg: Subscribe = msg
         name = sub_msg.session
-        session = await self._session_for(conn, sub_msg, as_json)
-        if session is None:
-            return
+        waiting = self._waiting_subs.get(name, {})
+        if sub_msg.wait and name not in self.sessions and not self._stopping:
+            subscribers = waiting  # the session's subscribers once it opens
+        else:
+            session = await self._session_for(conn, sub_msg, as_json)
+            if session is None:
+                return
+            subscribers = session.subscribers
         reply = Subscribed(name, sub_msg.id)
         old = conn.subscriptions.get(name)
         if old is not None and old.format == sub_msg.format:
             old.events = bool(sub_msg.events)
             await self._reply(conn, reply, as_json)
             return
-        if old is None and len(session.subscribers) >= self.config.max_subscribers:
+        if old is None and len(subscribers) >= self.config.max_subscribers:
             await self._refuse(
                 conn,
                 sub_msg,
@@ -1004,7 +1013,7 @@ class Server:
             return
         if old is not None:
             old.cancel()
-            session.subscribers.pop(old.id, None)
+            subscribers.pop(old.id, None)
         sub = Subscriber(
             f"sub{next(self._sub_ids)}",
             name,
@@ -1016,7 +1025,9 @@ class Server:
         # Registered before any await, so frames published from now on are queued for it; it
         # starts sending them once the reply is out: `subscribed` comes first.
         conn.subscriptions[name] = sub
-        session.subscribers[sub.id] = sub
+        subscribers[sub.id] = sub
+        if subscribers is waiting:
+            self._waiting_subs[name] = waiting
         await self._reply(conn, reply, as_json)
         sub.start()
 
@@ -1024,6 +1035,11 @@ class Server:
         self, conn: _Connection, msg: Any, as_json: bool, receive_us: int
     ) -> None:
         name = msg.session
+        sub = conn.subscriptions.get(name)
+        if sub is not None and name not in self.sessions and self._drop_waiting(name, sub):
+            del conn.subscriptions[name]
+            sub.cancel()
+            return
         session = await self._session_for(conn, msg, as_json)
         if session is None:
             return
@@ -1039,6 +1055,14 @@ class Server:
             return
         sub.cancel()
         session.subscribers.pop(sub.id, None)
+
+    def _drop_waiting(self, name: str, sub: Subscriber) -> bool:
+        """Forget ``sub`` if it waits for session ``name`` to open; True if it did."""
+        waiting = self._waiting_subs.get(name, {})
+        found = waiting.pop(sub.id, None) is not None
+        if not waiting:
+            self._waiting_subs.pop(name, None)
+        return found
 
     def _description(self, session: Session, request_id: int | None) -> Description:
         return Description(session.name, session.rate, session.mode, session.subjects, request_id)
