@@ -462,8 +462,9 @@ def _configure_label(p: argparse.ArgumentParser) -> None:
         "-o",
         "--output",
         required=True,
-        metavar="OUT.c3d",
-        help="labeled output: one channel per Subject:Marker, then *0.. for unlabeled points",
+        metavar="OUT.c3d|OUT.trc",
+        help="labeled output, C3D or TRC by its suffix (checked before labeling; not an input): "
+        "one channel per Subject:Marker, then *0.. for unlabeled points",
     )
     which = p.add_mutually_exclusive_group()
     which.add_argument(

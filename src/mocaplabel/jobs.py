@@ -30,7 +30,7 @@ from mocaplabel.core.registry import make_labeler
 from mocaplabel.core.structure import ClusterParams, pair_distance_stats, train_bodies
 from mocaplabel.core.types import FLAG_MEASURED, FLAG_RECOVERED, Labeler
 from mocaplabel.errors import ConfigError, FileFormatError, InputError
-from mocaplabel.io import Recording, read, write_c3d
+from mocaplabel.io import Recording, check_output, read, write_c3d, write_trc
 from mocaplabel.io.recording import UNLABELED_PREFIX
 
 FloatArray = npt.NDArray[np.float64]
@@ -228,7 +228,8 @@ def label_file(
     progress: bool = False,
 ) -> LabelSummary:
     """Label ``input_path`` (an unlabeled point cloud per frame) starting from the labeled first
-    frame in ``first_frame_path``, and write ``output_path`` (C3D).
+    frame in ``first_frame_path``, and write ``output_path`` (C3D or TRC, by its suffix; checked
+    before any work: :func:`mocaplabel.io.check_output`).
 
     The first-frame file's ``Subject:Marker`` channels (its first frame only) are matched to the
     input's first-frame points by position within ``match_tol_mm``; unmatched markers start
@@ -242,6 +243,7 @@ def label_file(
         raise ConfigError(
             f"the match tolerance must be a positive number of mm, got {match_tol_mm}"
         )
+    check_output(output_path, inputs=(input_path, first_frame_path))
     source = _read_input(input_path)
     rec = source.recording
     first_rec = read(first_frame_path)
@@ -308,6 +310,7 @@ def label_file_models(
         raise ConfigError(f"--count must be at least 1, got {count}")
     if not model_paths:
         raise ConfigError("at least one --model file is needed")
+    check_output(output_path, inputs=(input_path, *model_paths))
     models = [inst for path in model_paths for inst in read_model(path).instances(count)]
     names = [m.name for m in models]
     if len(set(names)) != len(names):
@@ -475,7 +478,10 @@ def _label_frames(
         source=str(output_path),
         first_frame=source.recording.first_frame,
     )
-    write_c3d(output_path, out, take=source.take)
+    if Path(output_path).suffix.lower() == ".trc":
+        write_trc(output_path, out)  # no residuals, analog or parameters in a TRC
+    else:
+        write_c3d(output_path, out, take=source.take)
     return LabelSummary(
         input_path=str(source.path),
         output_path=str(output_path),

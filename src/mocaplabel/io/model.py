@@ -15,6 +15,7 @@ from typing import Any
 
 from mocaplabel.core.model import SubjectModel
 from mocaplabel.errors import FileFormatError, InputError, ModelError
+from mocaplabel.io._common import FILE_MODE
 
 #: Largest model file read (bytes); a 200-marker model is about 2 MB.
 MAX_MODEL_BYTES = 64 * 1024 * 1024
@@ -42,7 +43,8 @@ def model_json(model: SubjectModel) -> str:
 
 
 def write_model(path: str | os.PathLike[str], model: SubjectModel) -> None:
-    """Write ``model`` to ``path`` atomically; raises :class:`FileFormatError` on I/O errors."""
+    """Write ``model`` to ``path`` atomically, readable as any file made here (0666 less the
+    umask, 0644 as a rule); raises :class:`FileFormatError` on I/O errors."""
     if not isinstance(model, SubjectModel):
         raise InputError(f"write_model needs a SubjectModel, got {type(model).__name__}")
     target = Path(path)
@@ -56,6 +58,7 @@ def write_model(path: str | os.PathLike[str], model: SubjectModel) -> None:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, FILE_MODE)  # mkstemp makes it 0600: colleagues read models too
         os.replace(tmp, target)
         tmp = ""
     except OSError as exc:
