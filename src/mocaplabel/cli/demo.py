@@ -1,0 +1,95 @@
+"""``mocaplabel demo``: the live demo (server, streamed scene, status, summary) or --offline."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from mocaplabel.argtypes import positive_int as _positive_int
+
+from ._common import emit, load_presets, pick_labelers
+
+#: Default length of the demo scene (frames at 120 Hz): 10 s of capture, labeled in seconds.
+DEMO_FRAMES = 1200
+
+
+def configure_demo(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Start a server here, stream a synthetic scene of interacting people to it in real "
+        "time, subscribe, and show fps, accuracy, latency, skipped and dropped frames; "
+        "Ctrl-C (or --duration) stops it with a summary. --offline runs the labelers in-process "
+        "instead and prints the accuracy table (online vs closest point)."
+    )
+    p.add_argument("--subjects", type=_positive_int, default=5, help="people (default: 5)")
+    p.add_argument("--rate", type=float, default=120.0, metavar="HZ",
+                   help="capture rate (default: 120)")  # fmt: skip
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="stream S seconds, then the summary (default: until Ctrl-C)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("--ws-port", type=int, default=7601, metavar="PORT",
+                   help="the server's WebSocket port (default: 7601; 0: any free)")  # fmt: skip
+    p.add_argument("--udp-port", type=int, default=7600, metavar="PORT",
+                   help="the server's UDP port (default: 7600; 0: any free)")  # fmt: skip
+    p.add_argument("--osc", default="127.0.0.1:9000", metavar="HOST:PORT",
+                   help="OSC target (default: 127.0.0.1:9000)")  # fmt: skip
+    p.add_argument("--no-osc", action="store_true", help="no OSC output")
+    p.add_argument("--osc-preset", default="unity", choices=("unity", "unreal", "raw"),
+                   help="OSC axes and units (default: unity)")  # fmt: skip
+    p.add_argument("--token", metavar="TOKEN",
+                   help="the demo server's token, which its clients must present ('generate': "
+                   "make one and show it; default: $MOCAPLABEL_TOKEN, else none)")  # fmt: skip
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument("--offline", action="store_true",
+                   help="no server: label in-process and print the accuracy table")  # fmt: skip
+    p.add_argument("--frames", type=_positive_int, default=DEMO_FRAMES, metavar="N",
+                   help=f"--offline: scene length at 120 Hz (default: {DEMO_FRAMES})")  # fmt: skip
+    p.add_argument("--no-progress", action="store_true", help="--offline: no progress bars")
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The live demo (server, streamed synthetic scene, status line, summary), or --offline."""
+    if args.offline:
+        return _demo_offline(args)
+    from mocaplabel.client.cli import run_until_interrupted, status_printer
+    from mocaplabel.demo import DemoConfig, run_demo
+
+    cfg = DemoConfig(
+        subjects=args.subjects,
+        rate=args.rate,
+        duration=args.duration,
+        seed=args.seed,
+        ws_port=args.ws_port,
+        udp_port=args.udp_port,
+        osc=None if args.no_osc else args.osc,
+        osc_preset=args.osc_preset,
+        token=args.token if args.token is not None else os.environ.get("MOCAPLABEL_TOKEN", ""),
+    )
+    with status_printer(not args.quiet) as show:
+        summary = run_until_interrupted(
+            lambda stop: run_demo(cfg, stop=stop, emit=emit, status=show)
+        )
+    emit(summary.format())
+    return 0
+
+
+def _demo_offline(args: argparse.Namespace) -> int:
+    """Label a synthetic multi-person scene with the best labeler beside the baseline."""
+    from mocaplabel.core.registry import BASELINE, best_labeler_name
+    from mocaplabel.eval.report import format_table
+    from mocaplabel.eval.run import evaluate
+
+    presets = load_presets()
+    best = best_labeler_name()
+    emit(
+        f"mocaplabel demo: {args.subjects} people, {args.frames} frames at 120 Hz; "
+        f"labeling with {best!r}" + (f" beside {BASELINE!r}" if best != BASELINE else "")
+    )
+    scene = presets.synthetic_scene(args.subjects, n_frames=args.frames, seed=args.seed)
+    report = evaluate(
+        scene,
+        pick_labelers([BASELINE, best]),
+        progress=not args.no_progress,
+        scene_name="synthetic",
+    )
+    emit(format_table(report))
+    return 0
