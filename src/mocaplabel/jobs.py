@@ -31,7 +31,7 @@ from mocaplabel.core.structure import ClusterParams, pair_distance_stats, train_
 from mocaplabel.core.types import FLAG_MEASURED, FLAG_RECOVERED, Labeler
 from mocaplabel.errors import ConfigError, FileFormatError, InputError
 from mocaplabel.io import Recording, check_output, read, write_c3d, write_trc
-from mocaplabel.io.recording import UNLABELED_PREFIX
+from mocaplabel.io.recording import UNLABELED_PREFIX, split_label
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -398,6 +398,37 @@ def check_consistency(
     )
 
 
+def nothing_labeled(
+    input_path: PathLike, model_paths: Sequence[PathLike], report: ConsistencyReport
+) -> str:
+    """Why a labeling from models that labeled no point is an error, naming the mismatch: each
+    model's marker set beside the input's channel names (when it has named channels)."""
+    from mocaplabel.io.model import read_model
+
+    rec = read(input_path)
+    names = {m for m, keep in zip(rec.marker_names, rec.labeled, strict=True) if keep}
+    parts = []
+    for path in model_paths:
+        model = read_model(path)
+        markers = [split_label(x)[1] for x in model.labels]
+        line = f"model {model.name!r} ({Path(path).name}) has {len(markers)} markers"
+        if names:
+            absent = [m for m in markers if m not in names]
+            line += f", {len(markers) - len(absent)} of them among the input's {len(names)} "
+            line += "channel names" + (f" (not: {_few(absent)})" if absent else "")
+        parts.append(line)
+    return (
+        f"the models labeled nothing: 0 of the {report.input_points} points of {input_path}; "
+        "its markers do not fit their marker sets (" + "; ".join(parts) + "). Train a model "
+        "on a take with this take's marker set (mocaplabel train LABELED -o MODEL.json)"
+    )
+
+
+def _few(names: Sequence[str], limit: int = 8) -> str:
+    more = f", ... {len(names) - limit} more" if len(names) > limit else ""
+    return ", ".join(names[:limit]) + more
+
+
 def format_consistency(r: ConsistencyReport) -> str:
     """The self-consistency lines ``mocaplabel label --model`` prints."""
     return (
@@ -504,11 +535,14 @@ def _label_frames(
 def format_label_summary(s: LabelSummary) -> str:
     """The summary ``mocaplabel label`` prints."""
     n = max(s.samples, 1)
+    first = (  # none in model mode: no labeled frame was given
+        [f"  first frame:  {s.first_frame_matched} of {s.first_frame_labeled} labeled markers "
+         "matched"] if s.first_frame_labeled else []
+    )  # fmt: skip
     return "\n".join(
         [
             f"labeled {s.input_path} -> {s.output_path} with {s.labeler!r}",
-            f"  first frame:  {s.first_frame_matched} of {s.first_frame_labeled} labeled markers "
-            "matched",
+            *first,
             f"  frames:       {s.frames} at {s.rate:g} Hz",
             f"  markers:      {s.markers}",
             f"  measured:     {s.measured} samples ({100.0 * s.measured_fraction:.1f} %)",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 from mocaplabel.argtypes import frame_range as _frame_range
@@ -98,7 +99,12 @@ def cmd_label(args: argparse.Namespace) -> int:
 
 
 def _label_with_models(args: argparse.Namespace) -> int:
-    from mocaplabel.jobs import format_consistency, format_label_summary, label_file_models
+    from mocaplabel.jobs import (
+        format_consistency,
+        format_label_summary,
+        label_file_models,
+        nothing_labeled,
+    )
 
     if args.baseline or args.labeler or args.train_frames:
         raise ConfigError(
@@ -113,6 +119,9 @@ def _label_with_models(args: argparse.Namespace) -> int:
     )
     emit(format_label_summary(summary))
     emit(format_consistency(report))
+    if report.labeled_points == 0:
+        sys.stderr.write(f"mocaplabel: error: {nothing_labeled(args.input, args.model, report)}\n")
+        return 1
     return 0
 
 
