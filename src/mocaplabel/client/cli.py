@@ -93,6 +93,9 @@ def configure_replay(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--count", type=positive_int, default=1, metavar="N",
                    help="people per --model (default: 1)")  # fmt: skip
+    p.add_argument("--subject", metavar="NAME",
+                   help="the subject of a file whose labels have no Subject: prefix (default: "
+                   "the one --model's name, else the file name)")  # fmt: skip
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=positive_float, default=1.0, metavar="X",
                       help="play X times the recording's rate (default: 1)")  # fmt: skip
@@ -198,6 +201,7 @@ def run_replay_command(args: argparse.Namespace) -> int:
         frames=args.frames or (None, None),
         train_frames=args.train_frames,
         labeler=args.labeler,
+        subject=args.subject,
     )
     sys.stdout.write(
         f"replaying {plan.source}: {len(plan.frames)} frames at {plan.rate:g} Hz to session "

@@ -37,6 +37,7 @@ import numpy as np
 import numpy.typing as npt
 
 from mocaplabel.errors import ClientError, FileFormatError, InputError
+from mocaplabel.io.recording import Recording, is_unlabeled, split_label
 from mocaplabel.protocol.limits import MAX_NAME_LENGTH
 from mocaplabel.protocol.messages import Frame, Open
 from mocaplabel.sim.scene import Scene
@@ -176,6 +177,7 @@ def load_replay(
     frames: tuple[int | None, int | None] = (None, None),
     train_frames: int = 50,
     labeler: str = "online",
+    subject: str | None = None,
 ) -> ReplayPlan:
     """The plan for a C3D, TRC or stream file (see the module docstring).
 
@@ -186,6 +188,10 @@ def load_replay(
     fraction of samples hidden in bursts, ``ghost_rate`` ghosts per frame, ``downsample``
     factor, ``seed``) and ``frames`` (a ``start, stop`` slice of the recording's frames) apply to
     C3D and TRC files; a stream file is sent as recorded and refuses them.
+
+    Labels without a ``Subject:`` prefix are one subject, named ``subject``, else the one model
+    (``models``, one and ``count`` 1: its name, so that ``--check`` compares like with like),
+    else the file's stem (:func:`prefixed`).
     """
     from mocaplabel.io.stream import is_stream_file
 
@@ -213,6 +219,11 @@ def load_replay(
             f"{p}: no labeled (Subject:Marker) channels: replay needs a labeled recording "
             "(its first frame opens the session and its labels check the result)"
         )
+    if subject is None and len(models) == 1 and count == 1:
+        from mocaplabel.io.model import read_model
+
+        subject = read_model(models[0]).name
+    rec = prefixed(rec, subject or p.stem)
     k = int(downsample)
     n_out = -(-rec.n_frames // k)
     eligible = max(n_out - CLEAN_START_FRAMES, 1) / n_out
@@ -238,6 +249,18 @@ def load_replay(
         models=texts,
         count=count,
     )
+
+
+def prefixed(rec: Recording, subject: str) -> Recording:
+    """``rec`` with its labeled channels that have no ``Subject:`` prefix named
+    ``subject:Marker`` (``subject`` made a valid name as :func:`session_name` does)."""
+    bare = [not is_unlabeled(x) and not split_label(x)[0] for x in rec.labels]
+    if not any(bare):
+        return rec
+    name = session_name(subject, "") or "Subject"
+    labels = tuple(f"{name}:{x}" if b else x for x, b in zip(rec.labels, bare, strict=True))
+    log.info("%s: unprefixed labels are subject %r", rec.source, name)
+    return Recording(labels, rec.positions, rec.rate, rec.residuals, rec.source, rec.first_frame)
 
 
 def _stream_plan(path: Path, session: str | None, mode: Mode | None) -> ReplayPlan:
