@@ -115,10 +115,13 @@ def plan_from_scene(
     source: str = "scene",
     models: Sequence[str] = (),
     count: int = 1,
+    first_frame: int = 0,
+    frame_step: int = 1,
 ) -> ReplayPlan:
     """Send ``scene``: open from its labeled first frame (frames 1.. follow) or, with
-    ``models`` (JSON texts), from models (every frame follows). ``source_frame`` is the scene
-    frame number, ``source_time_us`` its time at ``scene.rate``."""
+    ``models`` (JSON texts), from models (every frame follows). ``source_frame`` numbers scene
+    frame ``t`` as the take did, ``first_frame + t * frame_step`` (a file's own frame numbers;
+    by default the scene's index), ``source_time_us`` is its time at ``scene.rate``."""
     if scene.n_frames < 2:
         raise InputError(f"{source}: a replay needs at least two frames, got {scene.n_frames}")
     if models:
@@ -154,7 +157,7 @@ def plan_from_scene(
                 session,
                 seq,
                 scene.frame(t).astype(np.float32),
-                source_frame=t,
+                source_frame=first_frame + t * frame_step,
                 source_time_us=round(t * 1e6 / scene.rate),
             )
         )
@@ -248,6 +251,8 @@ def load_replay(
         source=str(p),
         models=texts,
         count=count,
+        first_frame=rec.first_frame,
+        frame_step=k,
     )
 
 
