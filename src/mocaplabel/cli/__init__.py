@@ -22,7 +22,7 @@ from typing import NoReturn
 from mocaplabel import __version__
 from mocaplabel.errors import MocapLabelError
 
-from . import demo, files, inspect_file
+from . import demo, files, inspect_file, takes
 from . import eval as eval_command
 from .eval import FIG6, FIG8
 
@@ -86,6 +86,11 @@ COMMANDS: dict[str, Command] = {
         "train subject models (rigid bodies; -o writes a model file) from a labeled recording",
         files.configure_train,
         files.cmd_train,
+    ),
+    "strip": Command(
+        "make label's inputs from a labeled take: the unlabeled take and its first frame",
+        takes.configure_strip,
+        takes.cmd_strip,
     ),
     "inspect": Command(
         "per label of a C3D or TRC file: measured, recovered and missing samples, frame range",

@@ -1,0 +1,34 @@
+"""``mocaplabel strip`` (the inputs of ``label`` from a labeled take) and ``mocaplabel score`` (a
+labeling against the take's own labels)."""
+
+from __future__ import annotations
+
+import argparse
+
+from ._common import emit
+
+
+def configure_strip(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Make the inputs 'mocaplabel label' takes from a labeled take: the unlabeled take (every "
+        "channel unnamed, positions and residuals as they were; taken whole, a C3D keeps the "
+        "rest of the take too) and, with --first-frame, its labeled first frame."
+    )
+    p.add_argument("labeled", metavar="LABELED.c3d|.trc", help="a labeled take")
+    p.add_argument("-o", "--output", required=True, metavar="UNLABELED.c3d|.trc",
+                   help="the unlabeled take (C3D or TRC by its suffix)")  # fmt: skip
+    p.add_argument("--first-frame", metavar="FIRST.c3d|.trc",
+                   help="also write the labeled first frame (for label --first-frame)")  # fmt: skip
+    p.add_argument("--from", dest="start", type=int, metavar="FRAME",
+                   help="begin at this frame number of the take (as 'mocaplabel inspect' "
+                   "numbers them; default: its first)")  # fmt: skip
+
+
+def cmd_strip(args: argparse.Namespace) -> int:
+    from mocaplabel.io.strip import format_strip, strip_file
+
+    summary = strip_file(
+        args.labeled, args.output, first_frame_path=args.first_frame, start=args.start
+    )
+    emit(format_strip(summary))
+    return 0
