@@ -92,6 +92,11 @@ COMMANDS: dict[str, Command] = {
         takes.configure_strip,
         takes.cmd_strip,
     ),
+    "score": Command(
+        "score a labeling against the take's own labels (accuracy, ghosts, per subject)",
+        takes.configure_score,
+        takes.cmd_score,
+    ),
     "inspect": Command(
         "per label of a C3D or TRC file: measured, recovered and missing samples, frame range",
         inspect_file.configure,

@@ -32,3 +32,21 @@ def cmd_strip(args: argparse.Namespace) -> int:
     )
     emit(format_strip(summary))
     return 0
+
+
+def configure_score(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Score a labeled output (from label, record, recover) against the take's own labels: "
+        "frames lined up by number, points by position; accuracy, wrong and missing labels, "
+        "ghosts labeled, markers never labeled, per subject (labels compared as "
+        "Subject:Marker, or by marker name when each file has one subject of another name)."
+    )
+    p.add_argument("output", metavar="OUTPUT.c3d|.trc", help="the labeling to score")
+    p.add_argument("labeled", metavar="LABELED.c3d|.trc", help="the take with its own labels")
+
+
+def cmd_score(args: argparse.Namespace) -> int:
+    from mocaplabel.eval.filescore import format_score, score_files
+
+    emit(format_score(score_files(args.output, args.labeled)))
+    return 0
