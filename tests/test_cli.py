@@ -278,3 +278,15 @@ def test_eval_suite_names_an_unknown_step_before_running(
     assert main(["eval", "--suite", "--without", "nope", "--data", str(shared_mocap)]) == 2
     err = capsys.readouterr().err
     assert "labeler 'online' has no step 'nope'; its steps: repair" in err
+
+
+def test_eval_without_plots_writes_no_file(
+    fake_presets: types.ModuleType,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert main(["eval", "--frames", "80", "--rates", "120,60", "--no-progress"]) == 0
+    assert "plots:" not in capsys.readouterr().out
+    assert list(tmp_path.iterdir()) == []

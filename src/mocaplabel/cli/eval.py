@@ -55,10 +55,11 @@ def _write_outputs(report: EvalReport, args: argparse.Namespace) -> None:
     from mocaplabel.eval.report import to_json
 
     json_to_stdout = args.json == "-"
-    plots = Path(args.plots)
-    fig6 = plot_accuracy_vs_rate(report, plots / FIG6)
-    fig8 = plot_recovery_vs_gap(report, plots / FIG8)
-    emit(f"plots: {fig6}, {fig8}", to_stderr=json_to_stdout)
+    if args.plots:  # without --plots no file is written
+        plots = Path(args.plots)
+        fig6 = plot_accuracy_vs_rate(report, plots / FIG6)
+        fig8 = plot_recovery_vs_gap(report, plots / FIG8)
+        emit(f"plots: {fig6}, {fig8}", to_stderr=json_to_stdout)
     if args.json:
         write_json(to_json(report), args.json, indent=2)
 
@@ -75,7 +76,7 @@ _SCENE_DEFAULTS: dict[str, Any] = {
     "approach": None,
     "seed": 0,
     "with_models": False,
-    "plots": "eval-out",
+    "plots": None,
 }
 #: Options of --suite alone.
 _SUITE_OPTIONS = ("split", "quick", "without", "ablate", "jobs", "compositions")
@@ -127,8 +128,11 @@ def configure_eval(p: argparse.ArgumentParser) -> None:
         "frame), trained on each subject's trajectories in the scene",
     )
     p.add_argument("--json", metavar="FILE", help="write the report as JSON to FILE ('-': stdout)")
-    p.add_argument("--plots", metavar="DIR",
-                   help="folder for the Fig. 6 and Fig. 8 PNGs (default: ./eval-out)")  # fmt: skip
+    p.add_argument(
+        "--plots",
+        metavar="DIR",
+        help="write the Fig. 6 and Fig. 8 PNGs to this folder (default: no file)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     suite = p.add_argument_group(
         "accuracy suite",
