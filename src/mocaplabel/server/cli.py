@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import errno
 import logging
 import os
 import sys
 from typing import Any
 
+from mocaplabel.errors import ConfigError
 from mocaplabel.server.config import ENV_CONFIG, GENERATE_TOKEN, SETTINGS, ServerConfig
 
 HELP = "run the streaming server (UDP/WebSocket ingest, WebSocket and OSC output)"
@@ -74,5 +76,27 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.flush()
         await server.serve_forever()
 
-    asyncio.run(main())
+    try:
+        asyncio.run(main())
+    except OSError as exc:
+        if exc.errno != errno.EADDRINUSE:
+            raise
+        raise ConfigError(_port_in_use(config, exc)) from exc
     return 0
+
+
+def _port_in_use(config: ServerConfig, exc: OSError) -> str:
+    """One line naming the port another program holds, and the setting that picks another."""
+    # The UDP socket is bound first and fails with the bare errno; the WebSocket listener's
+    # error names the address it tried ("error while attempting to bind on address ...").
+    ws = "attempting to bind" in str(exc)
+    kind, port, flag = (
+        ("WebSocket (TCP)", config.ws_port, "--ws-port")
+        if ws
+        else ("UDP", config.udp_port, "--udp-port")
+    )
+    env = f"MOCAPLABEL_{flag[2:].upper().replace('-', '_')}"
+    return (
+        f"{kind} port {port} on {config.host} is in use (another server running?): stop it, "
+        f"or choose another port with {flag} PORT (or {env}; 0: any free port)"
+    )
