@@ -70,3 +70,10 @@ def test_train_without_output_is_unchanged(
     assert main(["train", str(src)]) == 0
     out = capsys.readouterr().out
     assert "frames 0:50" in out and "model:" not in out
+
+
+def test_train_max_size_help_and_error_agree(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["train", "--help"]) == 0
+    assert "2 to 8" in " ".join(capsys.readouterr().out.split())
+    assert main(["train", "x.c3d", "--max-size", "9"]) == 2
+    assert "from 2 to 8" in capsys.readouterr().err

@@ -182,7 +182,8 @@ def configure_train(p: argparse.ArgumentParser) -> None:
         "--max-size",
         type=_size,
         metavar="N",
-        help="most markers in one rigid body, 3 to 8 (default: 6)",
+        help="most markers in one rigid body, 2 to 8 (default: 6; below 3 the smallest body "
+        "size follows it)",
     )
 
 
