@@ -37,6 +37,7 @@ import numpy as np
 import numpy.typing as npt
 
 from mocaplabel.errors import ClientError, FileFormatError, InputError
+from mocaplabel.io.recording import Recording, is_unlabeled, split_label
 from mocaplabel.protocol.limits import MAX_NAME_LENGTH
 from mocaplabel.protocol.messages import Frame, Open
 from mocaplabel.sim.scene import Scene
@@ -114,10 +115,13 @@ def plan_from_scene(
     source: str = "scene",
     models: Sequence[str] = (),
     count: int = 1,
+    first_frame: int = 0,
+    frame_step: int = 1,
 ) -> ReplayPlan:
     """Send ``scene``: open from its labeled first frame (frames 1.. follow) or, with
-    ``models`` (JSON texts), from models (every frame follows). ``source_frame`` is the scene
-    frame number, ``source_time_us`` its time at ``scene.rate``."""
+    ``models`` (JSON texts), from models (every frame follows). ``source_frame`` numbers scene
+    frame ``t`` as the take did, ``first_frame + t * frame_step`` (a file's own frame numbers;
+    by default the scene's index), ``source_time_us`` is its time at ``scene.rate``."""
     if scene.n_frames < 2:
         raise InputError(f"{source}: a replay needs at least two frames, got {scene.n_frames}")
     if models:
@@ -153,7 +157,7 @@ def plan_from_scene(
                 session,
                 seq,
                 scene.frame(t).astype(np.float32),
-                source_frame=t,
+                source_frame=first_frame + t * frame_step,
                 source_time_us=round(t * 1e6 / scene.rate),
             )
         )
@@ -176,6 +180,7 @@ def load_replay(
     frames: tuple[int | None, int | None] = (None, None),
     train_frames: int = 50,
     labeler: str = "online",
+    subject: str | None = None,
 ) -> ReplayPlan:
     """The plan for a C3D, TRC or stream file (see the module docstring).
 
@@ -186,6 +191,10 @@ def load_replay(
     fraction of samples hidden in bursts, ``ghost_rate`` ghosts per frame, ``downsample``
     factor, ``seed``) and ``frames`` (a ``start, stop`` slice of the recording's frames) apply to
     C3D and TRC files; a stream file is sent as recorded and refuses them.
+
+    Labels without a ``Subject:`` prefix are one subject, named ``subject``, else the one model
+    (``models``, one and ``count`` 1: its name, so that ``--check`` compares like with like),
+    else the file's stem (:func:`prefixed`).
     """
     from mocaplabel.io.stream import is_stream_file
 
@@ -213,6 +222,11 @@ def load_replay(
             f"{p}: no labeled (Subject:Marker) channels: replay needs a labeled recording "
             "(its first frame opens the session and its labels check the result)"
         )
+    if subject is None and len(models) == 1 and count == 1:
+        from mocaplabel.io.model import read_model
+
+        subject = read_model(models[0]).name
+    rec = prefixed(rec, subject or p.stem)
     k = int(downsample)
     n_out = -(-rec.n_frames // k)
     eligible = max(n_out - CLEAN_START_FRAMES, 1) / n_out
@@ -237,7 +251,21 @@ def load_replay(
         source=str(p),
         models=texts,
         count=count,
+        first_frame=rec.first_frame,
+        frame_step=k,
     )
+
+
+def prefixed(rec: Recording, subject: str) -> Recording:
+    """``rec`` with its labeled channels that have no ``Subject:`` prefix named
+    ``subject:Marker`` (``subject`` made a valid name as :func:`session_name` does)."""
+    bare = [not is_unlabeled(x) and not split_label(x)[0] for x in rec.labels]
+    if not any(bare):
+        return rec
+    name = session_name(subject, "") or "Subject"
+    labels = tuple(f"{name}:{x}" if b else x for x, b in zip(rec.labels, bare, strict=True))
+    log.info("%s: unprefixed labels are subject %r", rec.source, name)
+    return Recording(labels, rec.positions, rec.rate, rec.residuals, rec.source, rec.first_frame)
 
 
 def _stream_plan(path: Path, session: str | None, mode: Mode | None) -> ReplayPlan:
