@@ -114,6 +114,7 @@ def test_round_trip_json(msg: Any) -> None:
 ONE_OF_EACH: list[Any] = [
     doc_examples.EXAMPLES["open"](),
     Open("s", 60.0, "lossless", "m", models=('{"subject": "a"}', "{}"), count=2, train_frames=9),
+    Open("s", 60.0, models=("{}",), up="y"),
     doc_examples.EXAMPLES["frame"](),
     frame(),
     Subscribe("s", "json"),
@@ -317,6 +318,18 @@ def test_error_and_stats_fields() -> None:
     rejects(pack({"v": 1, "type": "stats", "values": {"A B": 1}}), ErrorCode.BAD_FIELD)
     rejects(pack({"v": 1, "type": "stats", "values": {"a": None}}), ErrorCode.BAD_FIELD)
     rejects(pack({"v": 1, "type": "stats", "values": [1]}), ErrorCode.BAD_FIELD)
+
+
+def test_up_axis_is_optional_y_or_z() -> None:
+    """Revision 5: ``up`` of open is ``"y"`` or ``"z"``, absent unless set."""
+    assert "up" not in wire(Open("s", 60.0, models=("{}",)))
+    assert wire(Open("s", 60.0, models=("{}",), up="y"))["up"] == "y"
+    back = decode_json('{"v":1,"type":"open","session":"s","rate":60,"models":["{}"],"up":"z"}')
+    assert isinstance(back, Open) and back.up == "z"
+    for bad in ("x", "Y", 1, True):
+        rejects(pack(wire(Open("s", 60.0, models=("{}",)), up=bad)), ErrorCode.BAD_FIELD)
+    with pytest.raises(ProtocolError, match="up must be one of"):
+        Open("s", 60.0, models=("{}",), up="-z")
 
 
 def test_events_opt_in_and_restarted_fields() -> None:

@@ -373,3 +373,19 @@ def test_oscdump_receives_the_frame(oscdump: tuple[int, list[str]]) -> None:
     assert sum(int(p[4].strip("[b")) for p in unlabeled) == 150 * 12  # "[1800b" blob sizes
     assert dumped[0][0] == "/mocap/lab1/frame"
     assert dumped[-1][0] == "/mocap/lab1/frame/end"
+
+
+@pytest.mark.parametrize("preset", ["unity", "unreal"])
+def test_a_y_up_capture_stands_upright_in_both_engines(preset: Any) -> None:
+    # a person 1.7 m tall, standing in a right-handed Y-up capture (head +Y from the feet),
+    # facing +Z; the same person in a Z-up capture stands along +Z and faces -Y
+    y_up = np.array([[100.0, 0.0, 200.0], [100.0, 1700.0, 200.0], [100.0, 1000.0, 300.0]])
+    z_up = np.stack([y_up[:, 0], -y_up[:, 2], y_up[:, 1]], axis=1)
+    engine = convert_points(y_up, preset, up="y")
+    np.testing.assert_allclose(engine, convert_points(z_up, preset, up="z"), rtol=1e-6)
+    vertical = 1 if preset == "unity" else 2  # Unity: Y up; Unreal: Z up
+    height = engine[1, vertical] - engine[0, vertical]
+    assert height == pytest.approx(1.7 if preset == "unity" else 170.0)
+    assert np.array_equal(convert_points(y_up, "raw", up="y"), y_up.astype(np.float32))
+    with pytest.raises(ProtocolError, match="up must be one of"):
+        convert_points(y_up, preset, up="x")

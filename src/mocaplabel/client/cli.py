@@ -96,6 +96,9 @@ def configure_replay(p: argparse.ArgumentParser) -> None:
     p.add_argument("--subject", metavar="NAME",
                    help="the subject of a file whose labels have no Subject: prefix (default: "
                    "the one --model's name, else the file name)")  # fmt: skip
+    p.add_argument("--source-up", choices=("y", "z"),
+                   help="the capture's up axis, from which the server's unity and unreal OSC "
+                   "presets turn it upright (default: the file's, from its markers)")  # fmt: skip
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=positive_float, default=1.0, metavar="X",
                       help="play X times the recording's rate (default: 1)")  # fmt: skip
@@ -202,6 +205,7 @@ def run_replay_command(args: argparse.Namespace) -> int:
         train_frames=args.train_frames,
         labeler=args.labeler,
         subject=args.subject,
+        up=args.source_up,
     )
     sys.stdout.write(
         f"replaying {plan.source}: {len(plan.frames)} frames at {plan.rate:g} Hz to session "

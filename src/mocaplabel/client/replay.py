@@ -117,11 +117,13 @@ def plan_from_scene(
     count: int = 1,
     first_frame: int = 0,
     frame_step: int = 1,
+    up: str | None = None,
 ) -> ReplayPlan:
     """Send ``scene``: open from its labeled first frame (frames 1.. follow) or, with
     ``models`` (JSON texts), from models (every frame follows). ``source_frame`` numbers scene
     frame ``t`` as the take did, ``first_frame + t * frame_step`` (a file's own frame numbers;
-    by default the scene's index), ``source_time_us`` is its time at ``scene.rate``."""
+    by default the scene's index), ``source_time_us`` is its time at ``scene.rate``; ``up`` is
+    the capture's up axis the session is told (``"y"``, ``"z"``; None: not said)."""
     if scene.n_frames < 2:
         raise InputError(f"{source}: a replay needs at least two frames, got {scene.n_frames}")
     if models:
@@ -133,6 +135,7 @@ def plan_from_scene(
             count=count,
             labeler=labeler,
             train_frames=train_frames,
+            up=up,
         )
         start = 0
     else:
@@ -147,6 +150,7 @@ def plan_from_scene(
             first_points=first,
             labeler=labeler,
             train_frames=train_frames,
+            up=up,
         )
         start = 1
     frames = []
@@ -181,6 +185,7 @@ def load_replay(
     train_frames: int = 50,
     labeler: str = "online",
     subject: str | None = None,
+    up: str | None = None,
 ) -> ReplayPlan:
     """The plan for a C3D, TRC or stream file (see the module docstring).
 
@@ -195,6 +200,9 @@ def load_replay(
     Labels without a ``Subject:`` prefix are one subject, named ``subject``, else the one model
     (``models``, one and ``count`` 1: its name, so that ``--check`` compares like with like),
     else the file's stem (:func:`prefixed`).
+
+    ``up`` is the capture's up axis (``"y"`` or ``"z"``) the session is told, for the OSC
+    presets; None: the file's, from its markers (:func:`capture_up`).
     """
     from mocaplabel.io.stream import is_stream_file
 
@@ -206,7 +214,8 @@ def load_replay(
                 f"{p}: a stream file is replayed exactly as recorded; --noise, --occlude, "
                 "--ghosts, --downsample, --frames and --model apply to C3D/TRC files"
             )
-        return _stream_plan(p, session, mode)
+        plan = _stream_plan(p, session, mode)
+        return plan if up is None else replace(plan, open=replace(plan.open, up=up))
     from mocaplabel.client.session import _model_text
     from mocaplabel.io import read
     from mocaplabel.sim.degrade import degrade, occlusion_rate_for
@@ -227,6 +236,8 @@ def load_replay(
 
         subject = read_model(models[0]).name
     rec = prefixed(rec, subject or p.stem)
+    if up is None:
+        up = capture_up(rec)
     k = int(downsample)
     n_out = -(-rec.n_frames // k)
     eligible = max(n_out - CLEAN_START_FRAMES, 1) / n_out
@@ -253,7 +264,26 @@ def load_replay(
         count=count,
         first_frame=rec.first_frame,
         frame_step=k,
+        up=up,
     )
+
+
+def capture_up(rec: Recording) -> str:
+    """The recording's up axis, ``"y"`` or ``"z"``: head above feet where those markers are
+    named, else the axis of largest extent (:func:`mocaplabel.sim.compose.vertical_axis`); a
+    take with another up axis (X, or pointing down) is taken as Z up, and the log says so."""
+    from mocaplabel.sim.compose import vertical_axis
+
+    axis, sign = vertical_axis(rec)
+    if sign > 0 and axis in (1, 2):
+        return "y" if axis == 1 else "z"
+    log.warning(
+        "%s: its up axis looks like %s%s, which the OSC presets do not take; taken as Z up",
+        rec.source,
+        "-" if sign < 0 else "+",
+        "XYZ"[axis],
+    )
+    return "z"
 
 
 def prefixed(rec: Recording, subject: str) -> Recording:

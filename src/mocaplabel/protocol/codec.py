@@ -132,6 +132,7 @@ _SPECS: tuple[_Spec, ...] = (
             _f("train_frames", _INT, False),
             _ID,
             _EVENTS,
+            _f("up", _STR, False, True),  # revision 5: the capture's up axis
         ),
     ),
     _Spec(

@@ -53,6 +53,8 @@ SubscribeFormat: TypeAlias = Literal["msgpack", "json"]
 
 MODES: tuple[str, ...] = ("realtime", "lossless")
 UNITS: tuple[str, ...] = ("mm", "cm", "m")
+UP_AXES: tuple[str, ...] = ("z", "y")
+"""A capture's up axis: ``z`` (right-handed Z up) or ``y`` (right-handed Y up)."""
 FORMATS: tuple[str, ...] = ("msgpack", "json")
 
 UINT32_MAX = 2**32 - 1
@@ -284,7 +286,9 @@ class Open:
     ``labeler`` the labeling algorithm's name; ``train_frames`` the training-window length;
     ``id`` the optional request id repeated in the reply; ``events`` (revision 2): this
     connection also gets the session's events (``Restarted``) and, should the session fail, the
-    ``Error`` saying so, without subscribing (None, the default, is left out of the wire form).
+    ``Error`` saying so, without subscribing (None, the default, is left out of the wire form);
+    ``up`` (revision 5): the capture's up axis, ``"z"`` or ``"y"`` (None, left out of the wire
+    form: not said, taken as Z up), which the OSC presets turn to the engine's axes.
     """
 
     session: str
@@ -299,10 +303,13 @@ class Open:
     train_frames: int = 50
     id: int | None = None
     events: bool | None = None
+    up: str | None = None
 
     def __post_init__(self) -> None:
         _set(self, "id", _request_id(self.id))
         _set(self, "events", _flag(self.events, "events"))
+        if self.up is not None:
+            _choice(self.up, "up", UP_AXES)
         check_name(self.session, "session")
         rate = _float(self.rate, "rate")
         if not (math.isfinite(rate) and 0.0 < rate <= MAX_RATE_HZ):

@@ -29,7 +29,7 @@ from pythonosc.osc_message_builder import OscMessageBuilder
 
 from mocaplabel.errors import ProtocolError
 from mocaplabel.protocol.limits import ErrorCode
-from mocaplabel.protocol.messages import UNITS, LabeledFrame, SubjectInfo
+from mocaplabel.protocol.messages import UNITS, UP_AXES, LabeledFrame, SubjectInfo
 
 Preset: TypeAlias = Literal["unity", "unreal", "raw"]
 PRESETS: tuple[str, ...] = ("unity", "unreal", "raw")
@@ -50,23 +50,33 @@ def _bad(message: str, code: ErrorCode = ErrorCode.BAD_FIELD) -> ProtocolError:
     return ProtocolError(code, message)
 
 
-def convert_points(xyz_mm: NDArray[Any], preset: Preset, units: str = "mm") -> NDArray[np.float32]:
+def convert_points(
+    xyz_mm: NDArray[Any], preset: Preset, units: str = "mm", up: str = "z"
+) -> NDArray[np.float32]:
     """Convert (N, 3) points in ``units`` (the session's, mm by default) to a preset's frame.
 
-    ``unity``: metres, Y up, left-handed: (x, z, y) / 1000 of the millimetre values.
-    ``unreal``: centimetres, Z up, left-handed: (x, -y, z) / 10 of the millimetre values.
+    ``up`` is the capture's up axis (``"z"``: right-handed Z up, as Qualisys and Vicon's default;
+    ``"y"``: right-handed Y up, as OptiTrack and some Vicon set-ups). A Y-up capture is first
+    turned to Z up by the rotation of +90 degrees about X, (x, y, z) -> (x, -z, y), so a person
+    stands upright in the engine whichever way the capture was set up.
+    ``unity``: metres, Y up, left-handed: (x, z, y) / 1000 of the Z-up millimetre values.
+    ``unreal``: centimetres, Z up, left-handed: (x, -y, z) / 10 of the Z-up millimetre values.
     ``raw``: as received (the session's units and axes). NaN stays NaN. Returns float32 (N, 3).
     """
     if preset not in PRESETS:
         raise _bad(f"preset must be one of {', '.join(PRESETS)}, got {preset!r}")
     if units not in UNITS:
         raise _bad(f"units must be one of {', '.join(UNITS)}, got {units!r}")
+    if up not in UP_AXES:
+        raise _bad(f"up must be one of {', '.join(UP_AXES)}, got {up!r}")
     pts = np.asarray(xyz_mm, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise _bad(f"points must have shape (N, 3), got {pts.shape}")
     if preset == "raw":
         return np.ascontiguousarray(pts, dtype=np.float32)
     mm = pts * _MM_PER_UNIT[units]
+    if up == "y":
+        mm = np.stack([mm[:, 0], -mm[:, 2], mm[:, 1]], axis=1)  # R_x(+90 deg): Y up -> Z up
     if preset == "unity":
         out = mm[:, [0, 2, 1]] / 1000.0  # right-handed Z-up mm → left-handed Y-up m
     else:
@@ -128,7 +138,8 @@ class OscEncoder:
 
     ``subjects`` gives each subject's marker names (from ``Opened``/``Description``); a subject
     not listed, or a marker beyond its list, is named by its index (``"0"``, ``"1"``, ...).
-    Positions are converted from ``units`` by ``preset`` (:func:`convert_points`). ``profile`` is
+    Positions are converted from ``units`` and the capture's ``up`` axis by ``preset``
+    (:func:`convert_points`). ``profile`` is
     the largest datagram in bytes. Address templates are cached per subject.
     """
 
@@ -140,11 +151,14 @@ class OscEncoder:
         units: str = "mm",
         profile: int = PROFILES["default"],
         include_unlabeled: bool = True,
+        up: str = "z",
     ) -> None:
         if preset not in PRESETS:
             raise _bad(f"preset must be one of {', '.join(PRESETS)}, got {preset!r}")
         if units not in UNITS:
             raise _bad(f"units must be one of {', '.join(UNITS)}, got {units!r}")
+        if up not in UP_AXES:
+            raise _bad(f"up must be one of {', '.join(UP_AXES)}, got {up!r}")
         if (
             isinstance(profile, bool)
             or not isinstance(profile, int)
@@ -159,6 +173,7 @@ class OscEncoder:
             self._markers = {s.name: s.markers for s in subjects}
         self.preset: Preset = preset
         self.units = units
+        self.up = up
         self.profile = profile
         self.include_unlabeled = include_unlabeled
         self._templates: dict[tuple[str, str, int], list[bytes]] = {}
@@ -193,7 +208,7 @@ class OscEncoder:
             if m == 0:
                 continue
             templates = self._marker_templates(session, subject.name, m)
-            xyz = convert_points(subject.positions, self.preset, self.units)
+            xyz = convert_points(subject.positions, self.preset, self.units, self.up)
             visible = np.all(np.isfinite(xyz), axis=1)
             args = np.empty(m, dtype=_MARKER_ARGS)
             args["x"], args["y"], args["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
@@ -282,7 +297,7 @@ def _pack(
             raise _bad(
                 f"an unlabeled point cannot fit a {profile}-byte datagram", ErrorCode.TOO_LARGE
             )
-        xyz = convert_points(frame.unlabeled, encoder.preset, encoder.units)
+        xyz = convert_points(frame.unlabeled, encoder.preset, encoder.units, encoder.up)
         first = 0
         while first < u:
             fits = (capacity - used - 4 - fixed) // 16
@@ -311,14 +326,21 @@ def osc_datagrams(
     profile: int = PROFILES["default"],
     include_unlabeled: bool = True,
     subjects: Sequence[SubjectInfo] | Mapping[str, Sequence[str]] = (),
+    up: str = "z",
 ) -> list[bytes]:
-    """One labeled frame → OSC bundle datagrams of at most ``profile`` bytes each.
+    """One labeled frame → OSC bundle datagrams of at most ``profile`` bytes each (``up``: the
+    capture's up axis, see :func:`convert_points`).
 
     ``subjects`` names the markers (``SubjectInfo`` of the session, or a mapping subject →
     marker names); markers without a name are addressed by their index. For a stream of frames,
     keep one :class:`OscEncoder` per session instead (it caches the address templates).
     """
     encoder = OscEncoder(
-        subjects, preset=preset, units=units, profile=profile, include_unlabeled=include_unlabeled
+        subjects,
+        preset=preset,
+        units=units,
+        profile=profile,
+        include_unlabeled=include_unlabeled,
+        up=up,
     )
     return encoder.datagrams(frame)

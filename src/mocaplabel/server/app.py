@@ -517,7 +517,9 @@ class Server:
     def _on_labeled(self, session: Session, frame: LabeledFrame) -> None:
         if session.subscribers:
             publish(frame, session.subscribers.values())
-        self._osc.publish(frame, session.units, session.subjects)
+        self._osc.publish(
+            frame, session.units, session.subjects, self.config.osc_source_up or session.up
+        )
 
     def _on_restarted(self, session: Session, event: Restarted) -> None:
         """Tell who asked for the session's events that its worker was replaced."""

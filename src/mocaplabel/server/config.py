@@ -21,6 +21,7 @@ from urllib.parse import urlsplit
 
 from mocaplabel.errors import ConfigError
 from mocaplabel.protocol.limits import MAX_TOKEN_BYTES
+from mocaplabel.protocol.messages import UP_AXES
 
 #: Environment variable prefix: ``MOCAPLABEL_<SETTING NAME IN CAPITALS>``.
 ENV_PREFIX = "MOCAPLABEL_"
@@ -60,8 +61,10 @@ class ServerConfig:
     ``host``: address every socket binds (default loopback only). ``udp_port`` / ``ws_port``:
     ingest ports (0 = any free port; the server reports the bound ones). ``osc_targets``:
     ``host:port`` destinations of the OSC output, ``osc_preset`` its axes/units
-    (``unity``, ``unreal``, ``raw``), ``osc_profile`` its largest datagram (bytes), and
-    ``osc_unlabeled`` whether unlabeled points are sent. ``max_sessions``, ``max_connections``,
+    (``unity``, ``unreal``, ``raw``), ``osc_source_up`` the capture's up axis the presets start
+    from (``y`` or ``z``; empty: each session's own, as its ``open`` says, else Z up),
+    ``osc_profile`` its largest datagram (bytes), and ``osc_unlabeled`` whether unlabeled points
+    are sent. ``max_sessions``, ``max_connections``,
     ``max_subscribers`` (per session): resource bounds. ``subscriber_queue``: labeled frames
     buffered per WebSocket subscriber (oldest dropped beyond). ``lossless_queue``: frames waiting
     per lossless session. ``max_message_bytes`` / ``max_datagram_bytes``: largest WebSocket
@@ -152,6 +155,7 @@ class ServerConfig:
     ws_port: int = 7601
     osc_targets: tuple[str, ...] = ()
     osc_preset: str = "raw"
+    osc_source_up: str = ""
     osc_profile: int = 1472
     osc_unlabeled: bool = True
     max_sessions: int = 16
@@ -209,6 +213,11 @@ class ServerConfig:
         if self.osc_preset not in OSC_PRESETS:
             raise ConfigError(
                 f"osc_preset must be one of {', '.join(OSC_PRESETS)}, got {self.osc_preset!r}"
+            )
+        if self.osc_source_up not in ("", *UP_AXES):
+            raise ConfigError(
+                f"osc_source_up must be one of {', '.join(UP_AXES)} (or empty: each session's), "
+                f"got {self.osc_source_up!r}"
             )
         if not 64 <= self.osc_profile <= _UDP_MAX:
             raise ConfigError(f"osc_profile must be 64..{_UDP_MAX} bytes, got {self.osc_profile}")
@@ -415,6 +424,11 @@ _HELP: dict[str, tuple[str, str]] = {
     "ws_port": ("WebSocket port for control, ingest and subscriptions (default 7601)", "PORT"),
     "osc_targets": ("OSC destinations, comma-separated host:port (default none)", "HOST:PORT,..."),
     "osc_preset": ("OSC axes and units: unity, unreal or raw (default raw)", "PRESET"),
+    "osc_source_up": (
+        "the capture's up axis the OSC presets start from, y or z (default: each session's "
+        "own, from its open message, else z)",
+        "y|z",
+    ),
     "osc_profile": ("largest OSC datagram: default (1472), oscjack (4096) or bytes", "PROFILE"),
     "osc_unlabeled": ("send unlabeled points over OSC: true/false (default true)", "BOOL"),
     "max_sessions": ("most sessions open at once (default 16)", "N"),

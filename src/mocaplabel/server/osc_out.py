@@ -81,9 +81,11 @@ class OscPublisher:
                 self.profile,
             )
 
-    def publish(self, frame: LabeledFrame, units: str, subjects: tuple[SubjectInfo, ...]) -> None:
+    def publish(
+        self, frame: LabeledFrame, units: str, subjects: tuple[SubjectInfo, ...], up: str = "z"
+    ) -> None:
         """Send one labeled frame to every target (``units``: the session's; ``subjects``: its
-        marker names, from which the addresses are made)."""
+        marker names, from which the addresses are made; ``up``: the capture's up axis)."""
         if not self._targets:
             return
         try:
@@ -93,6 +95,7 @@ class OscPublisher:
                     subjects,
                     preset=self.preset,  # type: ignore[arg-type]  # checked by ServerConfig
                     units=units,
+                    up=up,
                     profile=self.profile,
                     include_unlabeled=self.include_unlabeled,
                 )

@@ -156,6 +156,7 @@ class Session:
         self.mode = open_msg.mode
         self.rate = open_msg.rate
         self.units = open_msg.units
+        self.up = open_msg.up or "z"
         self.state = "opening"
         self.subjects: tuple[SubjectInfo, ...] = ()
         self.subscribers: dict[str, Subscriber] = {}
