@@ -28,10 +28,12 @@ from mocaplabel.protocol import (
     Frame,
     GetStats,
     LabeledFrame,
+    ListSessions,
     Open,
     Opened,
     Reset,
     Restarted,
+    Sessions,
     Stats,
     Subscribe,
     Subscribed,
@@ -115,6 +117,8 @@ ONE_OF_EACH: list[Any] = [
     doc_examples.EXAMPLES["open"](),
     Open("s", 60.0, "lossless", "m", models=('{"subject": "a"}', "{}"), count=2, train_frames=9),
     Open("s", 60.0, models=("{}",), up="y"),
+    ListSessions(id=7),
+    Sessions(("a", "b"), ("open", "opening")),
     doc_examples.EXAMPLES["frame"](),
     frame(),
     Subscribe("s", "json"),
@@ -318,6 +322,17 @@ def test_error_and_stats_fields() -> None:
     rejects(pack({"v": 1, "type": "stats", "values": {"A B": 1}}), ErrorCode.BAD_FIELD)
     rejects(pack({"v": 1, "type": "stats", "values": {"a": None}}), ErrorCode.BAD_FIELD)
     rejects(pack({"v": 1, "type": "stats", "values": [1]}), ErrorCode.BAD_FIELD)
+
+
+def test_sessions_pairs_each_name_with_a_known_state() -> None:
+    """Revision 6: ``sessions`` names every session with its state."""
+    assert wire(Sessions(("a",), ("closing",)))["states"] == ["closing"]
+    assert "names" in wire(Sessions((), ()))
+    with pytest.raises(ProtocolError, match="2 names but 1 states"):
+        Sessions(("a", "b"), ("open",))
+    with pytest.raises(ProtocolError, match="state must be one of"):
+        Sessions(("a",), ("running",))
+    rejects(pack(wire(Sessions(("a",), ("open",)), names=["a b"])), ErrorCode.BAD_FIELD)
 
 
 def test_up_axis_is_optional_y_or_z() -> None:

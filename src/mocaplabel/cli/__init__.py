@@ -117,6 +117,13 @@ COMMANDS: dict[str, Command] = {
         lambda p: importlib.import_module("mocaplabel.client.cli").configure_record(p),
         lambda args: importlib.import_module("mocaplabel.client.cli").run_record_command(args),
     ),
+    "sessions": Command(
+        "list the sessions of a running server (--close NAME closes one)",
+        lambda p: importlib.import_module("mocaplabel.client.listing").configure_sessions(p),
+        lambda args: importlib.import_module("mocaplabel.client.listing").run_sessions_command(
+            args
+        ),
+    ),
     "recover": Command(
         "finish the stream files a killed record or server left (.partial), and their C3D",
         lambda p: importlib.import_module("mocaplabel.client.cli").configure_recover(p),

@@ -263,6 +263,9 @@ class Client:
     def stats(self, session: str | None = None) -> dict[str, int | float]:
         return self._runner.run(self.aio.stats(session))
 
+    def list_sessions(self) -> dict[str, str]:
+        return self._runner.run(self.aio.list_sessions())
+
     def close(self) -> None:
         """Close the connection and stop the background loop (idempotent)."""
         if not self._runner.loop.is_closed():

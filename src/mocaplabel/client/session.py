@@ -66,11 +66,13 @@ from mocaplabel.protocol.messages import (
     Frame,
     GetStats,
     LabeledFrame,
+    ListSessions,
     Message,
     Open,
     Opened,
     Reset,
     Restarted,
+    Sessions,
     Stats,
     SubjectInfo,
     Subscribe,
@@ -745,6 +747,12 @@ class AsyncClient:
         """The server's counters for ``session``, or for the whole server when None."""
         reply: Stats = await self._request(GetStats(session), Stats, session)
         return dict(reply.values)
+
+    async def list_sessions(self) -> dict[str, str]:
+        """Every session the server holds, name -> state (``opening``, ``open``, ``closing``),
+        in the order they were opened (protocol revision 6)."""
+        reply: Sessions = await self._request(ListSessions(), Sessions, None)
+        return dict(zip(reply.names, reply.states, strict=True))
 
 
 def _model_text(model: ModelLike) -> str:

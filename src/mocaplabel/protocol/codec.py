@@ -44,11 +44,13 @@ from mocaplabel.protocol.messages import (
     Frame,
     GetStats,
     LabeledFrame,
+    ListSessions,
     Message,
     Open,
     Opened,
     Reset,
     Restarted,
+    Sessions,
     Stats,
     SubjectFrame,
     SubjectInfo,
@@ -158,6 +160,9 @@ _SPECS: tuple[_Spec, ...] = (
     _Spec("reset", Reset, (_f("session", _STR), _ID, _TOKEN)),
     _Spec("close", Close, (_f("session", _STR), _ID, _TOKEN)),
     _Spec("get_stats", GetStats, (_f("session", _STR, False, True), _ID)),
+    # Revision 6: the sessions a server holds.
+    _Spec("list_sessions", ListSessions, (_ID,)),
+    _Spec("sessions", Sessions, (_f("names", _STRS), _f("states", _STRS), _ID)),
     _Spec("opened", Opened, (_f("session", _STR), _f("subjects", _SUBJECT_INFOS), _ID, _TOKEN)),
     _Spec("subscribed", Subscribed, (_f("session", _STR), _ID)),
     _Spec(

@@ -10,13 +10,13 @@ from enum import IntEnum
 PROTOCOL_VERSION = 1
 """Major protocol version carried in every message's ``v`` field."""
 
-PROTOCOL_REVISION = 5
+PROTOCOL_REVISION = 6
 """Revision of version 1 this code speaks (docs/protocol.md §5): 0 = the first text,
 1 = request ``id`` fields, 2 = session events (``restarted``) for who asks (``events``),
 3 = access control (the server token, session tokens, ``UNAUTHORIZED`` and ``FORBIDDEN``),
 4 = ``subscribe`` with ``wait`` (a session not open yet), 5 = ``open`` with ``up`` (the
-capture's up axis, for the OSC presets). A server reports it in its ``stats``
-(``protocol_revision``)."""
+capture's up axis, for the OSC presets), 6 = ``list_sessions`` answered by ``sessions``.
+A server reports it in its ``stats`` (``protocol_revision``)."""
 
 MAX_POINTS_PER_FRAME = 4096
 """Most points one ``frame`` (or the unlabeled part of a ``labeled_frame``) may carry."""
@@ -32,6 +32,9 @@ MAX_NAME_LENGTH = 64
 
 FORBIDDEN_NAME_CHARACTERS = frozenset("/#*,?[]{}")
 """Characters names may not contain (they become OSC address parts); nor may whitespace."""
+
+MAX_SESSIONS_LISTED = 4096
+"""Most sessions one ``sessions`` reply names (a server holds at most this many at once)."""
 
 MAX_SUBJECTS = 64
 """Most subjects in one session."""

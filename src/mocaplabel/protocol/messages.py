@@ -11,9 +11,9 @@ two messages by value (NaN equal to NaN).
 
 Every request but ``Frame`` (whose ``seq`` plays that part) has an optional ``id``, an integer
 0..UINT32_MAX the client chooses; the server repeats it in the reply (``Opened``,
-``Subscribed``, ``Description``, ``Closed``, ``Stats``) or the ``Error`` that answers the
-request. None (the default) is left out of the wire form, so a client that never sets it sees
-exactly the messages it always saw.
+``Subscribed``, ``Description``, ``Closed``, ``Stats``, ``Sessions``) or the ``Error`` that
+answers the request. None (the default) is left out of the wire form, so a client that never
+sets it sees exactly the messages it always saw.
 
 ``Frame``, ``Reset`` and ``Close`` have an optional ``token`` (revision 3): the session's own
 token, which ``Opened`` carries when the server requires a token; a request with it may act on
@@ -40,6 +40,7 @@ from mocaplabel.protocol.limits import (
     MAX_MODEL_BYTES,
     MAX_NAME_LENGTH,
     MAX_POINTS_PER_FRAME,
+    MAX_SESSIONS_LISTED,
     MAX_STATS_VALUES,
     MAX_SUBJECTS,
     MAX_TEXT_BYTES,
@@ -493,6 +494,16 @@ class GetStats:
             check_name(self.session, "session")
 
 
+@dataclass(frozen=True)
+class ListSessions:
+    """Ask for the sessions the server holds (revision 6; answered by ``Sessions``)."""
+
+    id: int | None = None
+
+    def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
+
+
 # ---------------------------------------------------------------------------------- server → client
 
 
@@ -577,6 +588,33 @@ class Description:
         _set(self, "rate", rate)
         _choice(self.mode, "mode", MODES)
         _set(self, "subjects", _subject_infos(self.subjects, "subjects"))
+
+
+SESSION_STATES: tuple[str, ...] = ("opening", "open", "closing", "closed")
+"""A session's state: its worker starting, labeling, finishing its frames, ended."""
+
+
+@dataclass(frozen=True)
+class Sessions:
+    """Reply to ``ListSessions`` (revision 6): every session's name and its state
+    (:data:`SESSION_STATES`, ``states[i]`` of ``names[i]``), in the order they were opened."""
+
+    names: tuple[str, ...]
+    states: tuple[str, ...]
+    id: int | None = None
+
+    def __post_init__(self) -> None:
+        _set(self, "id", _request_id(self.id))
+        names = _tuple(self.names, "names", MAX_SESSIONS_LISTED)
+        states = _tuple(self.states, "states", MAX_SESSIONS_LISTED)
+        if len(names) != len(states):
+            raise _bad(f"{len(names)} names but {len(states)} states")
+        for name in names:
+            check_name(name, "session")
+        for state in states:
+            _choice(state, "state", SESSION_STATES)
+        _set(self, "names", names)
+        _set(self, "states", states)
 
 
 @dataclass(frozen=True)
@@ -869,6 +907,7 @@ Message: TypeAlias = Union[  # noqa: UP007 - a runtime alias used with isinstanc
     Reset,
     Close,
     GetStats,
+    ListSessions,
     Opened,
     Subscribed,
     Description,
@@ -877,6 +916,7 @@ Message: TypeAlias = Union[  # noqa: UP007 - a runtime alias used with isinstanc
     Stats,
     Error,
     Restarted,
+    Sessions,
 ]
 
 CLIENT_MESSAGES: tuple[type, ...] = (
@@ -888,6 +928,7 @@ CLIENT_MESSAGES: tuple[type, ...] = (
     Reset,
     Close,
     GetStats,
+    ListSessions,
 )
 """Message types a client may send to a server."""
 
@@ -900,6 +941,7 @@ SERVER_MESSAGES: tuple[type, ...] = (
     Stats,
     Error,
     Restarted,
+    Sessions,
 )
 """Message types a server sends to clients."""
 

@@ -6,16 +6,16 @@ are :attr:`Server.udp_port` and :attr:`Server.ws_port`); ``await server.stop()``
 gracefully: ingest stops, in-flight frames finish and are published, subscribers get a close
 reason, workers stop.
 
-WebSocket messages are msgpack (binary frames) or JSON (text frames); replies use the format of
-the request, labeled frames the format asked for in ``Subscribe``. Replies: ``Open`` →
-``Opened`` once the labeling worker is ready; ``Subscribe`` → ``Subscribed``; ``Describe`` →
-``Description``; ``Close`` → ``Closed``; ``GetStats`` → ``Stats``; ``Frame``, ``Unsubscribe``
-and ``Reset`` → nothing unless wrong. Every reply, and every ``Error`` answering a request,
-repeats the request's ``id``. ``Reset`` restarts the labeler from the session's labeled first
-frame once the frame in the worker is done; frames waiting are discarded. Anything wrong →
-``Error`` saying what, naming the session and the frame's ``seq`` when the request had them.
-UDP datagrams carry one msgpack ``Frame`` each; bad ones are counted and logged (rate-limited),
-never answered.
+WebSocket messages are msgpack (binary frames) or JSON (text frames); replies use the format of the
+request, labeled frames the format asked for in ``Subscribe``. Replies: ``Open`` → ``Opened`` once
+the labeling worker is ready; ``Subscribe`` → ``Subscribed``; ``Describe`` → ``Description``;
+``Close`` → ``Closed``; ``GetStats`` → ``Stats``; ``ListSessions`` → ``Sessions``; ``Frame``,
+``Unsubscribe`` and ``Reset`` → nothing unless wrong. Every reply, and every ``Error`` answering a
+request, repeats the request's ``id``. ``Reset`` restarts the labeler from the session's labeled
+first frame once the frame in the worker is done; frames waiting are discarded. Anything wrong →
+``Error`` saying what, naming the session and the frame's ``seq`` when the request had them. UDP
+datagrams carry one msgpack ``Frame`` each; bad ones are counted and logged (rate-limited), never
+answered.
 
 A session's life (docs/protocol.md §1): while it opens (its worker starts, seconds) it already
 exists: a second ``Open`` gets ``SESSION_EXISTS``; frames are accepted and wait (lossless: in
@@ -80,11 +80,13 @@ from mocaplabel.protocol.messages import (
     Frame,
     GetStats,
     LabeledFrame,
+    ListSessions,
     Message,
     Open,
     Opened,
     Reset,
     Restarted,
+    Sessions,
     Stats,
     SubjectInfo,
     Subscribe,
@@ -1178,6 +1180,14 @@ class Server:
             conn, Stats(request.session, self.stats(request.session), request.id), as_json
         )
 
+    async def _ws_list_sessions(
+        self, conn: _Connection, msg: Any, as_json: bool, receive_us: int
+    ) -> None:
+        request: ListSessions = msg
+        names = tuple(self.sessions)
+        states = tuple(self.sessions[n].state for n in names)
+        await self._reply(conn, Sessions(names, states, request.id), as_json)
+
     _HANDLERS: ClassVar[dict[type, Callable[..., Any]]] = {
         Frame: _ws_frame,
         Open: _ws_open,
@@ -1187,6 +1197,7 @@ class Server:
         Reset: _ws_reset,
         Close: _ws_close,
         GetStats: _ws_stats,
+        ListSessions: _ws_list_sessions,
     }
 
 

@@ -20,7 +20,7 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from mocaplabel.errors import ConfigError
-from mocaplabel.protocol.limits import MAX_TOKEN_BYTES
+from mocaplabel.protocol.limits import MAX_SESSIONS_LISTED, MAX_TOKEN_BYTES
 from mocaplabel.protocol.messages import UP_AXES
 
 #: Environment variable prefix: ``MOCAPLABEL_<SETTING NAME IN CAPITALS>``.
@@ -231,6 +231,10 @@ class ServerConfig:
         ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.max_sessions > MAX_SESSIONS_LISTED:
+            raise ConfigError(
+                f"max_sessions must be at most {MAX_SESSIONS_LISTED}, got {self.max_sessions}"
+            )
         if not 1024 <= self.max_message_bytes <= 64 * 1024 * 1024:
             raise ConfigError(
                 f"max_message_bytes must be 1 KiB..64 MiB, got {self.max_message_bytes}"
