@@ -7,11 +7,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib.text import Annotation
 
 from mocaplabel.core.baseline import ClosestPointLabeler
 from mocaplabel.core.types import FloatArray, FrameResult
 from mocaplabel.errors import InputError
-from mocaplabel.eval.plots import plot_accuracy_vs_rate, plot_recovery_vs_gap
+from mocaplabel.eval.plots import (
+    figure_accuracy_vs_rate,
+    figure_recovery_vs_gap,
+    plot_accuracy_vs_rate,
+    plot_recovery_vs_gap,
+)
 from mocaplabel.eval.report import COLUMNS, SCHEMA, format_table, to_json
 from mocaplabel.eval.run import EvalReport, evaluate, evaluate_rates
 from mocaplabel.eval.toy import random_walk_scene, scene_from_truth
@@ -121,6 +127,32 @@ def test_plots_write_png_files(tmp_path: Path) -> None:
     for path in (fig6, fig8):
         data = path.read_bytes()
         assert data.startswith(PNG_MAGIC) and len(data) > 5000
+
+
+def test_figures_name_the_scene_and_keep_their_lines_apart() -> None:
+    """Fig. 6: each labeler its own dash and marker, and its values on its own side of the
+    points; Fig. 8: relative error and, beside it, millimetres; both titles name the scene."""
+    labelers = {"hold": hold_labeler, "hold too": hold_labeler}
+    report = evaluate_rates(occluded_scene, (1, 2), labelers, progress=False, scene_name="toy")
+    fig6 = figure_accuracy_vs_rate(report)
+    (ax,) = fig6.axes
+    assert ax.get_title().startswith("Labeling accuracy vs frame rate: toy")
+    lines = [line for line in ax.get_lines() if line.get_label() in labelers]
+    assert len(lines) == 2
+    assert len({(line.get_linestyle(), line.get_marker()) for line in lines}) == 2
+    # the same accuracy at the same rate (the baseline too): value labels do not sit on each other
+    offsets = {text.xyann[1] for text in ax.texts if isinstance(text, Annotation)}
+    assert len(offsets) == len(report.labelers) == 3
+    assert lines[0].get_color() != lines[1].get_color()
+    fig8 = figure_recovery_vs_gap(report)
+    rel, mm = fig8.axes[:2]
+    assert "largest pair distance" in rel.get_ylabel() and mm.get_ylabel().endswith("(mm)")
+    assert fig8.get_suptitle().endswith(": toy (2 subjects)")
+    drawn = [line for line in mm.get_lines() if "median" in str(line.get_label())]
+    assert drawn and all(np.nanmax(line.get_ydata()) > 1.0 for line in drawn)  # mm, not ratio
+    colours = [[line.get_color() for line in a.get_lines() if "median" in str(line.get_label())]
+               for a in (rel, mm)]  # fmt: skip
+    assert colours[0] == colours[1]  # a labeler has one colour in both panels
 
 
 def test_recovery_plot_without_recovered_markers(tmp_path: Path) -> None:

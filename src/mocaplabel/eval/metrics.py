@@ -218,9 +218,10 @@ class Metrics:
         Every distinct gap length is its own bin when there are at most ``max_bins`` of them;
         otherwise the bins are integer ranges with geometrically growing widths. Returns arrays
         ``gap_lo``, ``gap_hi`` (inclusive), ``n``, ``q25``, ``median``, ``q75`` (relative error)
-        and ``median_mm``; bins without samples are left out.
+        and ``q25_mm``, ``median_mm``, ``q75_mm`` (millimetres); bins without samples are left
+        out.
         """
-        keys = ("gap_lo", "gap_hi", "n", "q25", "median", "q75", "median_mm")
+        keys = ("gap_lo", "gap_hi", "n", "q25", "median", "q75", "q25_mm", "median_mm", "q75_mm")
         ok = np.isfinite(self.recovery_error_rel)
         gap, rel, mm = (
             self.recovery_gap[ok],
@@ -251,7 +252,7 @@ class Metrics:
                     np.quantile(r, 0.25),
                     np.quantile(r, 0.5),
                     np.quantile(r, 0.75),
-                    np.quantile(mm[sel], 0.5),
+                    *np.quantile(mm[sel], (0.25, 0.5, 0.75)),
                 )
             )
         table = np.array(rows, dtype=np.float64)

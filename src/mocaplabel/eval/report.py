@@ -17,7 +17,8 @@ values such as the precision of a labeler that gave no label are ``null``)::
           "recovery": {"median_mm": .., "mean_mm": .., "p90_mm": .., "median_rel": ..,
                        "mean_rel": .., "p90_rel": .., "coverage": .., "body_scale_source": "..",
                        "by_gap": {"gap_lo": [..], "gap_hi": [..], "n": [..], "q25": [..],
-                                  "median": [..], "q75": [..], "median_mm": [..]}},
+                                  "median": [..], "q75": [..], "q25_mm": [..], "median_mm": [..],
+                                  "q75_mm": [..]}},
           "time_ms": {"median": .., "p99": .., "mean": ..},
           "cost_ratio": 1.0,
           "per_frame": {"frame": [..], "accuracy": [..], "time_ms": [..]}
