@@ -10,6 +10,7 @@ import pytest
 from mocaplabel.cli import main
 from mocaplabel.io import Recording, read_model, write_trc
 from mocaplabel.sim.synthetic import synthetic_subject
+from tests.conftest import require_shared
 
 
 def _two_people(path: Path) -> Path:
@@ -63,13 +64,31 @@ def test_train_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert "cannot write" in capsys.readouterr().err
 
 
-def test_train_without_output_is_unchanged(
+def test_train_without_output_shows_the_models_window(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """--show (or no option) trains on the window -o would: the whole recording by default."""
     src = _two_people(tmp_path / "pair.trc")
     assert main(["train", str(src)]) == 0
     out = capsys.readouterr().out
-    assert "frames 0:50" in out and "model:" not in out
+    assert "frames 0:240" in out and "model:" not in out
+    assert main(["train", str(src), "--show", "-o", str(tmp_path / "m.json")]) == 0
+    assert "frames 0:240" in capsys.readouterr().out
+
+
+def test_the_default_window_gives_no_body_across_both_legs(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A take's first 50 frames of a person standing still made LTHI RKNE LKNE one rigid body;
+    the default window (the whole take) does not join the legs."""
+    take = require_shared() / "cmu_02_05_punch_strike.c3d"
+    assert main(["train", str(take)]) == 0
+    bodies = [line.split(":")[-1].split() for line in capsys.readouterr().out.splitlines()
+              if line.strip().startswith("body")]  # fmt: skip
+    assert bodies
+    for markers in bodies:
+        legs = {m[0] for m in markers if m[1:] in ("THI", "KNE", "SHN", "ANK", "HEE", "TOE")}
+        assert len(legs) < 2, f"a body across both legs: {' '.join(markers)}"
 
 
 def test_train_max_size_help_and_error_agree(capsys: pytest.CaptureFixture[str]) -> None:

@@ -143,8 +143,9 @@ def configure_train(p: argparse.ArgumentParser) -> None:
         "--frames",
         type=_frame_range,
         metavar="A:B",
-        help="training frames, a range like a Python slice (default: 0:50, the "
-        "first 50 frames, the paper's training window; with -o: the whole recording)",
+        help="training frames, a range like a Python slice (default: the whole recording, "
+        "for --show, --plot and -o alike: a short window of a person standing still makes "
+        "rigid bodies of markers that are not, such as both knees)",
     )
     p.add_argument(
         "-o",
@@ -223,7 +224,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             return 0
     elif args.name is not None:
         raise ConfigError("--name names the model written by -o/--output")
-    frames = args.frames if args.frames is not None or not args.output else (0, None)
+    frames = args.frames if args.frames is not None else (0, None)  # the models' window
     summary = train_structure(args.recording, subject=args.subject, frames=frames, params=params)
     if args.show or not args.plot:
         emit(format_train_summary(summary))
