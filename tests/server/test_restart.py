@@ -171,6 +171,32 @@ async def test_a_killed_realtime_worker_resumes_with_the_newest_frame(scene: Sce
             await client.close()
 
 
+async def test_a_killed_online_v2_worker_resumes_from_its_snapshot(scene: Scene) -> None:
+    """The new labeler, identifying in a process of its own, is snapshotted (its identifier
+    left behind) and a new worker resumes from the snapshot, not from the session's start."""
+    config = make_config(snapshot_interval=INTERVAL, background_identify=True)
+    async with running(config) as server:
+        client = await AsyncClient.connect(url(server))
+        try:
+            await client.open("v2", rate=scene.rate, labels=scene.labels,
+                              first_points=scene.first_frame(), train_frames=TRAIN,
+                              labeler="online-v2")  # fmt: skip
+            sub = await client.subscribe("v2")
+            for t in range(1, 3 * INTERVAL + 4):
+                await client.send(scene.frame(t), seq=t)
+                assert (await sub.next(TIMEOUT)).seq == t
+            session = server.sessions["v2"]
+            stats = await client.stats("v2")
+            assert stats["snapshot_bytes"] > 0 and stats["identify_pid"] > 0
+            kill(session.worker_pid)
+            await client.send(scene.frame(3 * INTERVAL + 4), seq=3 * INTERVAL + 4)
+            assert (await sub.next(TIMEOUT)).seq == 3 * INTERVAL + 4
+            event = sub.restarts[0]
+            assert event.replayed == 3  # the frames since the last snapshot, not all of them
+        finally:
+            await client.close()
+
+
 async def test_a_worker_that_dies_again_and_again_fails_its_session(scene: Scene) -> None:
     """At most ``worker_restarts`` restarts within the window: the next death fails the
     session, and its subscribers and its opener are told why and which frames are lost."""

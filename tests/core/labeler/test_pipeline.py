@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import pickle
+import threading
+
 import numpy as np
 import pytest
 
+from mocaplabel.core.background import LaggedIdentifier
 from mocaplabel.core.baseline import ClosestPointLabeler
 from mocaplabel.core.labeler import Labeler, LabelerParams
 from mocaplabel.core.types import FLAG_MEASURED, FLAG_RECOVERED
@@ -59,3 +63,29 @@ def test_every_point_at_most_once_and_flags_consistent(scene: Scene) -> None:
 
 def test_has_at_most_25_validated_settings() -> None:
     assert LabelerParams().count() <= 25
+
+
+class _ProcessEnd(LaggedIdentifier):
+    """An identifier holding what cannot be pickled, as the end of a pipe to a process does."""
+
+    def __init__(self) -> None:
+        super().__init__(lag=8)
+        self.pipe = threading.Lock()
+
+
+def test_a_snapshot_leaves_its_identifier_behind_and_labels_on(scene: Scene) -> None:
+    """Pickled while searches and fits are out with its identifier (a worker's snapshot), the
+    labeler keeps everything else; unpickled and given a new identifier, it labels on as well
+    as before."""
+    lab = Labeler()
+    lab.use_identifier(_ProcessEnd())
+    lab.start(scene.labels, scene.first_frame(), scene.rate)
+    results = [lab.label(scene.frame(t)) for t in range(1, 300)]
+    copy = pickle.loads(pickle.dumps(lab))
+    assert copy.identifier is None
+    copy.use_identifier(_ProcessEnd())
+    on = list(results)
+    for t in range(300, scene.n_frames):
+        on.append(lab.label(scene.frame(t)))
+        results.append(copy.label(scene.frame(t)))
+    assert score(scene, results).accuracy >= min(0.99, score(scene, on).accuracy - 0.002)

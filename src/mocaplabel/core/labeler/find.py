@@ -207,7 +207,23 @@ class Finder:
         self._fit_window: FloatArray | None = None
         self._fit_markers: list[tuple[str, ...]] = []
         self._fit_due: list[int] = []
-        self._fit_sent: int | None = None
+        self._fit_sent: int | None = None  # the tag of the fit out with the identifier
+        self._fit_sent_for = -1  # and its subject
+
+    def __getstate__(self) -> dict[str, object]:
+        """What pickling keeps (a snapshot, to restart the labeler in another process):
+        everything but the identifier, whose end of a process cannot travel, and the work out
+        with it: the search out is forgotten, the fit out is due again, the models it was given
+        are given again to the next one. Unpickled, the searches run inside ``label()`` until
+        an identifier is given (``use_identifier``)."""
+        state = self.__dict__.copy()
+        state["identifier"] = None
+        state["_job"] = None
+        state["_sent"] = None
+        if self._fit_sent is not None:
+            state["_fit_due"] = [self._fit_sent_for, *self._fit_due]
+            state["_fit_sent"] = None
+        return state
 
     # --- models ----------------------------------------------------------------------------
     def refit(self, window: FloatArray, markers: Sequence[Sequence[str]]) -> None:
@@ -233,9 +249,10 @@ class Finder:
                 self._fit_sent = None
                 self._take(got)
             if self._fit_sent is None and self._fit_due:
-                job = self._fit_job(self._fit_due.pop(0))
+                subject = self._fit_due.pop(0)
+                job = self._fit_job(subject)
                 self.identifier.fit(job)
-                self._fit_sent = job.tag
+                self._fit_sent, self._fit_sent_for = job.tag, subject
         except MocapLabelError as exc:  # the identifier failed: fit inline from now on
             log.warning("model fits off the labeling path failed (%s); fitting inline", exc)
             self.identifier = None

@@ -184,6 +184,12 @@ class Labeler:
     def identifier(self) -> Identifier | None:
         return self.finder.identifier if self._started else self._identifier
 
+    def __getstate__(self) -> dict[str, object]:
+        """Pickled without its identifier (see :meth:`Finder.__getstate__`)."""
+        state = self.__dict__.copy()
+        state["_identifier"] = None
+        return state
+
     def body_scale(self) -> FloatArray:
         """``(M,)`` largest distance between markers of each marker's neighbourhood (mm)."""
         ref = np.where(self.structure.ref_ok[:, :, None], self.structure.ref, np.nan)
