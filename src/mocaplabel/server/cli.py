@@ -8,6 +8,7 @@ import asyncio
 import errno
 import logging
 import os
+import socket
 import sys
 from typing import Any
 
@@ -60,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "verbose", 0) == 0:
         # The server's start-up, stats and shutdown lines are INFO: show them by default.
         logging.getLogger("mocaplabel.server").setLevel(logging.INFO)
+    _check_ports(config)  # a port in use is said at once, not after the warm-up
     server = Server(config)
     log = logging.getLogger("mocaplabel.server")
     log.info("loading the labelers' compiled kernels (compiled once after an install: ~30 s)")
@@ -90,11 +92,35 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _port_in_use(config: ServerConfig, exc: OSError) -> str:
-    """One line naming the port another program holds, and the setting that picks another."""
+def _check_ports(config: ServerConfig) -> None:
+    """Bind the UDP and WebSocket ports for a moment (as the server will, address reuse on for
+    TCP) and let them go: a port another program holds is a :class:`ConfigError` now."""
+    for kind, port in ((socket.SOCK_DGRAM, config.udp_port), (socket.SOCK_STREAM, config.ws_port)):
+        if port == 0:
+            continue
+        try:
+            infos = socket.getaddrinfo(config.host, port, type=kind, flags=socket.AI_PASSIVE)
+        except OSError:
+            return  # the server's own bind says what is wrong with the address
+        family, _, proto, _, address = infos[0]
+        with socket.socket(family, kind, proto) as probe:
+            if kind == socket.SOCK_STREAM:
+                probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                probe.bind(address)
+            except OSError as exc:
+                if exc.errno != errno.EADDRINUSE:
+                    return
+                raise ConfigError(_port_in_use(config, exc, ws=kind == socket.SOCK_STREAM)) from exc
+
+
+def _port_in_use(config: ServerConfig, exc: OSError, *, ws: bool | None = None) -> str:
+    """One line naming the port another program holds, and the setting that picks another
+    (``ws``: which one; None: told by ``exc``)."""
     # The UDP socket is bound first and fails with the bare errno; the WebSocket listener's
     # error names the address it tried ("error while attempting to bind on address ...").
-    ws = "attempting to bind" in str(exc)
+    if ws is None:
+        ws = "attempting to bind" in str(exc)
     kind, port, flag = (
         ("WebSocket (TCP)", config.ws_port, "--ws-port")
         if ws
