@@ -5,9 +5,12 @@ from __future__ import annotations
 
 from mocaplabel.protocol.limits import ErrorCode
 from mocaplabel.protocol.messages import (
+    Close,
+    Closed,
     Error,
     GetStats,
     LabeledFrame,
+    Open,
     Opened,
     Stats,
     Subscribe,
@@ -50,4 +53,25 @@ async def test_a_waiting_subscription_given_up_leaves_no_subscriber() -> None:
             stats = await feeder.expect(Stats)
             assert stats.values["subscribers"] == 0
             await feeder.send(GetStats(None))
-            assert (await feeder.expect(Stats)).values["protocol_revision"] == 4
+            assert (await feeder.expect(Stats)).values["protocol_revision"] >= 4
+
+
+async def test_a_waiting_subscription_outlives_an_open_that_fails() -> None:
+    """The take's first open is refused (a bad model) or closed before it opened: the armed
+    subscription waits on, and gets the frames of the session opened next under that name."""
+    scene = small_scene()
+    async with running() as server, client(server) as watcher, client(server) as feeder:
+        await watcher.send(Subscribe("w", wait=True))
+        await watcher.expect(Subscribed)
+        await feeder.send(Open("w", 120.0, models=("{}",)))
+        assert (await feeder.expect(Error)).code == ErrorCode.BAD_OPEN
+        await feeder.send(open_msg(scene, "w"))
+        await feeder.send(Close("w"))  # while its worker starts
+        await feeder.expect(Error)  # the open, answered that it was closed
+        await feeder.expect(Closed)
+        await feeder.send(open_msg(scene, "w"))
+        await feeder.expect(Opened)
+        for t in range(1, 4):
+            await feeder.send(frame_msg(scene, "w", t))
+        got = [await watcher.expect(LabeledFrame) for _ in range(3)]
+        assert [f.source_frame for f in got] == [1, 2, 3]

@@ -844,7 +844,9 @@ class Server:
         # other requests naming it wait for the reply. Opening takes seconds (a worker process
         # starts): it runs apart so this connection keeps reading.
         self.sessions[msg.session] = session
-        session.subscribers.update(self._waiting_subs.pop(msg.session, {}))
+        waited = self._waiting_subs.pop(msg.session, {})
+        session.subscribers.update(waited)
+        session.waited = set(waited)
         self._access.register(session, conn.id)  # the opener owns it
         self._admission.opened(session, conn.guard.client)
         self._gone.pop(msg.session, None)
@@ -937,6 +939,7 @@ class Server:
                 why = f"it could not open: {exc}"
                 session.state = "closed"  # frames waiting for room are refused now
                 session.frames_rejected += session.discard_waiting()  # they have no session
+                self._wait_again(session)
                 self._forget(session, why)
                 if session.recorder is not None:
                     session.recorder.discard()
@@ -993,7 +996,8 @@ class Server:
         sub_msg: Subscribe = msg
         name = sub_msg.session
         waiting = self._waiting_subs.get(name, {})
-        if sub_msg.wait and name not in self.sessions and not self._stopping:
+        ending = name in self.sessions and self.sessions[name].state in ("closing", "closed")
+        if sub_msg.wait and (name not in self.sessions or ending) and not self._stopping:
             subscribers = waiting  # the session's subscribers once it opens
         else:
             session = await self._session_for(conn, sub_msg, as_json)
@@ -1059,6 +1063,15 @@ class Server:
             return
         sub.cancel()
         session.subscribers.pop(sub.id, None)
+
+    def _wait_again(self, session: Session) -> None:
+        """The subscriptions that waited for ``session`` (``subscribe`` with ``wait``) wait
+        again for the next session of its name: it never opened, so none of its frames came."""
+        back = {i: sub for i, sub in session.subscribers.items() if i in session.waited}
+        for i in back:
+            del session.subscribers[i]
+        if back and not self._stopping:
+            self._waiting_subs.setdefault(session.name, {}).update(back)
 
     def _drop_waiting(self, name: str, sub: Subscriber) -> bool:
         """Forget ``sub`` if it waits for session ``name`` to open; True if it did."""
@@ -1164,6 +1177,7 @@ class Server:
                 f"; {discarded} frame{'s' if many else ''} that waited for it "
                 f"{'were' if many else 'was'} discarded"
             )
+        self._wait_again(session)
         self._forget(session, f"it was closed ({reason})")
         start.cancel()
         await asyncio.wait([start])  # cancelled (or, at the last moment, started)

@@ -160,6 +160,8 @@ class Session:
         self.state = "opening"
         self.subjects: tuple[SubjectInfo, ...] = ()
         self.subscribers: dict[str, Subscriber] = {}
+        #: the subscribers that waited for the session to open (``subscribe`` with ``wait``)
+        self.waited: set[str] = set()
         self._subject_index: list[np.ndarray] = []
         self._publish = publish
         self._failed = failed
