@@ -54,9 +54,10 @@ def test_check_with_a_model_compares_like_with_like(
 
 def test_frames_carry_the_files_own_frame_numbers() -> None:
     """The take's frame numbers go out as source_frame (the qualisys take starts at 705; frame
-    0 opens the session), so a recording of the replay is numbered as the take."""
+    0 opens the session), so a recording of the replay is numbered as the take; a downsampled
+    replay is numbered as a capture at its own rate, one after another."""
     path = require_shared() / "qualisys_ezc3d_sample.c3d"
     plan = load_replay(path, frames=(10, 20))
     assert [f.source_frame for f in plan.frames[:2]] == [716, 717]
     halved = load_replay(path, downsample=2, frames=(0, 20))
-    assert [f.source_frame for f in halved.frames[:2]] == [707, 709]
+    assert [f.source_frame for f in halved.frames[:2]] == [706, 707]

@@ -263,7 +263,7 @@ def load_replay(
         models=texts,
         count=count,
         first_frame=rec.first_frame,
-        frame_step=k,
+        frame_step=1,  # downsampled: a capture at rate / k, numbered as one (no gaps)
         up=up,
     )
 
