@@ -16,7 +16,7 @@ from mocaplabel.client.replay import plan_from_scene
 from mocaplabel.io import read_c3d
 from mocaplabel.protocol.messages import FLAG_MEASURED
 from mocaplabel.sim.scene import Scene
-from tests.server.conftest import TIMEOUT, TRAIN, running
+from tests.server.conftest import TIMEOUT, TRAIN, make_config, running
 
 #: The capture system's number of the scene's frame 0, and the frames it "lost" (never sent).
 FIRST = 311
@@ -84,3 +84,33 @@ def test_a_restarted_frame_count_is_placed_after_the_previous_frame(
     assert rec.first_frame == 50
     np.testing.assert_array_equal(rec.positions[[0, 1, 5, 6, 8], 0, 0], [50, 51, 55, 30, 32])
     assert (rec.residuals[[2, 3, 4, 7]] < 0).all()
+
+
+async def test_an_armed_recording_outwaits_the_refusal_limit_and_times_from_the_open(
+    tmp_path: Path, scene: Scene
+) -> None:
+    """Armed 3 s before the take on a server that closes a connection after a few refused
+    requests, the recorder is not closed; its --duration counts from the session's opening, so
+    the frames of the take's first second are all recorded."""
+    plan = plan_from_scene(scene, "late", mode="lossless", train_frames=TRAIN)
+    armed = asyncio.Event()
+
+    def say(_name: str) -> None:
+        armed.set()
+
+    config = make_config(ws_refused_rate=1.0, ws_refused_burst=2)
+    async with running(config) as server:
+        url = f"ws://127.0.0.1:{server.ws_port}"
+        task = asyncio.create_task(
+            record_session(url, "late", tmp_path / "late.c3d", wait=True, duration=2.0, waiting=say)
+        )
+        await asyncio.wait_for(armed.wait(), TIMEOUT)
+        await asyncio.sleep(3.0)
+        async with await AsyncClient.connect(url) as client:
+            await client.open_message(plan.open)
+            for frame in plan.frames[:20]:
+                await client.send_frame(frame)
+            summary = await asyncio.wait_for(task, TIMEOUT)
+    assert not summary.interrupted
+    assert summary.frames == 20
+    assert 1.5 < summary.seconds < 2.0 + TIMEOUT / 2

@@ -57,8 +57,10 @@ log = logging.getLogger("mocaplabel.client.record")
 #: (``mocaplabel recover`` finishes the file it leaves).
 FLUSH_EVERY = 1
 #: Seconds between two questions whether a session armed for has opened (its frames wait in the
-#: subscription meanwhile, so none is lost however long it takes).
-ARMED_POLL_S = 0.05
+#: subscription meanwhile, so none is lost however long it takes). Each question is refused
+#: (``UNKNOWN_SESSION``) until it opens, and a server closes a connection that floods refused
+#: requests (20 a second by default), so they are few.
+ARMED_POLL_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -164,8 +166,6 @@ async def record_session(
         raise ConfigError(f"--duration must be a positive number of seconds, got {duration}")
     max_unlabeled = check_max_unlabeled(max_unlabeled)
     stop = stop or asyncio.Event()
-    t0 = time.perf_counter()
-    deadline = None if duration is None else t0 + duration
     count = 0
     ended = "stopped"
     interrupted = ""
@@ -173,9 +173,11 @@ async def record_session(
     async with await AsyncClient.connect(url, token=token) as client:
         sub = await client.subscribe(session, wait=wait)
         armed = (waiting or _quiet) if wait else None
-        desc = await _when_open(client, session, stop, deadline, armed)
+        desc = await _when_open(client, session, stop, None, armed)
         if desc is None:
             raise InputError(f"session {session!r} was not opened: nothing recorded")
+        t0 = time.perf_counter()  # --duration counts from the session's opening, not the wait
+        deadline = None if duration is None else t0 + duration
         writer = StreamWriter(stream_path, flush_every=FLUSH_EVERY)
         builder = None
         try:
