@@ -42,22 +42,23 @@ def test_labeled_file_keeps_analog_groups_and_first_frame(
             assert after["parameters"][group].keys() == before["parameters"][group].keys()
 
 
-def test_measured_samples_keep_the_inputs_residuals(tmp_path: Path) -> None:
-    """Where an output channel holds an input point, its residual is that point's (today the
-    output has 1.0 everywhere); the input's residual-0 points get its smallest residual."""
+def test_samples_keep_the_inputs_residuals(tmp_path: Path) -> None:
+    """Where an output channel holds an input point, its residual is that point's: measured
+    ones keep theirs, and the ones the capture software filled in (residual 0: R_SCAP's 340 of
+    the qualisys take) stay recovered."""
     source, out = _label(tmp_path, "qualisys_ezc3d_sample.c3d")
     raw, labeled = read_c3d(source), read_c3d(out)
-    step = raw.residuals[raw.residuals > 0].min()
-    expected = np.where(raw.residuals > 0, raw.residuals, step)
     column = {label: i for i, label in enumerate(raw.labels)}
-    compared = 0
+    compared = filled = 0
     for j, label in enumerate(labeled.labels):
         if label not in column:
             continue
         i = column[label]
         same = (labeled.positions[:, j] == raw.positions[:, i]).all(axis=1)
-        same &= labeled.residuals[:, j] > 0
-        np.testing.assert_allclose(labeled.residuals[same, j], expected[same, i], rtol=1e-6)
+        same &= raw.residuals[:, i] >= 0
+        np.testing.assert_allclose(labeled.residuals[same, j], raw.residuals[same, i], rtol=1e-6)
         compared += int(same.sum())
+        filled += int((same & (raw.residuals[:, i] == 0)).sum())
     assert compared > 0.9 * (raw.residuals >= 0).sum()
+    assert filled >= 340
     assert len(np.unique(labeled.residuals[labeled.residuals > 0])) > 10

@@ -127,7 +127,7 @@ def _present(recording: Recording) -> npt.NDArray[np.bool_]:
 @dataclass(frozen=True, eq=False)
 class _Input:
     """The recording being labeled: its path, each frame's points and their residuals as the
-    output writes them for measured samples (the input's own, or :func:`_stand_in_residual`)."""
+    output writes them (:func:`_kept_residuals`)."""
 
     path: PathLike
     recording: Recording
@@ -145,7 +145,7 @@ def _read_input(path: PathLike) -> _Input:
     if rec.n_frames == 0:
         raise InputError(f"{path}: the recording has no frames")
     present = _present(rec)
-    real = np.where(rec.residuals > 0, rec.residuals, _stand_in_residual(rec.residuals))
+    real = _kept_residuals(rec.residuals)
     return _Input(
         path,
         rec,
@@ -154,12 +154,14 @@ def _read_input(path: PathLike) -> _Input:
     )
 
 
-def _stand_in_residual(residuals: FloatArray) -> float:
-    """The residual written for a measured sample the input stored with residual 0 (many writers
-    store 0 for every point): the input's smallest residual, one step of its residual grid, so
-    the output's residuals stay on that grid; :data:`MEASURED_RESIDUAL` if it has none."""
-    positive = residuals[residuals > 0]
-    return float(positive.min()) if positive.size else MEASURED_RESIDUAL
+def _kept_residuals(residuals: FloatArray) -> FloatArray:
+    """The residuals written for the input's points: their own. A take whose writer stores
+    residuals (some > 0) says with 0 that a point was filled in (recovered), which the output
+    keeps; a take whose writer stores 0 (or nothing) for every point has its points written
+    measured, with :data:`MEASURED_RESIDUAL`."""
+    if (residuals > 0).any():
+        return residuals
+    return np.where(residuals >= 0, MEASURED_RESIDUAL, residuals)
 
 
 def match_first_frame(
