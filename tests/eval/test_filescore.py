@@ -8,7 +8,7 @@ import pytest
 
 from mocaplabel.cli import main
 from mocaplabel.errors import InputError
-from mocaplabel.eval.filescore import score_files
+from mocaplabel.eval.filescore import format_score, score_files
 from mocaplabel.io import Recording, read, write_c3d, write_trc
 from tests.conftest import require_shared
 
@@ -24,7 +24,7 @@ def test_strip_label_score_on_a_shared_take(
     capsys.readouterr()
     assert main(["score", str(out), str(take)]) == 0
     text = capsys.readouterr().out
-    assert "accuracy:" in text and "never labeled:  0 of 39 markers" in text
+    assert "accuracy:" in text and "never right:    0 of 39 markers" in text
     s = score_files(out, take)
     assert s.frames == 306 and s.first_frame == 306 and s.accuracy > 0.99
 
@@ -53,3 +53,19 @@ def test_labels_are_compared_like_with_like(tmp_path: Path) -> None:
     write_trc(shifted, Recording(ref.labels, ref.positions, ref.rate, first_frame=1000))
     with pytest.raises(InputError, match="no frame in common"):
         score_files(shifted, take)
+
+
+def test_frames_the_output_does_not_hold_are_not_scored(tmp_path: Path) -> None:
+    """A recording with frames the server skipped (every channel missing) scores the labeling
+    over the frames it holds, and counts the others apart."""
+    take = require_shared() / "hamner_subject04_run200.trc"
+    ref = read(take)
+    gaps = ref.positions.copy()
+    gaps[::3] = float("nan")  # a third of the frames never labeled
+    out = tmp_path / "skipped.trc"
+    write_trc(out, Recording(ref.labels, gaps, ref.rate, first_frame=ref.first_frame))
+    s = score_files(out, take)
+    assert s.accuracy == 1.0
+    assert s.frames_absent == len(range(0, ref.n_frames, 3))
+    assert s.samples < ref.n_frames * ref.n_points
+    assert f"{s.frames_absent} of them not in the output (not scored)" in format_score(s)

@@ -7,7 +7,9 @@ are the take's own points, as ``strip`` then ``label`` leave them: equal within
 point the marker's label), wrong (another label) or not labeled; an output label on a point that
 is none of the take's labeled markers is a ghost labeled. Labels are compared like with like: as
 ``Subject:Marker`` when both files name the same subjects, else by marker name when each has one
-subject (a take without prefixes, a model named otherwise).
+subject (a take without prefixes, a model named otherwise). A frame the output does not hold
+(no point at all in it: a frame a realtime server skipped, a gap of ``record``) is counted
+apart and not scored, so the accuracy is the labeling's over the frames it labeled.
 """
 
 from __future__ import annotations
@@ -42,7 +44,8 @@ class SubjectScore:
 @dataclass(frozen=True)
 class FileScore:
     """The output ``output`` against the take ``truth`` over ``frames`` common frames from
-    ``first_frame``: per subject, ghosts labeled, and the take's markers never labeled right."""
+    ``first_frame``, ``frames_absent`` of which the output does not hold (not scored): per
+    subject, ghosts labeled, and the take's markers never labeled right."""
 
     output: str
     truth: str
@@ -53,6 +56,7 @@ class FileScore:
     never_labeled: tuple[str, ...]
     markers: int
     by_marker_name: bool
+    frames_absent: int = 0
 
     @property
     def samples(self) -> int:
@@ -95,8 +99,11 @@ def score_files(output: str | os.PathLike[str], truth: str | os.PathLike[str]) -
     correct = np.zeros(ref.n_points, dtype=np.int64)
     wrong = np.zeros(ref.n_points, dtype=np.int64)
     samples = np.zeros(ref.n_points, dtype=np.int64)
-    ghosts = 0
+    ghosts = absent = 0
     for t in range(ref.n_frames):
+        if not _present(out, t).any():  # a frame the output does not hold
+            absent += 1
+            continue
         truth_here = np.flatnonzero(_present(ref, t))
         out_here = np.flatnonzero(_present(out, t) & (out.residuals[t] > 0))  # measured only
         samples[truth_here] += 1
@@ -132,6 +139,7 @@ def score_files(output: str | os.PathLike[str], truth: str | os.PathLike[str]) -
         never,
         ref.n_points,
         by_name,
+        absent,
     )
 
 
@@ -154,15 +162,17 @@ def format_score(s: FileScore) -> str:
     how = "by marker name" if s.by_marker_name else "as Subject:Marker"
     lines = [
         f"scored {s.output} against {s.truth} (labels compared {how}): {s.frames} frames from "
-        f"frame {s.first_frame}",
+        f"frame {s.first_frame}"
+        + (f", {s.frames_absent} of them not in the output (not scored)" if s.frames_absent
+           else ""),
         f"  accuracy:       {100 * s.accuracy:.2f} % of {s.samples} marker samples of the take "
-        "labeled right",
+        "labeled right (in the frames the output holds)",
         f"  wrong label:    {s.wrong} samples ({100 * s.wrong / n:.2f} %)",
         f"  not labeled:    {s.samples - s.correct - s.wrong} samples "
         f"({100 * (s.samples - s.correct - s.wrong) / n:.2f} %)",
         f"  ghosts labeled: {s.ghosts_labeled} output labels on points that are no marker of "
         "the take",
-        f"  never labeled:  {len(s.never_labeled)} of {s.markers} markers"
+        f"  never right:    {len(s.never_labeled)} of {s.markers} markers never labeled right"
         + (f" ({', '.join(s.never_labeled[:8])}{' ...' if len(s.never_labeled) > 8 else ''})"
            if s.never_labeled else ""),
     ]  # fmt: skip
