@@ -30,3 +30,4 @@ def test_a_model_of_another_marker_set_fails_naming_the_mismatch(
     assert "labeled nothing: 0 of the" in captured.err
     assert "has 45 markers" in captured.err and "among the input's 41 channel names" in captured.err
     assert "first frame:" not in captured.out  # nothing meaningless in model mode
+    assert f"{out} not written" in captured.err and not out.exists()

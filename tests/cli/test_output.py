@@ -75,9 +75,9 @@ def test_model_files_are_readable_by_colleagues(tmp_path: Path) -> None:
     labeled = tmp_path / "labeled.c3d"
     write_c3d(labeled, Recording(scene.labels, scene.truth, scene.rate))
     out = tmp_path / "subject.json"
-    assert main(["train", str(labeled), "-o", str(out)]) == 0
-    umask = os.umask(0o022)
-    os.umask(umask)
-    mode = stat.S_IMODE(out.stat().st_mode)
-    assert mode == 0o666 & ~umask
-    assert mode & stat.S_IRGRP  # 0644 with the usual umask, not mkstemp's 0600
+    umask = os.umask(0o022)  # the usual umask, whatever the runner's
+    try:
+        assert main(["train", str(labeled), "-o", str(out)]) == 0
+    finally:
+        os.umask(umask)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o644  # as the umask lets, not mkstemp's 0600

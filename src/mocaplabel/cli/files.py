@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import Any
 
 from mocaplabel.argtypes import frame_range as _frame_range
@@ -120,7 +121,9 @@ def _label_with_models(args: argparse.Namespace) -> int:
     emit(format_label_summary(summary))
     emit(format_consistency(report))
     if report.labeled_points == 0:
-        sys.stderr.write(f"mocaplabel: error: {nothing_labeled(args.input, args.model, report)}\n")
+        Path(args.output).unlink(missing_ok=True)  # a file of no label is no output
+        why = nothing_labeled(args.input, args.model, report)
+        sys.stderr.write(f"mocaplabel: error: {why}; {args.output} not written\n")
         return 1
     return 0
 
