@@ -7,7 +7,9 @@ import asyncio
 import dataclasses
 from pathlib import Path
 
+import msgpack
 import numpy as np
+import pytest
 
 from mocaplabel.client import AsyncClient
 from mocaplabel.client.labeled_c3d import LabeledC3DBuilder
@@ -114,3 +116,28 @@ async def test_an_armed_recording_outwaits_the_refusal_limit_and_times_from_the_
     assert not summary.interrupted
     assert summary.frames == 20
     assert 1.5 < summary.seconds < 2.0 + TIMEOUT / 2
+
+
+async def test_wait_against_a_server_before_revision_4_says_so() -> None:
+    """A server of revision 3 refuses subscribe's ``wait`` as an unknown field, as it did: the
+    client says that the server cannot wait, and what to do."""
+    from websockets.asyncio.server import ServerConnection, serve
+
+    from mocaplabel.errors import ClientError
+    from mocaplabel.protocol import codec
+    from mocaplabel.protocol.limits import ErrorCode
+    from mocaplabel.protocol.messages import Error
+
+    async def revision_3(ws: ServerConnection) -> None:
+        async for data in ws:
+            request = msgpack.unpackb(data)
+            await ws.send(codec.encode(Error(
+                ErrorCode.BAD_FIELD, "subscribe has unknown field(s) 'wait'",
+                session=request.get("session"), id=request.get("id"),
+            )))  # fmt: skip
+
+    async with serve(revision_3, "127.0.0.1", 0) as old:
+        port = next(iter(old.sockets)).getsockname()[1]
+        async with await AsyncClient.connect(f"ws://127.0.0.1:{port}") as client:
+            with pytest.raises(ClientError, match="revision 3 or earlier"):
+                await client.subscribe("take", wait=True)

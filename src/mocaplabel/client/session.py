@@ -685,12 +685,18 @@ class AsyncClient:
                 Subscribed,
                 name,
             )
-        except BaseException:
+        except BaseException as exc:
             if self._subs.get(name) is sub:
                 if old is not None:
                     self._subs[name] = old
                 else:
                     del self._subs[name]
+            if wait and isinstance(exc, ServerError) and "'wait'" in exc.message:
+                raise ClientError(
+                    f"the server at {self.url} cannot wait for a session not open yet (it "
+                    "speaks protocol revision 3 or earlier; subscribe with wait needs 4): open "
+                    f"{name!r} first, or update the server"
+                ) from exc
             raise
         if old is not None:
             old._finish(reason="subscribed again")
