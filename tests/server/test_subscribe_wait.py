@@ -18,7 +18,7 @@ from mocaplabel.protocol.messages import (
     Unsubscribe,
 )
 
-from .conftest import client, frame_msg, open_msg, running, small_scene
+from .conftest import client, frame_msg, make_config, open_msg, running, small_scene
 
 
 async def test_a_waiting_subscription_gets_the_first_frame() -> None:
@@ -75,3 +75,16 @@ async def test_a_waiting_subscription_outlives_an_open_that_fails() -> None:
             await feeder.send(frame_msg(scene, "w", t))
         got = [await watcher.expect(LabeledFrame) for _ in range(3)]
         assert [f.source_frame for f in got] == [1, 2, 3]
+
+
+async def test_a_connection_waits_for_at_most_max_sessions_names() -> None:
+    async with running(make_config(max_sessions=2)) as server, client(server) as greedy:
+        for name in ("a", "b"):
+            await greedy.send(Subscribe(name, wait=True))
+            await greedy.expect(Subscribed)
+        await greedy.send(Subscribe("c", wait=True))
+        refused = await greedy.expect(Error)
+        assert refused.code == ErrorCode.OVERLOADED and "max_sessions" in refused.message
+        await greedy.send(Unsubscribe("a"))
+        await greedy.send(Subscribe("c", wait=True))
+        await greedy.expect(Subscribed)  # one given up makes room

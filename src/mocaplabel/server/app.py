@@ -1010,6 +1010,20 @@ class Server:
             old.events = bool(sub_msg.events)
             await self._reply(conn, reply, as_json)
             return
+        if (
+            old is None
+            and subscribers is waiting
+            and self._waits_of(conn) >= self.config.max_sessions
+        ):
+            await self._refuse(
+                conn,
+                sub_msg,
+                as_json,
+                ErrorCode.OVERLOADED,
+                f"this connection already waits for {self.config.max_sessions} sessions not open "
+                "yet (the server's max_sessions)",
+            )
+            return
         if old is None and len(subscribers) >= self.config.max_subscribers:
             await self._refuse(
                 conn,
@@ -1063,6 +1077,14 @@ class Server:
             return
         sub.cancel()
         session.subscribers.pop(sub.id, None)
+
+    def _waits_of(self, conn: _Connection) -> int:
+        """How many sessions not open yet ``conn`` waits for (``subscribe`` with ``wait``)."""
+        return sum(
+            1
+            for name, sub in conn.subscriptions.items()
+            if sub.id in self._waiting_subs.get(name, {})
+        )
 
     def _wait_again(self, session: Session) -> None:
         """The subscriptions that waited for ``session`` (``subscribe`` with ``wait``) wait
