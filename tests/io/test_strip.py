@@ -46,3 +46,14 @@ def test_strip_from_a_frame_number_of_a_trc(tmp_path: Path) -> None:
         strip_file(take, tmp_path / "raw.trc", start=400)
     with pytest.raises(InputError, match="would be replaced"):
         strip_file(take, tmp_path / "raw.trc", first_frame_path=take)
+
+
+def test_strip_says_what_from_leaves_behind_and_refuses_one_file_for_two(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    take = require_shared() / "c3dorg_vicon_zerowire.c3d"
+    raw = tmp_path / "raw.c3d"
+    assert main(["strip", str(take), "-o", str(raw), "--from", "400"]) == 0
+    assert "analog channels, events and groups are not kept" in capsys.readouterr().out
+    assert main(["strip", str(take), "-o", str(raw), "--first-frame", str(raw)]) == 2
+    assert "-o and --first-frame name the same file" in capsys.readouterr().err

@@ -30,7 +30,10 @@ def cmd_strip(args: argparse.Namespace) -> int:
     summary = strip_file(
         args.labeled, args.output, first_frame_path=args.first_frame, start=args.start
     )
-    emit(format_strip(summary))
+    c3d_take = str(args.labeled).lower().endswith(".c3d") and str(args.output).lower().endswith(
+        ".c3d"
+    )
+    emit(format_strip(summary, started=args.start is not None and c3d_take))
     return 0
 
 

@@ -50,9 +50,14 @@ def strip_file(
     (as ``mocaplabel inspect`` shows it) to begin at. Outputs are checked before anything is
     read (:func:`~mocaplabel.io.check_output`); :class:`InputError` when the take has no
     labeled channel or ``start`` is outside it."""
+    if first_frame_path is not None and Path(first_frame_path).resolve() == Path(output).resolve():
+        raise InputError(
+            f"-o and --first-frame name the same file {str(output)!r}: the unlabeled take and "
+            "its first frame are two files"
+        )
     outputs = [output] + ([first_frame_path] if first_frame_path is not None else [])
     for path in outputs:
-        check_output(path, inputs=[labeled_path, *(p for p in outputs if p is not path)])
+        check_output(path, inputs=[labeled_path])
     rec = read(labeled_path)
     if not rec.labeled.any():
         raise InputError(f"{labeled_path}: no labeled channel: it is not a labeled take")
@@ -95,9 +100,12 @@ def strip_file(
     )
 
 
-def format_strip(s: StripSummary) -> str:
-    """The lines ``mocaplabel strip`` prints."""
+def format_strip(s: StripSummary, *, started: bool = False) -> str:
+    """The lines ``mocaplabel strip`` prints (``started``: from ``--from``, a C3D take's analog
+    samples, events and other groups are not carried, which it says)."""
     rest = "; the rest of the take kept" if s.kept_take else ""
+    if started and not s.kept_take:
+        rest = "; from --from on, the take's analog channels, events and groups are not kept"
     lines = [
         f"unlabeled: {s.output} ({s.frames} frames from frame {s.first_frame}, {s.channels} "
         f"channels{rest})"
