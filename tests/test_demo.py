@@ -41,6 +41,10 @@ def test_demo_with_a_duration_ends_with_a_summary(capsys: pytest.CaptureFixture[
     sent = int(re.search(r"frames sent\s+(\d+)", out).group(1))  # type: ignore[union-attr]
     labeled = int(re.search(r"frames labeled\s+(\d+)", out).group(1))  # type: ignore[union-attr]
     assert sent >= 120 and 0 < labeled <= sent
+    # it streams the 3 s it was asked for (the 120 Hz frames of 3 s; the time the server and
+    # its worker took to start is not in "streamed")
+    streamed = float(re.search(r"streamed\s+([\d.]+) s", out).group(1))  # type: ignore[union-attr]
+    assert sent <= 3 * 120 + 1 and streamed <= 3.0
 
 
 def test_ctrl_c_stops_the_demo_cleanly() -> None:

@@ -216,7 +216,7 @@ async def run_demo(
     return DemoSummary(
         subjects=cfg.subjects,
         rate=cfg.rate,
-        seconds=report.wall_seconds,
+        seconds=report.stream_seconds,
         frames_sent=report.frames_sent,
         frames_labeled=report.frames_labeled,
         frames_skipped=report.frames_skipped,

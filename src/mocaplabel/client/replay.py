@@ -409,7 +409,9 @@ class AccuracyMeter:
 class ReplayReport:
     """What a replay did. Frame counts are the server's for the session (``frames_labeled``
     etc.) when it could be asked, else the client's; ``accuracy``/``ghost_labeled_rate`` are
-    NaN when not checked or without truth; latencies in ms (server receive → this client)."""
+    NaN when not checked or without truth; latencies in ms (server receive → this client);
+    ``wall_seconds`` the whole replay (connecting, opening, draining), ``stream_seconds`` from
+    its first frame sent to its last."""
 
     source: str
     session: str
@@ -429,6 +431,7 @@ class ReplayReport:
     send_fps: float
     checked: bool
     stopped: bool = False
+    stream_seconds: float = 0.0
 
     def format(self) -> str:
         """The final report, a few aligned lines."""
@@ -565,6 +568,8 @@ async def run_replay(
 
         seq = 0
         done_loops = 0
+        first_sent: float | None = None
+        last_sent = 0.0
         try:
             while (n_loops is None or done_loops < n_loops) and not stop.is_set():
                 if done_loops > 0:
@@ -596,6 +601,9 @@ async def run_replay(
                         truth_of.pop(next(iter(truth_of)))
                     await client.send_frame(msg)
                     sent += 1
+                    last_sent = time.perf_counter()
+                    if first_sent is None:
+                        first_sent = last_sent
                     seq = msg.seq + 1
                     report_status()
                     if i % 64 == 63:
@@ -635,6 +643,7 @@ async def run_replay(
         latency_p50_ms=meter.latency(0.5),
         latency_p99_ms=meter.latency(0.99),
         wall_seconds=wall,
+        stream_seconds=0.0 if first_sent is None else last_sent - first_sent,
         send_fps=sent / wall if wall > 0 else 0.0,
         checked=check,
         stopped=stop.is_set(),
