@@ -171,14 +171,14 @@ def test_eval_on_real_synthetic_scene(tmp_path: Path, capsys: pytest.CaptureFixt
     ("command", "words"),
     [
         ("label", ["--first-frame", "--baseline", "--labeler", "--train-frames", "--no-progress"]),
-        ("train", ["--subject", "--frames", "first 50 frames", "--plot", "--rigid-sd"]),
+        ("train", ["--subject", "--frames", "the whole recording", "--plot", "--rigid-sd"]),
     ],
 )
 def test_label_and_train_help(
     command: str, words: list[str], capsys: pytest.CaptureFixture[str]
 ) -> None:
     """label --help and train --help exit 0 and describe their options (train's default
-    window is the first 50 frames)."""
+    window is the whole recording)."""
     assert main([command, "--help"]) == 0
     out = " ".join(capsys.readouterr().out.split())
     for word in words:

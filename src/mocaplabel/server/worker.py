@@ -252,7 +252,10 @@ class _Worker:
                 self._label(points, elapsed)
         self.since_snapshot = len(replay)
         if identify is not None:
-            self._attach(identify, wait=restore is None)
+            # Only a session started from models waits for the process (its first frames need
+            # identification at once); from a labeled first frame the labeler needs none until
+            # a subject is lost, so the session opens without waiting for the process's imports.
+            self._attach(identify, wait=restore is None and bool(self.spec.models))
         return len(replay)
 
     def _attach(self, identify: Any, *, wait: bool) -> None:
