@@ -1058,7 +1058,7 @@ class Server:
     ) -> None:
         name = msg.session
         sub = conn.subscriptions.get(name)
-        if sub is not None and name not in self.sessions and self._drop_waiting(name, sub):
+        if sub is not None and self._drop_waiting(name, sub):  # it waits for a session
             del conn.subscriptions[name]
             sub.cancel()
             return
