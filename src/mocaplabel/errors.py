@@ -119,3 +119,18 @@ class AccessDenied(ServerError):
     """The server refused access (revision 3): ``UNAUTHORIZED``, the connection did not present
     the server's token (or another one); ``FORBIDDEN``, a frame, reset or close of a session
     this connection does not own, without the session's token (or with another one)."""
+
+
+class SourceError(MocapLabelError):
+    """A capture-system source (:mod:`mocaplabel.sources`: QTM, ...) failed; the message names
+    the source's address and what went wrong."""
+
+
+class SourceUnreachable(SourceError):
+    """The capture system could not be reached (nothing listens, no answer in time, the
+    connection closed during the handshake)."""
+
+
+class SourceVersionError(SourceError):
+    """The capture system speaks none of the protocol versions the adapter speaks; the message
+    names both."""

@@ -112,6 +112,11 @@ COMMANDS: dict[str, Command] = {
         lambda p: importlib.import_module("mocaplabel.client.cli").configure_replay(p),
         lambda args: importlib.import_module("mocaplabel.client.cli").run_replay_command(args),
     ),
+    "ingest": Command(
+        "forward a capture system's live frames (qtm://HOST) into an open session",
+        lambda p: importlib.import_module("mocaplabel.cli.ingest").configure(p),
+        lambda args: importlib.import_module("mocaplabel.cli.ingest").run(args),
+    ),
     "record": Command(
         "write a session's labeled frames to a C3D or stream file",
         lambda p: importlib.import_module("mocaplabel.client.cli").configure_record(p),
