@@ -13,7 +13,8 @@ followed per marker by ``<fffI`` (x, y, z in mm, id).
 
 It streams a fixed list of frames at ``pace_hz`` (None: as fast as the client reads), with
 ``inject`` raw packets sent once before given frame indices (malformed ones, events), and closes
-the connection after the last frame when ``hang_up`` is set.
+the connection after the last frame, and stops listening, when ``hang_up`` is set (QTM was
+closed).
 """
 
 from __future__ import annotations
@@ -186,5 +187,7 @@ class QtmRtServer:
                     delay = t0 + (i + 1) / self.pace_hz - loop.time()
                     if delay > 0:
                         await asyncio.sleep(delay)
-            if self.hang_up:
+            if self.hang_up:  # QTM closes: no more connections either
+                if self._server is not None:
+                    self._server.close()
                 writer.close()

@@ -1,0 +1,142 @@
+"""ingest end to end on loopback: a shared recording, labels stripped, streamed by a test QTM RT
+server, read by the real qtm-rt client and forwarded into a session of a real server, gives the
+labels that replaying the same frames gives; source frame numbers and time stamps come through;
+malformed packets and a QTM restart cost no frame; a session not open is one clear error."""
+
+from __future__ import annotations
+
+import asyncio
+import struct
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from mocaplabel.client import AsyncClient, LabeledResult
+from mocaplabel.client.ingest import run_ingest
+from mocaplabel.client.replay import ReplayPlan, load_replay, run_replay
+from mocaplabel.errors import ClientError, SourceUnreachable
+from mocaplabel.sources import Backoff
+from mocaplabel.sources.qtm import QtmSource
+from tests.conftest import require_shared
+from tests.server.conftest import running
+from tests.sources.qtm_rt_server import DATA, QtmRtServer, SourceFrames, packet
+
+SHARED_FILE = "cmu_02_05_punch_strike.c3d"
+#: QTM's frame numbers and time stamps in these tests start here (not at the replay's seq).
+FIRST_QTM_FRAME = 5000
+#: Reconnect quickly; a QTM away for over half a second has ended.
+QUICK = Backoff(first_s=0.05, max_s=0.1, give_up_s=0.5)
+
+
+def _url(port: int) -> str:
+    return f"ws://127.0.0.1:{port}"
+
+
+def qtm_frames(plan: ReplayPlan) -> SourceFrames:
+    """The plan's frames (labels stripped, points shuffled) as QTM would stream them."""
+    n = len(plan.frames)
+    return SourceFrames(
+        points=[f.points for f in plan.frames],
+        ids=[np.arange(len(f.points), dtype=np.int32) for f in plan.frames],
+        numbers=[FIRST_QTM_FRAME + i for i in range(n)],
+        times_us=[round(1e6 * i / plan.rate) for i in range(n)],
+    )
+
+
+async def collect(sub_client: AsyncClient, session: str, n: int) -> list[LabeledResult]:
+    sub = await sub_client.subscribe(session)
+    return [await sub.next(timeout=60) for _ in range(n)]
+
+
+def assert_same_labels(got: list[LabeledResult], ref: list[LabeledResult]) -> None:
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref, strict=True):
+        assert a.seq == b.seq
+        for sa, sb in zip(a.subjects, b.subjects, strict=True):
+            assert sa.name == sb.name
+            np.testing.assert_array_equal(sa.point_index, sb.point_index)
+            np.testing.assert_array_equal(sa.positions, sb.positions)
+            np.testing.assert_array_equal(sa.flags, sb.flags)
+        np.testing.assert_array_equal(a.unlabeled_index, b.unlabeled_index)
+        np.testing.assert_array_equal(a.unlabeled_ids, b.unlabeled_ids)
+
+
+async def test_qtm_ingest_labels_equal_replay_labels() -> None:
+    """300 frames of a real recording through QTM's RT protocol -> ingest -> a lossless
+    session: the labeled frames equal those of the same frames replayed; each carries QTM's
+    frame number and time stamp; the malformed packets QTM sent midway are counted, and no
+    frame is lost to them."""
+    plan = load_replay(require_shared() / SHARED_FILE, frames=(0, 300), mode="lossless", seed=4)
+    n = len(plan.frames)
+    want = qtm_frames(plan)
+    bad = {
+        40: packet(DATA, b"\x01\x02"),  # too short for a data packet's header
+        120: packet(DATA, struct.pack("<qIIII", 0, 1, 1, 8, 99)),  # a component of type 99
+    }
+    ref: list[LabeledResult] = []
+    async with running() as server:
+        await run_replay(plan, _url(server.ws_port), fast=True, collect=ref)
+        async with (
+            await AsyncClient.connect(_url(server.ws_port)) as owner,
+            QtmRtServer(want, rate=plan.rate, hang_up=True, inject=bad) as qtm,
+        ):
+            await owner.open_message(replace(plan.open, session="live"))
+            results = asyncio.create_task(collect(owner, "live", n))
+            await asyncio.sleep(0.2)  # subscribed before the first frame
+            source = QtmSource("127.0.0.1", qtm.port, backoff=QUICK, queue_size=n)
+            report = await run_ingest(source, _url(server.ws_port), "live")
+            got = await results
+            stats = await owner.stats("live")
+    assert report.frames_sent == n and not report.stopped
+    assert report.counters["malformed"] == 2 and report.counters["dropped"] == 0
+    assert stats["frames_in"] == n and stats["frames_labeled"] == n
+    assert [r.source_frame for r in got] == list(want.numbers)
+    assert [r.source_time_us for r in got] == list(want.times_us)
+    assert_same_labels(got, ref)
+
+
+async def test_ingest_goes_on_after_qtm_restarts() -> None:
+    """QTM restarts mid-take: ingest reconnects and every frame of both runs reaches the
+    session, with the frame numbers of the QTM that sent it."""
+    plan = load_replay(require_shared() / SHARED_FILE, frames=(0, 80), mode="lossless", seed=4)
+    frames = qtm_frames(plan)
+    half = len(plan.frames) // 2
+
+    def part(a: int, b: int) -> SourceFrames:
+        return SourceFrames(
+            frames.points[a:b], frames.ids[a:b], frames.numbers[a:b], frames.times_us[a:b]
+        )
+
+    async with running() as server, await AsyncClient.connect(_url(server.ws_port)) as owner:
+        await owner.open_message(replace(plan.open, session="restart"))
+        results = asyncio.create_task(collect(owner, "restart", len(plan.frames)))
+        await asyncio.sleep(0.2)
+        first = await QtmRtServer(part(0, half), rate=plan.rate).start()
+        source = QtmSource("127.0.0.1", first.port, backoff=Backoff(0.05, 2.0, 0.2, give_up_s=1.0))
+        ingest = asyncio.create_task(run_ingest(source, _url(server.ws_port), "restart"))
+        while first.sent < half:
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.2)
+        await first.stop()
+        await asyncio.sleep(0.3)
+        async with QtmRtServer(
+            part(half, len(plan.frames)), rate=plan.rate, port=first.port, hang_up=True
+        ):
+            report = await asyncio.wait_for(ingest, 60)
+        got = await results
+    assert report.counters["reconnects"] == 1
+    assert [r.source_frame for r in got] == list(frames.numbers)
+
+
+async def test_unreachable_ends_and_sessions_not_open() -> None:
+    async with running() as server:
+        with pytest.raises(ClientError, match="session 'nope' is not open"):
+            await run_ingest(QtmSource("127.0.0.1", 1), _url(server.ws_port), "nope")
+        plan = load_replay(require_shared() / SHARED_FILE, frames=(0, 5), mode="lossless")
+        async with await AsyncClient.connect(_url(server.ws_port)) as owner:
+            await owner.open_message(plan.open)
+            with pytest.raises(
+                SourceUnreachable, match=r"cannot connect to QTM at 127\.0\.0\.1:1\b"
+            ):
+                await run_ingest(QtmSource("127.0.0.1", 1), _url(server.ws_port), plan.session)
