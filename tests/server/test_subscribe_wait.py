@@ -50,4 +50,4 @@ async def test_a_waiting_subscription_given_up_leaves_no_subscriber() -> None:
             stats = await feeder.expect(Stats)
             assert stats.values["subscribers"] == 0
             await feeder.send(GetStats(None))
-            assert (await feeder.expect(Stats)).values["protocol_revision"] == 4
+            assert (await feeder.expect(Stats)).values["protocol_revision"] >= 4

@@ -111,6 +111,8 @@ _ID = _f("id", _INT, False, True)
 _EVENTS = _f("events", _BOOL, False, True)
 # Revision 4: subscribe to a session not open yet.
 _WAIT = _f("wait", _BOOL, False, True)
+# Revision 5: the capture system the server pulls an open session's frames from.
+_SOURCE = _f("source", _STR, False, True)
 # Revision 3: the session's token (opened: given; frame, reset, close: presented).
 _TOKEN = _f("token", _STR, False, True)
 
@@ -132,6 +134,7 @@ _SPECS: tuple[_Spec, ...] = (
             _f("train_frames", _INT, False),
             _ID,
             _EVENTS,
+            _SOURCE,
         ),
     ),
     _Spec(

@@ -10,11 +10,12 @@ from enum import IntEnum
 PROTOCOL_VERSION = 1
 """Major protocol version carried in every message's ``v`` field."""
 
-PROTOCOL_REVISION = 4
+PROTOCOL_REVISION = 5
 """Revision of version 1 this code speaks (docs/protocol.md §5): 0 = the first text,
 1 = request ``id`` fields, 2 = session events (``restarted``) for who asks (``events``),
 3 = access control (the server token, session tokens, ``UNAUTHORIZED`` and ``FORBIDDEN``),
-4 = ``subscribe`` with ``wait`` (a session not open yet). A server reports it in its ``stats``
+4 = ``subscribe`` with ``wait`` (a session not open yet), 5 = ``open`` with ``source`` (the
+server pulls the frames from a capture system). A server reports it in its ``stats``
 (``protocol_revision``)."""
 
 MAX_POINTS_PER_FRAME = 4096
@@ -50,6 +51,9 @@ MAX_STATS_VALUES = 4096
 MAX_TOKEN_BYTES = 128
 """Longest token (the server's, or a session's ``token`` field), in bytes: printable ASCII
 without spaces, so it travels unchanged in an HTTP header."""
+
+MAX_SOURCE_BYTES = 512
+"""Longest ``source`` URL of an ``open`` (revision 5), in bytes."""
 
 
 class ErrorCode(IntEnum):

@@ -40,6 +40,7 @@ from mocaplabel.protocol.limits import (
     MAX_MODEL_BYTES,
     MAX_NAME_LENGTH,
     MAX_POINTS_PER_FRAME,
+    MAX_SOURCE_BYTES,
     MAX_STATS_VALUES,
     MAX_SUBJECTS,
     MAX_TEXT_BYTES,
@@ -55,6 +56,7 @@ MODES: tuple[str, ...] = ("realtime", "lossless")
 UNITS: tuple[str, ...] = ("mm", "cm", "m")
 FORMATS: tuple[str, ...] = ("msgpack", "json")
 
+_SOURCE_URL = re.compile(r"[a-z][a-z0-9+.-]*://[!-~]+")
 UINT32_MAX = 2**32 - 1
 INT64_MIN = -(2**63)
 INT64_MAX = 2**63 - 1
@@ -285,6 +287,9 @@ class Open:
     ``id`` the optional request id repeated in the reply; ``events`` (revision 2): this
     connection also gets the session's events (``Restarted``) and, should the session fail, the
     ``Error`` saying so, without subscribing (None, the default, is left out of the wire form).
+    ``source`` (revision 5): a capture system's URL (``qtm://HOST[:PORT]``) the server pulls
+    the session's frames from itself; at most MAX_SOURCE_BYTES, ``scheme://rest`` without
+    spaces (the server says whether it knows the scheme); None (the default) is left out.
     """
 
     session: str
@@ -299,11 +304,16 @@ class Open:
     train_frames: int = 50
     id: int | None = None
     events: bool | None = None
+    source: str | None = None
 
     def __post_init__(self) -> None:
         _set(self, "id", _request_id(self.id))
         _set(self, "events", _flag(self.events, "events"))
         check_name(self.session, "session")
+        if self.source is not None:
+            source = _text(self.source, "source", limit=MAX_SOURCE_BYTES)
+            if not _SOURCE_URL.fullmatch(source):
+                raise _bad(f"source must be a URL such as qtm://HOST[:PORT], got {source!r}")
         rate = _float(self.rate, "rate")
         if not (math.isfinite(rate) and 0.0 < rate <= MAX_RATE_HZ):
             raise _bad(f"rate = {rate} Hz must be in (0, {MAX_RATE_HZ:g}]")

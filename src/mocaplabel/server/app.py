@@ -98,6 +98,7 @@ from mocaplabel.server.config import ServerConfig
 from mocaplabel.server.fanout import Payload, Subscriber, encode_for, publish
 from mocaplabel.server.logs import RateLimitedLog
 from mocaplabel.server.osc_out import OscPublisher
+from mocaplabel.server.pull import SERVER_BACKOFF, SourcePull, close_all
 from mocaplabel.server.recorder import IngestRecorder, ingest_path, recover_unfinished
 from mocaplabel.server.session import (
     RestartPolicy,
@@ -116,6 +117,7 @@ from mocaplabel.server.watchdog import (
     Watchdog,
     close_within,
 )
+from mocaplabel.sources import open_source
 
 log = logging.getLogger("mocaplabel.server")
 
@@ -211,6 +213,7 @@ class Server:
         self._tasks: set[asyncio.Task[Any]] = set()
         # The worker start of each session still opening: a close cancels it (_close_opening).
         self._starting: dict[Session, asyncio.Task[tuple[SubjectInfo, ...]]] = {}
+        self._pulls: dict[Session, SourcePull] = {}  # sessions opened with a source
         # Subscriptions waiting for a session not open yet (subscribe with wait), by name.
         self._waiting_subs: dict[str, dict[str, Subscriber]] = {}
         # Every ingest recording path given out: a recording is at its name only once closed.
@@ -344,6 +347,7 @@ class Server:
             if self._udp_socket is not None:
                 self._udp_drops_at_close = kernel_drops(self._udp_socket)
             self._udp.close()
+        await close_all(self._pulls)  # the sources' ingest stops too
         if self._stats_task is not None:
             self._stats_task.cancel()
         if self._watch_task is not None:
@@ -455,6 +459,9 @@ class Server:
         """Counters of one session, or of the whole server (``session`` None)."""
         if session is not None:
             one = self.sessions[session].stats()
+            pull = self._pulls.get(self.sessions[session])
+            if pull is not None:
+                one.update(pull.stats())
             one["osc_targets"] = len(self.config.osc_targets)
             one.update(self._access.session_stats(self.sessions[session]))
             need = self._admission.need(self.sessions[session])
@@ -575,6 +582,9 @@ class Server:
 
     def _forget(self, session: Session, why: str) -> None:
         """Take the session off the server (its name is free again) and remember ``why``."""
+        pull = self._pulls.pop(session, None)
+        if pull is not None:
+            self._spawn(pull.stop())
         if self.sessions.get(session.name) is session:
             del self.sessions[session.name]
             self._osc.forget(session.name)
@@ -873,6 +883,11 @@ class Server:
                 ErrorCode.BAD_OPEN,
                 f"unknown labeler {msg.labeler!r}; choose from: {', '.join(labeler_names())}",
             )
+        if msg.source is not None:
+            try:
+                open_source(msg.source)  # the URL only: it connects once the session is open
+            except MocapLabelError as exc:
+                return refuse(ErrorCode.BAD_OPEN, f"cannot pull frames from {msg.source!r}: {exc}")
         refusal = self._admission.open_refusal(msg, client, self.sessions.values())
         if refusal is not None:
             return refuse(ErrorCode.OVERLOADED, f"cannot open session {name!r}: {refusal}")
@@ -969,10 +984,18 @@ class Server:
             session.answered.set()
             await session.waiters_resumed()
             session.activate()
+            if request.source is not None:
+                self._pull(session, request.source)
             if self._standby is not None:
                 self._standby.fill()
         finally:
             session.answered.set()
+
+    def _pull(self, session: Session, url: str) -> None:
+        """Pull ``session``'s frames from the source at ``url`` (``open`` with ``source``)."""
+        pull = SourcePull(session, open_source(url, backoff=SERVER_BACKOFF))
+        self._pulls[session] = pull
+        pull.start()
 
     def _start_recording(self, session: Session, receive_us: int) -> None:
         """Record the session's ingest; a file that cannot be created is logged, not fatal."""

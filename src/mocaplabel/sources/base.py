@@ -86,12 +86,16 @@ class Source(Protocol):
     """A capture-system source. ``start`` connects (raising
     :class:`~mocaplabel.errors.SourceUnreachable` or
     :class:`~mocaplabel.errors.SourceVersionError`), after which ``rate`` (Hz) is known when the
-    capture system says it; ``frames`` yields until the source ends (or ``close``); ``counters``
-    count packets, frames, malformed packets, dropped frames and reconnects."""
+    capture system says it, and ``connected`` says whether the connection is up; ``frames``
+    yields until the source ends (or ``close``); ``counters`` count packets, frames, malformed
+    packets, dropped frames and reconnects."""
 
     url: str
     rate: float | None
     counters: dict[str, int]
+
+    @property
+    def connected(self) -> bool: ...
 
     async def start(self) -> None: ...
 

@@ -160,6 +160,11 @@ class QtmSource:
         self._lost: asyncio.Event | None = None
         self._stream: asyncio.Future[Any] | None = None
 
+    @property
+    def connected(self) -> bool:
+        """Whether the connection to QTM is up now."""
+        return self._proto is not None and self._lost is not None and not self._lost.is_set()
+
     @classmethod
     def from_url(cls, url: str, **settings: Any) -> QtmSource:
         host, port = parse_qtm_url(url)
