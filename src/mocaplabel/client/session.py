@@ -506,6 +506,7 @@ class AsyncClient:
         train_frames: int = 50,
         timeout: float | None = None,
         events: bool = True,
+        source: str | None = None,
     ) -> Opened:
         """Open a labeling session and wait until the server is ready for its frames.
 
@@ -514,7 +515,9 @@ class AsyncClient:
         file paths or their JSON texts (``docs/model-format.md``), each standing for ``count``
         people. ``rate`` in Hz. ``events``: this connection gets the session's events
         (:attr:`restarts`) and, should the session fail, the error (raised by the next
-        :meth:`send`), subscribed or not. Returns the server's ``Opened`` (the subjects and
+        :meth:`send`), subscribed or not. ``source`` (a capture system's URL, e.g.
+        ``qtm://HOST``): the server pulls the session's frames from it itself (protocol revision
+        5). Returns the server's ``Opened`` (the subjects and
         their markers, the order of every labeled frame). Raises :class:`OpenRefused` when the
         server refuses.
         """
@@ -532,6 +535,7 @@ class AsyncClient:
             labeler=labeler,
             train_frames=train_frames,
             events=True if events else None,
+            source=source,
         )
         opened: Opened = await self._request(msg, Opened, session, timeout)
         self._opened(opened)

@@ -11,6 +11,7 @@ import os
 import sys
 from typing import Any
 
+from mocaplabel.cli import source_session
 from mocaplabel.errors import ConfigError
 from mocaplabel.server.config import ENV_CONFIG, GENERATE_TOKEN, SETTINGS, ServerConfig
 
@@ -48,6 +49,7 @@ def configure(p: argparse.ArgumentParser) -> None:
             help=f"{setting.help} [{setting.env}]",
             **bare,
         )
+    source_session.add_options(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     from mocaplabel.server.app import Server
     from mocaplabel.server.config import resolve
 
+    source_session.check(args)
     flags = {s.name: getattr(args, s.name) for s in SETTINGS}
     config = resolve(flags, os.environ, args.config)
     if getattr(args, "verbose", 0) == 0:
@@ -78,8 +81,17 @@ def run(args: argparse.Namespace) -> int:
                 f"mocaplabel serve: token {server.token} (clients: --token TOKEN or "
                 "MOCAPLABEL_TOKEN=TOKEN)\n"
             )
+        try:
+            owner = await source_session.open_session(args, server)
+        except BaseException:
+            await server.stop()
+            raise
         sys.stdout.flush()
-        await server.serve_forever()
+        try:
+            await server.serve_forever()
+        finally:
+            if owner is not None:
+                await owner.close()
 
     try:
         asyncio.run(main())
