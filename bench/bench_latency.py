@@ -5,7 +5,11 @@ A real ``mocaplabel serve`` process (started here on free ports) labels a synthe
 degradation) streamed in real time — each frame sent at its capture time — in ``realtime`` mode,
 as a capture system would. The client here sends every frame (over UDP, then in a second session
 over WebSocket) and subscribes over WebSocket (msgpack); the latency of a frame is the client's
-:func:`time.perf_counter` from just before the send to the arrival of its labeled frame. The
+:func:`time.perf_counter` from just before the send to the arrival of its labeled frame. A third
+session gets its frames through the QTM adapter: the test QTM RT server
+(``tests/sources/qtm_rt_server.py``) streams them over TCP in real time, ``ingest`` (the real
+``qtm-rt`` client, in this process) forwards them over UDP; its latency runs from QTM's write of
+the packet, so the difference to the ``udp`` row is what the adapter adds. The
 frames of the labeler's bootstrap (closest-point tracking and the training call) are reported
 apart from the frames after training. The server's own view (receive → publish, its ``stats``)
 and the frames it skipped because the labeler was behind are reported too.
@@ -134,8 +138,9 @@ async def run_session(
                 now = time.perf_counter()
                 msg = codec.decode(data) if isinstance(data, bytes) else codec.decode_json(data)
                 if isinstance(msg, LabeledFrame):
-                    back[msg.seq] = now
-                    if msg.seq == frames:
+                    t = msg.source_frame  # = seq, except through QTM (ingest numbers from 0)
+                    back[t] = now
+                    if t == frames:
                         done.set()
                 elif isinstance(msg, Stats):
                     stats_box.append(msg)
@@ -144,7 +149,9 @@ async def run_session(
         udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         t0 = time.perf_counter() + 0.05
         try:
-            for t, payload in enumerate(payloads, start=1):
+            if transport == "qtm":
+                await _through_qtm(scene, name, udp_port, ws_port, frames, sent)
+            for t, payload in enumerate(payloads if transport != "qtm" else (), start=1):
                 delay = t0 + (t - 1) / scene.rate - time.perf_counter()
                 if delay > 0:
                     await asyncio.sleep(delay)
@@ -176,6 +183,30 @@ async def run_session(
     }
 
 
+async def _through_qtm(
+    scene: Scene, name: str, udp_port: int, ws_port: int, frames: int, sent: dict[int, float]
+) -> None:
+    """Frames 1..``frames`` from a test QTM RT server, paced at the scene's rate, through the
+    QTM adapter and ``ingest`` (over UDP); ``sent[t]``: when QTM wrote frame t."""
+    from tests.sources.qtm_rt_server import QtmRtServer, SourceFrames
+
+    from mocaplabel.client.ingest import run_ingest
+    from mocaplabel.sources import Backoff
+    from mocaplabel.sources.qtm import QtmSource
+
+    pts = [scene.frame(t).astype(np.float32) for t in range(1, frames + 1)]
+    stream = SourceFrames(
+        pts,
+        [np.arange(len(p), dtype=np.int32) for p in pts],
+        list(range(1, frames + 1)),
+        [int(t * 1e6 / scene.rate) for t in range(1, frames + 1)],
+    )
+    async with QtmRtServer(stream, rate=scene.rate, pace_hz=scene.rate, hang_up=True) as qtm:
+        source = QtmSource("127.0.0.1", qtm.port, backoff=Backoff(give_up_s=0.2))
+        await run_ingest(source, f"ws://127.0.0.1:{ws_port}", name, udp=f"127.0.0.1:{udp_port}")
+    sent.update({i + 1: at for i, at in qtm.sent_at.items()})
+
+
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
     widths = [max(len(r[i]) for r in (header, *rows)) for i in range(len(header))]
     return ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in (header, *rows)]
@@ -189,7 +220,7 @@ def measure(subjects: int, frames: int, labelers: Sequence[str] = LABELERS) -> s
             return [
                 await run_session(scene, transport, labeler, udp_port, ws_port, frames)
                 for labeler in labelers
-                for transport in ("udp", "websocket")
+                for transport in ("udp", "websocket", "qtm")
             ]
 
     results = asyncio.run(both())
@@ -239,7 +270,8 @@ def measure(subjects: int, frames: int, labelers: Sequence[str] = LABELERS) -> s
         f"the {TRAIN_FRAMES}-frame bootstrap; server p50/p99: its receive -> publish (all frames);",
         "labeling: the worker's time in label() alone, frames it labeled (server stats); "
         "skipped: frames the server",
-        "dropped because the labeler was still busy (realtime mode).",
+        "dropped because the labeler was still busy (realtime mode); ingest qtm: QTM's RT protocol "
+        "(test server) -> the QTM adapter and ingest -> UDP, timed from QTM's write.",
     ]
     return "\n".join(lines)
 

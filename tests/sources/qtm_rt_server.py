@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import struct
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -77,6 +78,8 @@ class QtmRtServer:
     sent: int = 0
     connections: int = 0
     commands: list[str] = field(default_factory=list)
+    #: time.perf_counter() when each frame was written, by frame index (the last connection's)
+    sent_at: dict[int, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self._server: asyncio.Server | None = None
@@ -180,7 +183,9 @@ class QtmRtServer:
                 raw = self.inject.pop(i, None)  # once, on whichever connection gets there
                 if raw is not None:
                     writer.write(raw)
-                writer.write(nolabels_packet(f.numbers[i], f.times_us[i], f.points[i], f.ids[i]))
+                data = nolabels_packet(f.numbers[i], f.times_us[i], f.points[i], f.ids[i])
+                self.sent_at[i] = time.perf_counter()
+                writer.write(data)
                 self.sent += 1
                 await writer.drain()
                 if self.pace_hz is not None:
