@@ -15,11 +15,11 @@ import pytest
 from mocaplabel.client import AsyncClient, LabeledResult
 from mocaplabel.client.ingest import run_ingest
 from mocaplabel.client.replay import ReplayPlan, load_replay, run_replay
-from mocaplabel.errors import ClientError, SourceUnreachable
+from mocaplabel.errors import AccessDenied, ClientError, SourceUnreachable
 from mocaplabel.sources import Backoff
 from mocaplabel.sources.qtm import QtmSource
 from tests.conftest import require_shared
-from tests.server.conftest import running
+from tests.server.conftest import make_config, open_msg, running, small_scene
 from tests.sources.qtm_rt_server import DATA, QtmRtServer, SourceFrames, packet
 
 SHARED_FILE = "cmu_02_05_punch_strike.c3d"
@@ -140,3 +140,50 @@ async def test_unreachable_ends_and_sessions_not_open() -> None:
                 SourceUnreachable, match=r"cannot connect to QTM at 127\.0\.0\.1:1\b"
             ):
                 await run_ingest(QtmSource("127.0.0.1", 1), _url(server.ws_port), plan.session)
+
+
+def scene_stream(n: int) -> SourceFrames:
+    scene = small_scene()
+    pts = [scene.frame(1 + t % (scene.n_frames - 1)).astype(np.float32) for t in range(n)]
+    ids = [np.arange(len(p), dtype=np.int32) for p in pts]
+    return SourceFrames(pts, ids, list(range(1, n + 1)), [0] * n)
+
+
+async def test_a_session_closed_meanwhile_ends_ingest_over_udp_too() -> None:
+    """Frames over UDP get no answer: ingest asks after the session and stops, saying so."""
+    async with running() as server, await AsyncClient.connect(_url(server.ws_port)) as owner:
+        await owner.open_message(open_msg(small_scene(), "short"))
+        async with QtmRtServer(scene_stream(1000), pace_hz=100.0) as qtm:
+            source = QtmSource("127.0.0.1", qtm.port, backoff=QUICK)
+            ingest = asyncio.create_task(
+                run_ingest(
+                    source, _url(server.ws_port), "short", udp=f"127.0.0.1:{server.udp_port}"
+                )
+            )
+            while source.counters["frames"] < 20:
+                await asyncio.sleep(0.02)
+            await owner.close_session("short")
+            with pytest.raises(ClientError, match="session 'short' was closed"):
+                await asyncio.wait_for(ingest, 30)
+
+
+async def test_a_server_with_a_token_wants_the_session_token() -> None:
+    token = "the-server-token-of-the-ingest-tests"
+    async with running(make_config(token=token)) as server:
+        url = _url(server.ws_port)
+        async with await AsyncClient.connect(url, token=token) as owner:
+            await owner.open_message(open_msg(small_scene(), "guarded"))
+            session_token = owner.session_token()
+            assert session_token is not None
+            async with QtmRtServer(scene_stream(10), hang_up=True) as qtm:
+                source = QtmSource("127.0.0.1", qtm.port, backoff=QUICK)
+                with pytest.raises(AccessDenied, match="FORBIDDEN"):
+                    await run_ingest(source, url, "guarded", token=token)
+            async with QtmRtServer(scene_stream(10), hang_up=True) as qtm:
+                source = QtmSource("127.0.0.1", qtm.port, backoff=QUICK)
+                report = await run_ingest(
+                    source, url, "guarded", token=token, session_token=session_token
+                )
+            assert report.frames_sent == 10
+            stats = await owner.stats("guarded")
+            assert stats["frames_in"] == 10

@@ -56,11 +56,16 @@ async def test_the_server_pulls_a_session_from_qtm() -> None:
             await qtm.stop()  # QTM goes away: said so, and the session stays open
             await wait_stats(client, "pulled", "source_connected", 0)
             await wait_stats(client, "pulled", "source_stalled", 1)
-            async with QtmRtServer(scene_frames(40, 60), port=qtm.port):
+            async with QtmRtServer(scene_frames(40, 60), port=qtm.port) as restarted:
                 got += [await sub.next(timeout=60) for _ in range(20)]
                 stats = await wait_stats(client, "pulled", "source_stalled", 0)
-            assert stats["source_reconnects"] == 1 and stats["frames_labeled"] == 60
-            await client.close_session("pulled")
+                assert stats["source_reconnects"] == 1 and stats["frames_labeled"] == 60
+                await client.close_session("pulled")  # the server lets go of QTM
+                for _ in range(100):
+                    if restarted.clients == 0:
+                        break
+                    await asyncio.sleep(0.05)
+                assert restarted.clients == 0
     assert [r.source_frame for r in got] == [7000 + i for i in range(60)]
     assert [r.source_time_us for r in got] == [1000 * i for i in range(60)]
     for a, b in zip(got, ref, strict=True):

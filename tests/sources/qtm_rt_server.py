@@ -87,6 +87,11 @@ class QtmRtServer:
         self._writers: set[asyncio.StreamWriter] = set()
         self._handlers: set[asyncio.Task[object]] = set()
 
+    @property
+    def clients(self) -> int:
+        """Connections open now."""
+        return len(self._writers)
+
     async def start(self) -> QtmRtServer:
         self._server = await asyncio.start_server(self._serve, "127.0.0.1", self.port)
         self.port = self._server.sockets[0].getsockname()[1]

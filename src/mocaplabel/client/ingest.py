@@ -7,7 +7,9 @@ points, the source's frame number as ``source_frame`` and its time stamp as
 ``source_time_us``; with ``source_ids`` the source's own point ids as ``track_ids`` (only in
 frames where they are usable: non-negative and unique). It returns when the source ends
 (its capture system gone for longer than its reconnect window) or ``stop`` is set; an
-unreachable server or source, a session not open, or a lost connection raise.
+unreachable server or source, a session not open, a lost connection, or a session closed
+meanwhile raise (the session is asked after every :data:`STALL_SECONDS`, so that frames
+over UDP, which get no answer, do not go on into nothing).
 """
 
 from __future__ import annotations
@@ -19,7 +21,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from mocaplabel.errors import ClientError, InputError, ProtocolError, ServerError
+from mocaplabel.errors import (
+    AccessDenied,
+    ClientError,
+    ConnectionLost,
+    InputError,
+    ProtocolError,
+    ServerError,
+)
 from mocaplabel.protocol.limits import ErrorCode
 from mocaplabel.sources import Source, usable_ids
 
@@ -29,12 +38,15 @@ log = logging.getLogger("mocaplabel.client.ingest")
 
 #: No frame from a started source for this long (s) is logged as a stall (and its end).
 STALL_SECONDS = 2.0
+#: Errors about frames that end an ingest (every next frame would get them too); others are
+#: counted in ``refused`` and the next frame goes.
+_FATAL = (ErrorCode.UNKNOWN_SESSION, ErrorCode.NOT_ALLOWED, ErrorCode.FORBIDDEN)
 
 
 @dataclass(frozen=True)
 class IngestReport:
-    """What an ingest did: frames sent, frames the server-side checks refused before sending
-    (``refused``: too many points, too large for UDP), the source's counters (``packets``,
+    """What an ingest did: frames sent, frames refused (``refused``: invalid, e.g. too many
+    points or too large for UDP, or refused by the server), the source's counters (``packets``,
     ``frames``, ``malformed``, ``dropped``, ``reconnects`` ...), and ``stopped`` when ``stop``
     ended it rather than the source."""
 
@@ -102,28 +114,48 @@ async def run_ingest(
             )
         if on_start is not None:
             on_start(source)
-        watch = asyncio.create_task(_watch(source, stop))
+        watch = asyncio.create_task(_watch(source, stop, client, session))
+
+        def refuse(exc: Exception, what: str) -> None:
+            nonlocal refused
+            if isinstance(exc, AccessDenied) or (
+                isinstance(exc, ServerError) and exc.code in _FATAL
+            ):
+                raise exc
+            refused += 1
+            if refused <= 5 or refused % 100 == 0:
+                log.warning("%s refused: %s", what, exc)
+
         try:
             async for frame in source.frames():
                 ids = usable_ids(frame) if source_ids else None
-                try:
-                    await client.send(
-                        frame.points,
-                        session=session,
-                        source_frame=frame.source_frame,
-                        source_time_us=frame.source_time_us,
-                        track_ids=ids,
-                    )
-                except (ProtocolError, InputError) as exc:  # this frame only: the next may do
-                    refused += 1
-                    if refused <= 5 or refused % 100 == 0:
-                        log.warning("frame %d not sent: %s", frame.source_frame, exc)
-                    continue
-                sent += 1
+                while True:  # a server error raised here is about an earlier frame
+                    try:
+                        await client.send(
+                            frame.points,
+                            session=session,
+                            source_frame=frame.source_frame,
+                            source_time_us=frame.source_time_us,
+                            track_ids=ids,
+                        )
+                        sent += 1
+                    except ServerError as exc:
+                        refuse(exc, "a frame")
+                        continue
+                    except (ProtocolError, InputError) as exc:  # this frame only
+                        refuse(exc, f"frame {frame.source_frame}")
+                    break
+            if not stop.is_set() and not watch.done():  # answers to the last frames first
+                await client.describe(session)
+                for error in client.frame_errors():
+                    refuse(error, "a frame")
         finally:
-            watch.cancel()
-            await asyncio.gather(watch, return_exceptions=True)
+            if not watch.done():
+                watch.cancel()
+            gone = (await asyncio.gather(watch, return_exceptions=True))[0]
             await source.close()
+        if isinstance(gone, ClientError):
+            raise gone
     return IngestReport(
         source=source.url,
         session=session,
@@ -135,13 +167,24 @@ async def run_ingest(
     )
 
 
-async def _watch(source: Source, stop: asyncio.Event) -> None:
-    """Close ``source`` once ``stop`` is set; log when its frames stall and when they resume."""
+async def _watch(source: Source, stop: asyncio.Event, client: AsyncClient, session: str) -> None:
+    """Close ``source`` once ``stop`` is set, or once the session or the server is gone
+    (raising the :class:`ClientError` saying so); log when its frames stall and resume."""
     last, since, stalled = source.counters.get("frames", 0), time.monotonic(), False
+    asked = time.monotonic()
     while not stop.is_set():
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(stop.wait(), STALL_SECONDS / 4)
         now, frames = time.monotonic(), source.counters.get("frames", 0)
+        if now - asked >= STALL_SECONDS:
+            asked = now
+            try:
+                await client.describe(session)
+            except (ServerError, ConnectionLost) as exc:
+                await source.close()
+                if isinstance(exc, ServerError) and exc.code == ErrorCode.UNKNOWN_SESSION:
+                    raise ClientError(f"session {session!r} was closed: {exc.message}") from exc
+                raise
         if frames != last:
             if stalled:
                 log.warning("frames from %s again", source.url)
