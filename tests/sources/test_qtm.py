@@ -44,6 +44,7 @@ async def take(source: QtmSource, n: int, timeout: float = 20.0) -> list[SourceF
                 return
 
     await asyncio.wait_for(run(), timeout)
+    assert len(out) == n, f"the source ended after {len(out)} frames"
     return out
 
 
