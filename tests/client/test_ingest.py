@@ -16,10 +16,12 @@ from mocaplabel.client import AsyncClient, LabeledResult
 from mocaplabel.client.ingest import run_ingest
 from mocaplabel.client.replay import ReplayPlan, load_replay, run_replay
 from mocaplabel.errors import AccessDenied, ClientError, SourceUnreachable
-from mocaplabel.sources import Backoff
+from mocaplabel.sources import Backoff, open_source
 from mocaplabel.sources.qtm import QtmSource
 from tests.conftest import require_shared
 from tests.server.conftest import make_config, open_msg, running, small_scene
+from tests.sources.natnet_server import NAT_FRAMEOFDATA, NatNetServer
+from tests.sources.natnet_server import packet as natnet_packet
 from tests.sources.qtm_rt_server import DATA, QtmRtServer, SourceFrames, packet
 
 SHARED_FILE = "cmu_02_05_punch_strike.c3d"
@@ -91,6 +93,34 @@ async def test_qtm_ingest_labels_equal_replay_labels() -> None:
     assert report.frames_sent == n and not report.stopped
     assert report.counters["malformed"] == 2 and report.counters["dropped"] == 0
     assert stats["frames_in"] == n and stats["frames_labeled"] == n
+    assert [r.source_frame for r in got] == list(want.numbers)
+    assert [r.source_time_us for r in got] == list(want.times_us)
+    assert_same_labels(got, ref)
+
+
+async def test_natnet_ingest_labels_equal_replay_labels() -> None:
+    """The same through Motive's NatNet (a test server, unicast UDP, NatNet 4.1, positions in
+    mm): the labels of the replay; NatNet's frame numbers and time stamps come through."""
+    plan = load_replay(require_shared() / SHARED_FILE, frames=(0, 200), mode="lossless", seed=4)
+    n = len(plan.frames)
+    want = qtm_frames(plan)
+    times = [t / 1e6 for t in want.times_us]
+    bad = {60: natnet_packet(NAT_FRAMEOFDATA, b"\x01\x02\x03")}
+    ref: list[LabeledResult] = []
+    async with running() as server:
+        await run_replay(plan, _url(server.ws_port), fast=True, collect=ref)
+        async with (
+            await AsyncClient.connect(_url(server.ws_port)) as owner,
+            NatNetServer(want.points, want.numbers, times, inject=bad, hang_up=True) as motive,
+        ):
+            await owner.open_message(replace(plan.open, session="motive"))
+            results = asyncio.create_task(collect(owner, "motive", n))
+            await asyncio.sleep(0.2)
+            url = f"natnet://127.0.0.1:{motive.port}?local=127.0.0.1&units=mm"
+            source = open_source(url, backoff=QUICK, queue_size=n, silence_s=0.3, timeout=0.3)
+            report = await run_ingest(source, _url(server.ws_port), "motive")
+            got = await results
+    assert report.frames_sent == n and report.counters["malformed"] == 1
     assert [r.source_frame for r in got] == list(want.numbers)
     assert [r.source_time_us for r in got] == list(want.times_us)
     assert_same_labels(got, ref)

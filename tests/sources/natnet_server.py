@@ -10,7 +10,8 @@ legacy unlabeled markers, rigid bodies, skeletons, assets (4.1) each as a count 
 the byte size of the list) with nothing in it; the markers list, per marker its id (model id <<
 16 | marker id), x, y, z, size, flags (0x10 unlabeled) and residual; force plates and devices,
 empty; the suffix: timecode, sub-timecode, the time stamp in seconds (float64), three
-high-resolution stamps and the frame flags. ``inject`` sends raw datagrams before given frames.
+high-resolution stamps and the frame flags. ``inject`` sends raw datagrams before given frames;
+``hang_up`` closes the server after the last frame.
 """
 
 from __future__ import annotations
@@ -73,6 +74,9 @@ class NatNetServer:
     marker_names: tuple[str, ...] = ("a", "b")
     pace_hz: float = 240.0
     inject: dict[int, bytes] = field(default_factory=dict)
+    #: after the last frame, stop answering (Motive was closed); else a new connect streams
+    #: the frames again
+    hang_up: bool = False
     port: int = 0
     sent: int = 0
     connects: int = 0
@@ -142,6 +146,9 @@ class NatNetServer:
                 self.sent += 1
                 delay = t0 + (i + 1) / self.pace_hz - loop.time()
                 await asyncio.sleep(max(delay, 0))
+            if self.hang_up and self._transport is not None:
+                self._transport.close()
+                self._transport = None
 
 
 class _Protocol(asyncio.DatagramProtocol):

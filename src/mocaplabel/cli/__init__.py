@@ -113,7 +113,7 @@ COMMANDS: dict[str, Command] = {
         lambda args: importlib.import_module("mocaplabel.client.cli").run_replay_command(args),
     ),
     "ingest": Command(
-        "forward a capture system's live frames (qtm://HOST) into an open session",
+        "forward a capture system's live frames (qtm://, natnet://) into an open session",
         lambda p: importlib.import_module("mocaplabel.cli.ingest").configure(p),
         lambda args: importlib.import_module("mocaplabel.cli.ingest").run(args),
     ),

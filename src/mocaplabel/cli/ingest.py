@@ -8,7 +8,7 @@ import sys
 
 from mocaplabel.argtypes import nonneg_float, positive_int
 
-INGEST_HELP = "forward a capture system's live frames (qtm://HOST) into an open session"
+INGEST_HELP = "forward a capture system's live frames (qtm://, natnet://) into an open session"
 #: Environment variable holding the session's own token (a server with a token wants it).
 ENV_SESSION_TOKEN = "MOCAPLABEL_SESSION_TOKEN"
 DEFAULT_WS = "ws://127.0.0.1:7601"
@@ -23,7 +23,12 @@ def configure(p: argparse.ArgumentParser) -> None:
         "the source has ended and ingest exits 0. An unreachable source or server, or a session "
         "not open, exits 2 with one line saying which (docs/sources.md)."
     )
-    p.add_argument("source", metavar="SOURCE", help="qtm://HOST[:PORT] (QTM's RT port: 22223)")
+    p.add_argument(
+        "source",
+        metavar="SOURCE",
+        help="qtm://HOST[:PORT] (QTM's RT port: 22223) or "
+        "natnet://SERVER[:PORT]?local=IP[&multicast=GROUP][&units=m|cm|mm] (Motive)",
+    )
     p.add_argument("--session", required=True, metavar="NAME", help="the open session to feed")
     p.add_argument("--ws", default=DEFAULT_WS, metavar="URL",
                    help=f"the server's WebSocket (default: {DEFAULT_WS})")  # fmt: skip

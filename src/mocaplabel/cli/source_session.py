@@ -26,7 +26,9 @@ def add_options(p: argparse.ArgumentParser) -> None:
         "a session fed by a capture system (docs/sources.md)",
         "open one session at start whose frames the server pulls from SOURCE itself",
     )
-    g.add_argument("--source", metavar="SOURCE", help="qtm://HOST[:PORT] (QTM's RT output)")
+    g.add_argument("--source", metavar="SOURCE",
+                   help="qtm://HOST[:PORT] (QTM) or natnet://SERVER?local=IP (Motive; give "
+                   "--rate, NatNet does not say it)")  # fmt: skip
     g.add_argument("--session", metavar="NAME", help="the session's name (with --source)")
     how = g.add_mutually_exclusive_group()
     how.add_argument("--first-frame", metavar="FILE",
