@@ -9,7 +9,8 @@ over WebSocket) and subscribes over WebSocket (msgpack); the latency of a frame 
 session gets its frames through the QTM adapter: the test QTM RT server
 (``tests/sources/qtm_rt_server.py``) streams them over TCP in real time, ``ingest`` (the real
 ``qtm-rt`` client, in this process) forwards them over UDP; its latency runs from QTM's write of
-the packet, so the difference to the ``udp`` row is what the adapter adds. The
+the packet, so the difference to the ``udp`` row is what the adapter adds. A fourth does the
+same through the NatNet adapter (``tests/sources/natnet_server.py``, unicast UDP). The
 frames of the labeler's bootstrap (closest-point tracking and the training call) are reported
 apart from the frames after training. The server's own view (receive → publish, its ``stats``)
 and the frames it skipped because the labeler was behind are reported too.
@@ -151,7 +152,10 @@ async def run_session(
         try:
             if transport == "qtm":
                 await _through_qtm(scene, name, udp_port, ws_port, frames, sent)
-            for t, payload in enumerate(payloads if transport != "qtm" else (), start=1):
+            elif transport == "natnet":
+                await _through_natnet(scene, name, udp_port, ws_port, frames, sent)
+            direct = transport in ("udp", "websocket")
+            for t, payload in enumerate(payloads if direct else (), start=1):
                 delay = t0 + (t - 1) / scene.rate - time.perf_counter()
                 if delay > 0:
                     await asyncio.sleep(delay)
@@ -207,6 +211,33 @@ async def _through_qtm(
     sent.update({i + 1: at for i, at in qtm.sent_at.items()})
 
 
+async def _through_natnet(
+    scene: Scene, name: str, udp_port: int, ws_port: int, frames: int, sent: dict[int, float]
+) -> None:
+    """As :func:`_through_qtm`, from a test NatNet server (unicast UDP, NatNet 4.1, mm)."""
+    from tests.sources.natnet_server import NatNetServer
+
+    from mocaplabel.client.ingest import run_ingest
+    from mocaplabel.sources import Backoff
+    from mocaplabel.sources.natnet import NatNetSource
+
+    pts = [scene.frame(t).astype(np.float32) for t in range(1, frames + 1)]
+    times = [t / scene.rate for t in range(1, frames + 1)]
+    numbers = list(range(1, frames + 1))
+    async with NatNetServer(pts, numbers, times, pace_hz=scene.rate, hang_up=True) as motive:
+        source = NatNetSource(
+            "127.0.0.1",
+            "127.0.0.1",
+            command_port=motive.port,
+            units="mm",
+            silence_s=0.3,
+            timeout=0.3,
+            backoff=Backoff(give_up_s=0.2),
+        )
+        await run_ingest(source, f"ws://127.0.0.1:{ws_port}", name, udp=f"127.0.0.1:{udp_port}")
+    sent.update({i + 1: at for i, at in motive.sent_at.items()})
+
+
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
     widths = [max(len(r[i]) for r in (header, *rows)) for i in range(len(header))]
     return ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in (header, *rows)]
@@ -220,7 +251,7 @@ def measure(subjects: int, frames: int, labelers: Sequence[str] = LABELERS) -> s
             return [
                 await run_session(scene, transport, labeler, udp_port, ws_port, frames)
                 for labeler in labelers
-                for transport in ("udp", "websocket", "qtm")
+                for transport in ("udp", "websocket", "qtm", "natnet")
             ]
 
     results = asyncio.run(both())
@@ -270,8 +301,9 @@ def measure(subjects: int, frames: int, labelers: Sequence[str] = LABELERS) -> s
         f"the {TRAIN_FRAMES}-frame bootstrap; server p50/p99: its receive -> publish (all frames);",
         "labeling: the worker's time in label() alone, frames it labeled (server stats); "
         "skipped: frames the server",
-        "dropped because the labeler was still busy (realtime mode); ingest qtm: QTM's RT protocol "
-        "(test server) -> the QTM adapter and ingest -> UDP, timed from QTM's write.",
+        "dropped because the labeler was still busy (realtime mode); ingest qtm / natnet: QTM's RT "
+        "protocol / Motive's NatNet (test servers) -> the adapter and ingest -> UDP, timed from "
+        "the capture system's send.",
     ]
     return "\n".join(lines)
 

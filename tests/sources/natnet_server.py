@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import struct
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -80,6 +81,8 @@ class NatNetServer:
     port: int = 0
     sent: int = 0
     connects: int = 0
+    #: time.perf_counter() when each frame was sent, by frame index
+    sent_at: dict[int, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self._transport: asyncio.DatagramTransport | None = None
@@ -142,6 +145,7 @@ class NatNetServer:
                 if raw is not None:
                     self._transport.sendto(raw, addr)
                 data = frame_packet(self.version, self.numbers[i], self.times_s[i], self.points[i])
+                self.sent_at[i] = time.perf_counter()
                 self._transport.sendto(data, addr)
                 self.sent += 1
                 delay = t0 + (i + 1) / self.pace_hz - loop.time()
