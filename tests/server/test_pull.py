@@ -15,6 +15,7 @@ import pytest
 from mocaplabel.client import AsyncClient, LabeledResult, OpenRefused
 from mocaplabel.client.replay import plan_from_scene, run_replay
 from tests.server.conftest import TRAIN, running, small_scene
+from tests.sources.natnet_server import NatNetServer
 from tests.sources.qtm_rt_server import QtmRtServer, SourceFrames
 
 
@@ -88,3 +89,24 @@ async def test_sources_the_server_cannot_use() -> None:
             stats = await wait_stats(client, "old", "source_failed", 1)
             assert stats["source_frames"] == 0
             await client.close_session("old")
+
+
+async def test_the_server_pulls_a_session_from_motive() -> None:
+    """The same through NatNet (a test Motive, unicast, mm): every frame labeled, in order,
+    with NatNet's frame numbers."""
+    plan = plan_from_scene(small_scene(), "m", mode="lossless", train_frames=TRAIN)
+    stream = scene_frames(0, 30)
+    times = [t / 1e6 for t in stream.times_us]
+    async with (
+        running() as server,
+        await AsyncClient.connect(f"ws://127.0.0.1:{server.ws_port}") as client,
+        NatNetServer(stream.points, stream.numbers, times) as motive,
+    ):
+        sub = await client.subscribe("motive", wait=True)
+        source = f"natnet://127.0.0.1:{motive.port}?local=127.0.0.1&units=mm"
+        await client.open_message(replace(plan.open, session="motive", source=source))
+        got = [await sub.next(timeout=60) for _ in range(30)]
+        stats = await wait_stats(client, "motive", "source_frames", 30)
+        await client.close_session("motive")
+    assert [r.source_frame for r in got] == list(stream.numbers)
+    assert stats["source_malformed"] == 0 and stats["frames_labeled"] == 30
