@@ -231,7 +231,7 @@ async def _through_natnet(
             command_port=motive.port,
             units="mm",
             silence_s=0.3,
-            timeout=0.3,
+            timeout=1.0,
             backoff=Backoff(give_up_s=0.2),
         )
         await run_ingest(source, f"ws://127.0.0.1:{ws_port}", name, udp=f"127.0.0.1:{udp_port}")

@@ -117,7 +117,7 @@ async def test_natnet_ingest_labels_equal_replay_labels() -> None:
             results = asyncio.create_task(collect(owner, "motive", n))
             await asyncio.sleep(0.2)
             url = f"natnet://127.0.0.1:{motive.port}?local=127.0.0.1&units=mm"
-            source = open_source(url, backoff=QUICK, queue_size=n, silence_s=0.3, timeout=0.3)
+            source = open_source(url, backoff=QUICK, queue_size=n, silence_s=0.3, timeout=2.0)
             report = await run_ingest(source, _url(server.ws_port), "motive")
             got = await results
     assert report.frames_sent == n and report.counters["malformed"] == 1

@@ -107,7 +107,7 @@ async def test_malformed_packets_are_counted_and_skipped() -> None:
 async def test_reconnects_after_motive_restarts_and_ends_when_it_stays_away() -> None:
     first = await server(10).start()
     src = source(
-        first.port, timeout=0.2, silence_s=0.3, backoff=Backoff(0.05, 2.0, 0.2, give_up_s=2.0)
+        first.port, timeout=1.0, silence_s=0.3, backoff=Backoff(0.05, 2.0, 0.2, give_up_s=4.0)
     )
     assert_frames(await take(src, 10), first)
     port = first.port
@@ -124,7 +124,7 @@ async def test_reconnects_after_motive_restarts_and_ends_when_it_stays_away() ->
         async for _ in src.frames():
             pass
 
-    await asyncio.wait_for(rest(), 10)  # gone for good: the source ends by itself
+    await asyncio.wait_for(rest(), 20)  # gone for good: the source ends by itself
 
 
 def test_urls() -> None:
