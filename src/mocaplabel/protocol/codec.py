@@ -113,6 +113,8 @@ _ID = _f("id", _INT, False, True)
 _EVENTS = _f("events", _BOOL, False, True)
 # Revision 4: subscribe to a session not open yet.
 _WAIT = _f("wait", _BOOL, False, True)
+# Revision 7: the capture system the server pulls an open session's frames from.
+_SOURCE = _f("source", _STR, False, True)
 # Revision 3: the session's token (opened: given; frame, reset, close: presented).
 _TOKEN = _f("token", _STR, False, True)
 
@@ -135,6 +137,7 @@ _SPECS: tuple[_Spec, ...] = (
             _ID,
             _EVENTS,
             _f("up", _STR, False, True),  # revision 5: the capture's up axis
+            _SOURCE,  # revision 7: the capture system the server pulls from
         ),
     ),
     _Spec(
