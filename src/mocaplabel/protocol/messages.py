@@ -41,6 +41,7 @@ from mocaplabel.protocol.limits import (
     MAX_NAME_LENGTH,
     MAX_POINTS_PER_FRAME,
     MAX_SESSIONS_LISTED,
+    MAX_SOURCE_BYTES,
     MAX_STATS_VALUES,
     MAX_SUBJECTS,
     MAX_TEXT_BYTES,
@@ -58,6 +59,7 @@ UP_AXES: tuple[str, ...] = ("z", "y")
 """A capture's up axis: ``z`` (right-handed Z up) or ``y`` (right-handed Y up)."""
 FORMATS: tuple[str, ...] = ("msgpack", "json")
 
+_SOURCE_URL = re.compile(r"[a-z][a-z0-9+.-]*://[!-~]+")
 UINT32_MAX = 2**32 - 1
 INT64_MIN = -(2**63)
 INT64_MAX = 2**63 - 1
@@ -289,7 +291,10 @@ class Open:
     connection also gets the session's events (``Restarted``) and, should the session fail, the
     ``Error`` saying so, without subscribing (None, the default, is left out of the wire form);
     ``up`` (revision 5): the capture's up axis, ``"z"`` or ``"y"`` (None, left out of the wire
-    form: not said, taken as Z up), which the OSC presets turn to the engine's axes.
+    form: not said, taken as Z up), which the OSC presets turn to the engine's axes;
+    ``source`` (revision 7): a capture system's URL (``qtm://HOST[:PORT]``) the server pulls
+    the session's frames from itself; at most MAX_SOURCE_BYTES, ``scheme://rest`` without
+    spaces (the server says whether it knows the scheme); None (the default) is left out.
     """
 
     session: str
@@ -305,6 +310,7 @@ class Open:
     id: int | None = None
     events: bool | None = None
     up: str | None = None
+    source: str | None = None
 
     def __post_init__(self) -> None:
         _set(self, "id", _request_id(self.id))
@@ -312,6 +318,10 @@ class Open:
         if self.up is not None:
             _choice(self.up, "up", UP_AXES)
         check_name(self.session, "session")
+        if self.source is not None:
+            source = _text(self.source, "source", limit=MAX_SOURCE_BYTES)
+            if not _SOURCE_URL.fullmatch(source):
+                raise _bad(f"source must be a URL such as qtm://HOST[:PORT], got {source!r}")
         rate = _float(self.rate, "rate")
         if not (math.isfinite(rate) and 0.0 < rate <= MAX_RATE_HZ):
             raise _bad(f"rate = {rate} Hz must be in (0, {MAX_RATE_HZ:g}]")
