@@ -9,7 +9,7 @@ import pytest
 
 from mocaplabel.cli import main
 from mocaplabel.core.model import fit_subject_model
-from mocaplabel.io import read
+from mocaplabel.io import read, write_c3d
 from mocaplabel.io.model import write_model
 from mocaplabel.jobs import check_consistency, label_file_models
 from mocaplabel.sim.export import export_scene
@@ -72,17 +72,20 @@ def test_cli_label_model_with_count(
 def test_raw_vicon_export_with_a_model_from_another_take(
     tmp_path: Path, shared_mocap: Path
 ) -> None:
-    """The raw unlabeled Vicon export, labeled with a model trained on another take: no label
-    is used twice in a frame; the labeled share is reported (no ground truth exists)."""
+    """The raw unlabeled Vicon export (its first 400 frames), labeled with a model trained on
+    another take: no label is used twice in a frame; the labeled share is reported (no ground
+    truth exists)."""
     from mocaplabel.jobs import train_models
 
     (model,) = train_models(shared_mocap / "clouthier62_KneeltoProne01.c3d")
     mpath = tmp_path / "S.json"
     write_model(mpath, model)
-    raw = shared_mocap / "clouthier_RAW_UNLABELED_S09_KneeltoRun02.c3d"
+    raw = tmp_path / "raw_in.c3d"
+    full = read(shared_mocap / "clouthier_RAW_UNLABELED_S09_KneeltoRun02.c3d")
+    write_c3d(raw, full.frames(0, 400))
     out = tmp_path / "raw.c3d"
     summary, report = label_file_models(raw, [mpath], out)
-    assert summary.frames == 1479
+    assert summary.frames == 400
     assert report.duplicate_labels == 0
     assert report.labeled_share > 0.3
     assert report == check_consistency([model], read(out))

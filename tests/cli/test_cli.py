@@ -160,9 +160,11 @@ def test_eval_on_real_synthetic_scene(tmp_path: Path, capsys: pytest.CaptureFixt
     """
     _real_presets()
     argv = ["eval", "--scene", "synthetic", "--frames", "400", "--subjects", "2", "--json", "-"]
+    argv += ["--labelers", "online-v2"]  # and the baseline beside it
     assert main([*argv, "--plots", str(tmp_path), "--no-progress"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert {r["rate_hz"] for r in doc["runs"]} == {120.0, 60.0, 30.0}
+    assert {r["labeler"] for r in doc["runs"]} == {"online-v2", "closest-point"}
     assert (tmp_path / FIG6).stat().st_size > 0 and (tmp_path / FIG8).stat().st_size > 0
 
 
@@ -264,15 +266,21 @@ def test_eval_suite_refuses_options_that_do_not_go_with_it(
 def test_eval_suite_quick_with_the_baseline_writes_tables_and_json(
     shared_mocap: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """`eval --suite --quick` end to end (baseline only, one composition per half)."""
+    """`eval --suite --quick` end to end (baseline only, one composition per half): every case
+    of both halves in the summary, the per-scene table, the audit and the JSON."""
     out = tmp_path / "suite.json"
     argv = ["eval", "--suite", "--quick", "--compositions", "1", "--labelers", "closest-point"]
     argv += ["--jobs", "1", "--no-progress", "--data", str(shared_mocap), "--json", str(out)]
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "Summary" in text and "Truth audit" in text and f"json: {out}" in text
+    assert "vicon53_sehoon_squat" in text and "test-00" in text
     data = json.loads(out.read_text())
-    assert {r["half"] for r in data["runs"]} == {"tune", "test"}
+    assert {(r["half"], r["kind"]) for r in data["runs"]} == {
+        (h, k) for h in ("tune", "test") for k in ("recording", "composition")
+    }
+    assert data["meta"]["quick"] is True
+    assert all(run["scores"]["accuracy"] is not None for run in data["runs"])
     assert not (tmp_path / "eval-out").exists()
 
 

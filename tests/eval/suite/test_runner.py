@@ -10,9 +10,8 @@ import pytest
 from mocaplabel.core.registry import BASELINE
 from mocaplabel.core.types import FloatArray, FrameResult
 from mocaplabel.eval.run import evaluate
-from mocaplabel.eval.suite import SuiteResult, format_suite, run_suite
+from mocaplabel.eval.suite import run_suite
 from mocaplabel.eval.suite.cases import Built, Case, build, composition_cases, recording_cases
-from mocaplabel.eval.suite.report import summarize, to_json
 from mocaplabel.eval.suite.runner import FIRST_FRAME, MODELS, Task, label_scene, run_task, score_run
 from mocaplabel.eval.suite.split import Split, load_split
 from mocaplabel.sim.scene import Scene
@@ -92,22 +91,6 @@ def test_a_task_runs_the_labeler_from_both_starts_beside_the_baseline(shared_moc
         assert 0.9 < r.scores.accuracy <= 1.0
     ablated = run_task(Task(case, "online", split, str(shared_mocap), ("twins",)))
     assert ablated[1].without == ("twins",) and ablated[0].without == ()
-
-
-def test_the_quick_suite_reports_both_halves(shared_mocap: Path) -> None:
-    """A whole run (baseline only, one composition per half): every case of both halves in
-    the summary, the per-scene table, the audit and JSON."""
-    result = run_suite(
-        shared_mocap, labelers=[BASELINE], quick=True, compositions=1, jobs=1, progress=False
-    )
-    assert isinstance(result, SuiteResult)
-    halves = {(s.half, s.kind) for s in summarize(result.rows)}
-    assert halves == {(h, k) for h in ("tune", "test") for k in ("recording", "composition")}
-    text = format_suite(result)
-    assert "Truth audit" in text and "vicon53_sehoon_squat" in text and "test-00" in text
-    data = to_json(result.rows, meta=result.meta)
-    assert data["meta"]["quick"] is True and len(data["runs"]) == len(result.rows)
-    assert all(run["scores"]["accuracy"] is not None for run in data["runs"])
 
 
 def test_ablating_a_labeler_without_steps_is_refused(shared_mocap: Path) -> None:
