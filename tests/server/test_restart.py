@@ -138,6 +138,29 @@ async def test_a_killed_lossless_worker_is_restarted_and_every_frame_is_labeled(
                 await c.close()
 
 
+async def test_a_session_opens_in_the_standby_worker(
+    scene: Scene, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The server starts a standby worker at once; the first session takes it (its imports and
+    kernels loaded), and another is started for the next."""
+    monkeypatch.setattr("mocaplabel.server.standby.STANDBY_DELAY_S", 0.0)
+    async with running(make_config(standby_worker=True)) as server:
+        standby = server._standby
+        assert standby is not None
+        await until(lambda: standby.pid is not None, "the standby worker is ready")
+        spare = standby.pid
+        client = await AsyncClient.connect(url(server))
+        try:
+            await client.open("quick", rate=scene.rate, labels=scene.labels,
+                              first_points=scene.first_frame(), train_frames=TRAIN)  # fmt: skip
+            assert server.sessions["quick"].worker_pid == spare
+            await until(lambda: standby.pid not in (None, spare), "another standby is ready")
+            await client.send(scene.frame(1), seq=1)
+            assert (await client.stats("quick"))["frames_in"] == 1
+        finally:
+            await client.close()
+
+
 async def test_a_killed_realtime_worker_resumes_with_the_newest_frame(scene: Scene) -> None:
     """Realtime: frames sent while the worker is stopped replace each other; after the kill the
     new worker labels the newest, and every frame is labeled or counted as skipped."""

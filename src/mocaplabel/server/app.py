@@ -244,7 +244,8 @@ class Server:
         self._watchdog = Watchdog(
             self.config, self._admission, self.counters, owners=self._owners_of
         )
-        #: one labeling worker started ahead, for restarts (started with the first session)
+        #: one labeling worker started ahead (from the server's start): a session that opens, or
+        #: whose worker died, takes it; another is started after each use
         self._standby: Standby | None = (
             Standby() if self.config.standby_worker and self.config.worker_restarts > 0 else None
         )
@@ -318,6 +319,8 @@ class Server:
                 lambda: self._connections.values(), lambda: self.sessions, self._close_abandoned
             )
         )
+        if self._standby is not None:
+            self._standby.fill()  # the first session opens in it
         log.info("serving on %s: UDP %d, WebSocket %d", cfg.host, self.udp_port, self.ws_port)
         if not self._access.required:
             log.log(

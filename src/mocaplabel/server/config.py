@@ -101,9 +101,9 @@ class ServerConfig:
     again before it goes on, so a larger interval costs fewer snapshots and a longer restart
     (and more memory: up to that many frames of points per session, beside the snapshot,
     about 1 MB per person for the online labelers; ``bench/bench_restart.py`` measures both).
-    ``standby_worker``: keep one labeling worker process started ahead (its imports done), so
-    a session whose worker died is labeling again without waiting for a process to start
-    (about a second and a half here); it starts 5 s after the first session is open, and
+    ``standby_worker``: keep one labeling worker process started ahead (its imports and
+    compiled kernels loaded), so a session that opens, or whose worker died, is labeling
+    without waiting for a process to start (seconds); it starts 5 s after the server does, and
     again after each use (at idle priority where the system lets it return to normal), and
     costs one idle process with the labeling modules imported (about 190 MB here).
     ``token``: the server's shared token (docs/security.md). Empty (the default): none, and
@@ -473,7 +473,7 @@ _HELP: dict[str, tuple[str, str]] = {
         "N",
     ),
     "standby_worker": (
-        "keep one labeling worker started ahead for restarts: true/false (default true)",
+        "keep one labeling worker started ahead, for opens and restarts: true/false (default true)",
         "BOOL",
     ),
     "token": (

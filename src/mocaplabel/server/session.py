@@ -58,7 +58,7 @@ from mocaplabel.server.labelers import WorkerSpec
 from mocaplabel.server.recorder import IngestRecorder
 from mocaplabel.server.sequence import SequenceTracker
 from mocaplabel.server.standby import Standby
-from mocaplabel.server.worker import Restore, WorkerHandle
+from mocaplabel.server.worker import Restore, StandbyGone, WorkerHandle
 
 log = logging.getLogger("mocaplabel.server.session")
 
@@ -248,8 +248,17 @@ class Session:
     async def start(self, timeout: float) -> tuple[SubjectInfo, ...]:
         """Start the worker; returns the subjects. :class:`WorkerError` if it cannot start.
 
-        Frames accepted meanwhile keep waiting until :meth:`activate`."""
-        labels = await self._worker.start(timeout)
+        Frames accepted meanwhile keep waiting until :meth:`activate`. The server's standby
+        worker, when one is ready, is taken (its imports and compiled kernels are loaded: the
+        session opens in the time its labeler takes to start)."""
+        pool = self._restart.standby if self._restart is not None else None
+        standby = pool.take() if pool is not None else None
+        try:
+            labels = await self._worker.start(timeout, standby=standby)
+        except StandbyGone:
+            self._log.warning("session %s: the standby worker had died; starting one", self.name)
+            self._worker = self._new_worker()
+            labels = await self._worker.start(timeout)
         self.subjects, self._subject_index = subject_infos(labels)
         self._log.info(
             "session %s ready: %d subjects, %s mode", self.name, len(self.subjects), self.mode

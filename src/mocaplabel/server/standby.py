@@ -25,7 +25,7 @@ log = logging.getLogger("mocaplabel.server.worker")
 STANDBY_START_TIMEOUT_S = 120.0
 #: Standby workers that may fail to start before the server stops trying.
 STANDBY_FAILURES = 3
-#: Seconds a standby waits before it starts (after the first session opened, after a use): its
+#: Seconds a standby waits before it starts (after the server started, after a use): its
 #: imports (a core for about a second) do not compete with a session that is starting.
 STANDBY_DELAY_S = 5.0
 
@@ -40,8 +40,9 @@ def _standby_ready(conn: multiprocessing.connection.Connection, timeout_s: float
 
 class Standby:
     """One labeling worker process started ahead of need, its imports done (about a second
-    here), waiting for a session: a session whose worker died takes it (:meth:`take`) and is
-    labeling again in the time it takes to rebuild the state, not to start a process. Use from
+    here), waiting for a session: a session that opens, or whose worker died, takes it
+    (:meth:`take`) and is labeling in the time it takes to build (or rebuild) its labeler, not
+    to start a process. Use from
     the event loop thread; :meth:`fill` starts one in the background."""
 
     def __init__(self) -> None:

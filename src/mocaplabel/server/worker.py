@@ -145,6 +145,11 @@ PRELOAD = (
 )
 
 
+class StandbyGone(WorkerError):
+    """The standby worker given to :meth:`WorkerHandle.start` had died: a new process can be
+    started instead."""
+
+
 def worker_main(
     conn: multiprocessing.connection.Connection,
     spec: WorkerSpec | None,
@@ -520,7 +525,7 @@ class WorkerHandle:
             await asyncio.shield(self._spawning)
         except (OSError, ValueError) as exc:  # the standby died meanwhile
             await self.stop(1.0)
-            raise WorkerError(f"the labeling worker could not be given its session: {exc}") from exc
+            raise StandbyGone(f"the labeling worker could not be given its session: {exc}") from exc
         if standby is None:
             child.close()
         if self._identify is not None:
